@@ -1,0 +1,50 @@
+"""cffi build script (out-of-line API mode) for the joint law.
+
+The one law source is compiled twice, as static libraries with the strict
+flags (the fixed-point one also with -mgeneral-regs-only, so no floating
+point can hide in it): ``jl_float`` and ``jl_fixed``.  They are linked into
+the private module ``c_kernels._joint_law`` together with the host-only timing
+helpers; the cffi glue itself is built with the compiler's default flags,
+since generated code is not -pedantic clean.  The cdef is read from
+joint_law.h between its CDEF markers, so the header is the single declaration
+of the C interface.
+"""
+import platform
+from pathlib import Path
+
+from cffi import FFI
+
+HERE = Path(__file__).resolve().parent
+STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2"]
+# x86 and AArch64 GCC/Clang know the flag; elsewhere the fixed variant still
+# builds, it is just not proven float-free by the compiler.
+GENERAL_REGS_ONLY = (["-mgeneral-regs-only"]
+                     if platform.machine().lower() in ("x86_64", "amd64", "aarch64", "arm64")
+                     else [])
+
+# setuptools build_clib entries: (name, build_info), paths relative to the project root.
+C_LIBRARIES = [
+    ("jl_float", {"sources": ["c_kernels/joint_law_float.c"],
+                  "include_dirs": ["c_kernels"], "cflags": STRICT_FLAGS}),
+    ("jl_fixed", {"sources": ["c_kernels/joint_law_fixed.c"],
+                  "include_dirs": ["c_kernels"],
+                  "cflags": STRICT_FLAGS + GENERAL_REGS_ONLY}),
+]
+
+
+def read_cdef(header: Path) -> str:
+    text = header.read_text()
+    begin, end = "/* CDEF BEGIN */", "/* CDEF END */"
+    return text[text.index(begin) + len(begin):text.index(end)]
+
+
+ffibuilder = FFI()
+ffibuilder.cdef(read_cdef(HERE / "joint_law.h"))
+ffibuilder.set_source(
+    "c_kernels._joint_law",
+    '#include "joint_law.h"',
+    sources=["c_kernels/joint_law_bench.c"],
+    include_dirs=[str(HERE)],
+    libraries=[name for name, _ in C_LIBRARIES],
+)
+

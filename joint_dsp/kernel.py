@@ -1,0 +1,348 @@
+"""Thin Python layer over the C joint law (``c_kernels/joint_law.c``, eq. 6).
+
+The law itself lives only in C.  This module validates parameters, converts
+them to the kernel's representation (SI doubles for the ``"float"`` variant,
+Q formats for the ``"fixed"`` one, see ``Q_FORMATS``), quantizes sensor inputs
+for the fixed variant, and turns results back into SI values.
+
+- ``JointLaw``: one joint (one kernel instance), scalar API; what a joint DSP
+  node runs.
+- ``JointLawBank``: n joints in one C call over arrays of structs, with numpy
+  views on the cffi buffers; what the single-process loop runs.
+
+Parameters that are not finite, out of physical range or not representable in
+their Q format raise ``ParameterError`` naming the field, the value and the
+accepted range.  Non-finite sensor inputs are not raised: the kernel reports
+them (``FLAG_INVALID_INPUT``, tau_m = 0) so a node can go to its safe state
+instead of dying mid-cycle; in the fixed variant they become ``JLQ_INVALID``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from c_kernels._joint_law import ffi, lib
+from joint_dsp.errors import ParameterError
+from joint_dsp.gains import JointGains
+
+VARIANTS = ("float", "fixed")
+
+FLAG_SATURATED = lib.JL_FLAG_SATURATED
+FLAG_INVALID_INPUT = lib.JL_FLAG_INVALID_INPUT
+FLAG_NOT_PRIMED = lib.JL_FLAG_NOT_PRIMED
+FLAG_INTERNAL_SAT = lib.JL_FLAG_INTERNAL_SAT
+FLAG_INPUT_CLIPPED = lib.JL_FLAG_INPUT_CLIPPED
+JLQ_INVALID = lib.JLQ_INVALID
+INT32_MAX = 2**31 - 1
+
+# Fractional bits of every fixed-point field (joint_law.h documents the formats).
+Q_FORMATS: dict[str, int] = {
+    # signals
+    "q1": 24, "q2": 24, "q2d": 24, "q1d": 24, "q2_error": 24, "q1_prev": 24,
+    "tau": 16, "g": 16, "tau_m": 16, "tau_prev": 16,
+    "q1_dot": 20, "tau_dot": 12,
+    # parameters
+    "kp": 8, "kd": 8, "kt_over_k": 23, "ks_over_k": 34, "compliance": 39,
+    "tau_max": 16, "friction_coulomb": 16, "friction_mu": 30,
+    "friction_viscous": 8, "friction_inv_band": 16,
+    "filter_a": 30, "filter_b": 16,
+}
+INPUT_FIELDS = ("q1", "q2", "tau", "q2d", "g")
+OUTPUT_FIELDS = ("tau_m", "q1d", "q1_dot", "tau_dot", "q2_error")
+# What the user set, for the kernel fields derived from LawConfig (error messages).
+DERIVED_FROM = {
+    "kt_over_k": "kt_nm_per_rad / stiffness_nm_per_rad",
+    "ks_over_k": "ks_nms_per_rad / stiffness_nm_per_rad",
+    "compliance": "1 / stiffness_nm_per_rad",
+    "friction_inv_band": "1 / velocity_band_rad_per_s",
+    "filter_a": "derivative_filter_s / (derivative_filter_s + period_s)",
+    "filter_b": "1 / (derivative_filter_s + period_s)",
+}
+# A parameter may lose at most this fraction to rounding into its Q format.
+MAX_PARAM_QUANTIZATION_ERROR = 1e-3
+
+
+def q_name(field_name: str) -> str:
+    """The Qm.n name of a field's format, e.g. 'Q7.24' (m may be negative)."""
+    frac = Q_FORMATS[field_name]
+    return f"Q{31 - frac}.{frac}"
+
+
+def lsb(field_name: str) -> float:
+    """Value of one LSB of a fixed-point field, in its SI unit."""
+    return 2.0 ** -Q_FORMATS[field_name]
+
+
+@dataclass(frozen=True)
+class FrictionCompensation:
+    """Model-based compensation of eq. (4); all zero (the default) is off.
+
+    sign(q1_dot) is replaced by a ramp of width ``velocity_band_rad_per_s``
+    so the compensation does not chatter at rest.
+    """
+
+    coulomb_nm: float = 0.0
+    torque_dependent: float = 0.0
+    viscous_nms_per_rad: float = 0.0
+    velocity_band_rad_per_s: float = 1e-3
+
+
+@dataclass(frozen=True)
+class LawConfig:
+    """Everything one joint's law needs, in SI units."""
+
+    gains: JointGains
+    stiffness_nm_per_rad: float
+    motor_torque_limit_nm: float
+    friction_compensation: FrictionCompensation = field(default_factory=FrictionCompensation)
+    derivative_filter_s: float = 5e-4
+    period_s: float = 1e-3
+
+    def kernel_values(self) -> dict[str, float]:
+        """The kernel's parameter fields in SI units (validated)."""
+        g = self.gains
+        fc = self.friction_compensation
+        _require_finite(self, "kp_nm_per_rad", g.kp_nm_per_rad)
+        _require_finite(self, "kd_nms_per_rad", g.kd_nms_per_rad)
+        _require_finite(self, "kt_nm_per_rad", g.kt_nm_per_rad)
+        _require_finite(self, "ks_nms_per_rad", g.ks_nms_per_rad)
+        _require_positive(self, "stiffness_nm_per_rad", self.stiffness_nm_per_rad)
+        _require_positive(self, "motor_torque_limit_nm", self.motor_torque_limit_nm)
+        _require_positive(self, "period_s", self.period_s)
+        _require_nonnegative(self, "derivative_filter_s", self.derivative_filter_s)
+        _require_nonnegative(self, "friction_compensation.coulomb_nm", fc.coulomb_nm)
+        _require_nonnegative(self, "friction_compensation.torque_dependent", fc.torque_dependent)
+        _require_nonnegative(self, "friction_compensation.viscous_nms_per_rad", fc.viscous_nms_per_rad)
+        _require_positive(self, "friction_compensation.velocity_band_rad_per_s", fc.velocity_band_rad_per_s)
+        k = self.stiffness_nm_per_rad
+        denominator_s = self.derivative_filter_s + self.period_s
+        return {
+            "kp": g.kp_nm_per_rad,
+            "kd": g.kd_nms_per_rad,
+            "kt_over_k": g.kt_nm_per_rad / k,
+            "ks_over_k": g.ks_nms_per_rad / k,
+            "compliance": 1.0 / k,
+            "tau_max": self.motor_torque_limit_nm,
+            "friction_coulomb": fc.coulomb_nm,
+            "friction_mu": fc.torque_dependent,
+            "friction_viscous": fc.viscous_nms_per_rad,
+            "friction_inv_band": 1.0 / fc.velocity_band_rad_per_s,
+            "filter_a": self.derivative_filter_s / denominator_s,
+            "filter_b": 1.0 / denominator_s,
+        }
+
+
+def _require_finite(owner, name: str, value: float) -> None:
+    if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+        raise ParameterError(f"{type(owner).__name__}.{name} = {value!r}: must be a finite number")
+
+
+def _require_positive(owner, name: str, value: float) -> None:
+    _require_finite(owner, name, value)
+    if value <= 0:
+        raise ParameterError(f"{type(owner).__name__}.{name} = {value!r}: must be > 0")
+
+
+def _require_nonnegative(owner, name: str, value: float) -> None:
+    _require_finite(owner, name, value)
+    if value < 0:
+        raise ParameterError(f"{type(owner).__name__}.{name} = {value!r}: must be >= 0")
+
+
+def to_fixed_param(name: str, value: float) -> int:
+    """SI value -> Q-format integer of parameter ``name``; refuses what does not fit.
+
+    Raises ParameterError when the value is outside the format's range or
+    when rounding would change a non-zero value by more than
+    MAX_PARAM_QUANTIZATION_ERROR (relative).
+    """
+    frac = Q_FORMATS[name]
+    raw = round(value * 2.0**frac)
+    label = f"{name} = {DERIVED_FROM[name]}" if name in DERIVED_FROM else name
+    if abs(raw) > INT32_MAX:
+        raise ParameterError(
+            f"{label} = {value:.6g} does not fit the fixed-point format {q_name(name)}: "
+            f"|{name}| must be < {INT32_MAX * 2.0**-frac:.6g}")
+    if value != 0.0 and abs(raw * 2.0**-frac - value) > MAX_PARAM_QUANTIZATION_ERROR * abs(value):
+        raise ParameterError(
+            f"{label} = {value:.6g} is too small for the fixed-point format {q_name(name)} "
+            f"(LSB {2.0**-frac:.3g}): it would lose more than {MAX_PARAM_QUANTIZATION_ERROR:.0e} "
+            f"of its value; use |{name}| >= {2.0**-frac / (2 * MAX_PARAM_QUANTIZATION_ERROR):.3g} or 0")
+    return int(raw)
+
+
+def quantize_signal(name: str, values) -> tuple[np.ndarray, np.ndarray]:
+    """SI signal values -> (int32 Q-format array, clipped mask).
+
+    Rounds to nearest, saturates to +-INT32_MAX (never wraps) and maps
+    non-finite values to JLQ_INVALID.
+    """
+    x = np.asarray(values, dtype=np.float64)
+    scaled = x * 2.0 ** Q_FORMATS[name]
+    finite = np.isfinite(scaled)
+    clipped = finite & (np.abs(scaled) > INT32_MAX)
+    raw = np.where(finite, np.clip(np.rint(scaled), -INT32_MAX, INT32_MAX), 0.0).astype(np.int32)
+    raw[~finite] = JLQ_INVALID
+    return raw, clipped
+
+
+def _struct_dtype(ctype_name: str) -> np.dtype:
+    """numpy dtype laid out exactly like the C struct (offsets from cffi)."""
+    ctype = ffi.typeof(ctype_name)
+    to_numpy = {"double": "f8", "int32_t": "i4", "uint32_t": "u4"}
+    names, formats, offsets = [], [], []
+    for name, fld in ctype.fields:
+        names.append(name)
+        formats.append(to_numpy[fld.type.cname])
+        offsets.append(fld.offset)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets,
+                     "itemsize": ffi.sizeof(ctype)})
+
+
+@dataclass(frozen=True)
+class LawOutput:
+    """One cycle's result of one joint, in SI units."""
+
+    tau_m_nm: float
+    q1d_rad: float
+    q1_dot_rad_per_s: float
+    tau_dot_nm_per_s: float
+    q2_error_rad: float
+    flags: int
+
+    @property
+    def valid(self) -> bool:
+        return not self.flags & FLAG_INVALID_INPUT
+
+    @property
+    def saturated(self) -> bool:
+        return bool(self.flags & FLAG_SATURATED)
+
+
+class JointLawBank:
+    """n independent joint laws stepped by one C call per cycle.
+
+    Inputs and outputs are numpy arrays of length n in SI units; the raw
+    kernel structs are exposed as numpy structured views (``raw_inputs``,
+    ``raw_outputs``) for bit-exact work with the fixed variant.
+    """
+
+    def __init__(self, configs: Sequence[LawConfig], variant: str = "float"):
+        if variant not in VARIANTS:
+            raise ParameterError(f"variant = {variant!r}: must be one of {VARIANTS}")
+        if len(configs) == 0:
+            raise ParameterError("JointLawBank needs at least one LawConfig")
+        self.variant = variant
+        self.n = len(configs)
+        prefix = "jlq" if variant == "fixed" else "jlf"
+        self._step_n = getattr(lib, f"{prefix}_step_n")
+        self._reset = getattr(lib, f"{prefix}_reset")
+        self._params = ffi.new(f"{prefix}_params_t[{self.n}]")
+        self._states = ffi.new(f"{prefix}_state_t[{self.n}]")
+        self._inputs = ffi.new(f"{prefix}_input_t[{self.n}]")
+        self._outputs = ffi.new(f"{prefix}_output_t[{self.n}]")
+        self.raw_params = np.frombuffer(ffi.buffer(self._params), dtype=_struct_dtype(f"{prefix}_params_t"))
+        self.raw_states = np.frombuffer(ffi.buffer(self._states), dtype=_struct_dtype(f"{prefix}_state_t"))
+        self.raw_inputs = np.frombuffer(ffi.buffer(self._inputs), dtype=_struct_dtype(f"{prefix}_input_t"))
+        self.raw_outputs = np.frombuffer(ffi.buffer(self._outputs), dtype=_struct_dtype(f"{prefix}_output_t"))
+        self._configs: list[LawConfig] = [None] * self.n  # type: ignore[list-item]
+        for i, config in enumerate(configs):
+            self.set_config(i, config)
+        self.reset()
+
+    @property
+    def configs(self) -> tuple[LawConfig, ...]:
+        return tuple(self._configs)
+
+    def set_config(self, joint: int, config: LawConfig) -> None:
+        """Replace one joint's gains/limits between cycles; filter state is kept.
+
+        Validated and converted completely before anything is written, so a
+        refused config leaves the running one untouched.
+        """
+        values = config.kernel_values()
+        if self.variant == "fixed":
+            values = {name: to_fixed_param(name, v) for name, v in values.items()}
+        row = self.raw_params[joint]
+        for name, v in values.items():
+            row[name] = v
+        self._configs[joint] = config
+
+    def reset(self) -> None:
+        """Forget filter state: the next sample primes the derivatives."""
+        for i in range(self.n):
+            self._reset(self._states + i)
+
+    def step_raw(self) -> np.ndarray:
+        """Run one cycle on whatever is in ``raw_inputs``; returns ``raw_outputs``."""
+        self._step_n(self.n, self._params, self._states, self._inputs, self._outputs)
+        return self.raw_outputs
+
+    def step(self, q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm) -> dict[str, np.ndarray]:
+        """One cycle for all joints; returns SI arrays keyed by output field plus ``flags``."""
+        signals = (q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm)
+        inputs = self.raw_inputs
+        clipped = np.zeros(self.n, dtype=bool)
+        for name, values in zip(INPUT_FIELDS, signals):
+            if np.shape(values) not in ((self.n,), ()):
+                raise ParameterError(f"{name}: expected {self.n} values, got shape {np.shape(values)}")
+            if self.variant == "fixed":
+                raw, clip = quantize_signal(name, values)
+                inputs[name] = raw
+                clipped |= clip
+            else:
+                inputs[name] = values
+        out = self.step_raw()
+        result = {name: self._to_si(name, out[name]) for name in OUTPUT_FIELDS}
+        flags = out["flags"].copy()
+        flags[clipped] |= FLAG_INPUT_CLIPPED
+        result["flags"] = flags
+        return result
+
+    def _to_si(self, name: str, raw: np.ndarray) -> np.ndarray:
+        if self.variant == "fixed":
+            return raw.astype(np.float64) * lsb(name)
+        return raw.copy()
+
+
+class JointLaw:
+    """One joint's law: the scalar API a joint DSP node uses."""
+
+    def __init__(self, config: LawConfig, variant: str = "float"):
+        self._bank = JointLawBank([config], variant)
+
+    @property
+    def variant(self) -> str:
+        return self._bank.variant
+
+    @property
+    def config(self) -> LawConfig:
+        return self._bank.configs[0]
+
+    def set_config(self, config: LawConfig) -> None:
+        """New gains take effect on the next step; no jump from stale filter state."""
+        self._bank.set_config(0, config)
+
+    def reset(self) -> None:
+        self._bank.reset()
+
+    def step(self, q1_rad: float, q2_rad: float, tau_nm: float, q2d_rad: float,
+             gravity_nm: float) -> LawOutput:
+        r = self._bank.step(q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm)
+        return LawOutput(float(r["tau_m"][0]), float(r["q1d"][0]), float(r["q1_dot"][0]),
+                         float(r["tau_dot"][0]), float(r["q2_error"][0]), int(r["flags"][0]))
+
+    def step_raw(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> dict[str, int]:
+        """Fixed variant only: one cycle on Q-format integers, bit-exact."""
+        if self.variant != "fixed":
+            raise ParameterError("step_raw takes Q-format integers: only for variant='fixed'")
+        row = self._bank.raw_inputs[0]
+        for name, v in zip(INPUT_FIELDS, (q1, q2, tau, q2d, g)):
+            if not -2**31 <= int(v) <= INT32_MAX:
+                raise ParameterError(f"{name} = {v}: not an int32")
+            row[name] = int(v)
+        out = self._bank.step_raw()[0]
+        return {name: int(out[name]) for name in (*OUTPUT_FIELDS, "flags")}

@@ -1,0 +1,14 @@
+"""Only here because cffi_modules and build_clib libraries are setup() keywords;
+the metadata is in pyproject.toml."""
+import sys
+from pathlib import Path
+
+from setuptools import setup
+
+sys.path.insert(0, str(Path(__file__).resolve().parent / "c_kernels"))
+from build_joint_law import C_LIBRARIES  # noqa: E402
+
+setup(
+    cffi_modules=["c_kernels/build_joint_law.py:ffibuilder"],
+    libraries=C_LIBRARIES,
+)
