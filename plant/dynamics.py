@@ -1,0 +1,318 @@
+"""Flexible-joint arm dynamics (Spong model, Albu-Schaeffer & Hirzinger 2001, eqs. 1-4).
+
+State x = (q1, q1_dot, q2, q2_dot), each of length n (q1 motor, q2 link, rad):
+
+    J q1_dd = tau_m - tau_s - tau_F                                   (eq. 1)
+    M(q2) q2_dd + C(q2, q2_dot) q2_dot + g(q2) = tau_s                (eq. 2)
+    tau_s = K (q1 - q2) + D (q1_dot - q2_dot)  ( = tau + D K^-1 tau_dot )
+    tau   = K (q1 - q2)          spring torque, what the torque sensor measures (eq. 3)
+
+q2_dd comes from Pinocchio's aba.  J, K, D, d1 are diagonal (RobotModel drives).
+
+Friction, eq. (4), per joint, with breakaway torque F = tau_C + mu |tau| and the
+rotor's net driving torque n = tau_m - tau_s:
+
+    |q1_dot| >  eps:  tau_F = F sign(q1_dot) + d1 q1_dot
+    |q1_dot| <= eps:  tau_F = clip(n + b q1_dot, -F, F),   b = J / T_stick
+
+The paper's sticking branch reads tau_F = tau_m; physically stiction balances
+the torque that drives the rotor, tau_m - tau_s, so that is what is used
+(Karnopp-style): a rotor at rest stays at rest while |n| < F and breaks away
+above F (then tau_F = F sign(n), no viscous part, as eq. 4).  The b q1_dot term
+makes a rotor that enters the band with a small speed stop within ~T_stick
+instead of creeping at up to eps forever; it is saturated by F like the rest.
+eps is the paper's small simulation band (default 1e-3 rad/s).
+
+Integration: tau_m is held over [t, t + period_s] (zero-order hold) and the
+state advances by classical RK4 in equal sub-steps h.  Default h from the
+fastest mode omega_max of the undamped linearized system
+(RobotModel.fastest_joint_mode_rad_per_s): h omega_max <= 0.3.  RK4 on an
+undamped oscillator is stable up to h omega = 2.83; at 0.3 its per-step
+amplitude error is (h omega)^6 / 144 = 5e-6 and phase error (h omega)^5 / 120
+= 2e-5 rad, so even the fastest mode keeps its energy to ~1 % over 1 s and the
+slow joint modes (~10 Hz) are exact to far below sensor resolution.  For the
+default lwr7, omega_max = 858 rad/s (137 Hz) -> 3 sub-steps per 1 ms.
+
+The plant never saturates tau_m (that is the controller's job) and never
+imports a controller.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from robot_model import RobotModel
+
+from .errors import PlantError
+from .sensors import SensorModel, Sensors
+
+# RK4 accuracy bound for the default sub-step, see module docstring.
+MAX_SUBSTEP_TIMES_OMEGA = 0.3
+DEFAULT_STICTION_VELOCITY_RAD_PER_S = 1e-3
+DEFAULT_STICTION_TIME_CONSTANT_S = 2e-3
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """Snapshot of the plant state (copies; arrays of length n)."""
+
+    q1_rad: np.ndarray
+    q1_dot_rad_per_s: np.ndarray
+    q2_rad: np.ndarray
+    q2_dot_rad_per_s: np.ndarray
+
+
+class FlexibleJointPlant:
+    """Integrates eqs. (1)-(4) for the arm described by ``model``.
+
+    ``substeps_per_period``: fixed RK4 sub-steps per ``step`` call; None derives
+    them from the fastest mode (h omega_max <= 0.3).  ``friction=False`` drops
+    tau_F entirely (for energy and Lyapunov checks).  ``sensor_model`` defaults to
+    ``SensorModel(model)`` (quantized, noiseless).  ``stiction_velocity_rad_per_s``
+    is eps of eq. (4); ``stiction_time_constant_s`` is T_stick (b = J / T_stick),
+    which must stay well above the sub-step h (RK4 needs h / T_stick < 2.7).
+    Construction computes the model's fastest mode once (~1 s, cached per model).
+    """
+
+    def __init__(
+        self,
+        model: RobotModel,
+        substeps_per_period: int | None = None,
+        friction: bool = True,
+        sensor_model: SensorModel | None = None,
+        stiction_velocity_rad_per_s: float = DEFAULT_STICTION_VELOCITY_RAD_PER_S,
+        stiction_time_constant_s: float = DEFAULT_STICTION_TIME_CONSTANT_S,
+    ):
+        if not isinstance(model, RobotModel):
+            raise PlantError(f"model must be a robot_model.RobotModel, got {type(model).__name__}")
+        if substeps_per_period is not None and (
+            isinstance(substeps_per_period, bool) or not isinstance(substeps_per_period, int) or substeps_per_period < 1
+        ):
+            raise PlantError(f"substeps_per_period must be an int >= 1 or None, got {substeps_per_period!r}")
+        for name, value in (
+            ("stiction_velocity_rad_per_s", stiction_velocity_rad_per_s),
+            ("stiction_time_constant_s", stiction_time_constant_s),
+        ):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise PlantError(f"{name} must be a finite number > 0, got {value!r}")
+        self.model = model
+        self.friction = bool(friction)
+        self.sensor_model = sensor_model if sensor_model is not None else SensorModel(model)
+        n = model.n_joints
+        self.n_joints = n
+        self._n = n
+        self._pin_model = model.pin_model
+        self._pin_data = self._pin_model.createData()  # own Data: never shared with the RobotModel
+
+        self._j = model.drive_vector("motor_inertia_kgm2")
+        self._inv_j = 1.0 / self._j
+        self._k = model.drive_vector("stiffness_nm_per_rad")
+        self._d = model.drive_vector("damping_nms_per_rad")
+        self._d1 = model.drive_vector("viscous_friction_nms_per_rad")
+        self._tau_c = model.drive_vector("coulomb_friction_nm")
+        self._mu = model.drive_vector("torque_dependent_friction")
+        self._eps = float(stiction_velocity_rad_per_s)
+        self._t_stick = float(stiction_time_constant_s)
+        self._b_stick = self._j / self._t_stick
+
+        self._fixed_substeps = substeps_per_period
+        self._omega_max = model.fastest_joint_mode_rad_per_s() if substeps_per_period is None else None
+        self._substep_cache: tuple[float, int] | None = None
+
+        # Preallocated buffers: the hot loop allocates nothing but aba's result.
+        self._x = np.zeros(4 * n)  # layout [q1, q2, q1_dot, q2_dot]: velocities contiguous
+        self._x_saved = np.zeros(4 * n)
+        self._xt = np.zeros(4 * n)
+        self._k_bufs = [np.zeros(4 * n) for _ in range(4)]
+        self._acc = np.zeros(4 * n)
+        self._tau_m = np.zeros(n)
+        self._xv = self._views(self._x)
+        self._xtv = self._views(self._xt)
+        self._kv = [(kb[: 2 * n], kb[2 * n : 3 * n], kb[3 * n :]) for kb in self._k_bufs]
+        self._tmp = [np.zeros(n) for _ in range(7)]
+        self._mask = np.zeros(n, dtype=bool)
+        self._time_s = 0.0
+        self._f_frictionless, self._f_friction = self._make_derivatives()
+        self.reset(np.zeros(n))
+
+    def _views(self, x: np.ndarray):
+        n = self._n
+        return (x[:n], x[n : 2 * n], x[2 * n : 3 * n], x[3 * n :], x[2 * n :])
+
+    # ---- state -----------------------------------------------------------------
+    def _vec(self, value, name: str) -> np.ndarray:
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise PlantError(f"{name} must be {self._n} numbers, got {value!r}") from exc
+        if arr.shape != (self._n,):
+            raise PlantError(f"{name} must have shape ({self._n},), got shape {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise PlantError(f"{name} must be finite, got {arr.tolist()}")
+        return arr
+
+    def reset(self, q2_rad, q1_rad=None, q2_dot_rad_per_s=None, q1_dot_rad_per_s=None, time_s: float = 0.0) -> None:
+        """Set the state.  Default q1 = q2 + K^-1 g(q2): static equilibrium (eq. 17); velocities 0."""
+        q2 = self._vec(q2_rad, "q2_rad")
+        if q1_rad is None:
+            g = pin.computeGeneralizedGravity(self._pin_model, self._pin_data, q2)
+            q1 = q2 + g / self._k
+        else:
+            q1 = self._vec(q1_rad, "q1_rad")
+        v2 = np.zeros(self._n) if q2_dot_rad_per_s is None else self._vec(q2_dot_rad_per_s, "q2_dot_rad_per_s")
+        v1 = np.zeros(self._n) if q1_dot_rad_per_s is None else self._vec(q1_dot_rad_per_s, "q1_dot_rad_per_s")
+        if not (isinstance(time_s, (int, float)) and math.isfinite(time_s)):
+            raise PlantError(f"time_s must be a finite number, got {time_s!r}")
+        n = self._n
+        self._x[:n] = q1
+        self._x[n : 2 * n] = q2
+        self._x[2 * n : 3 * n] = v1
+        self._x[3 * n :] = v2
+        self._time_s = float(time_s)
+
+    @property
+    def state(self) -> PlantState:
+        q1, q2, v1, v2, _ = self._xv
+        return PlantState(q1.copy(), v1.copy(), q2.copy(), v2.copy())
+
+    @property
+    def time_s(self) -> float:
+        return self._time_s
+
+    def joint_torque(self) -> np.ndarray:
+        """tau = K (q1 - q2), N m (eq. 3), unquantized."""
+        q1, q2 = self._xv[0], self._xv[1]
+        return self._k * (q1 - q2)
+
+    def read_sensors(self) -> Sensors:
+        """The sensor model's reading of the current state."""
+        return self.sensor_model.read(self.state)
+
+    def total_energy(self) -> float:
+        """1/2 q1_d^T J q1_d + 1/2 q2_d^T M q2_d + 1/2 (q1-q2)^T K (q1-q2) + U_G(q2), J."""
+        q1, q2, v1, v2, _ = self._xv
+        dq = q1 - q2
+        kinetic_link = pin.computeKineticEnergy(self._pin_model, self._pin_data, q2, v2)
+        potential_g = pin.computePotentialEnergy(self._pin_model, self._pin_data, q2)
+        return float(0.5 * v1 @ (self._j * v1) + kinetic_link + 0.5 * dq @ (self._k * dq) + potential_g)
+
+    # ---- integration --------------------------------------------------------------
+    def substeps_for(self, period_s: float) -> int:
+        """RK4 sub-steps used for one ``step`` of ``period_s``."""
+        if self._fixed_substeps is not None:
+            return self._fixed_substeps
+        cache = self._substep_cache
+        if cache is not None and cache[0] == period_s:
+            return cache[1]
+        count = max(1, math.ceil(period_s * self._omega_max / MAX_SUBSTEP_TIMES_OMEGA - 1e-9))
+        self._substep_cache = (period_s, count)
+        return count
+
+    def step(self, tau_m_nm, period_s: float) -> None:
+        """Advance by ``period_s`` with the motor torques ``tau_m_nm`` held constant (ZOH)."""
+        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+            raise PlantError(f"period_s must be a finite number > 0 (seconds), got {period_s!r}")
+        tau = self._tau_m
+        try:
+            tau[:] = tau_m_nm
+        except (TypeError, ValueError) as exc:
+            raise PlantError(
+                f"tau_m_nm must have shape ({self._n},) (one motor torque per joint, N m), "
+                f"got {np.shape(tau_m_nm)}"
+            ) from exc
+        if np.ndim(tau_m_nm) != 1:
+            raise PlantError(f"tau_m_nm must have shape ({self._n},), got shape {np.shape(tau_m_nm)}")
+        if not np.isfinite(tau).all():
+            raise PlantError(f"tau_m_nm must be finite, got {tau.tolist()}")
+
+        substeps = self.substeps_for(period_s)
+        h = period_s / substeps
+        h2, h6 = 0.5 * h, h / 6.0
+        x, xt, acc = self._x, self._xt, self._acc
+        k1, k2, k3, k4 = self._k_bufs
+        kv1, kv2, kv3, kv4 = self._kv
+        xv, xtv = self._xv, self._xtv
+        f = self._f_friction if self.friction else self._f_frictionless
+        np.copyto(self._x_saved, x)
+        for _ in range(substeps):
+            f(xv, kv1, tau)
+            np.multiply(k1, h2, out=xt)
+            xt += x
+            f(xtv, kv2, tau)
+            np.multiply(k2, h2, out=xt)
+            xt += x
+            f(xtv, kv3, tau)
+            np.multiply(k3, h, out=xt)
+            xt += x
+            f(xtv, kv4, tau)
+            np.add(k2, k3, out=acc)
+            acc *= 2.0
+            acc += k1
+            acc += k4
+            acc *= h6
+            x += acc
+        if not np.isfinite(x).all():
+            np.copyto(x, self._x_saved)
+            raise PlantError(
+                f"state became non-finite while integrating {period_s} s with tau_m = {tau.tolist()}; "
+                "state restored to before this step"
+            )
+        self._time_s += period_s
+
+    def _make_derivatives(self):
+        """Build f(x_views, k_views, tau_m) closures; locals avoid attribute look-ups in the hot loop."""
+        model, data, aba, world = self._pin_model, self._pin_data, pin.aba, pin.Convention.WORLD
+        k, d, inv_j, d1, tau_c, mu, b_stick = self._k, self._d, self._inv_j, self._d1, self._tau_c, self._mu, self._b_stick
+        eps, mask = self._eps, self._mask
+        ts, tau, t, fmax, stick, slip, neg = self._tmp
+        subtract, multiply, copyto = np.subtract, np.multiply, np.copyto
+
+        def spring(q1, q2, v1, v2):
+            # tau = K (q1 - q2) (eq. 3);  tau_s = tau + D (q1_dot - q2_dot)
+            subtract(q1, q2, out=t)
+            multiply(k, t, out=tau)
+            subtract(v1, v2, out=t)
+            multiply(d, t, out=ts)
+            np.add(ts, tau, out=ts)
+
+        def frictionless(xv, kv, tau_m):
+            q1, q2, v1, v2, vel = xv
+            kvel, a1, a2 = kv
+            spring(q1, q2, v1, v2)
+            copyto(a2, aba(model, data, q2, v2, ts, world))  # eq. (2) solved for q2_dd
+            copyto(kvel, vel)
+            subtract(tau_m, ts, out=a1)
+            a1 *= inv_j
+
+        def with_friction(xv, kv, tau_m):
+            q1, q2, v1, v2, vel = xv
+            kvel, a1, a2 = kv
+            spring(q1, q2, v1, v2)
+            copyto(a2, aba(model, data, q2, v2, ts, world))
+            copyto(kvel, vel)
+            # breakaway F = tau_C + mu |tau| (eq. 4, tau = spring torque)
+            np.abs(tau, out=fmax)
+            multiply(fmax, mu, out=fmax)
+            np.add(fmax, tau_c, out=fmax)
+            subtract(tau_m, ts, out=a1)  # net rotor torque n = tau_m - tau_s
+            # sticking (|q1_dot| <= eps): tau_F = clip(n + b q1_dot, -F, F)
+            multiply(b_stick, v1, out=stick)
+            np.add(stick, a1, out=stick)
+            np.minimum(stick, fmax, out=stick)
+            np.negative(fmax, out=neg)
+            np.maximum(stick, neg, out=stick)
+            # sliding: tau_F = F sign(q1_dot) + d1 q1_dot
+            np.copysign(fmax, v1, out=slip)
+            multiply(d1, v1, out=neg)
+            np.add(slip, neg, out=slip)
+            np.abs(v1, out=neg)
+            np.greater(neg, eps, out=mask)
+            copyto(stick, slip, where=mask)
+            a1 -= stick
+            a1 *= inv_j
+
+        return frictionless, with_friction
