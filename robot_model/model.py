@@ -108,6 +108,16 @@ class RobotModel:
 
     # ---- parameters ---------------------------------------------------------------
     @property
+    def name(self) -> str:
+        """The URDF's robot name (``lwr7`` for the shipped arm)."""
+        return self._model.name
+
+    @property
+    def source(self) -> str:
+        """Where the model was loaded from (URDF path)."""
+        return self._source
+
+    @property
     def pin_model(self) -> pin.Model:
         """The Pinocchio model (shared, do not modify); create your own Data from it."""
         return self._model

@@ -1,0 +1,129 @@
+"""The robot controller's whole-arm terms: gravity g(q2d) and gain scheduling.
+
+- ``CentralTerms.gravity_nm(q2d)``: g(q2d) of eq. (6), sent to every joint with
+  its set-point; the joint kernel forms (K + K_T) K^-1 g(q2d) and q1d (17).
+- ``joint_plant_linear(model, axis)``: the per-joint linear model (eq. 5) the
+  gain design needs, with the axis's inertia range m_ii(q) and alpha (12).
+- ``GainSchedule``: variable gains on m_ii (Fig. 7).  Gains are designed at a
+  grid of inertias and used piecewise constant: each design is validated over
+  the inertia interval in which it is used, so a switch never selects gains
+  unproven for the current inertia.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import numpy as np
+
+from joint_dsp.gains import (JointGains, JointPlantLinear, design_robust_state_feedback,
+                             validate_gains)
+from robot_model import RobotModel
+
+
+class RobotControllerError(ValueError):
+    """Bad robot-controller configuration (gains, schedule, set-points)."""
+
+
+class CentralTerms:
+    """Model terms that need the whole arm, from the controller's own model."""
+
+    def __init__(self, model: RobotModel):
+        self.model = model
+
+    def gravity_nm(self, q2d_rad: np.ndarray) -> np.ndarray:
+        return self.model.gravity(q2d_rad)
+
+    def link_inertia_kgm2(self, q2_rad: np.ndarray) -> np.ndarray:
+        """Diagonal m_ii(q) of the mass matrix, what the gain schedule follows."""
+        return np.diag(self.model.mass_matrix(q2_rad)).copy()
+
+
+def joint_plant_linear(model: RobotModel, axis: int,
+                       inertia_range_kgm2: tuple[float, float] | None = None) -> JointPlantLinear:
+    """Per-joint linear model of axis ``axis`` (0-based) of ``model``."""
+    drive = model.drives[axis]
+    m_min, m_max = inertia_range_kgm2 or model.inertia_range(axis)
+    return JointPlantLinear(
+        motor_inertia_kgm2=drive.motor_inertia_kgm2,
+        stiffness_nm_per_rad=drive.stiffness_nm_per_rad,
+        damping_nms_per_rad=drive.damping_nms_per_rad,
+        viscous_friction_nms_per_rad=drive.viscous_friction_nms_per_rad,
+        link_inertia_min_kgm2=m_min,
+        link_inertia_max_kgm2=m_max,
+        gravity_gradient_bound_nm_per_rad=model.gravity_gradient_bound(),
+    )
+
+
+@dataclass(frozen=True)
+class GainSchedule:
+    """Piecewise-constant gains over link inertia; entry i is used on [edges[i], edges[i+1]]."""
+
+    edges_kgm2: tuple[float, ...]
+    gains: tuple[JointGains, ...]
+
+    def __post_init__(self):
+        if len(self.edges_kgm2) != len(self.gains) + 1 or not self.gains:
+            raise RobotControllerError("GainSchedule needs len(edges) == len(gains) + 1 >= 2")
+        if any(b <= a for a, b in zip(self.edges_kgm2, self.edges_kgm2[1:])):
+            raise RobotControllerError(f"GainSchedule edges must increase: {self.edges_kgm2}")
+
+    def index_at(self, link_inertia_kgm2: float) -> int:
+        i = int(np.searchsorted(self.edges_kgm2, link_inertia_kgm2, side="right")) - 1
+        return min(max(i, 0), len(self.gains) - 1)
+
+    def gains_at(self, link_inertia_kgm2: float) -> JointGains:
+        return self.gains[self.index_at(link_inertia_kgm2)]
+
+    @classmethod
+    def design(cls, plant: JointPlantLinear, bandwidth_hz_at: Callable[[float], float],
+               n_intervals: int = 6, *, keep_passivity: bool = False,
+               strict_passivity: bool = False, period_s: float = 1e-3,
+               derivative_filter_s: float = 5e-4) -> "GainSchedule":
+        """Gains for each of ``n_intervals`` geometric inertia intervals.
+
+        Each interval gets the robust design over its own inertia span (max-min
+        damping, bandwidth ``bandwidth_hz_at(m)`` at the interval's largest
+        inertia) and is validated (linear stability, (24), (27) and, with
+        strict_passivity, (36)) over that whole interval.
+        """
+        lo, hi = plant.link_inertia_min_kgm2, plant.link_inertia_max_kgm2
+        if not hi > lo:
+            raise RobotControllerError(f"a schedule needs an inertia range, got [{lo}, {hi}] kg m^2")
+        edges = np.geomspace(lo, hi, n_intervals + 1)
+        gains = []
+        for a, b in zip(edges, edges[1:]):
+            interval = replace(plant, link_inertia_min_kgm2=float(a), link_inertia_max_kgm2=float(b))
+            bw = float(bandwidth_hz_at(float(b)))
+            if not math.isfinite(bw) or bw <= 0:
+                raise RobotControllerError(f"bandwidth_hz_at({b:.4g}) = {bw}: must be > 0")
+            g = design_robust_state_feedback(interval, bw, keep_passivity=keep_passivity,
+                                             period_s=period_s,
+                                             derivative_filter_s=derivative_filter_s).gains
+            validate_gains(interval, g, strict_passivity=strict_passivity, period_s=period_s,
+                           derivative_filter_s=derivative_filter_s)
+            gains.append(g)
+        return cls(tuple(float(e) for e in edges), tuple(gains))
+
+
+def gains_to_dict(gains: JointGains) -> dict[str, float]:
+    return {"kp_nm_per_rad": gains.kp_nm_per_rad, "kd_nms_per_rad": gains.kd_nms_per_rad,
+            "kt_nm_per_rad": gains.kt_nm_per_rad, "ks_nms_per_rad": gains.ks_nms_per_rad}
+
+
+def gains_from_dict(entry: dict, source: str) -> JointGains:
+    keys = ("kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad", "ks_nms_per_rad")
+    missing = [k for k in keys if k not in entry]
+    unknown = [k for k in entry if k not in keys]
+    if missing or unknown:
+        raise RobotControllerError(f"{source}: gains need exactly {keys}; missing {missing}, "
+                                   f"unknown {unknown}")
+    values = []
+    for k in keys:
+        v = entry[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise RobotControllerError(f"{source}: {k} = {v!r} must be a finite number")
+        values.append(float(v))
+    return JointGains(*values)
+

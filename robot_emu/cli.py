@@ -1,0 +1,54 @@
+"""`robot-emu`: the command line of the emulated flexible-joint robot.
+
+Subcommands live one per module in robot_emu.commands.  Without --debug an
+error becomes one clean `error: ...` line and exit status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from joint_dsp.errors import JointDspError
+from plant import PlantError
+from robot_controller import RobotControllerError, TrajectoryError
+from robot_emu import __version__
+from robot_emu.commands import gains, simulate
+from robot_emu.config import ConfigError
+from robot_model import RobotModelError
+
+COMMANDS = (simulate, gains)
+EXPECTED_ERRORS = (ConfigError, JointDspError, PlantError, RobotModelError, RobotControllerError,
+                   TrajectoryError, OSError)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="robot-emu",
+        description="Emulator of a 7-axis flexible-joint robot: joint DSPs running the "
+                    "Albu-Schaeffer/Hirzinger state-feedback law (C kernel), a robot "
+                    "controller and the plant.")
+    parser.add_argument("--version", action="version", version=f"robot-emu {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for command in COMMANDS:
+        command.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except EXPECTED_ERRORS as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
