@@ -162,7 +162,7 @@ int JL(step)(const params_t *p, state_t *st, const input_t *in, output_t *out)
     acc = MUL(p->kp, e_q1, 16)                    /* Q8  * Q24 >> 16 */
         - MUL(p->kd, st->q1_dot, 12)              /* Q8  * Q20 >> 12 */
         - MUL(p->kt_over_k, in->tau, 23)          /* Q23 * Q16 >> 23 */
-        - MUL(p->ks_over_k, st->tau_dot, 30)      /* Q34 * Q12 >> 30 */
+        - MUL(p->ks_over_k, st->tau_dot, 28)      /* Q32 * Q12 >> 28 */
         + (acc_t)in->g                            /* (K + K_T) K^-1 g = g + K_T K^-1 g */
         + MUL(p->kt_over_k, in->g, 23);
 

@@ -68,9 +68,10 @@ typedef int32_t q19_12_t;  /* torque rates, N m/s:     LSB 2.44e-4, +-524288  */
 typedef int32_t q23_8_t;   /* K_P N m/rad, K_D, d1 N m s/rad: LSB 3.9e-3, +-8.4e6 */
 typedef int32_t q8_23_t;   /* K_T K^-1, dimensionless: LSB 1.19e-7, +-256     */
 typedef int32_t q1_30_t;   /* a, mu (-):               LSB 9.31e-10, +-2      */
-typedef int32_t qm3_34_t;  /* K_S K^-1, s:             LSB 5.82e-11, +-0.125;
+typedef int32_t qm1_32_t;  /* K_S K^-1, s:             LSB 2.33e-10, +-0.5;
+                              wide enough for light wrist axes (0.16 s) and
                               fine enough for K_S = K_T d / k, the value that
-                              keeps (36), down to K_T ~ 100 N m/rad           */
+                              keeps (36), down to K_T ~ 200 N m/rad at Table 1 */
 typedef int32_t qm8_39_t;  /* K^-1 rad/(N m):          LSB 1.82e-12, +-2^-8,
                               so K >= 256 N m/rad is representable            */
 
@@ -120,7 +121,7 @@ typedef struct {
     q23_8_t kp;
     q23_8_t kd;
     q8_23_t kt_over_k;
-    qm3_34_t ks_over_k;
+    qm1_32_t ks_over_k;
     qm8_39_t compliance;
     q15_16_t tau_max;                     /* > 0 */
     q15_16_t friction_coulomb;

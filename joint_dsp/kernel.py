@@ -45,7 +45,7 @@ Q_FORMATS: dict[str, int] = {
     "tau": 16, "g": 16, "tau_m": 16, "tau_prev": 16,
     "q1_dot": 20, "tau_dot": 12,
     # parameters
-    "kp": 8, "kd": 8, "kt_over_k": 23, "ks_over_k": 34, "compliance": 39,
+    "kp": 8, "kd": 8, "kt_over_k": 23, "ks_over_k": 32, "compliance": 39,
     "tau_max": 16, "friction_coulomb": 16, "friction_mu": 30,
     "friction_viscous": 8, "friction_inv_band": 16,
     "filter_a": 30, "filter_b": 16,
