@@ -2,7 +2,6 @@
 paper: Figs. 5/6 (PD vs state feedback), Fig. 7 (fixed vs scheduled gains over
 a varying inertia), the Lyapunov function (18), the equilibrium (17) and the
 friction dead zone (43)."""
-import math
 
 import numpy as np
 import pytest
@@ -12,13 +11,15 @@ from joint_dsp.gains import (JointGains, JointPlantLinear, bandwidth_hz, design_
                              overshoot_fraction, step_response, validate_gains,
                              worst_damping_ratio)
 from plant import FlexibleJointPlant, SensorModel
-from robot_controller import GainSchedule, Move, Trajectory
+from robot_controller import GainSchedule, Trajectory
 from robot_controller.central import joint_plant_linear
 from robot_emu.closed_loop import ClosedLoop
 from robot_emu.config import load_gains
+from robot_emu.paper import (AXIS1, AXIS1_STEP_TIMES_S, AXIS2, FIG5_BANDWIDTH_HZ,
+                             FIG5_DURATION_S, FIG5_STEP_AT_S, FIG5_STEP_RAD, FIG7_DURATION_S, FIG7_MOVE_S,
+                             Q_M22_MAX, axis1_steps, fig5_trajectory, fig7_bandwidth_hz,
+                             fig7_trajectory)
 from robot_model import RobotModel
-
-AXIS1, AXIS2 = 0, 1          # 0-based indices of the paper's axes 1 and 2
 
 
 @pytest.fixture(scope="module")
@@ -47,14 +48,6 @@ def run(model, gains, trajectory, duration_s, *, friction=False, quantize=False,
 
 # --- Figs. 5/6: axis 2 at m22 max, PD versus state feedback --------------------
 
-# Arm stretched (q4 = q6 = 0) gives m22 max; q3 = 90 deg turns the other pitch
-# axes across axis 2, so M has no m_2j coupling (the per-joint model's premise,
-# eq. 5 without the bold terms); q2 = 30 deg keeps gravity moderate.
-Q_M22_MAX = np.radians([0.0, 30.0, 90.0, 0.0, 0.0, 0.0, 0.0])
-STEP_RAD = 0.002             # small enough that K_P * step stays below tau_max
-BANDWIDTH_HZ = 8.0           # near the highest a four-gain design reaches at m22 max
-
-
 @pytest.fixture(scope="module")
 def fig5(model, default_gains):
     mass = model.mass_matrix(Q_M22_MAX)
@@ -63,19 +56,17 @@ def fig5(model, default_gains):
     assert np.max(np.abs(np.delete(mass[AXIS2], AXIS2))) < 1e-6 * m22
     gamma = model.gravity_jacobian(Q_M22_MAX)[AXIS2, AXIS2]
     linear = frictionless(joint_plant_linear(model, AXIS2, (m22, m22)))
-    sf = design_state_feedback(linear, BANDWIDTH_HZ, m22)
-    pd_same = design_pd(linear, BANDWIDTH_HZ, m22)
-    target = Q_M22_MAX.copy()
-    target[AXIS2] += STEP_RAD
-    traj = Trajectory(Q_M22_MAX, [Move("step", (AXIS2,), (target[AXIS2],), 0.05)])
+    sf = design_state_feedback(linear, FIG5_BANDWIDTH_HZ, m22)
+    pd_same = design_pd(linear, FIG5_BANDWIDTH_HZ, m22)
+    traj = fig5_trajectory()
     results = {}
     for name, g in (("sf", sf), ("pd", pd_same)):
         gains = list(default_gains)
         gains[AXIS2] = g
-        tr = run(model, gains, traj, 1.0)
+        tr = run(model, gains, traj, FIG5_DURATION_S)
         assert not np.any(tr["flags"][:, AXIS2] & 1), f"{name}: saturated, not a linear test"
-        k0 = int(round(0.05 / 1e-3))
-        q2 = (tr["q2_rad"][k0:, AXIS2] - Q_M22_MAX[AXIS2]) / STEP_RAD
+        k0 = int(round(FIG5_STEP_AT_S / 1e-3))
+        q2 = (tr["q2_rad"][k0:, AXIS2] - Q_M22_MAX[AXIS2]) / FIG5_STEP_RAD
         _, lin = step_response(linear, g, m22, duration_s=q2.size * 1e-3, gravity_gradient=gamma)
         results[name] = (g, q2, np.asarray(lin)[:q2.size])
     return linear, m22, results
@@ -122,21 +113,6 @@ def test_fig6_well_damped_pd_has_about_half_the_bandwidth(fig5):
 
 # --- Fig. 7: axis 1 while axis 2 moves from 90 to 0 deg ------------------------
 
-Q_FIG7 = np.radians([0.0, 90.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-FIG7_MOVE_S = (0.5, 3.0)     # axis 2: 90 -> 0 deg, quintic, start and duration
-AXIS1_STEP_RAD = 0.005       # small enough that K_P * step stays below tau_max
-AXIS1_STEP_PERIOD_S = 1.0    # fixed gains at m11 ~ 10 settle in about 0.6 s
-AXIS1_STEP_TIMES_S = np.arange(0.25, 6.0, AXIS1_STEP_PERIOD_S)
-FIG7_DURATION_S = 6.25
-
-
-def fig7_trajectory():
-    moves = [Move("quintic", (AXIS2,), (0.0,), *FIG7_MOVE_S)]
-    for i, t in enumerate(AXIS1_STEP_TIMES_S):  # square wave on axis 1
-        moves.append(Move("step", (AXIS1,), (AXIS1_STEP_RAD * (i % 2 == 0),), float(t)))
-    return Trajectory(Q_FIG7, moves)
-
-
 @pytest.fixture(scope="module")
 def fig7(model, default_gains):
     linear = joint_plant_linear(model, AXIS1)
@@ -145,25 +121,11 @@ def fig7(model, default_gains):
     fixed = default_gains[AXIS1]
     # scheduled: the bandwidth rises as the inertia falls
     schedule = GainSchedule.design(
-        linear, lambda m: min(7.0, 3.0 * (m_hi / m) ** 0.3), n_intervals=6)
+        linear, lambda m: fig7_bandwidth_hz(m, m_hi), n_intervals=6)
     traj = fig7_trajectory()
     tr_fixed = run(model, default_gains, traj, FIG7_DURATION_S)
     tr_sched = run(model, default_gains, traj, FIG7_DURATION_S, schedules={AXIS1: schedule})
     return linear, fixed, schedule, tr_fixed, tr_sched
-
-
-def axis1_steps(trace):
-    """Per axis-1 step: (m11 at the step, overshoot fraction, 10-90 % rise time s)."""
-    t, q1 = trace.t_s, trace["q2_rad"][:, AXIS1]
-    rows = []
-    for i, ts in enumerate(AXIS1_STEP_TIMES_S):
-        window = (t >= ts) & (t < ts + AXIS1_STEP_PERIOD_S)
-        start, target = (0.0, AXIS1_STEP_RAD) if i % 2 == 0 else (AXIS1_STEP_RAD, 0.0)
-        y = (q1[window] - start) / (target - start)
-        tw = t[window] - ts
-        rise = tw[np.argmax(y >= 0.9)] - tw[np.argmax(y >= 0.1)]
-        rows.append((ts, float(np.max(y) - 1.0), float(rise), y))
-    return rows
 
 
 def test_fig7_fixed_gains_stay_stable_and_damped_over_the_inertia_range(model, fig7):
@@ -171,9 +133,9 @@ def test_fig7_fixed_gains_stay_stable_and_damped_over_the_inertia_range(model, f
     validate_gains(linear, fixed)  # stable at every m11 in [0.1, 10.3]
     m11 = [model.mass_matrix(q)[AXIS1, AXIS1] for q in tr_fixed["q2_rad"][::500]]
     assert max(m11) > 9.0 and min(m11) < 0.15           # the run really sweeps the range
-    for ts, overshoot, _, y in axis1_steps(tr_fixed):
-        assert overshoot < 0.35, f"step at {ts} s"
-        assert abs(y[-1] - 1.0) < 0.05, f"step at {ts} s has not settled"
+    for step in axis1_steps(tr_fixed):
+        assert step.overshoot < 0.35, f"step at {step.start_s} s"
+        assert abs(step.normalized[-1] - 1.0) < 0.05, f"step at {step.start_s} s has not settled"
 
 
 def test_fig7_scheduled_gains_reach_a_higher_bandwidth_at_low_inertia(fig7):
@@ -185,8 +147,8 @@ def test_fig7_scheduled_gains_reach_a_higher_bandwidth_at_low_inertia(fig7):
     late = [i for i, ts in enumerate(AXIS1_STEP_TIMES_S) if ts >= sum(FIG7_MOVE_S)]
     fixed_rows, sched_rows = axis1_steps(tr_fixed), axis1_steps(tr_sched)
     for i in late:
-        assert sched_rows[i][2] < 0.8 * fixed_rows[i][2]
-        assert sched_rows[i][1] < 0.35 and abs(sched_rows[i][3][-1] - 1.0) < 0.05
+        assert sched_rows[i].rise_time_s < 0.8 * fixed_rows[i].rise_time_s
+        assert sched_rows[i].overshoot < 0.35 and abs(sched_rows[i].normalized[-1] - 1.0) < 0.05
     assert set(np.unique(tr_sched["gain_index"][:, AXIS1])) >= {0, len(schedule.gains) - 1}
 
 

@@ -17,7 +17,6 @@ The scenarios and numbers are those of tests/test_paper.py.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -32,51 +31,38 @@ from joint_dsp.gains import (JointPlantLinear, bandwidth_hz, design_pd,  # noqa:
                              design_state_feedback, overshoot_fraction, step_response,
                              worst_damping_ratio)
 from plant import FlexibleJointPlant, SensorModel  # noqa: E402
-from robot_controller import GainSchedule, Move, Trajectory  # noqa: E402
+from robot_controller import GainSchedule  # noqa: E402
 from robot_controller.central import joint_plant_linear  # noqa: E402
 from robot_emu.closed_loop import ClosedLoop  # noqa: E402
+from robot_emu.commands.gains import DEFAULT_BANDWIDTH_HZ  # noqa: E402
+from robot_emu.paper import (AXIS1, AXIS1_STEP_PERIOD_S, AXIS2, AXIS1_STEP_RAD, FIG5_BANDWIDTH_HZ,  # noqa: E402
+                             FIG5_STEP_AT_S as STEP_AT_S, FIG5_STEP_RAD as STEP_RAD,
+                             FIG5_DURATION_S, FIG7_DURATION_S, FIG7_MOVE_S, Q_M22_MAX, SCHEDULE_CAP_HZ,
+                             axis1_steps, fig5_trajectory, fig7_bandwidth_hz, fig7_trajectory,
+                             rise_time_s)
 from robot_model import RobotModel  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-AXIS1, AXIS2 = 0, 1
 PERIOD_S = 1e-3
-FALLBACK_BANDWIDTHS_HZ = (3, 3, 4, 4, 10, 10, 20)
-
-# Fig. 5 (as tests/test_paper.py)
-# q3 = 90 deg: the arm stays stretched (m22 max) and M has no m_2j coupling
-Q_M22_MAX = np.radians([0.0, 30.0, 90.0, 0.0, 0.0, 0.0, 0.0])
-STEP_RAD = 0.002
-BANDWIDTH_HZ = 8.0
-STEP_AT_S = 0.05
-FIG5_DURATION_S = 1.0
-
-# Fig. 7 (as tests/test_paper.py)
-Q_FIG7 = np.radians([0.0, 90.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-FIG7_MOVE_S = (0.5, 3.0)
-AXIS1_STEP_RAD = 0.005
-AXIS1_STEP_PERIOD_S = 1.0
-AXIS1_STEP_TIMES_S = np.arange(0.25, 6.0, AXIS1_STEP_PERIOD_S)
-FIG7_DURATION_S = 6.25
-SCHEDULE_CAP_HZ = 7.0        # bandwidth(m) = min(cap, 3 Hz (m11max / m)^0.3), as the tests
 
 
 def designed_gains(model: RobotModel):
     from joint_dsp.gains import design_robust_state_feedback
     return [design_robust_state_feedback(joint_plant_linear(model, a), bw).gains
-            for a, bw in enumerate(FALLBACK_BANDWIDTHS_HZ[:model.n_joints])]
+            for a, bw in enumerate(DEFAULT_BANDWIDTH_HZ[:model.n_joints])]
 
 
 def default_gains(model: RobotModel, path: str | None = None, designed: bool = False):
     """Gains of all axes: a gains file (shipped default if path is None) or designed here."""
     if designed:
-        return designed_gains(model), f"designed here: robust state feedback, bw {FALLBACK_BANDWIDTHS_HZ} Hz"
+        return designed_gains(model), f"designed here: robust state feedback, bw {DEFAULT_BANDWIDTH_HZ} Hz"
     from robot_emu.config import load_gains
     try:
         return list(load_gains(path, model).gains), path or "shipped default robot_emu/data/lwr7_gains.yaml"
     except (FileNotFoundError, OSError):
         if path is not None:
             raise
-        return designed_gains(model), (f"designed here: robust state feedback, bw {FALLBACK_BANDWIDTHS_HZ} Hz "
+        return designed_gains(model), (f"designed here: robust state feedback, bw {DEFAULT_BANDWIDTH_HZ} Hz "
                                        "(shipped gains file missing)")
 
 
@@ -103,13 +89,6 @@ def run(model, gains, trajectory, duration_s, *, schedules=None):
     return loop.run(duration_s)
 
 
-def rise_time_s(t, y) -> float:
-    """10-90 % rise time of a normalized step response (nan if it never gets there)."""
-    if not (np.any(y >= 0.1) and np.any(y >= 0.9)):
-        return math.nan
-    return float(t[np.argmax(y >= 0.9)] - t[np.argmax(y >= 0.1)])
-
-
 def save(fig, path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -123,11 +102,9 @@ def fig5(model, default, out: Path) -> Path:
     m22 = model.mass_matrix(Q_M22_MAX)[AXIS2, AXIS2]
     gamma = model.gravity_jacobian(Q_M22_MAX)[AXIS2, AXIS2]
     linear = frictionless(joint_plant_linear(model, AXIS2, (m22, m22)))
-    sf = design_state_feedback(linear, BANDWIDTH_HZ, m22)
-    pd_same = design_pd(linear, BANDWIDTH_HZ, m22)
-    target = Q_M22_MAX.copy()
-    target[AXIS2] += STEP_RAD
-    traj = Trajectory(Q_M22_MAX, [Move("step", (AXIS2,), (target[AXIS2],), STEP_AT_S)])
+    sf = design_state_feedback(linear, FIG5_BANDWIDTH_HZ, m22)
+    pd_same = design_pd(linear, FIG5_BANDWIDTH_HZ, m22)
+    traj = fig5_trajectory()
     k0 = int(round(STEP_AT_S / PERIOD_S))
 
     def simulate(g):
@@ -207,32 +184,12 @@ def fig5(model, default, out: Path) -> Path:
 
 # ------------------------------------------------------------------------------ Fig. 7
 
-def fig7_trajectory():
-    moves = [Move("quintic", (AXIS2,), (0.0,), *FIG7_MOVE_S)]
-    for i, t in enumerate(AXIS1_STEP_TIMES_S):
-        moves.append(Move("step", (AXIS1,), (AXIS1_STEP_RAD * (i % 2 == 0),), float(t)))
-    return Trajectory(Q_FIG7, moves)
-
-
-def axis1_steps(trace):
-    """Per axis-1 step: (start time, overshoot fraction, 10-90 % rise time s)."""
-    t, q = trace.t_s, trace["q2_rad"][:, AXIS1]
-    rows = []
-    for i, ts in enumerate(AXIS1_STEP_TIMES_S):
-        window = (t >= ts) & (t < ts + AXIS1_STEP_PERIOD_S)
-        start, target = (0.0, AXIS1_STEP_RAD) if i % 2 == 0 else (AXIS1_STEP_RAD, 0.0)
-        y = (q[window] - start) / (target - start)
-        rows.append((float(ts), float(np.max(y) - 1.0), rise_time_s(t[window] - ts, y)))
-    return rows
-
-
 def fig7(model, default, out: Path) -> Path:
     linear = joint_plant_linear(model, AXIS1)
     m_lo, m_hi = linear.link_inertia_min_kgm2, linear.link_inertia_max_kgm2
     fixed = default[AXIS1]
     cap_hz, how = SCHEDULE_CAP_HZ, ""
-    schedule = GainSchedule.design(
-        linear, lambda m: min(cap_hz, 3.0 * (m_hi / m) ** 0.3), n_intervals=6)
+    schedule = GainSchedule.design(linear, lambda m: fig7_bandwidth_hz(m, m_hi), n_intervals=6)
     traj = fig7_trajectory()
     tr_fixed = run(model, default, traj, FIG7_DURATION_S)
     tr_sched = run(model, default, traj, FIG7_DURATION_S, schedules={AXIS1: schedule})
@@ -258,7 +215,8 @@ def fig7(model, default, out: Path) -> Path:
           f"scheduled {bandwidth_hz(linear, schedule.gains_at(m_lo), m_lo):.2f} Hz")
     print(f"  {'step_at_s':>9} {'m11_kgm2':>9} {'overshoot_fixed_%':>17} {'overshoot_sched_%':>17} "
           f"{'rise_fixed_ms':>13} {'rise_sched_ms':>13}")
-    for (ts, of, rf), (_, osc, rsc) in zip(fixed_rows, sched_rows):
+    for f, sc in zip(fixed_rows, sched_rows):
+        ts, of, rf, osc, rsc = f.start_s, f.overshoot, f.rise_time_s, sc.overshoot, sc.rise_time_s
         k = int(round(ts / PERIOD_S))
         print(f"  {ts:>9.2f} {m11[k]:>9.3f} {of * 100:>17.1f} {osc * 100:>17.1f} "
               f"{rf * 1e3:>13.1f} {rsc * 1e3:>13.1f}")
@@ -275,7 +233,8 @@ def fig7(model, default, out: Path) -> Path:
     ax_q.legend(loc="upper center", ncol=3, fontsize=8.5, framealpha=0.9)
     ax_q.set_title("Fig. 7 analogue: fixed vs scheduled gains on axis 1 while axis 2 moves 90 -> 0 deg",
                    fontsize=11)
-    for (ts, of, _), (_, osc, _) in zip(fixed_rows, sched_rows):
+    for f, sc in zip(fixed_rows, sched_rows):
+        ts, of, osc = f.start_s, f.overshoot, sc.overshoot
         last = ts + 0.5 >= FIG7_DURATION_S
         ax_q.annotate(f"{max(of, 0) * 100:.0f}/{max(osc, 0) * 100:.0f}%",
                       (FIG7_DURATION_S - 0.02 if last else ts + 0.25, 13.0),
@@ -311,7 +270,7 @@ def main(argv=None) -> int:
     src = ap.add_mutually_exclusive_group()
     src.add_argument("--gains", metavar="YAML", help="gains file for all axes (default: the shipped one)")
     src.add_argument("--designed-gains", action="store_true",
-                     help=f"design robust state-feedback gains here (bw {FALLBACK_BANDWIDTHS_HZ} Hz) "
+                     help=f"design robust state-feedback gains here (bw {DEFAULT_BANDWIDTH_HZ} Hz) "
                           "instead of reading a gains file")
     args = ap.parse_args(argv)
     out = Path(args.out)
