@@ -46,6 +46,7 @@ import numpy as np
 import pinocchio as pin
 
 from robot_model import RobotModel
+from robot_model.model import joint_vector
 
 from .errors import PlantError
 from .sensors import SensorModel, Sensors
@@ -145,15 +146,7 @@ class FlexibleJointPlant:
 
     # ---- state -----------------------------------------------------------------
     def _vec(self, value, name: str) -> np.ndarray:
-        try:
-            arr = np.asarray(value, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise PlantError(f"{name} must be {self._n} numbers, got {value!r}") from exc
-        if arr.shape != (self._n,):
-            raise PlantError(f"{name} must have shape ({self._n},), got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise PlantError(f"{name} must be finite, got {arr.tolist()}")
-        return arr
+        return joint_vector(value, self._n, name, PlantError)
 
     def reset(self, q2_rad, q1_rad=None, q2_dot_rad_per_s=None, q1_dot_rad_per_s=None, time_s: float = 0.0) -> None:
         """Set the state.  Default q1 = q2 + K^-1 g(q2): static equilibrium (eq. 17); velocities 0."""

@@ -40,6 +40,19 @@ _N_SAMPLES = 1500
 _N_REFINE = 6
 
 
+def joint_vector(value, n: int, name: str, error: type[Exception] = RobotModelError) -> np.ndarray:
+    """``value`` as a finite float array of shape (n,), or ``error`` naming ``name``."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise error(f"{name} must be {n} numbers, got {value!r}") from exc
+    if arr.shape != (n,):
+        raise error(f"{name} must have shape ({n},), got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise error(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
 class RobotModel:
     """Pinocchio-backed M, C, g of one arm plus its per-joint drives.
 
@@ -136,15 +149,7 @@ class RobotModel:
 
     # ---- rigid-body terms ---------------------------------------------------------
     def _vec(self, x, name: str) -> np.ndarray:
-        try:
-            arr = np.asarray(x, dtype=float)
-        except (TypeError, ValueError) as exc:
-            raise RobotModelError(f"{name} must be {self.n_joints} numbers, got {x!r}") from exc
-        if arr.shape != (self.n_joints,):
-            raise RobotModelError(f"{name} must have shape ({self.n_joints},), got shape {arr.shape}")
-        if not np.all(np.isfinite(arr)):
-            raise RobotModelError(f"{name} must be finite, got {arr.tolist()}")
-        return arr
+        return joint_vector(x, self.n_joints, name)
 
     def mass_matrix(self, q) -> np.ndarray:
         """M(q), full symmetric (crba fills only the upper triangle)."""
