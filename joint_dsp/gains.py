@@ -777,6 +777,23 @@ def _pd_kp_for_bandwidth(plant, kd, target, m, T, Tf):
     return None
 
 
+def _maximize_on_log_grid(score, xs: np.ndarray, failure: str):
+    """Maximize ``score(x) -> (value, gains or None)`` over the grid ``xs``, then
+    polish between the best point's neighbours; raises ParameterError(failure)
+    when no grid point yields gains.  Returns (value, gains)."""
+    scored = [score(x) for x in xs]
+    i = int(np.argmax([v for v, _ in scored]))
+    if scored[i][1] is None:
+        raise ParameterError(failure)
+    lo, hi = xs[max(i - 1, 0)], xs[min(i + 1, len(xs) - 1)]
+    res = scipy.optimize.minimize_scalar(lambda x: -score(x)[0], bounds=(lo, hi), method="bounded",
+                                         options={"xatol": 1e-3})
+    value, gains = score(res.x)
+    if gains is None or value < scored[i][0]:
+        return scored[i]
+    return value, gains
+
+
 def design_pd(plant: JointPlantLinear, bandwidth_hz: float, link_inertia_kgm2=None, *,
               period_s: float = DEFAULT_PERIOD_S,
               derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S) -> JointGains:
@@ -800,18 +817,9 @@ def design_pd(plant: JointPlantLinear, bandwidth_hz: float, link_inertia_kgm2=No
         g = JointGains(kp, kd, 0.0, 0.0)
         return worst_damping_ratio(plant, g, m, period_s=T, derivative_filter_s=Tf), g
 
-    xs = np.linspace(math.log(1e-1), math.log(1e5), 25)
-    scored = [score(x) for x in xs]
-    i = int(np.argmax([s for s, _ in scored]))
-    if scored[i][1] is None:
-        raise ParameterError(f"no PD reaches {target:g} Hz at T = {T:g} s")
-    lo, hi = xs[max(i - 1, 0)], xs[min(i + 1, len(xs) - 1)]
-    res = scipy.optimize.minimize_scalar(lambda x: -score(x)[0], bounds=(lo, hi), method="bounded",
-                                         options={"xatol": 1e-3})
-    s_best, g_best = score(res.x)
-    if g_best is None or s_best < scored[i][0]:
-        return scored[i][1]
-    return g_best
+    _, gains = _maximize_on_log_grid(score, np.linspace(math.log(1e-1), math.log(1e5), 25),
+                                     f"no PD reaches {target:g} Hz at T = {T:g} s")
+    return gains
 
 
 def pd_best_damped_bandwidth(plant: JointPlantLinear, min_damping_ratio: float, link_inertia_kgm2=None, *,
@@ -859,18 +867,8 @@ def pd_best_damped_bandwidth(plant: JointPlantLinear, min_damping_ratio: float, 
         except ParameterError:
             return 0.0, None
 
-    xs = np.linspace(math.log(1.0), math.log(1e5), 24)
-    scored = [best_at(x) for x in xs]
-    i = int(np.argmax([b for b, _ in scored]))
-    if scored[i][1] is None:
-        raise ParameterError(f"no PD reaches a worst damping ratio of {zmin:g}")
-    lo, hi = xs[max(i - 1, 0)], xs[min(i + 1, len(xs) - 1)]
-    res = scipy.optimize.minimize_scalar(lambda x: -best_at(x)[0], bounds=(lo, hi), method="bounded",
-                                         options={"xatol": 1e-3})
-    bw, g = best_at(res.x)
-    if g is None or bw < scored[i][0]:
-        bw, g = scored[i]
-    return bw, g
+    return _maximize_on_log_grid(best_at, np.linspace(math.log(1.0), math.log(1e5), 24),
+                                 f"no PD reaches a worst damping ratio of {zmin:g}")
 
 
 # --------------------------------------------------------------------------
