@@ -33,6 +33,10 @@ amplitude error is (h omega)^6 / 144 = 5e-6 and phase error (h omega)^5 / 120
 slow joint modes (~10 Hz) are exact to far below sensor resolution.  For the
 default lwr7, omega_max = 858 rad/s (137 Hz) -> 3 sub-steps per 1 ms.
 
+Brakes: an engaged brake locks that axis's motor (q1_dot = 0, q1_dd = 0; tau_m
+ignored); the link still moves through the spring.  It is the plant's safe
+state for an axis whose joint DSP asks for it or falls silent.
+
 The plant never saturates tau_m (that is the controller's job) and never
 imports a controller.
 """
@@ -136,6 +140,7 @@ class FlexibleJointPlant:
         self._kv = [(kb[: 2 * n], kb[2 * n : 3 * n], kb[3 * n :]) for kb in self._k_bufs]
         self._tmp = [np.zeros(n) for _ in range(7)]
         self._mask = np.zeros(n, dtype=bool)
+        self._brakes = np.zeros(n, dtype=bool)
         self._time_s = 0.0
         self._f_frictionless, self._f_friction = self._make_derivatives()
         self.reset(np.zeros(n))
@@ -171,6 +176,19 @@ class FlexibleJointPlant:
     def state(self) -> PlantState:
         q1, q2, v1, v2, _ = self._xv
         return PlantState(q1.copy(), v1.copy(), q2.copy(), v2.copy())
+
+    @property
+    def brakes(self) -> np.ndarray:
+        """Which axes have their brake engaged (copy)."""
+        return self._brakes.copy()
+
+    def set_brakes(self, engaged) -> None:
+        """Engage (True) or release (False) each axis's brake; engaging stops the motor at once."""
+        mask = np.asarray(engaged, dtype=bool)
+        if mask.shape != (self._n,):
+            raise PlantError(f"brakes must have shape ({self._n},), got {mask.shape}")
+        self._brakes[:] = mask
+        self._xv[2][mask] = 0.0
 
     @property
     def time_s(self) -> float:
@@ -230,6 +248,8 @@ class FlexibleJointPlant:
         kv1, kv2, kv3, kv4 = self._kv
         xv, xtv = self._xv, self._xtv
         f = self._f_friction if self.friction else self._f_frictionless
+        if self._brakes.any():
+            f = self._braked(f)
         np.copyto(self._x_saved, x)
         for _ in range(substeps):
             f(xv, kv1, tau)
@@ -255,6 +275,15 @@ class FlexibleJointPlant:
                 "state restored to before this step"
             )
         self._time_s += period_s
+
+    def _braked(self, f):
+        braked, n = self._brakes, self._n
+
+        def locked(xv, kv, tau_m):
+            f(xv, kv, tau_m)
+            kv[0][:n][braked] = 0.0   # q1_dot = 0
+            kv[1][braked] = 0.0       # q1_dd = 0
+        return locked
 
     def _make_derivatives(self):
         """Build f(x_views, k_views, tau_m) closures; locals avoid attribute look-ups in the hot loop."""

@@ -481,7 +481,8 @@ SDO_ABORT = 0x80
 # download request / upload response command specifiers by data size
 _SDO_DOWNLOAD = {4: 0x23, 2: 0x2B, 1: 0x2F}
 _SDO_UPLOAD = {4: 0x43, 2: 0x4B, 1: 0x4F}
-_SIZE_OF = {v: k for k, v in {**_SDO_DOWNLOAD, **_SDO_UPLOAD}.items()}
+_SIZE_OF = {**{cmd: size for size, cmd in _SDO_DOWNLOAD.items()},
+            **{cmd: size for size, cmd in _SDO_UPLOAD.items()}}
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,11 @@ section 3, without the bus):
 3. joint laws (the C kernel, one call for all joints): tau_m(k);
 4. plant: integrates [t_k, t_k + T] with tau_m(k) held.
 
+With ``through_wire=True`` every value crosses the bus codec on the way, as
+in the distributed emulator (COMMAND's q2d and g, SENSORS, MOTOR_TORQUE, and
+the gains through the float32 parameter service), so a lockstep run over the
+bus must give a bit-identical trace.
+
 Every signal of every cycle goes into a ``Trace``.
 """
 from __future__ import annotations
@@ -100,8 +105,12 @@ class ClosedLoop:
                  variant: str = "fixed", period_s: float = 1e-3,
                  derivative_filter_s: float = 5e-4, friction_compensation: bool = False,
                  schedules: Mapping[int, GainSchedule] | None = None,
-                 controller_model: RobotModel | None = None):
+                 controller_model: RobotModel | None = None, through_wire: bool = False):
         n = model.n_joints
+        self.through_wire = through_wire
+        if through_wire:
+            from robot_controller.node import wire_gains
+            gains = [wire_gains(g) for g in gains]
         if len(gains) != n:
             raise ValueError(f"need gains for {n} axes, got {len(gains)}")
         self.model = model
@@ -155,7 +164,11 @@ class ClosedLoop:
                 self._schedule_gains(q2d)
             sensors = plant.read_sensors()
             state = plant.state
+            if self.through_wire:
+                q2d, g, sensors = _wire_inputs(k, q2d, g, sensors)
             out = laws.step(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm, q2d, g)
+            if self.through_wire:
+                out["tau_m"] = _wire_torque(k, out["tau_m"], out["flags"])
             plant.step(out["tau_m"], period)
             s["q2d_rad"][k] = q2d
             s["gravity_nm"][k] = g
@@ -178,6 +191,26 @@ class ClosedLoop:
         trace.meta.update(period_s=period, variant=laws.variant, wall_time_s=wall,
                           real_time_factor=n_cycles * period / wall if wall > 0 else math.inf)
         return trace
+
+
+def _wire_inputs(k, q2d, g, sensors):
+    """COMMAND(k) and SENSORS(k) through the codec: what the joints receive."""
+    from plant.sensors import Sensors
+    from robot_bus import protocol as p
+    cmd = p.decode_command(p.encode_command(k, p.CommandMode.TRACK, (1 << p.N_AXES) - 1,
+                                            q2d.tolist(), g.tolist())[0])
+    wire = [p.decode_sensors(p.encode_sensors(k, 0, float(a), float(b), float(c)))
+            for a, b, c in zip(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm)]
+    return (np.array(cmd.q2d_rad), np.array(cmd.gravity_nm),
+            Sensors(np.array([w.q1_rad for w in wire]), np.array([w.q2_rad for w in wire]),
+                    np.array([w.tau_nm for w in wire])))
+
+
+def _wire_torque(k, tau_m, flags):
+    """MOTOR_TORQUE(k) through the codec: what the plant applies."""
+    from robot_bus import protocol as p
+    return np.array([p.decode_motor_torque(p.encode_motor_torque(k, int(f), 0, float(t))).tau_m_nm
+                     for t, f in zip(tau_m, flags)])
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,263 @@
+"""What every bus node shares: an outbox, timers, counters, and the runners.
+
+A node is hardware-free (moteus style): it gets frames and the time through
+``on_frame`` / ``on_timer`` and puts what it wants to send in its outbox; it
+never touches a bus.  Two runners move frames:
+
+- ``run_node``: one node in its own process, ``select`` over its buses'
+  file descriptors (socketcan, udp_multicast), with a short spin before
+  a deadline so real-time SYNC is on time.
+- ``run_in_process``: several nodes in one thread over python-can ``virtual``
+  buses (fast tests); round-robin, deterministic in lockstep.
+"""
+from __future__ import annotations
+
+import collections
+import select
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable, Mapping, Sequence
+
+import can
+
+from . import protocol as p
+
+PACINGS = ("lockstep", "realtime")
+
+
+@dataclass
+class Outgoing:
+    role: str
+    arbitration_id: int
+    data: bytes
+    fd: bool
+
+
+class CycleWindow:
+    """On-time record of the last ``size`` cycles (libfranka-style success rate)."""
+
+    def __init__(self, size: int = 100):
+        self._window: collections.deque[bool] = collections.deque(maxlen=size)
+        self.consecutive_misses = 0
+
+    def record(self, on_time: bool) -> None:
+        self._window.append(on_time)
+        self.consecutive_misses = 0 if on_time else self.consecutive_misses + 1
+
+    @property
+    def success_rate(self) -> float:
+        return sum(self._window) / len(self._window) if self._window else 1.0
+
+
+@dataclass
+class NodeCounters:
+    """Per-node frame accounting (reported at exit and through SDO 0x2100)."""
+
+    frames_received: int = 0
+    frames_sent: int = 0
+    cycles: int = 0
+    late_frames: int = 0
+    missed_cycles: int = 0
+    rejected_frames: int = 0
+    rejected_by_reason: dict = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        self.rejected_frames += 1
+        self.rejected_by_reason[reason] = self.rejected_by_reason.get(reason, 0) + 1
+
+    def to_dict(self) -> dict:
+        return dict(frames_received=self.frames_received, frames_sent=self.frames_sent,
+                    cycles=self.cycles, late_frames=self.late_frames,
+                    missed_cycles=self.missed_cycles, rejected_frames=self.rejected_frames,
+                    rejected_by_reason=dict(self.rejected_by_reason))
+
+
+class Node:
+    """Base of the joint DSP, plant and robot-controller nodes."""
+
+    name = "node"
+    node_id = 0
+
+    def __init__(self, *, heartbeat_period_s: float = 0.1, emcy_min_interval_s: float = 0.1):
+        self.outbox: list[Outgoing] = []
+        self.counters = NodeCounters()
+        self.window = CycleWindow()
+        self.done = False
+        self.exit_code = 0
+        self.failure: str | None = None
+        self.heartbeat_period_ns = int(heartbeat_period_s * 1e9)
+        self._next_heartbeat_ns = 0
+        self._emcy_min_interval_ns = int(emcy_min_interval_s * 1e9)
+        self._last_emcy_ns: dict[int, int] = {}
+        self.emcy_sent: list[tuple[int, int]] = []   # (code, detail)
+        self.nmt_state = p.NmtState.BOOT_UP
+
+    # --- to override -----------------------------------------------------------------
+    def subscriptions(self) -> Mapping[str, Iterable[int] | None]:
+        """role -> COB-IDs this node receives (None: every frame)."""
+        raise NotImplementedError
+
+    def start(self, now_ns: int) -> None:
+        self.send("robot", p.HEARTBEAT_BASE + self.node_id, p.encode_heartbeat(p.NmtState.BOOT_UP))
+        self.nmt_state = p.NmtState.PRE_OPERATIONAL
+        self._next_heartbeat_ns = now_ns + self.heartbeat_period_ns
+
+    def on_frame(self, role: str, arbitration_id: int, data: bytes, now_ns: int) -> None:
+        raise NotImplementedError
+
+    def on_timer(self, now_ns: int) -> None:
+        if self.heartbeat_period_ns and now_ns >= self._next_heartbeat_ns:
+            self.send("robot", p.HEARTBEAT_BASE + self.node_id, p.encode_heartbeat(self.nmt_state))
+            self._next_heartbeat_ns = now_ns + self.heartbeat_period_ns
+
+    def next_deadline_ns(self) -> int | None:
+        return self._next_heartbeat_ns if self.heartbeat_period_ns else None
+
+    def stop(self, reason: str) -> None:
+        """Asked to stop from outside (signal): go to the safe state and finish."""
+        self.done = True
+
+    def report(self) -> dict:
+        return {"node": self.name, "exit_code": self.exit_code, "failure": self.failure,
+                "success_rate": self.window.success_rate, **self.counters.to_dict(),
+                "emcy_sent": [f"0x{c:04x}/{d}" for c, d in self.emcy_sent]}
+
+    # --- helpers ---------------------------------------------------------------------
+    def send(self, role: str, arbitration_id: int, data: bytes, fd: bool = False) -> None:
+        self.outbox.append(Outgoing(role, arbitration_id, data, fd))
+
+    def emcy(self, code: p.EmcyCode, state: int, cycle: int, detail: int, now_ns: int) -> None:
+        """Send an EMCY, at most one per code per ``emcy_min_interval_s`` (no bus floods)."""
+        last = self._last_emcy_ns.get(int(code))
+        if last is not None and now_ns - last < self._emcy_min_interval_ns:
+            return
+        self._last_emcy_ns[int(code)] = now_ns
+        self.emcy_sent.append((int(code), detail))
+        self.send("robot", p.EMCY_BASE + self.node_id, p.encode_emcy(code, state, cycle, detail))
+
+
+def _message(out: Outgoing) -> can.Message:
+    return can.Message(arbitration_id=out.arbitration_id, data=out.data, is_extended_id=False,
+                       is_fd=out.fd, bitrate_switch=out.fd)
+
+
+def _flush(node: Node, buses: Mapping[str, can.BusABC]) -> None:
+    if not node.outbox:
+        return
+    for out in node.outbox:
+        buses[out.role].send(_message(out))
+    node.counters.frames_sent += len(node.outbox)
+    node.outbox.clear()
+
+
+def _deliver(node: Node, role: str, msg: can.Message, now_ns: int) -> None:
+    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        node.counters.reject("not a standard data frame")
+        return
+    node.counters.frames_received += 1
+    node.on_frame(role, msg.arbitration_id, bytes(msg.data), now_ns)
+
+
+def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-4,
+             handle_signals: bool = True, max_frames_per_wake: int = 256) -> int:
+    """Run one node until it is done; returns its exit code.
+
+    ``buses``: role -> bus; the same bus object may serve both roles.
+    SIGTERM / SIGINT ask the node to stop (safe state, report, exit).
+    """
+    if handle_signals:
+        def _stop(signum, _frame):
+            node.stop(f"signal {signal.Signals(signum).name}")
+        signal.signal(signal.SIGTERM, _stop)
+        signal.signal(signal.SIGINT, _stop)
+    by_fd: dict[int, tuple[str, can.BusABC]] = {}
+    for role, bus in buses.items():
+        fd = bus.fileno()
+        if fd < 0:
+            raise p.RobotBusError(f"bus for role {role!r} has no file descriptor; "
+                                  f"use run_in_process for the virtual interface")
+        by_fd.setdefault(fd, (role, bus))
+    fds = list(by_fd)
+    spin_ns = int(spin_s * 1e9)
+    clock = time.monotonic_ns
+    node.start(clock())
+    _flush(node, buses)
+    while not node.done:
+        deadline = node.next_deadline_ns()
+        now = clock()
+        if deadline is None:
+            timeout = 0.1
+        else:
+            remaining = deadline - now
+            timeout = 0.0 if remaining <= spin_ns else (remaining - spin_ns) / 1e9
+        try:
+            ready, _, _ = select.select(fds, [], [], timeout)
+        except InterruptedError:
+            ready = []
+        for fd in ready:
+            role, bus = by_fd[fd]
+            for _ in range(max_frames_per_wake):
+                msg = bus.recv(0.0)
+                if msg is None:
+                    break
+                _deliver(node, _role_of(role, msg, buses), msg, clock())
+                _flush(node, buses)
+        now = clock()
+        if deadline is not None and now >= deadline:
+            node.on_timer(now)
+            _flush(node, buses)
+    _flush(node, buses)
+    return node.exit_code
+
+
+def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> str:
+    """On a shared robot+plant bus, the plant-bus frames still arrive as role 'plant'."""
+    if buses.get("robot") is buses.get("plant"):
+        base = msg.arbitration_id & 0x780
+        if base in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE):
+            return "plant"
+        return "robot"
+    return role
+
+
+def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, can.BusABC]], *,
+                   timeout_s: float = 600.0, idle: Callable[[], None] | None = None) -> dict[str, int]:
+    """Run several nodes in this thread until all are done (or ``timeout_s``).
+
+    ``buses_of``: node name -> {role: bus}.  Returns node name -> exit code.
+    """
+    clock = time.monotonic_ns
+    t_end = clock() + int(timeout_s * 1e9)
+    for node in nodes:
+        node.start(clock())
+        _flush(node, buses_of[node.name])
+    live = list(nodes)
+    while live:
+        progressed = False
+        for node in live:
+            buses = buses_of[node.name]
+            seen = set()
+            for role, bus in buses.items():
+                if id(bus) in seen:
+                    continue
+                seen.add(id(bus))
+                while (msg := bus.recv(0.0)) is not None:
+                    progressed = True
+                    _deliver(node, _role_of(role, msg, buses), msg, clock())
+                    _flush(node, buses)
+            deadline = node.next_deadline_ns()
+            now = clock()
+            if deadline is not None and now >= deadline:
+                node.on_timer(now)
+                _flush(node, buses)
+        live = [n for n in live if not n.done]
+        if not progressed:
+            if clock() > t_end:
+                for node in live:
+                    node.stop("in-process run timed out")
+                raise p.RobotBusError(f"in-process run did not finish within {timeout_s} s; "
+                                      f"still running: {', '.join(n.name for n in live)}")
+            if idle is not None:
+                idle()
+    return {n.name: n.exit_code for n in nodes}

@@ -1,0 +1,427 @@
+"""The robot controller node: the bus master.
+
+Start-up: wait for every joint's and the plant's heartbeat, upload each
+joint's limits, control mode and gains through SDO (gains staged, then
+committed: a joint refuses gains that break its stability conditions), then
+NMT START.  Cycle k: SYNC(k), then COMMAND(k) with every axis's q2d(t_k) and
+g(q2d) (eq. 6 feed-forward), then collect STATUS(k) of every joint.
+
+- lockstep: SYNC(k+1) as soon as all seven STATUS(k) are in;
+- real time: SYNC on absolute deadlines t0 + k T; a STATUS after its
+  cycle's deadline is late, one that never comes is missed.
+
+Faults: a joint that stops answering (lockstep: ``timeout_s``; real time:
+``missing_cycles_to_fault`` cycles in a row), a joint that leaves OPERATIONAL,
+or an EMCY reporting a timeout or invalid input.  Then every joint is
+commanded to HOLD for ``hold_after_fault_s``, NMT STOP follows and the node
+exits with ``EXIT_FAULT`` naming the failed node.  Never imports the plant.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from joint_dsp.gains import JointGains
+from robot_bus import protocol as p
+from robot_bus.node import Node
+from robot_controller.central import CentralTerms
+from robot_controller.trajectory import Trajectory
+
+EXIT_OK = 0
+EXIT_FAULT = 3
+EXIT_CONFIG = 4
+# EMCY codes that are only reports about rejected frames: counted, not a fault.
+INFORMATIONAL_EMCY = {p.EmcyCode.FRAME_LENGTH, p.EmcyCode.FRAME_RANGE, p.EmcyCode.FRAME_STALE,
+                      p.EmcyCode.SETPOINT_OUT_OF_RANGE, p.EmcyCode.TORQUE_SATURATED,
+                      p.EmcyCode.NO_ERROR}
+
+
+def node_name(node_id: int) -> str:
+    if node_id in p.JOINT_NODE_IDS:
+        return f"joint-{node_id}"
+    return {p.PLANT_NODE_ID: "plant", p.CONTROLLER_NODE_ID: "robot-controller"}.get(
+        node_id, f"node 0x{node_id:02x}")
+
+
+@dataclass(frozen=True)
+class JointSetup:
+    """What the controller uploads to one joint (SI units; sent as float32)."""
+
+    gains: JointGains
+    motor_torque_limit_nm: float
+    position_limits_rad: tuple[float, float]
+    control_mode: int = p.CONTROL_MODE_STATE_FEEDBACK
+
+    def sdo_writes(self) -> list[tuple[p.SdoObject, float]]:
+        o = p.JOINT_OBJECT_BY_NAME
+        g = self.gains
+        return [(o["control_mode"], self.control_mode),
+                (o["motor_torque_limit_nm"], self.motor_torque_limit_nm),
+                (o["position_min_rad"], self.position_limits_rad[0]),
+                (o["position_max_rad"], self.position_limits_rad[1]),
+                (o["kp_nm_per_rad"], g.kp_nm_per_rad), (o["kd_nms_per_rad"], g.kd_nms_per_rad),
+                (o["kt_nm_per_rad"], g.kt_nm_per_rad), (o["ks_nms_per_rad"], g.ks_nms_per_rad),
+                (o["commit_gains"], 1)]
+
+
+def wire_gains(gains: JointGains) -> JointGains:
+    """The gains a joint runs after the float32 parameter service."""
+    return JointGains(*(p.float32(v) for v in (gains.kp_nm_per_rad, gains.kd_nms_per_rad,
+                                               gains.kt_nm_per_rad, gains.ks_nms_per_rad)))
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    period_s: float = 1e-3
+    pacing: str = "lockstep"
+    n_cycles: int | None = 3000          # None: run until stopped
+    timeout_s: float = 0.25              # lockstep: silence that is a fault
+    missing_cycles_to_fault: int = 10    # real time
+    startup_timeout_s: float = 30.0      # heartbeats and SDO answers
+    hold_after_fault_s: float = 0.1
+    progress_interval_s: float = 0.25
+    expect_plant: bool = True
+
+
+class ControllerNode(Node):
+    name = "robot-controller"
+    node_id = p.CONTROLLER_NODE_ID
+
+    def __init__(self, central: CentralTerms, trajectory: Trajectory,
+                 setups: Sequence[JointSetup], config: ControllerConfig = ControllerConfig(),
+                 progress: Callable[[dict], None] | None = None, record: bool = False,
+                 bus_time_of: Callable[[int, bool], float] | None = None):
+        super().__init__()
+        if len(setups) != p.N_AXES:
+            raise p.RobotBusError(f"need a JointSetup for each of {p.N_AXES} axes, got {len(setups)}")
+        self.central = central
+        self.trajectory = trajectory
+        self.setups = list(setups)
+        self.config = config
+        self.progress = progress
+        self.bus_time_of = bus_time_of
+        self.phase = "boot"
+        self.cycle = -1
+        self.heard: set[int] = set()
+        self._sdo_queue: dict[int, list] = {}
+        self._sdo_sent_ns: dict[int, int] = {}
+        self._phase_started_ns = 0
+        self._cycle_sent_ns = 0
+        self._next_sync_ns = 0
+        self._t0_ns = 0
+        self.status: dict[int, p.Status] = {}      # axis -> STATUS of the current cycle
+        self._missing_in_a_row = np.zeros(p.N_AXES, dtype=int)
+        self._q2d = np.zeros(p.N_AXES)
+        self._q2d_wire = np.zeros(p.N_AXES)
+        self._hold_until_cycle: int | None = None
+        self._expected: set[int] = set(p.JOINT_NODE_IDS)
+        self.emcy_received: list[dict] = []
+        self.record = record
+        self.trace: dict[str, list] = {k: [] for k in (
+            "cycle", "q2d_rad", "gravity_nm", "status_q2_rad", "status_tau_nm",
+            "status_tau_m_nm", "status_state", "status_flags")}
+        self._row: dict | None = None
+        self._err_max = np.zeros(p.N_AXES)
+        self._next_progress_ns = 0
+        self._bus_time_s = 0.0
+        self._bus_time_cycles = 0
+        self._cycle_wall_ns: list[int] = []
+        self.foreign_master_frames = 0
+
+    # --- wiring ----------------------------------------------------------------------
+    def subscriptions(self):
+        return {"robot": None}     # every robot-bus frame: it counts what it cannot decode
+
+    def start(self, now_ns: int) -> None:
+        super().start(now_ns)
+        self._phase_started_ns = now_ns
+
+    def next_deadline_ns(self):
+        deadlines = [super().next_deadline_ns()]
+        c = self.config
+        if self.phase in ("boot", "configure"):
+            deadlines.append(self._phase_started_ns + int(c.startup_timeout_s * 1e9))
+        elif self.phase in ("run", "hold"):
+            if c.pacing == "realtime":
+                deadlines.append(self._next_sync_ns)
+            else:
+                deadlines.append(self._cycle_sent_ns + int(c.timeout_s * 1e9))
+        return min(d for d in deadlines if d is not None)
+
+    # --- phases ----------------------------------------------------------------------
+    def on_timer(self, now_ns: int) -> None:
+        super().on_timer(now_ns)
+        c = self.config
+        if self.phase in ("boot", "configure"):
+            if now_ns - self._phase_started_ns > c.startup_timeout_s * 1e9:
+                missing = self._missing_nodes() if self.phase == "boot" else \
+                    [node_name(n) for n, q in self._sdo_queue.items() if q]
+                what = "heartbeat" if self.phase == "boot" else "SDO answer"
+                self._config_error(f"no {what} within {c.startup_timeout_s} s from "
+                                   f"{', '.join(missing)}")
+        elif self.phase in ("run", "hold"):
+            if c.pacing == "realtime":
+                if now_ns >= self._next_sync_ns:
+                    self._close_cycle(now_ns)
+                    period_ns = int(c.period_s * 1e9)
+                    self._next_sync_ns += period_ns
+                    if now_ns > self._next_sync_ns:   # behind by whole cycles: skip them, count
+                        lost = (now_ns - self._next_sync_ns) // period_ns + 1
+                        self.counters.missed_cycles += int(lost)
+                        self._next_sync_ns += int(lost) * period_ns
+                    if not self.done:
+                        self._send_cycle(now_ns)
+            elif now_ns - self._cycle_sent_ns > c.timeout_s * 1e9:
+                missing = sorted(self._expected - set(self.status))
+                self._expected -= set(missing)
+                self._fault(f"{', '.join(node_name(a) for a in missing)} stopped answering "
+                            f"(no STATUS({self.cycle}) within {c.timeout_s} s)", now_ns, missing)
+                self._close_cycle(now_ns)
+                if not self.done:
+                    self._send_cycle(now_ns)
+
+    def _missing_nodes(self) -> list[str]:
+        need = set(p.JOINT_NODE_IDS) | ({p.PLANT_NODE_ID} if self.config.expect_plant else set())
+        return [node_name(n) for n in sorted(need - self.heard)]
+
+    def _config_error(self, message: str) -> None:
+        self.failure = message
+        self.exit_code = EXIT_CONFIG
+        self.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP))
+        self.phase = "stopped"
+        self.done = True
+
+    def _begin_configure(self, now_ns: int) -> None:
+        self.phase = "configure"
+        self._phase_started_ns = now_ns
+        self._sdo_queue = {a: list(self.setups[a - 1].sdo_writes()) for a in p.JOINT_NODE_IDS}
+        for a in p.JOINT_NODE_IDS:
+            self._send_next_sdo(a, now_ns)
+
+    def _send_next_sdo(self, node: int, now_ns: int) -> None:
+        queue = self._sdo_queue[node]
+        if queue:
+            obj, value = queue[0]
+            self.send("robot", p.SDO_REQUEST_BASE + node, p.encode_sdo_download(obj, value))
+            self._sdo_sent_ns[node] = now_ns
+        elif self.phase == "configure" and not any(self._sdo_queue.values()):
+            self._begin_run(now_ns)
+
+    def _begin_run(self, now_ns: int) -> None:
+        self.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.START))
+        self.nmt_state = p.NmtState.OPERATIONAL
+        self.phase = "run"
+        self._expected = set(p.JOINT_NODE_IDS)
+        self._t0_ns = now_ns
+        self._next_sync_ns = now_ns
+        self._next_progress_ns = now_ns
+        self._send_cycle(now_ns)
+
+    def _send_cycle(self, now_ns: int) -> None:
+        c = self.config
+        k = self.cycle + 1
+        if self.phase == "run" and c.n_cycles is not None and k >= c.n_cycles:
+            self._finish(now_ns)
+            return
+        if self.phase == "hold" and k >= self._hold_until_cycle:
+            self._finish(now_ns)
+            return
+        self.cycle = k
+        self.status = {}
+        if self.phase == "run":
+            mode = p.CommandMode.TRACK
+            self._q2d = self.trajectory.sample(k * c.period_s)
+        else:
+            mode = p.CommandMode.HOLD
+        q2d = self._q2d
+        g = self.central.gravity_nm(q2d)
+        data, _saturated = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d.tolist(), g.tolist())
+        self.send("robot", p.SYNC_ID, p.encode_sync(k), fd=True)
+        self.send("robot", p.COMMAND_ID, data, fd=True)
+        self._account(p.SYNC_LENGTH, True)
+        self._account(p.COMMAND_LENGTH, True)
+        cmd = p.decode_command(data)
+        self._q2d_wire[:] = cmd.q2d_rad
+        self._cycle_sent_ns = now_ns
+        self._cycle_wall_ns.append(now_ns)
+        if self.record:
+            self._row = {"cycle": k, "q2d_rad": list(cmd.q2d_rad),
+                         "gravity_nm": list(cmd.gravity_nm)}
+
+    def _account(self, length: int, fd: bool) -> None:
+        if self.bus_time_of is not None:
+            self._bus_time_s += self.bus_time_of(length, fd)
+
+    def _close_cycle(self, now_ns: int) -> None:
+        """Cycle `self.cycle` ends: every STATUS in (lockstep) or its deadline (real time)."""
+        missing = [a for a in self._expected if a not in self.status]
+        self.counters.cycles += 1
+        self._bus_time_cycles += 1
+        self.window.record(not missing)
+        if missing:
+            self.counters.missed_cycles += 1
+        for a in p.JOINT_NODE_IDS:
+            self._missing_in_a_row[a - 1] = self._missing_in_a_row[a - 1] + 1 if a in missing else 0
+        if self._row is not None:
+            nan = math.nan
+            row = self._row
+            for key, attr in (("status_q2_rad", "q2_rad"), ("status_tau_nm", "tau_nm"),
+                              ("status_tau_m_nm", "tau_m_nm"), ("status_state", "state"),
+                              ("status_flags", "flags")):
+                row[key] = [float(getattr(self.status[a], attr)) if a in self.status else nan
+                            for a in p.JOINT_NODE_IDS]
+            for key in self.trace:
+                self.trace[key].append(row[key])
+            self._row = None
+        if self.progress is not None and now_ns >= self._next_progress_ns:
+            self.progress(self.progress_report(now_ns))
+            self._err_max[:] = 0
+            self._next_progress_ns = now_ns + int(self.config.progress_interval_s * 1e9)
+        if self.phase == "run":
+            silent = [a for a in p.JOINT_NODE_IDS
+                      if self._missing_in_a_row[a - 1] >= self.config.missing_cycles_to_fault]
+            if silent:
+                self._expected -= set(silent)
+                self._fault(f"{', '.join(node_name(a) for a in silent)} stopped answering "
+                            f"({self.config.missing_cycles_to_fault} cycles without STATUS)",
+                            now_ns, silent)
+            else:
+                left = [(a, s.state) for a, s in sorted(self.status.items())
+                        if s.state != p.JointState.OPERATIONAL]
+                if left:
+                    self._fault(f"{node_name(left[0][0])} left OPERATIONAL: {left[0][1].name}",
+                                now_ns, [])
+
+    def progress_report(self, now_ns: int) -> dict:
+        load = (self._bus_time_s / (self._bus_time_cycles * self.config.period_s)
+                if self._bus_time_cycles else 0.0)
+        return {"type": "progress", "cycle": self.cycle, "n_cycles": self.config.n_cycles,
+                "t_s": self.cycle * self.config.period_s, "phase": self.phase,
+                "wall_s": (now_ns - self._t0_ns) / 1e9,
+                "tracking_error_max_rad": self._err_max.tolist(),
+                "bus_load": load, "late": self.counters.late_frames,
+                "missed": self.counters.missed_cycles, "rejected": self.counters.rejected_frames,
+                "success_rate": self.window.success_rate}
+
+    def _fault(self, message: str, now_ns: int, silent_axes: Sequence[int]) -> None:
+        """Everybody HOLDs for hold_after_fault_s, then NMT STOP; exit EXIT_FAULT."""
+        if self.phase != "run":
+            return
+        self.failure = message
+        self.exit_code = EXIT_FAULT
+        self.phase = "hold"
+        self._hold_until_cycle = self.cycle + 1 + max(1, round(self.config.hold_after_fault_s /
+                                                               self.config.period_s))
+        self.emcy(p.EmcyCode.COMMUNICATION_TIMEOUT if silent_axes else p.EmcyCode.SOFTWARE_INTERNAL,
+                  0, self.cycle, silent_axes[0] if silent_axes else 0, now_ns)
+        if self.progress is not None:
+            self.progress({"type": "fault", "cycle": self.cycle, "message": message})
+
+    def _finish(self, now_ns: int) -> None:
+        self.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP))
+        self.nmt_state = p.NmtState.STOPPED
+        self.phase = "stopped"
+        if self.progress is not None:
+            self.progress(self.progress_report(now_ns))
+        self.done = True
+
+    def stop(self, reason: str) -> None:
+        if self.failure is None and self.phase != "stopped":
+            self.failure = f"stopped: {reason}"
+            self.exit_code = EXIT_FAULT if self.phase in ("run", "hold") else self.exit_code
+        self._finish(time.monotonic_ns())
+
+    # --- frames ----------------------------------------------------------------------
+    def on_frame(self, role: str, arbitration_id: int, data: bytes, now_ns: int) -> None:
+        try:
+            kind = p.classify(arbitration_id)
+        except p.UnknownFrameError:
+            self.counters.reject("unknown COB-ID")
+            return
+        self._account(len(data), kind.fd)
+        name = kind.name
+        try:
+            if name == "STATUS":
+                self._on_status(kind.node_id, p.decode_status(data), now_ns)
+            elif name == "HEARTBEAT":
+                p.decode_heartbeat(data)
+                self.heard.add(kind.node_id)
+                if self.phase == "boot" and not self._missing_nodes():
+                    self._begin_configure(now_ns)
+            elif name == "SDO_RESPONSE":
+                self._on_sdo_response(kind.node_id, p.decode_sdo(data), now_ns)
+            elif name == "EMCY":
+                self._on_emcy(kind.node_id, p.decode_emcy(data), now_ns)
+            elif name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
+                self.foreign_master_frames += 1
+                self.counters.reject(f"{name} from another master")
+            else:
+                self.counters.reject(f"{name} on the robot bus")
+        except p.ProtocolError as exc:
+            self.counters.reject(f"{name} " + ("length" if isinstance(exc, p.FrameLengthError)
+                                               else "value"))
+
+    def _on_status(self, axis: int, status: p.Status, now_ns: int) -> None:
+        if self.phase not in ("run", "hold"):
+            return
+        if status.cycle16 != p.cycle16(self.cycle):
+            d = p.cycle_delta(status.cycle16, self.cycle)
+            self.counters.late_frames += 1
+            self.counters.reject("STATUS stale" if d < 0 else "STATUS from the future")
+            return
+        if axis in self.status:
+            self.counters.reject("STATUS duplicate")
+            return
+        self.status[axis] = status
+        e = abs(self._q2d_wire[axis - 1] - status.q2_rad)
+        if e > self._err_max[axis - 1]:
+            self._err_max[axis - 1] = e
+        if self.config.pacing == "lockstep" and self._expected <= set(self.status):
+            self._close_cycle(now_ns)
+            if not self.done:
+                self._send_cycle(now_ns)
+
+    def _on_sdo_response(self, node: int, frame: p.SdoFrame, now_ns: int) -> None:
+        queue = self._sdo_queue.get(node)
+        if not queue:
+            self.counters.reject("SDO response without a request")
+            return
+        obj, value = queue[0]
+        if (frame.index, frame.subindex) != (obj.index, obj.subindex):
+            self.counters.reject("SDO response for another object")
+            return
+        if frame.is_abort:
+            why = [e for e in self.emcy_received if e["node"] == node_name(node)]
+            extra = f"; its EMCY: {why[-1]['text']}" if why else ""
+            self._config_error(f"{node_name(node)} refused {obj.name} = {value}: "
+                               f"{p.abort_name(frame.abort_code)} (0x{frame.abort_code:08x}){extra}")
+            return
+        queue.pop(0)
+        self._send_next_sdo(node, now_ns)
+
+    def _on_emcy(self, node: int, e: p.Emergency, now_ns: int) -> None:
+        text = f"{e.code.name} detail {e.detail}"
+        if e.code == p.EmcyCode.PARAMETER_REFUSED and e.detail in (24, 27, 36):
+            text = f"gains break condition ({e.detail})"
+        elif e.code == p.EmcyCode.PARAMETER_REFUSED and e.detail == 1:
+            text = "gains make the sampled loop unstable"
+        elif e.code == p.EmcyCode.COMMUNICATION_TIMEOUT:
+            text = f"{node_name(e.detail)} fell silent"
+        self.emcy_received.append({"node": node_name(node), "code": f"0x{int(e.code):04x}",
+                                   "text": text, "cycle": self.cycle})
+        if e.code not in INFORMATIONAL_EMCY and self.phase == "run":
+            self._fault(f"{node_name(node)} reported {text}", now_ns, [])
+
+    def report(self) -> dict:
+        r = super().report()
+        walls = np.diff(np.array(self._cycle_wall_ns, dtype=np.int64)) / 1e3
+        r.update(cycles_sent=self.cycle + 1 if self.cycle >= 0 else 0, phase=self.phase,
+                 emcy_received=self.emcy_received, foreign_master_frames=self.foreign_master_frames,
+                 bus_load=(self._bus_time_s / (self._bus_time_cycles * self.config.period_s)
+                           if self._bus_time_cycles else 0.0),
+                 cycle_wall_us_median=float(np.median(walls)) if walls.size else None)
+        return r
