@@ -622,6 +622,9 @@ class FrameKind:
 def classify(arbitration_id: int) -> FrameKind:
     """What frame this COB-ID carries; ``UnknownFrameError`` if none."""
     i = arbitration_id
+    if not 0 <= i <= 0x7FF:   # the masks below would otherwise alias e.g. 0x981 to STATUS 1
+        raise UnknownFrameError(f"COB-ID {i:#x} is not an 11-bit identifier, so not a frame "
+                                f"of this protocol (docs/protocol.md lists them)")
     if i == NMT_ID:
         return FrameKind("NMT", NMT_LENGTH, False, None)
     if i == SYNC_ID:
