@@ -1,0 +1,664 @@
+#!/usr/bin/env python3
+"""Generate robot_bus/data/robot_bus.dbc and the tables of docs/protocol.md from the codec.
+
+Everything comes from robot_bus.protocol (COB-IDs, lengths, scales, enumerations,
+the SDO object dictionary) and robot_bus.bustime (the budget tables), so the DBC
+and the document cannot drift from the code; the field layouts below are
+checked against the codec's struct formats, and tests/test_protocol.py checks
+that cantools decodes every frame exactly as the codec does.
+
+    python tools/make_dbc.py            write both files
+    python tools/make_dbc.py --check    exit 1 if either is out of date
+
+The document's generated parts sit between ``<!-- BEGIN generated: NAME -->``
+and ``<!-- END generated: NAME -->``; the prose around them is hand-written.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import struct
+import sys
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from robot_bus import bustime  # noqa: E402
+from robot_bus import protocol as p  # noqa: E402
+
+DBC_PATH = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
+DOC_PATH = ROOT / "docs" / "protocol.md"
+JOINT_LAW_H = ROOT / "c_kernels" / "joint_law.h"
+
+# --- nodes ---------------------------------------------------------------------------
+CONTROLLER = "CONTROLLER"
+PLANT = "PLANT"
+JOINTS = tuple(f"JOINT_{n}" for n in p.JOINT_NODE_IDS)
+NODE_NAME = {**{n: f"JOINT_{n}" for n in p.JOINT_NODE_IDS},
+             p.CONTROLLER_NODE_ID: CONTROLLER, p.PLANT_NODE_ID: PLANT}
+NODE_SUFFIX = {**{n: str(n) for n in p.JOINT_NODE_IDS},
+               p.CONTROLLER_NODE_ID: "CONTROLLER", p.PLANT_NODE_ID: "PLANT"}
+SERVICE_NODE_IDS = p.JOINT_NODE_IDS + (p.CONTROLLER_NODE_ID, p.PLANT_NODE_ID)
+NO_NODE = "Vector__XXX"
+
+
+def _kernel_flags() -> tuple[tuple[int, str, str], ...]:
+    """JL_FLAG_* of c_kernels/joint_law.h: (bit value, name, comment)."""
+    text = JOINT_LAW_H.read_text()
+    flags = re.findall(r"#define (JL_FLAG_\w+) (\d+)\s*/\*\s*(.*?)\s*\*/", text, re.S)
+    return tuple((int(v), name, " ".join(c.split())) for name, v, c in flags)
+
+
+KERNEL_FLAGS = _kernel_flags()
+KERNEL_FLAGS_TEXT = ", ".join(f"{v} {name}" for v, name, _ in KERNEL_FLAGS)
+
+
+# --- field layouts -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Bit:
+    bit: int
+    name: str
+    doc: str
+
+
+@dataclass(frozen=True)
+class Field:
+    """One little-endian field; a DBC signal unless ``reserved``."""
+
+    name: str
+    code: str                        # struct code: B H I b h i, or 4s for the SDO data
+    doc: str
+    scale: float = 1
+    unit: str = ""
+    choices: type | None = None      # IntEnum of the accepted values (VAL_ table)
+    bits: tuple[Bit, ...] = ()       # one-bit signals instead of one signal of the field
+    reserved: bool = False           # sent as 0, ignored on receive: no DBC signal
+    notes: str = ""                  # the document's "range / saturation" remark
+    multiplexer: bool = False
+
+    @property
+    def size(self) -> int:
+        return struct.calcsize("<" + self.code)
+
+    @property
+    def signed(self) -> bool:
+        return self.code.islower() and self.code != "4s"
+
+    def raw_limits(self) -> tuple[int, int]:
+        if self.choices is not None:
+            values = [int(e) for e in self.choices]
+            return min(values), max(values)
+        bits = 8 * self.size
+        return (-(1 << bits - 1), (1 << bits - 1) - 1) if self.signed else (0, (1 << bits) - 1)
+
+
+POSITION_NOTES = ("encoders round half to even and saturate at the range (never wrap); "
+                  "NaN is sent as 0")
+TORQUE_NOTES = POSITION_NOTES
+
+
+def _position(name: str, doc: str) -> Field:
+    return Field(name, "i", doc, p.POSITION_LSB_RAD, "rad", notes=POSITION_NOTES)
+
+
+def _bus_torque(name: str, doc: str) -> Field:
+    return Field(name, "h", doc, p.BUS_TORQUE_LSB_NM, "N m", notes=TORQUE_NOTES)
+
+
+def _plant_torque(name: str, doc: str) -> Field:
+    return Field(name, "i", doc, p.PLANT_TORQUE_LSB_NM, "N m", notes=TORQUE_NOTES)
+
+
+CYCLE16 = Field("cycle16", "H", "low 16 bits of the SYNC cycle k",
+                notes="wraps modulo 65536; receivers use cycle_delta / unwrap_cycle16")
+KERNEL_FLAGS_FIELD = Field("flags", "B", f"joint_law.h flags of this cycle ({KERNEL_FLAGS_TEXT})",
+                           notes="passed through as the kernel set them")
+
+
+def _command_fields() -> tuple[Field, ...]:
+    fields = [
+        CYCLE16,
+        Field("mode", "B", "command mode", choices=p.CommandMode,
+              notes="decoders refuse other values"),
+        Field("enable_mask", "B", "bit a-1: axis a enabled (brake released, law active)",
+              bits=tuple(Bit(a - 1, f"enable_{a}", f"axis {a} enabled")
+                         for a in p.JOINT_NODE_IDS),
+              notes=f"bit {p.N_AXES} must be 0 (decoders refuse it)"),
+    ]
+    for a in p.JOINT_NODE_IDS:
+        fields.append(_position(f"q2d_{a}", f"axis {a}: desired link position q2d"))
+        fields.append(_bus_torque(f"gravity_{a}", f"axis {a}: gravity feed-forward g(q2d)"))
+    fields.append(Field("reserved", "H", "reserved", reserved=True, notes="sent as 0, ignored"))
+    return tuple(fields)
+
+
+SDO_SPECIFIERS = (
+    (p._SDO_DOWNLOAD[4], "DOWNLOAD_4", "download request, 4 data bytes"),
+    (p._SDO_DOWNLOAD[2], "DOWNLOAD_2", "download request, 2 data bytes"),
+    (p._SDO_DOWNLOAD[1], "DOWNLOAD_1", "download request, 1 data byte"),
+    (p.SDO_UPLOAD_REQUEST, "UPLOAD_REQUEST", "upload request (no data)"),
+    (p._SDO_UPLOAD[4], "UPLOAD_4", "upload response, 4 data bytes"),
+    (p._SDO_UPLOAD[2], "UPLOAD_2", "upload response, 2 data bytes"),
+    (p._SDO_UPLOAD[1], "UPLOAD_1", "upload response, 1 data byte"),
+    (p.SDO_DOWNLOAD_RESPONSE, "DOWNLOAD_RESPONSE", "download confirmed (no data)"),
+    (p.SDO_ABORT, "ABORT", "abort transfer: data = abort code"),
+)
+# data signals of the SDO frame, multiplexed on the command specifier
+SDO_DATA = (
+    (p._SDO_DOWNLOAD[4], Field("download_u32", "I", "download data, 4 bytes")),
+    (p._SDO_DOWNLOAD[2], Field("download_u16", "H", "download data, 2 bytes")),
+    (p._SDO_DOWNLOAD[1], Field("download_u8", "B", "download data, 1 byte")),
+    (p._SDO_UPLOAD[4], Field("upload_u32", "I", "upload data, 4 bytes")),
+    (p._SDO_UPLOAD[2], Field("upload_u16", "H", "upload data, 2 bytes")),
+    (p._SDO_UPLOAD[1], Field("upload_u8", "B", "upload data, 1 byte")),
+    (p.SDO_ABORT, Field("abort_code", "I", "SDO abort code", choices=p.SdoAbort)),
+)
+SDO_FIELDS = (
+    Field("command", "B", "command specifier (CiA 301 expedited transfer)", multiplexer=True,
+          notes="decoders refuse other specifiers"),
+    Field("index", "H", "object index"),
+    Field("subindex", "B", "object subindex"),
+    Field("data", "4s", "value, little-endian, zero-padded (float32 objects: IEEE 754 "
+          "bits); abort code for ABORT", notes="decoded by the object's type"),
+)
+
+
+@dataclass(frozen=True)
+class Layout:
+    kind: str                 # protocol.classify(...).name
+    length: int
+    fields: tuple[Field, ...]
+    struct_format: str        # the codec's struct format the fields must equal
+
+
+LAYOUTS = {
+    "NMT": Layout("NMT", p.NMT_LENGTH, (
+        Field("command", "B", "NMT command", choices=p.NmtCommand,
+              notes="decoders refuse other values"),
+        Field("node_id", "B", "addressed node, 0: every node"),
+    ), p._NMT.format),
+    "SYNC": Layout("SYNC", p.SYNC_LENGTH, (
+        Field("cycle", "I", "cycle counter k", notes="encoders refuse values outside 0..2^32-1"),
+    ), p._SYNC.format),
+    "EMCY": Layout("EMCY", p.EMCY_LENGTH, (
+        Field("error_code", "H", "EMCY error code", choices=p.EmcyCode,
+              notes="decoders refuse other values"),
+        Field("error_register", "B", "CiA 301 object 0x1001: bit 0 generic, bit 4 communication"),
+        Field("node_state", "B", "the sender's state (joints: JointState)"),
+        CYCLE16,
+        Field("detail", "H", "code-specific detail (node id, COB-ID, axis, condition)"),
+    ), p._EMCY.format),
+    "STATUS": Layout("STATUS", p.STATUS_LENGTH, (
+        CYCLE16,
+        Field("state", "B", "joint state", choices=p.JointState,
+              notes="decoders refuse other values"),
+        KERNEL_FLAGS_FIELD,
+        _position("q2", "measured link position the law used"),
+        _bus_torque("tau", "measured joint torque"),
+        _bus_torque("tau_m", "motor torque command"),
+    ), p._STATUS.format),
+    "COMMAND": Layout("COMMAND", p.COMMAND_LENGTH, _command_fields(), p._COMMAND.format),
+    "SENSORS": Layout("SENSORS", p.SENSORS_LENGTH, (
+        CYCLE16,
+        Field("status", "B", "sensor status",
+              bits=(Bit(0, "brake_engaged", "the axis brake is engaged"),
+                    Bit(1, "torque_held", "the last cycle integrated a held (late or missing) "
+                                          "motor torque")),
+              notes="bits 2..7 must be 0 (decoders refuse them)"),
+        Field("reserved", "B", "reserved", reserved=True, notes="sent as 0, ignored"),
+        _position("q1", "motor position seen at the link"),
+        _position("q2", "link position"),
+        _plant_torque("tau", "joint torque sensor"),
+    ), p._SENSORS.format),
+    "MOTOR_TORQUE": Layout("MOTOR_TORQUE", p.MOTOR_TORQUE_LENGTH, (
+        CYCLE16,
+        KERNEL_FLAGS_FIELD,
+        Field("control", "B", "control bits",
+              bits=(Bit(0, "brake", "engage the axis brake; the plant ignores tau_m"),),
+              notes="bits 1..7 must be 0 (decoders refuse them)"),
+        _plant_torque("tau_m", "motor torque"),
+    ), p._MOTOR.format),
+    "SDO_REQUEST": Layout("SDO_REQUEST", p.SDO_LENGTH, SDO_FIELDS, p._SDO.format),
+    "SDO_RESPONSE": Layout("SDO_RESPONSE", p.SDO_LENGTH, SDO_FIELDS, p._SDO.format),
+    "HEARTBEAT": Layout("HEARTBEAT", 1, (
+        Field("state", "B", "NMT state (CiA 301)", choices=p.NmtState,
+              notes="decoders refuse other values"),
+    ), "<B"),
+}
+
+
+def _check_layouts() -> None:
+    for layout in LAYOUTS.values():
+        fmt = "<" + "".join(f.code for f in layout.fields)
+        if fmt != layout.struct_format or struct.calcsize(fmt) != layout.length:
+            raise SystemExit(f"make_dbc: the {layout.kind} layout here ({fmt}) no longer "
+                             f"matches the codec ({layout.struct_format}, {layout.length} "
+                             f"bytes): update tools/make_dbc.py")
+
+
+# --- messages ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Message:
+    frame_id: int
+    name: str
+    layout: Layout
+    sender: str
+    receivers: tuple[str, ...]
+    comment: str
+    cycle_ms: int = 0
+    node_id: int | None = None
+
+    @property
+    def fd(self) -> bool:
+        return p.classify(self.frame_id).fd
+
+
+def messages() -> list[Message]:
+    everyone_but_controller = JOINTS + (PLANT,)
+    out = [
+        Message(p.NMT_ID, "NMT", LAYOUTS["NMT"], CONTROLLER, everyone_but_controller,
+                "NMT node control (CiA 301)"),
+        Message(p.SYNC_ID, "SYNC", LAYOUTS["SYNC"], CONTROLLER, everyone_but_controller,
+                "starts cycle k", 1),
+        Message(p.COMMAND_ID, "COMMAND", LAYOUTS["COMMAND"], CONTROLLER, JOINTS,
+                "set-points of all axes for cycle k", 1),
+    ]
+    for n in SERVICE_NODE_IDS:
+        node, sfx = NODE_NAME[n], NODE_SUFFIX[n]
+        others = tuple(x for x in (CONTROLLER,) + JOINTS + (PLANT,) if x != node)
+        emcy_layout = LAYOUTS["EMCY"]
+        out.append(Message(p.EMCY_BASE + n, f"EMCY_{sfx}", emcy_layout, node, others,
+                           f"emergency of node 0x{n:02x}", node_id=n))
+        out.append(Message(p.HEARTBEAT_BASE + n, f"HEARTBEAT_{sfx}", LAYOUTS["HEARTBEAT"], node,
+                           others, f"heartbeat of node 0x{n:02x}", node_id=n))
+        client = CONTROLLER if node != CONTROLLER else NO_NODE
+        out.append(Message(p.SDO_REQUEST_BASE + n, f"SDO_REQUEST_{sfx}", LAYOUTS["SDO_REQUEST"],
+                           client, (node,), f"SDO request to node 0x{n:02x}", node_id=n))
+        out.append(Message(p.SDO_RESPONSE_BASE + n, f"SDO_RESPONSE_{sfx}",
+                           LAYOUTS["SDO_RESPONSE"], node, (client,),
+                           f"SDO response of node 0x{n:02x}", node_id=n))
+    for n in p.JOINT_NODE_IDS:
+        joint = NODE_NAME[n]
+        out.append(Message(p.STATUS_BASE + n, f"STATUS_{n}", LAYOUTS["STATUS"], joint,
+                           (CONTROLLER,), f"status of joint {n} for cycle k", 1, n))
+        out.append(Message(p.SENSORS_BASE + n, f"SENSORS_{n}", LAYOUTS["SENSORS"], PLANT,
+                           (joint,), f"sensors of axis {n} at t_k (plant bus)", 1, n))
+        out.append(Message(p.MOTOR_TORQUE_BASE + n, f"MOTOR_TORQUE_{n}", LAYOUTS["MOTOR_TORQUE"],
+                           joint, (PLANT,), f"motor torque of axis {n} for cycle k (plant bus)",
+                           1, n))
+    out.sort(key=lambda m: m.frame_id)
+    for m in out:   # every message must be what the codec says it is
+        kind = p.classify(m.frame_id)
+        assert (kind.name, kind.length, kind.node_id) == (m.layout.kind, m.layout.length,
+                                                          m.node_id), m
+    return out
+
+
+# --- DBC text ------------------------------------------------------------------------
+
+def _num(x) -> str:
+    """A number as the DBC text that parses back to exactly the same float."""
+    f = float(x)
+    if f.is_integer() and abs(f) < 2 ** 53:
+        return str(int(f))
+    return repr(f)
+
+
+def _choices_of(f: Field, m: Message):
+    if f.choices is not None:
+        return [(int(e), e.name) for e in f.choices]
+    if f.name == "node_state" and m.node_id in p.JOINT_NODE_IDS:
+        return [(int(e), e.name) for e in p.JointState]
+    if f.multiplexer:
+        return [(v, name) for v, name, _ in SDO_SPECIFIERS]
+    return None
+
+
+@dataclass(frozen=True)
+class Signal:
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    minimum: float
+    maximum: float
+    unit: str
+    comment: str
+    choices: list | None
+    mux: str = ""             # "M" or "m<value>"
+
+
+def _signals(m: Message) -> list[Signal]:
+    out = []
+    offset = 0
+    for f in m.layout.fields:
+        start = 8 * offset
+        offset += f.size
+        if f.reserved:
+            continue
+        if f.bits:
+            for b in f.bits:
+                out.append(Signal(b.name, start + b.bit, 1, False, 1, 0, 1, "", b.doc, None))
+            continue
+        if f.code == "4s":
+            for mux_value, data in SDO_DATA:
+                lo, hi = data.raw_limits()
+                out.append(Signal(data.name, start, 8 * data.size, False, 1, lo, hi, "",
+                                  data.doc, _choices_of(data, m), f"m{mux_value}"))
+            continue
+        lo, hi = f.raw_limits()
+        choices = _choices_of(f, m)
+        doc = f.doc
+        if f.name == "node_state" and choices is None:
+            doc = "the sender's own state byte"
+        out.append(Signal(f.name, start, 8 * f.size, f.signed, f.scale, lo * f.scale,
+                          hi * f.scale, f.unit, doc, choices, "M" if f.multiplexer else ""))
+    return out
+
+
+VFRAMEFORMAT = ("StandardCAN", "ExtendedCAN", "reserved", "J1939PG") + ("reserved",) * 10 + (
+    "StandardCAN_FD", "ExtendedCAN_FD")
+STANDARD_CAN_FD = VFRAMEFORMAT.index("StandardCAN_FD")
+STANDARD_CAN = VFRAMEFORMAT.index("StandardCAN")
+
+
+def _q(text: str) -> str:
+    assert '"' not in text, text
+    return f'"{text}"'
+
+
+def render_dbc() -> str:
+    _check_layouts()
+    msgs = messages()
+    lines = [
+        f'VERSION "robot_bus {p.PROTOCOL_VERSION}"',
+        "",
+        "",
+        "NS_ :",
+        *(f"\t{k}" for k in ("NS_DESC_", "CM_", "BA_DEF_", "BA_", "VAL_", "CAT_DEF_", "CAT_",
+                              "FILTER", "BA_DEF_DEF_", "EV_DATA_", "ENVVAR_DATA_", "SGTYPE_",
+                              "SGTYPE_VAL_", "BA_DEF_SGTYPE_", "BA_SGTYPE_", "SIG_TYPE_REF_",
+                              "VAL_TABLE_", "SIG_GROUP_", "SIG_VALTYPE_", "SIGTYPE_VALTYPE_",
+                              "BO_TX_BU_", "BA_DEF_REL_", "BA_REL_", "BA_DEF_DEF_REL_",
+                              "BU_SG_REL_", "BU_EV_REL_", "BU_BO_REL_", "SG_MUL_VAL_")),
+        "",
+        "BS_:",
+        "",
+        "BU_: " + " ".join((CONTROLLER,) + JOINTS + (PLANT,)),
+        "",
+    ]
+    comments = [
+        'CM_ "Robot bus of the robot-emu 7-axis flexible-joint robot, protocol '
+        f'{p.PROTOCOL_VERSION}. Generated by tools/make_dbc.py from robot_bus/protocol.py: '
+        'do not edit. SENSORS and MOTOR_TORQUE travel on the plant bus; every other '
+        'frame on the robot bus. Little-endian; docs/protocol.md has every byte.";',
+    ]
+    for n, name in NODE_NAME.items():
+        what = "robot controller (bus master)" if name == CONTROLLER else (
+            "plant (flexible-joint dynamics and sensors)" if name == PLANT else f"joint DSP {n}")
+        comments.append(f"CM_ BU_ {name} {_q(f'node id 0x{n:02x}: {what}')};")
+    attributes = []
+    values = []
+    for m in msgs:
+        lines.append(f"BO_ {m.frame_id} {m.name}: {m.layout.length} {m.sender}")
+        comments.append(f"CM_ BO_ {m.frame_id} {_q(m.comment)};")
+        for s in _signals(m):
+            mux = f" {s.mux}" if s.mux else ""
+            sign = "-" if s.signed else "+"
+            receivers = ",".join(m.receivers)
+            lines.append(f" SG_ {s.name}{mux} : {s.start}|{s.length}@1{sign} "
+                         f"({_num(s.scale)},0) [{_num(s.minimum)}|{_num(s.maximum)}] "
+                         f"{_q(s.unit)} {receivers}")
+            comments.append(f"CM_ SG_ {m.frame_id} {s.name} {_q(s.comment)};")
+            if s.choices:
+                pairs = " ".join(f"{v} {_q(label)}" for v, label in s.choices)
+                values.append(f"VAL_ {m.frame_id} {s.name} {pairs} ;")
+        lines.append("")
+        frame_format = STANDARD_CAN_FD if m.fd else STANDARD_CAN
+        attributes.append(f'BA_ "VFrameFormat" BO_ {m.frame_id} {frame_format};')
+        attributes.append(f'BA_ "CANFD_BRS" BO_ {m.frame_id} {1 if m.fd else 0};')
+        if m.cycle_ms:
+            attributes.append(f'BA_ "GenMsgCycleTime" BO_ {m.frame_id} {m.cycle_ms};')
+    lines.append("")
+    lines += comments
+    lines += [
+        'BA_DEF_ "BusType" STRING ;',
+        'BA_DEF_ "DBName" STRING ;',
+        'BA_DEF_ BO_ "VFrameFormat" ENUM ' + ",".join(_q(v) for v in VFRAMEFORMAT) + ";",
+        'BA_DEF_ BO_ "CANFD_BRS" ENUM "0","1";',
+        'BA_DEF_ BO_ "GenMsgCycleTime" INT 0 65535;',
+        'BA_DEF_DEF_ "BusType" "CAN FD";',
+        'BA_DEF_DEF_ "DBName" "";',
+        'BA_DEF_DEF_ "VFrameFormat" "StandardCAN";',
+        'BA_DEF_DEF_ "CANFD_BRS" "0";',
+        'BA_DEF_DEF_ "GenMsgCycleTime" 0;',
+        'BA_ "BusType" "CAN FD";',
+        'BA_ "DBName" "robot_bus";',
+    ]
+    lines += attributes
+    lines += values
+    return "\n".join(lines) + "\n"
+
+
+# --- document tables -----------------------------------------------------------------
+
+def _type_name(f: Field) -> str:
+    if f.code == "4s":
+        return "4 bytes"
+    return ("i" if f.signed else "u") + str(8 * f.size)
+
+
+def _fmt_phys(x: float) -> str:
+    return f"{x:.10g}"
+
+
+def _scale_text(f: Field) -> str:
+    if f.scale == p.POSITION_LSB_RAD:
+        return "2^-24 rad (Q7.24)"
+    if f.scale == p.PLANT_TORQUE_LSB_NM:
+        return "2^-16 N m (Q15.16)"
+    if f.scale == p.BUS_TORQUE_LSB_NM:
+        return "0.01 N m"
+    return "-"
+
+
+def _range_text(f: Field) -> str:
+    if f.reserved or f.code == "4s":
+        return "-"
+    if f.bits:
+        return ", ".join(f"bit {b.bit}: {b.name}" for b in f.bits)
+    if f.choices is not None:
+        return f"{f.choices.__name__} (below)"
+    lo, hi = f.raw_limits()
+    unit = f" {f.unit}" if f.unit else ""
+    return f"{_fmt_phys(lo * f.scale)} .. {_fmt_phys(hi * f.scale)}{unit}"
+
+
+def _md_table(header: tuple[str, ...], rows) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    out += ["| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |" for row in rows]
+    return out
+
+
+FRAME_ORDER = ("SYNC", "COMMAND", "SENSORS", "MOTOR_TORQUE", "STATUS", "NMT", "HEARTBEAT",
+               "EMCY", "SDO_REQUEST")
+
+
+def _doc_layouts() -> list[str]:
+    fd_of = {m.layout.kind: m.fd for m in messages()}
+    out = []
+    for kind in FRAME_ORDER:
+        layout = LAYOUTS[kind]
+        title = "SDO request and response" if kind == "SDO_REQUEST" else kind
+        fmt = "CAN FD + BRS" if fd_of[kind] else "classic"
+        size = f"{layout.length} byte{'s' if layout.length != 1 else ''}"
+        out += ["", f"### {title} ({size}, {fmt})", ""]
+        rows = []
+        offset = 0
+        for f in layout.fields:
+            at, offset = offset, offset + f.size
+            axis = re.fullmatch(r"(q2d|gravity)_(\d+)", f.name) if kind == "COMMAND" else None
+            if axis:
+                if axis.group(2) != "1":
+                    continue
+                at = f"{at} + 6 (a - 1)"
+                name, doc = f"{axis.group(1)}_a", f.doc.replace("axis 1", "axis a")
+            else:
+                name, doc = ("(reserved)" if f.reserved else f.name), f.doc
+            rows.append((at, f.size, _type_name(f), f"`{name}`", doc, _scale_text(f),
+                         _range_text(f), f.notes or "-"))
+        out += _md_table(("offset", "size", "type", "field", "meaning", "scale", "range",
+                          "saturation / checks"), rows)
+    return out
+
+
+def _node_ranges(ids: list[int]) -> str:
+    """0x01..0x07, 0x10, 0x20"""
+    runs: list[list[int]] = []
+    for i in sorted(ids):
+        if runs and i == runs[-1][-1] + 1:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    return ", ".join(f"0x{r[0]:02x}" if len(r) == 1 else f"0x{r[0]:02x}..0x{r[-1]:02x}"
+                     for r in runs)
+
+
+def _doc_cob_ids() -> list[str]:
+    rows = []
+    seen = set()
+    for m in messages():
+        kind = m.layout.kind
+        if kind in seen:
+            continue
+        seen.add(kind)
+        same = [x for x in messages() if x.layout.kind == kind]
+        if len(same) == 1:
+            cob, dbc = f"0x{m.frame_id:03x}", f"`{m.name}`"
+        else:
+            base = m.frame_id - m.node_id
+            cob = f"0x{base:03x} + n (n = {_node_ranges([x.node_id for x in same])})"
+            dbc = f"`{same[0].name}` .. `{same[-1].name}`"
+        senders = {x.sender for x in same} - {NO_NODE}
+        if len(senders) == 1:
+            sender = senders.pop()
+        elif senders <= set(JOINTS):
+            sender = "joint n"
+        else:
+            sender = "node n"
+        bus = "plant" if kind in ("SENSORS", "MOTOR_TORQUE") else "robot"
+        rows.append((kind, cob, m.layout.length, "CAN FD + BRS" if m.fd else "classic",
+                     bus, sender, dbc))
+    return _md_table(("frame", "COB-ID", "length [B]", "format", "bus", "sender", "DBC messages"),
+                     rows)
+
+
+def _doc_enums() -> list[str]:
+    out = []
+    for enum in (p.JointState, p.CommandMode, p.NmtCommand, p.NmtState, p.SensorStatus,
+                 p.MotorControl):
+        doc = (enum.__doc__ or "").strip().splitlines()[0] if enum.__doc__ and \
+            not enum.__doc__.startswith(("An enumeration", "Support for")) else ""
+        kind = "bit" if issubclass(enum, IntFlag) else "value"
+        out += ["", f"`{enum.__name__}`" + (f": {doc}" if doc else ""), ""]
+        out += _md_table((kind, "name"), [(f"0x{int(e):02x}" if kind == "bit" else int(e),
+                                           e.name) for e in enum])
+    out += ["", "Kernel flags (`flags` of STATUS and MOTOR_TORQUE, c_kernels/joint_law.h):", ""]
+    out += _md_table(("bit", "name", "meaning"),
+                     [(f"0x{v:02x}", f"`{name}`", c) for v, name, c in KERNEL_FLAGS])
+    return out
+
+
+def _doc_emcy() -> list[str]:
+    return _md_table(("code", "name"), [(f"0x{int(c):04x}", c.name) for c in p.EmcyCode])
+
+
+def _doc_sdo() -> list[str]:
+    kinds = {"f": "float32", "B": "u8", "H": "u16", "I": "u32", "i": "i32"}
+    out = _md_table(("index", "sub", "name", "type", "unit", "access", "description"),
+                    [(f"0x{o.index:04x}", o.subindex, f"`{o.name}`", kinds[o.kind], o.unit,
+                      o.access, o.description) for o in p.JOINT_OBJECTS])
+    out += ["", "Command specifiers (byte 0):", ""]
+    out += _md_table(("specifier", "DBC label", "meaning"),
+                     [(f"0x{v:02x}", name, doc) for v, name, doc in SDO_SPECIFIERS])
+    out += ["", "Abort codes (data of an ABORT):", ""]
+    out += _md_table(("code", "name"), [(f"0x{int(a):08x}", a.name) for a in p.SdoAbort])
+    return out
+
+
+def _doc_budgets() -> list[str]:
+    out = []
+    for title, budget in (
+            ("Robot bus, default timing", bustime.robot_bus_budget(bustime.BusTiming())),
+            ("Plant bus, default timing", bustime.plant_bus_budget(bustime.BusTiming())),
+            ("Robot bus on classic CAN at 1 Mbit/s (hypothetical 8-byte split; refused)",
+             bustime.robot_bus_budget(bustime.BusTiming.classic()))):
+        out += ["", f"{title}:", "", "```", budget.format(), "```"]
+    return out
+
+
+def doc_sections() -> dict[str, list[str]]:
+    _check_layouts()
+    return {"cob-ids": _doc_cob_ids(), "layouts": _doc_layouts(), "enums": _doc_enums(),
+            "emcy": _doc_emcy(), "sdo": _doc_sdo(), "budgets": _doc_budgets()}
+
+
+_SECTION = re.compile(r"(<!-- BEGIN generated: ([\w-]+) -->\n)(.*?)(<!-- END generated: \2 -->)",
+                      re.S)
+
+
+def render_doc(text: str) -> str:
+    """``text`` with every generated section replaced by its current content."""
+    sections = doc_sections()
+    found = set()
+
+    def replace(mo: re.Match) -> str:
+        name = mo.group(2)
+        if name not in sections:
+            raise SystemExit(f"make_dbc: {DOC_PATH.name} has an unknown generated section {name!r}")
+        found.add(name)
+        body = "\n".join(sections[name]).strip("\n")
+        return f"{mo.group(1)}{body}\n{mo.group(4)}"
+
+    out = _SECTION.sub(replace, text)
+    missing = set(sections) - found
+    if missing:
+        raise SystemExit(f"make_dbc: {DOC_PATH.name} lacks the generated sections "
+                         f"{sorted(missing)} (<!-- BEGIN generated: NAME --> ... "
+                         f"<!-- END generated: NAME -->)")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="exit 1 if a file is out of date")
+    args = ap.parse_args(argv)
+    targets = [(DBC_PATH, render_dbc())]
+    if DOC_PATH.exists():
+        targets.append((DOC_PATH, render_doc(DOC_PATH.read_text())))
+    stale = []
+    for path, text in targets:
+        old = path.read_bytes() if path.exists() else None
+        if old == text.encode():
+            continue
+        stale.append(path)
+        if not args.check:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(text.encode())
+            print(f"wrote {path.relative_to(ROOT)}")
+    if args.check and stale:
+        print("out of date: " + ", ".join(str(s.relative_to(ROOT)) for s in stale)
+              + " (run python tools/make_dbc.py)", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
