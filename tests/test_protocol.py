@@ -1,0 +1,651 @@
+"""robot_bus.protocol: the codec, and the DBC file against it (cantools)."""
+import importlib.util
+import math
+import struct
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from robot_bus import protocol as p
+from conftest import require
+
+try:
+    import cantools
+except ImportError:  # pragma: no cover - cantools is a test dependency
+    cantools = None
+
+ROOT = Path(__file__).resolve().parents[1]
+DBC_PATH = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
+SERVICE_NODES = p.JOINT_NODE_IDS + (p.CONTROLLER_NODE_ID, p.PLANT_NODE_ID)
+
+u16 = st.integers(0, 0xFFFF)
+u8 = st.integers(0, 0xFF)
+cycles = st.integers(0, 0xFFFFFFFF)
+raw32 = st.integers(*p.INT32)
+raw16 = st.integers(*p.INT16)
+axes7 = lambda s: st.tuples(*([s] * p.N_AXES))  # noqa: E731
+POS, BUS, PLANT = p.POSITION_LSB_RAD, p.BUS_TORQUE_LSB_NM, p.PLANT_TORQUE_LSB_NM
+
+
+def half_even(x: float) -> int:
+    return round(x)
+
+
+# --- COB-IDs ------------------------------------------------------------------------
+
+def expected_kinds():
+    kinds = {p.NMT_ID: ("NMT", None), p.SYNC_ID: ("SYNC", None), p.COMMAND_ID: ("COMMAND", None)}
+    for n in p.JOINT_NODE_IDS:
+        kinds[p.STATUS_BASE + n] = ("STATUS", n)
+        kinds[p.SENSORS_BASE + n] = ("SENSORS", n)
+        kinds[p.MOTOR_TORQUE_BASE + n] = ("MOTOR_TORQUE", n)
+    for n in SERVICE_NODES:
+        kinds[p.EMCY_BASE + n] = ("EMCY", n)
+        kinds[p.HEARTBEAT_BASE + n] = ("HEARTBEAT", n)
+        kinds[p.SDO_RESPONSE_BASE + n] = ("SDO_RESPONSE", n)
+        kinds[p.SDO_REQUEST_BASE + n] = ("SDO_REQUEST", n)
+    return kinds
+
+
+def accepted_ids():
+    out = {}
+    for i in range(0x800):
+        try:
+            out[i] = p.classify(i)
+        except p.UnknownFrameError:
+            pass
+    return out
+
+
+def test_classify_accepts_exactly_the_documented_cob_ids():
+    got = {i: (k.name, k.node_id) for i, k in accepted_ids().items()}
+    assert got == expected_kinds()
+
+
+def test_classify_gives_the_codecs_lengths_and_formats():
+    lengths = {"NMT": 2, "SYNC": 4, "COMMAND": 48, "STATUS": 12, "SENSORS": 16,
+               "MOTOR_TORQUE": 8, "EMCY": 8, "HEARTBEAT": 1, "SDO_RESPONSE": 8, "SDO_REQUEST": 8}
+    fd = {"SYNC", "COMMAND", "STATUS", "SENSORS", "MOTOR_TORQUE"}
+    for kind in accepted_ids().values():
+        assert kind.length == lengths[kind.name]
+        assert kind.fd == (kind.name in fd)
+
+
+@pytest.mark.parametrize("cob_id", [0x001, 0x07F, 0x088, 0x08F, 0x180, 0x188, 0x190, 0x1A0,
+                                    0x201, 0x280, 0x290, 0x300, 0x308, 0x310, 0x400, 0x481,
+                                    0x580, 0x588, 0x600, 0x700, 0x77F, 0x7FF, 0x800, 0x881,
+                                    0x981, 0x1200, 0x1FFFFFFF, -1])
+def test_unknown_cob_ids(cob_id):
+    with pytest.raises(p.UnknownFrameError, match="is not .*frame of this protocol"):
+        p.classify(cob_id)
+    with pytest.raises(p.UnknownFrameError):
+        p.decode(cob_id, b"\0" * 8)
+
+
+def test_error_hierarchy():
+    for exc in (p.FrameLengthError, p.FrameValueError, p.UnknownFrameError):
+        assert issubclass(exc, p.ProtocolError)
+    assert issubclass(p.ProtocolError, p.RobotBusError)
+
+
+# --- round trips --------------------------------------------------------------------
+
+@given(cycles)
+def test_sync_round_trip(cycle):
+    data = p.encode_sync(cycle)
+    assert len(data) == p.SYNC_LENGTH == 4
+    assert p.decode_sync(data) == cycle
+    assert p.decode(p.SYNC_ID, data)[1] == cycle
+
+
+@pytest.mark.parametrize("cycle", [-1, 2 ** 32])
+def test_sync_refuses_cycles_outside_uint32(cycle):
+    with pytest.raises(p.FrameValueError, match="SYNC: cycle .* outside 0..4294967295"):
+        p.encode_sync(cycle)
+
+
+@given(cycles, st.sampled_from(p.CommandMode), st.integers(0, 127), axes7(raw32), axes7(raw16))
+def test_command_round_trip_exact_on_wire_values(cycle, mode, mask, q_raw, g_raw):
+    data, saturated = p.encode_command(cycle, mode, mask, [r * POS for r in q_raw],
+                                       [r * BUS for r in g_raw])
+    assert len(data) == p.COMMAND_LENGTH and not saturated
+    c = p.decode_command(data)
+    assert (c.cycle16, c.mode, c.enable_mask) == (cycle & 0xFFFF, mode, mask)
+    assert c.q2d_raw == q_raw and c.gravity_raw == g_raw
+    assert c.q2d_rad == tuple(r * POS for r in q_raw)
+    assert c.gravity_nm == tuple(r * BUS for r in g_raw)
+    assert [c.enabled(a) for a in p.JOINT_NODE_IDS] == [bool(mask >> (a - 1) & 1)
+                                                         for a in p.JOINT_NODE_IDS]
+
+
+@given(axes7(st.floats(-127.9, 127.9)), axes7(st.floats(-327.6, 327.6)))
+def test_command_rounds_to_the_nearest_lsb(q, g):
+    data, saturated = p.encode_command(0, p.CommandMode.TRACK, 0, q, g)
+    c = p.decode_command(data)
+    assert not saturated
+    for x, y in zip(q, c.q2d_rad):
+        assert abs(x - y) <= POS / 2
+    for x, y, r in zip(g, c.gravity_nm, c.gravity_raw):
+        assert abs(x - y) <= BUS / 2 * (1 + 1e-9)
+        assert r == half_even(x / BUS)
+
+
+def test_command_argument_checks():
+    with pytest.raises(p.FrameValueError, match="COMMAND: need 7 set-points and 7 gravity"):
+        p.encode_command(0, p.CommandMode.TRACK, 0, [0.0] * 6, [0.0] * 7)
+    with pytest.raises(p.FrameValueError, match="COMMAND: enable mask 0x80 has bits beyond"):
+        p.encode_command(0, p.CommandMode.TRACK, 0x80, [0.0] * 7, [0.0] * 7)
+
+
+@given(cycles, st.sampled_from(p.JointState), u8, raw32, raw16, raw16)
+def test_status_round_trip(cycle, state, flags, q2, tau, tau_m):
+    data = p.encode_status(cycle, state, flags, q2 * POS, tau * BUS, tau_m * BUS)
+    assert len(data) == p.STATUS_LENGTH
+    s = p.decode_status(data)
+    assert s == p.Status(cycle & 0xFFFF, state, flags, q2 * POS, tau * BUS, tau_m * BUS)
+
+
+@given(cycles, st.integers(0, 3), raw32, raw32, raw32)
+def test_sensors_round_trip(cycle, status, q1, q2, tau):
+    data = p.encode_sensors(cycle, status, q1 * POS, q2 * POS, tau * PLANT)
+    assert len(data) == p.SENSORS_LENGTH
+    s = p.decode_sensors(data)
+    assert (s.cycle16, int(s.status), s.q1_raw, s.q2_raw, s.tau_raw) == (
+        cycle & 0xFFFF, status, q1, q2, tau)
+    assert (s.q1_rad, s.q2_rad, s.tau_nm) == (q1 * POS, q2 * POS, tau * PLANT)
+
+
+@given(cycles, u8, st.integers(0, 1), raw32)
+def test_motor_torque_round_trip(cycle, flags, control, tau):
+    data = p.encode_motor_torque(cycle, flags, control, tau * PLANT)
+    assert len(data) == p.MOTOR_TORQUE_LENGTH
+    m = p.decode_motor_torque(data)
+    assert (m.cycle16, m.flags, int(m.control), m.tau_m_raw) == (cycle & 0xFFFF, flags, control, tau)
+    assert m.tau_m_nm == tau * PLANT and m.brake == bool(control)
+
+
+@pytest.mark.parametrize("command", list(p.NmtCommand))
+@pytest.mark.parametrize("node", [0, *SERVICE_NODES])
+def test_nmt_round_trip(command, node):
+    assert p.decode_nmt(p.encode_nmt(command, node)) == (command, node)
+
+
+@pytest.mark.parametrize("state", list(p.NmtState))
+def test_heartbeat_round_trip(state):
+    data = p.encode_heartbeat(state)
+    assert len(data) == 1 and p.decode_heartbeat(data) == state
+
+
+@given(st.sampled_from(p.EmcyCode), u8, cycles, u16)
+def test_emcy_round_trip(code, state, cycle, detail):
+    e = p.decode_emcy(p.encode_emcy(code, state, cycle, detail))
+    assert (e.code, e.node_state, e.cycle16, e.detail) == (code, state, cycle & 0xFFFF, detail)
+    if code == p.EmcyCode.NO_ERROR:
+        assert e.error_register == 0
+    else:
+        assert e.error_register == (0x11 if int(code) >> 12 == 8 else 0x01)
+
+
+def _object_values(obj):
+    if obj.kind == "f":
+        return st.floats(-1e30, 1e30)
+    bits = 8 * obj.size
+    return st.integers(-(1 << bits - 1), (1 << bits - 1) - 1) if obj.kind.islower() \
+        else st.integers(0, (1 << bits) - 1)
+
+
+@pytest.mark.parametrize("obj", p.JOINT_OBJECTS, ids=lambda o: o.name)
+@settings(max_examples=25)
+@given(data=st.data())
+def test_sdo_round_trips_for_every_object(obj, data):
+    value = data.draw(_object_values(obj))
+    for encode, specifiers in ((p.encode_sdo_download, p._SDO_DOWNLOAD),
+                               (p.encode_sdo_upload_response, p._SDO_UPLOAD)):
+        f = p.decode_sdo(encode(obj, value))
+        assert (f.command, f.index, f.subindex, f.size) == (specifiers[obj.size], obj.index,
+                                                            obj.subindex, obj.size)
+        assert not f.is_abort
+        assert p.unpack_value(obj, f.data) == (p.float32(value) if obj.kind == "f" else value)
+        assert f.data[obj.size:] == b"\0" * (4 - obj.size)
+    req = p.decode_sdo(p.encode_sdo_upload_request(obj))
+    assert (req.command, req.index, req.subindex, req.size) == (0x40, obj.index, obj.subindex, None)
+    ack = p.decode_sdo(p.encode_sdo_download_response(obj.index, obj.subindex))
+    assert (ack.command, ack.index, ack.subindex, ack.size) == (0x60, obj.index, obj.subindex, None)
+
+
+@pytest.mark.parametrize("code", list(p.SdoAbort))
+def test_sdo_abort(code):
+    f = p.decode_sdo(p.encode_sdo_abort(0x2000, 1, code))
+    assert f.is_abort and f.abort_code == code and (f.index, f.subindex) == (0x2000, 1)
+    assert p.abort_name(code) == code.name.lower().replace("_", " ")
+    assert p.abort_name(0x12345678) == "abort 0x12345678"
+
+
+def test_sdo_value_checks():
+    u8obj = p.JOINT_OBJECT_BY_NAME["commit_gains"]
+    fobj = p.JOINT_OBJECT_BY_NAME["kp_nm_per_rad"]
+    for bad in (256, -1):
+        with pytest.raises(p.FrameValueError, match="SDO commit_gains: .* does not fit B"):
+            p.encode_sdo_download(u8obj, bad)
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(p.FrameValueError, match="SDO kp_nm_per_rad: .* not a finite number"):
+            p.encode_sdo_download(fobj, bad)
+    assert p.JOINT_OBJECT_BY_KEY[(0x2000, 1)] is fobj
+
+
+def test_decode_dispatches_on_the_cob_id():
+    cases = [
+        (p.NMT_ID, p.encode_nmt(p.NmtCommand.START, 0), p.decode_nmt),
+        (p.SYNC_ID, p.encode_sync(7), p.decode_sync),
+        (p.COMMAND_ID, p.encode_command(7, p.CommandMode.HOLD, 3, [0.1] * 7, [1.0] * 7)[0],
+         p.decode_command),
+    ]
+    for n in p.JOINT_NODE_IDS:
+        cases += [
+            (p.STATUS_BASE + n, p.encode_status(7, p.JointState.OPERATIONAL, 1, 0.1, 2, 3),
+             p.decode_status),
+            (p.SENSORS_BASE + n, p.encode_sensors(7, 1, 0.1, 0.2, 3.0), p.decode_sensors),
+            (p.MOTOR_TORQUE_BASE + n, p.encode_motor_torque(7, 0, 1, -4.0),
+             p.decode_motor_torque),
+        ]
+    for n in SERVICE_NODES:
+        cases += [
+            (p.EMCY_BASE + n, p.encode_emcy(p.EmcyCode.FRAME_STALE, 2, 7, 0x181), p.decode_emcy),
+            (p.HEARTBEAT_BASE + n, p.encode_heartbeat(p.NmtState.OPERATIONAL), p.decode_heartbeat),
+            (p.SDO_REQUEST_BASE + n, p.encode_sdo_abort(1, 2, 3), p.decode_sdo),
+            (p.SDO_RESPONSE_BASE + n, p.encode_sdo_abort(1, 2, 3), p.decode_sdo),
+        ]
+    for cob_id, data, decoder in cases:
+        kind, value = p.decode(cob_id, data)
+        assert kind == p.classify(cob_id) and value == decoder(data)
+        # memoryview and bytearray payloads decode the same
+        assert p.decode(cob_id, bytearray(data))[1] == value
+        assert p.decode(cob_id, memoryview(data))[1] == value
+
+
+# --- saturation and NaN -------------------------------------------------------------
+
+SAT_CASES = [
+    (200.0, POS, p.INT32, p.INT32[1]), (-200.0, POS, p.INT32, p.INT32[0]),
+    (math.inf, POS, p.INT32, p.INT32[1]), (-math.inf, POS, p.INT32, p.INT32[0]),
+    (1e300, POS, p.INT32, p.INT32[1]),
+    (400.0, BUS, p.INT16, p.INT16[1]), (-400.0, BUS, p.INT16, p.INT16[0]),
+    (1e9, PLANT, p.INT32, p.INT32[1]), (-1e9, PLANT, p.INT32, p.INT32[0]),
+]
+
+
+@pytest.mark.parametrize("value,lsb,limits,raw", SAT_CASES)
+def test_saturating_round_saturates_never_wraps(value, lsb, limits, raw):
+    assert p.saturating_round(value, lsb, limits) == (raw, True)
+
+
+def test_saturating_round_is_half_to_even_and_flags_only_real_saturation():
+    lim = p.INT16
+    assert p.saturating_round(2.5, 1.0, lim) == (2, False)
+    assert p.saturating_round(3.5, 1.0, lim) == (4, False)
+    assert p.saturating_round(-2.5, 1.0, lim) == (-2, False)
+    assert p.saturating_round(32767.4, 1.0, lim) == (32767, False)
+    assert p.saturating_round(32767.6, 1.0, lim) == (32767, True)
+    assert p.saturating_round(-32768.4, 1.0, lim) == (-32768, False)
+    assert p.saturating_round(-32768.6, 1.0, lim) == (-32768, True)
+    assert p.saturating_round(math.nan, 1.0, lim) == (0, True)
+
+
+def test_frames_saturate_at_the_wire_range():
+    data, saturated = p.encode_command(0, p.CommandMode.TRACK, 0x7F, [1e3, -1e3] + [0.0] * 5,
+                                       [0.0] * 6 + [-1e4])
+    c = p.decode_command(data)
+    assert saturated
+    assert c.q2d_raw[:2] == (p.INT32[1], p.INT32[0])
+    assert c.q2d_rad[:2] == p.POSITION_RANGE_RAD[::-1]
+    assert c.gravity_raw[6] == p.INT16[0] and c.gravity_nm[6] == p.BUS_TORQUE_RANGE_NM[0]
+
+    s = p.decode_status(p.encode_status(0, p.JointState.HOLD, 0, -1e6, 1e6, -math.inf))
+    assert (s.q2_rad, s.tau_nm, s.tau_m_nm) == (p.POSITION_RANGE_RAD[0], p.BUS_TORQUE_RANGE_NM[1],
+                                                p.BUS_TORQUE_RANGE_NM[0])
+    z = p.decode_sensors(p.encode_sensors(0, 0, 129.0, -129.0, 4e4))
+    assert (z.q1_raw, z.q2_raw, z.tau_raw) == (p.INT32[1], p.INT32[0], p.INT32[1])
+    assert z.tau_nm == p.PLANT_TORQUE_RANGE_NM[1]
+    m = p.decode_motor_torque(p.encode_motor_torque(0, 0, 0, -4e4))
+    assert m.tau_m_raw == p.INT32[0] and m.tau_m_nm == p.PLANT_TORQUE_RANGE_NM[0]
+    assert p.POSITION_RANGE_RAD == (-128.0, 128.0 - 2 ** -24)
+    assert p.BUS_TORQUE_RANGE_NM == (-327.68, 327.67)
+
+
+def test_nan_is_sent_as_zero_and_reported():
+    data, saturated = p.encode_command(0, p.CommandMode.TRACK, 0, [math.nan] + [1.0] * 6,
+                                       [1.0] * 6 + [math.nan])
+    c = p.decode_command(data)
+    assert saturated and c.q2d_raw[0] == 0 and c.gravity_raw[6] == 0
+    assert p.encode_command(0, p.CommandMode.TRACK, 0, [1.0] * 7, [1.0] * 7)[1] is False
+    s = p.decode_status(p.encode_status(0, p.JointState.BRAKED, 2, math.nan, math.nan, math.nan))
+    assert (s.q2_rad, s.tau_nm, s.tau_m_nm) == (0.0, 0.0, 0.0)
+    z = p.decode_sensors(p.encode_sensors(0, 0, math.nan, math.nan, math.nan))
+    assert (z.q1_raw, z.q2_raw, z.tau_raw) == (0, 0, 0)
+    assert p.decode_motor_torque(p.encode_motor_torque(0, 0, 0, math.nan)).tau_m_raw == 0
+    assert p.position_to_wire(math.nan) == p.bus_torque_to_wire(math.nan) == 0
+    assert p.plant_torque_to_wire(math.nan) == 0
+
+
+# --- malformed frames ---------------------------------------------------------------
+
+DECODERS = [("NMT", p.decode_nmt, 2), ("SYNC", p.decode_sync, 4),
+            ("COMMAND", p.decode_command, 48), ("STATUS", p.decode_status, 12),
+            ("SENSORS", p.decode_sensors, 16), ("MOTOR_TORQUE", p.decode_motor_torque, 8),
+            ("HEARTBEAT", p.decode_heartbeat, 1), ("EMCY", p.decode_emcy, 8),
+            ("SDO", p.decode_sdo, 8)]
+
+
+@pytest.mark.parametrize("name,decoder,length", DECODERS, ids=[d[0] for d in DECODERS])
+def test_wrong_length_names_frame_and_expected_length(name, decoder, length):
+    for n in sorted({0, length - 1, length + 1, 64}):
+        with pytest.raises(p.FrameLengthError, match=rf"^{name}: {n} data bytes, expected {length}$"):
+            decoder(b"\0" * n)
+
+
+def _command_with(mode=1, mask=0):
+    return struct.pack("<HBB", 0, mode, mask) + b"\0" * 44
+
+
+@pytest.mark.parametrize("decoder,data,match", [
+    (p.decode_command, _command_with(mode=0), r"COMMAND: mode = 0 is not one of 1 \(TRACK\), 2 \(HOLD\)"),
+    (p.decode_command, _command_with(mode=3), r"COMMAND: mode = 3"),
+    (p.decode_command, _command_with(mask=0x80), r"COMMAND: enable mask 0x80 has bits beyond axis 7"),
+    (p.decode_status, struct.pack("<HBBihh", 0, 6, 0, 0, 0, 0), r"STATUS: state = 6 is not one of 0 \(BOOT\)"),
+    (p.decode_sensors, struct.pack("<HBBiii", 0, 0x04, 0, 0, 0, 0), r"SENSORS: status 0x04 has undefined bits"),
+    (p.decode_sensors, struct.pack("<HBBiii", 0, 0x80, 0, 0, 0, 0), r"SENSORS: status 0x80"),
+    (p.decode_motor_torque, struct.pack("<HBBi", 0, 0, 0x02, 0), r"MOTOR_TORQUE: control 0x02 has undefined bits"),
+    (p.decode_nmt, bytes((0x03, 0)), r"NMT: command = 3 is not one of 1 \(START\)"),
+    (p.decode_heartbeat, bytes((0x01,)), r"HEARTBEAT: state = 1 is not one of 0 \(BOOT_UP\)"),
+    (p.decode_emcy, struct.pack("<HBBHH", 0x1234, 0, 0, 0, 0), r"EMCY: error code = 4660 is not one of"),
+    (p.decode_sdo, bytes((0x27,)) + b"\0" * 7, r"SDO: command specifier 0x27 is not an expedited"),
+    (p.decode_sdo, bytes((0x21,)) + b"\0" * 7, r"SDO: command specifier 0x21"),
+])
+def test_bad_enumerations_and_undefined_bits(decoder, data, match):
+    with pytest.raises(p.FrameValueError, match=match):
+        decoder(data)
+
+
+# --- cycle counters -----------------------------------------------------------------
+
+@pytest.mark.parametrize("received,expected,delta", [
+    (0, 0, 0), (5, 65536 + 5, 0), (65535, 65536, -1), (0, 65535, 1), (1, 65535, 2),
+    (32767, 0, 32767), (32768, 0, -32768), (0, 32768, -32768), (100, 2 ** 32 - 1, 101),
+])
+def test_cycle_delta_table(received, expected, delta):
+    assert p.cycle_delta(received, expected) == delta
+
+
+@given(st.integers(0, 2 ** 40), st.integers(-32768, 32767))
+def test_cycle_delta_and_unwrap_invert_the_truncation(expected, delta):
+    received = p.cycle16(expected + delta)
+    assert p.cycle_delta(received, expected) == delta
+    if expected + delta >= 0:
+        assert p.unwrap_cycle16(received, expected) == expected + delta
+
+
+@pytest.mark.parametrize("cycle", [0, 1, 65535, 65536, 65537, 2 ** 32 - 1])
+def test_cycle_counter_wraps_in_every_cyclic_frame(cycle):
+    low = cycle & 0xFFFF
+    assert p.decode_sync(p.encode_sync(cycle)) == cycle
+    assert p.decode_command(p.encode_command(cycle, 1, 0, [0.0] * 7, [0.0] * 7)[0]).cycle16 == low
+    assert p.decode_status(p.encode_status(cycle, 2, 0, 0, 0, 0)).cycle16 == low
+    assert p.decode_sensors(p.encode_sensors(cycle, 0, 0, 0, 0)).cycle16 == low
+    assert p.decode_motor_torque(p.encode_motor_torque(cycle, 0, 0, 0)).cycle16 == low
+    assert p.decode_emcy(p.encode_emcy(p.EmcyCode.NO_ERROR, 0, cycle)).cycle16 == low
+    assert p.unwrap_cycle16(low, cycle) == cycle
+
+
+def test_cycle_tables_for_the_bus_budget():
+    assert p.ROBOT_BUS_CYCLE == (("SYNC", 4, True, 1), ("COMMAND", 48, True, 1),
+                                 ("STATUS", 12, True, 7))
+    assert p.PLANT_BUS_CYCLE == (("SENSORS", 16, True, 7), ("MOTOR_TORQUE", 8, True, 7))
+
+
+# --- the DBC file -------------------------------------------------------------------
+
+def _make_dbc():
+    """tools/make_dbc.py as a module (registered first: its dataclasses look it up)."""
+    if "make_dbc" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("make_dbc", ROOT / "tools" / "make_dbc.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["make_dbc"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["make_dbc"]
+
+
+def test_committed_dbc_is_what_make_dbc_generates():
+    assert DBC_PATH.read_bytes() == _make_dbc().render_dbc().encode(), \
+        "robot_bus.dbc is out of date: run python tools/make_dbc.py"
+
+
+def test_protocol_doc_tables_are_what_make_dbc_generates():
+    doc = ROOT / "docs" / "protocol.md"
+    text = doc.read_text()
+    assert _make_dbc().render_doc(text) == text, \
+        "docs/protocol.md is out of date: run python tools/make_dbc.py"
+    for obj in p.JOINT_OBJECTS:
+        assert f"`{obj.name}`" in text
+    for code in list(p.SdoAbort) + list(p.EmcyCode):
+        assert code.name in text
+
+
+@pytest.fixture(scope="module")
+def db():
+    require(cantools is not None, "cantools is needed to check the DBC (pip install cantools)")
+    return cantools.database.load_file(str(DBC_PATH))
+
+
+def test_dbc_has_every_frame_of_the_protocol_and_nothing_else(db):
+    ids = accepted_ids()
+    assert {m.frame_id for m in db.messages} == set(ids)
+    for m in db.messages:
+        kind = p.classify(m.frame_id)
+        assert m.is_fd == kind.fd, m.name
+        assert m.length == kind.length, m.name
+        assert not m.is_extended_frame
+        assert db.get_message_by_frame_id(m.frame_id).is_fd == p.classify(m.frame_id).fd
+
+
+def _decode(db, cob_id, data):
+    return db.get_message_by_frame_id(cob_id).decode(data, decode_choices=False)
+
+
+def _check_both_ways(db, cob_id, data, expected):
+    """cantools decodes the codec's ``data`` to ``expected`` (physical values, exactly),
+    and cantools encodes ``expected`` to the same bytes."""
+    got = _decode(db, cob_id, data)
+    assert got == expected
+    assert db.get_message_by_frame_id(cob_id).encode(expected) == bytes(data)
+
+
+@settings(max_examples=100, deadline=None)
+@given(cycles)
+def test_cantools_sync(db, cycle):
+    data = p.encode_sync(cycle)
+    _check_both_ways(db, p.SYNC_ID, data, {"cycle": cycle})
+
+
+@settings(max_examples=100, deadline=None)
+@given(cycles, st.sampled_from(p.CommandMode), st.integers(0, 127), axes7(raw32), axes7(raw16))
+def test_cantools_command(db, cycle, mode, mask, q_raw, g_raw):
+    data, _ = p.encode_command(cycle, mode, mask, [r * POS for r in q_raw], [r * BUS for r in g_raw])
+    c = p.decode_command(data)
+    expected = {"cycle16": c.cycle16, "mode": int(c.mode)}
+    for a in p.JOINT_NODE_IDS:
+        expected[f"enable_{a}"] = int(c.enabled(a))
+    for a in p.JOINT_NODE_IDS:
+        expected[f"q2d_{a}"] = c.q2d_rad[a - 1]
+        expected[f"gravity_{a}"] = c.gravity_nm[a - 1]
+    _check_both_ways(db, p.COMMAND_ID, data, expected)
+    back = p.decode_command(db.get_message_by_frame_id(p.COMMAND_ID).encode(expected))
+    assert back == c
+
+
+@pytest.mark.parametrize("node", p.JOINT_NODE_IDS)
+@settings(max_examples=30, deadline=None)
+@given(cycles, st.sampled_from(p.JointState), u8, raw32, raw16, raw16)
+def test_cantools_status(db, node, cycle, state, flags, q2, tau, tau_m):
+    data = p.encode_status(cycle, state, flags, q2 * POS, tau * BUS, tau_m * BUS)
+    s = p.decode_status(data)
+    expected = {"cycle16": s.cycle16, "state": int(s.state), "flags": s.flags, "q2": s.q2_rad,
+                "tau": s.tau_nm, "tau_m": s.tau_m_nm}
+    _check_both_ways(db, p.STATUS_BASE + node, data, expected)
+    assert p.decode(p.STATUS_BASE + node,
+                    db.get_message_by_frame_id(p.STATUS_BASE + node).encode(expected))[1] == s
+
+
+@pytest.mark.parametrize("node", p.JOINT_NODE_IDS)
+@settings(max_examples=30, deadline=None)
+@given(cycles, st.integers(0, 3), raw32, raw32, raw32)
+def test_cantools_sensors(db, node, cycle, status, q1, q2, tau):
+    data = p.encode_sensors(cycle, status, q1 * POS, q2 * POS, tau * PLANT)
+    s = p.decode_sensors(data)
+    expected = {"cycle16": s.cycle16,
+                "brake_engaged": int(bool(s.status & p.SensorStatus.BRAKE_ENGAGED)),
+                "torque_held": int(bool(s.status & p.SensorStatus.TORQUE_HELD)),
+                "q1": s.q1_rad, "q2": s.q2_rad, "tau": s.tau_nm}
+    _check_both_ways(db, p.SENSORS_BASE + node, data, expected)
+    assert p.decode(p.SENSORS_BASE + node,
+                    db.get_message_by_frame_id(p.SENSORS_BASE + node).encode(expected))[1] == s
+
+
+@pytest.mark.parametrize("node", p.JOINT_NODE_IDS)
+@settings(max_examples=30, deadline=None)
+@given(cycles, u8, st.integers(0, 1), raw32)
+def test_cantools_motor_torque(db, node, cycle, flags, control, tau):
+    data = p.encode_motor_torque(cycle, flags, control, tau * PLANT)
+    m = p.decode_motor_torque(data)
+    expected = {"cycle16": m.cycle16, "flags": m.flags, "brake": int(m.brake), "tau_m": m.tau_m_nm}
+    _check_both_ways(db, p.MOTOR_TORQUE_BASE + node, data, expected)
+    cob = p.MOTOR_TORQUE_BASE + node
+    assert p.decode(cob, db.get_message_by_frame_id(cob).encode(expected))[1] == m
+
+
+@pytest.mark.parametrize("node", SERVICE_NODES)
+@settings(max_examples=30, deadline=None)
+@given(st.sampled_from(p.EmcyCode), st.sampled_from(p.JointState), cycles, u16)
+def test_cantools_emcy(db, node, code, state, cycle, detail):
+    data = p.encode_emcy(code, state, cycle, detail)
+    e = p.decode_emcy(data)
+    expected = {"error_code": int(e.code), "error_register": e.error_register,
+                "node_state": e.node_state, "cycle16": e.cycle16, "detail": e.detail}
+    _check_both_ways(db, p.EMCY_BASE + node, data, expected)
+    cob = p.EMCY_BASE + node
+    assert p.decode(cob, db.get_message_by_frame_id(cob).encode(expected))[1] == e
+
+
+@pytest.mark.parametrize("node", SERVICE_NODES)
+def test_cantools_heartbeat(db, node):
+    for state in p.NmtState:
+        data = p.encode_heartbeat(state)
+        _check_both_ways(db, p.HEARTBEAT_BASE + node, data, {"state": int(state)})
+        cob = p.HEARTBEAT_BASE + node
+        assert p.decode(cob, db.get_message_by_frame_id(cob).encode({"state": int(state)}))[1] == state
+
+
+def test_cantools_nmt(db):
+    for command in p.NmtCommand:
+        for node in (0, *SERVICE_NODES):
+            data = p.encode_nmt(command, node)
+            _check_both_ways(db, p.NMT_ID, data, {"command": int(command), "node_id": node})
+
+
+_SDO_DATA_SIGNAL = {0x23: "download_u32", 0x2B: "download_u16", 0x2F: "download_u8",
+                    0x43: "upload_u32", 0x4B: "upload_u16", 0x4F: "upload_u8",
+                    0x80: "abort_code"}
+
+
+def _sdo_expected(frame):
+    expected = {"command": frame.command, "index": frame.index, "subindex": frame.subindex}
+    signal = _SDO_DATA_SIGNAL.get(frame.command)
+    if signal:
+        n = 4 if frame.command == 0x80 else frame.size
+        expected[signal] = int.from_bytes(frame.data[:n], "little")
+    return expected
+
+
+@pytest.mark.parametrize("node", SERVICE_NODES)
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_cantools_sdo(db, node, data):
+    obj = data.draw(st.sampled_from(p.JOINT_OBJECTS))
+    value = data.draw(_object_values(obj))
+    abort = data.draw(st.sampled_from(p.SdoAbort))
+    frames = [
+        (p.SDO_REQUEST_BASE, p.encode_sdo_download(obj, value)),
+        (p.SDO_REQUEST_BASE, p.encode_sdo_upload_request(obj)),
+        (p.SDO_RESPONSE_BASE, p.encode_sdo_upload_response(obj, value)),
+        (p.SDO_RESPONSE_BASE, p.encode_sdo_download_response(obj.index, obj.subindex)),
+        (p.SDO_RESPONSE_BASE, p.encode_sdo_abort(obj.index, obj.subindex, abort)),
+        (p.SDO_REQUEST_BASE, p.encode_sdo_abort(obj.index, obj.subindex, abort)),
+    ]
+    for base, payload in frames:
+        frame = p.decode_sdo(payload)
+        expected = _sdo_expected(frame)
+        _check_both_ways(db, base + node, payload, expected)
+        back = p.decode(base + node, db.get_message_by_frame_id(base + node).encode(expected))[1]
+        assert back == frame
+
+
+def test_dbc_enumerations_match_the_codec(db):
+    def choices(msg, sig):
+        return {int(k): str(v) for k, v in
+                db.get_message_by_name(msg).get_signal_by_name(sig).choices.items()}
+
+    assert choices("STATUS_1", "state") == {int(e): e.name for e in p.JointState}
+    assert choices("COMMAND", "mode") == {int(e): e.name for e in p.CommandMode}
+    assert choices("NMT", "command") == {int(e): e.name for e in p.NmtCommand}
+    assert choices("HEARTBEAT_1", "state") == {int(e): e.name for e in p.NmtState}
+    assert choices("EMCY_PLANT", "error_code") == {int(e): e.name for e in p.EmcyCode}
+    assert choices("SDO_RESPONSE_1", "abort_code") == {int(e): e.name for e in p.SdoAbort}
+    assert choices("EMCY_7", "node_state") == {int(e): e.name for e in p.JointState}
+
+
+def test_dbc_scales_units_and_ranges(db):
+    status = db.get_message_by_name("STATUS_1")
+    q2 = status.get_signal_by_name("q2")
+    assert (q2.scale, q2.offset, q2.unit) == (POS, 0, "rad") and q2.is_signed
+    assert (q2.minimum, q2.maximum) == p.POSITION_RANGE_RAD
+    tau = status.get_signal_by_name("tau")
+    assert (tau.scale, tau.unit, tau.minimum, tau.maximum) == (BUS, "N m", *p.BUS_TORQUE_RANGE_NM)
+    t = db.get_message_by_name("MOTOR_TORQUE_1").get_signal_by_name("tau_m")
+    assert (t.scale, t.minimum, t.maximum) == (PLANT, *p.PLANT_TORQUE_RANGE_NM)
+    for m in db.messages:
+        if p.classify(m.frame_id).name in ("SYNC", "COMMAND", "STATUS", "SENSORS", "MOTOR_TORQUE"):
+            assert m.cycle_time == 1, m.name
+
+
+def test_candump_log_written_by_python_can_decodes_with_cantools(db, tmp_path):
+    """The workflow of docs/protocol.md: a candump -L log (here written by python-can's
+    CanutilsLogWriter) decoded by cantools' log reader with the DBC."""
+    can = pytest.importorskip("can")
+    from cantools import logreader
+
+    frames = [
+        (p.SYNC_ID, p.encode_sync(70000)),
+        (p.COMMAND_ID, p.encode_command(70000, p.CommandMode.TRACK, 0x7F, [0.25] * 7, [-3.5] * 7)[0]),
+        (p.STATUS_BASE + 3, p.encode_status(70000, p.JointState.OPERATIONAL, 1, -0.5, 12.34, -7.0)),
+        (p.SENSORS_BASE + 7, p.encode_sensors(70000, 1, 0.125, 0.0625, -100.0)),
+        (p.MOTOR_TORQUE_BASE + 1, p.encode_motor_torque(70000, 4, 1, 55.5)),
+        (p.HEARTBEAT_BASE + p.PLANT_NODE_ID, p.encode_heartbeat(p.NmtState.OPERATIONAL)),
+        (p.EMCY_BASE + 2, p.encode_emcy(p.EmcyCode.FRAME_STALE, p.JointState.HOLD, 70000, 0x182)),
+    ]
+    path = tmp_path / "capture.log"
+    writer = can.CanutilsLogWriter(str(path), channel="vcan0")
+    for i, (cob_id, data) in enumerate(frames):
+        fd = p.classify(cob_id).fd
+        writer.on_message_received(can.Message(timestamp=1.0 + i * 1e-4, arbitration_id=cob_id,
+                                               data=data, is_extended_id=False, is_fd=fd,
+                                               bitrate_switch=fd))
+    writer.stop()
+    with open(path) as f:
+        parsed = [frame for _line, frame in logreader.Parser(f).iterlines() if frame]
+    assert [(fr.frame_id, bytes(fr.data)) for fr in parsed] == frames
+    for fr, (cob_id, data) in zip(parsed, frames):
+        assert db.decode_message(fr.frame_id, fr.data, decode_choices=False) == \
+            _decode(db, cob_id, data)
+    status = db.decode_message(p.STATUS_BASE + 3, frames[2][1])
+    assert status["state"] == "OPERATIONAL" and status["tau"] == 12.34 and status["q2"] == -0.5
