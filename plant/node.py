@@ -196,6 +196,10 @@ class PlantNode(Node):
             self.counters.reject("MOTOR_TORQUE " + ("length" if isinstance(exc, p.FrameLengthError)
                                                     else "value"))
             return
+        if torque.brake and (self.integrated or self.cycle is None):
+            self.brakes[a] = True      # a stopping joint asks for its brake between cycles
+            self.plant.set_brakes(self.brakes)
+            return
         if self.cycle is None or torque.cycle16 != p.cycle16(self.cycle) or self.integrated:
             self.counters.late_frames += 1
             self.counters.reject("MOTOR_TORQUE stale")

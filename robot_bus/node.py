@@ -40,8 +40,11 @@ class CycleWindow:
     def __init__(self, size: int = 100):
         self._window: collections.deque[bool] = collections.deque(maxlen=size)
         self.consecutive_misses = 0
+        self.cpu_at_first_cycle_s: float | None = None
 
     def record(self, on_time: bool) -> None:
+        if self.cpu_at_first_cycle_s is None:
+            self.cpu_at_first_cycle_s = time.process_time()
         self._window.append(on_time)
         self.consecutive_misses = 0 if on_time else self.consecutive_misses + 1
 
@@ -119,7 +122,10 @@ class Node:
         self.done = True
 
     def report(self) -> dict:
+        start = self.window.cpu_at_first_cycle_s
+        cpu = time.process_time() - start if start is not None else None
         return {"node": self.name, "exit_code": self.exit_code, "failure": self.failure,
+                "cpu_s": cpu,
                 "success_rate": self.window.success_rate, **self.counters.to_dict(),
                 "emcy_sent": [f"0x{c:04x}/{d}" for c, d in self.emcy_sent]}
 
@@ -195,11 +201,17 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
             ready, _, _ = select.select(fds, [], [], timeout)
         except InterruptedError:
             ready = []
+        if len(ready) > 1:   # robot bus first: NMT/COMMAND were sent before the SYNC that
+            ready.sort(key=lambda f: by_fd[f][0] != "robot")   # made these SENSORS
         for fd in ready:
             role, bus = by_fd[fd]
             for _ in range(max_frames_per_wake):
                 msg = bus.recv(0.0)
                 if msg is None:
+                    # python-can's recv(0) also returns None for a frame its software
+                    # filter dropped: only an empty socket ends the drain
+                    if select.select([fd], [], [], 0.0)[0]:
+                        continue
                     break
                 _deliver(node, _role_of(role, msg, buses), msg, clock())
                 _flush(node, buses)
@@ -242,7 +254,13 @@ def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, ca
                 if id(bus) in seen:
                     continue
                 seen.add(id(bus))
-                while (msg := bus.recv(0.0)) is not None:
+                queue = getattr(bus, "queue", None)   # python-can virtual bus
+                while True:
+                    msg = bus.recv(0.0)
+                    if msg is None:
+                        if queue is not None and not queue.empty():
+                            continue     # a frame the software filter dropped
+                        break
                     progressed = True
                     _deliver(node, _role_of(role, msg, buses), msg, clock())
                     _flush(node, buses)

@@ -131,6 +131,8 @@ class ControllerNode(Node):
         self._bus_time_cycles = 0
         self._cycle_wall_ns: list[int] = []
         self.foreign_master_frames = 0
+        # udp_multicast loops every frame back to its sender; socketcan does not
+        self.own_frames_echo = False
 
     # --- wiring ----------------------------------------------------------------------
     def subscriptions(self):
@@ -342,8 +344,9 @@ class ControllerNode(Node):
         except p.UnknownFrameError:
             self.counters.reject("unknown COB-ID")
             return
-        self._account(len(data), kind.fd)
         name = kind.name
+        if not (self.own_frames_echo and name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST")):
+            self._account(len(data), kind.fd)
         try:
             if name == "STATUS":
                 self._on_status(kind.node_id, p.decode_status(data), now_ns)
@@ -357,6 +360,8 @@ class ControllerNode(Node):
             elif name == "EMCY":
                 self._on_emcy(kind.node_id, p.decode_emcy(data), now_ns)
             elif name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
+                if self.own_frames_echo:
+                    return   # udp_multicast delivers our own frames back: not another master
                 self.foreign_master_frames += 1
                 self.counters.reject(f"{name} from another master")
             else:

@@ -12,13 +12,14 @@ from joint_dsp.errors import JointDspError
 from plant import PlantError
 from robot_controller import RobotControllerError, TrajectoryError
 from robot_emu import __version__
-from robot_emu.commands import gains, simulate
+from robot_bus.protocol import RobotBusError
+from robot_emu.commands import gains, launch, node, simulate
 from robot_emu.config import ConfigError
 from robot_model import RobotModelError
 
-COMMANDS = (simulate, gains)
+COMMANDS = (simulate, gains, launch, node)
 EXPECTED_ERRORS = (ConfigError, JointDspError, PlantError, RobotModelError, RobotControllerError,
-                   TrajectoryError, OSError)
+                   TrajectoryError, RobotBusError, OSError)
 
 
 def build_parser() -> argparse.ArgumentParser:

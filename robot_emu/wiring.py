@@ -50,7 +50,7 @@ class RunConfig:
     bus: dict = field(default_factory=lambda: bus_config("virtual").to_dict())
     pacing: str = "lockstep"
     period_s: float = 1e-3
-    timeout_s: float = 0.25
+    timeout_s: float = 1.0
     startup_timeout_s: float = 30.0
     hold_after_fault_s: float = 0.1
     urdf: str | None = None
@@ -158,8 +158,10 @@ def build_node(name: str, built: Built, record: bool = False, progress=None):
                                timeout_s=c.timeout_s, startup_timeout_s=c.startup_timeout_s,
                                hold_after_fault_s=c.hold_after_fault_s,
                                progress_interval_s=c.progress_interval_s)
-        return ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
+        node = ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
                               progress=progress, record=record, bus_time_of=bus_time_function())
+        node.own_frames_echo = c.bus_config.robot.interface == "udp_multicast"
+        return node
     if name == "plant":
         return PlantNode(built.plant(), PlantNodeConfig(period_s=c.period_s, pacing=c.pacing,
                                                         timeout_s=c.timeout_s), record=record)
@@ -243,3 +245,21 @@ def trace_from_nodes(nodes: dict, period_s: float) -> Trace:
               if n.startswith("joint-")}
     return merge_traces(node_trace_arrays(nodes["robot-controller"]),
                         node_trace_arrays(nodes["plant"]), joints, period_s)
+
+
+def save_node_trace(node, trace_dir: str | Path) -> Path:
+    path = Path(trace_dir) / f"{node.name}.npz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **node_trace_arrays(node))
+    return path
+
+
+def load_node_traces(trace_dir: str | Path) -> tuple[dict, dict, dict]:
+    """(controller, plant, {axis: joint}) records saved by the node processes."""
+    d = Path(trace_dir)
+
+    def load(name):
+        with np.load(d / f"{name}.npz") as f:
+            return {k: f[k] for k in f.files}
+    return (load("robot-controller"), load("plant"),
+            {a: load(f"joint-{a}") for a in p.JOINT_NODE_IDS})

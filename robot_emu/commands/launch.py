@@ -1,0 +1,196 @@
+"""`robot-emu launch`: the distributed emulator, nine processes on a CAN bus.
+
+Seven joint DSPs, the plant and the robot controller, each its own process,
+talking only through CAN frames (socketcan vcan0/vcan1 when they exist,
+else host-local udp_multicast).  Shows live progress; on exit prints a
+per-axis summary and per-node frame statistics, and writes the merged trace.
+`--only` / `--without` start a subset so your own node takes a place.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from robot_bus.bustime import BusTiming, check_budget, robot_bus_budget
+from robot_bus.transport import bus_config
+from robot_emu.config import ConfigError, default_scenario, parse_scenario, read_yaml
+from robot_emu.wiring import NODE_NAMES, RunConfig, scenario_to_doc
+
+EXIT_NODE_FAILED = 1
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags shared by `launch` and `node`: bus, pacing, scenario."""
+    g = p.add_argument_group("bus")
+    g.add_argument("--interface", choices=("socketcan", "udp_multicast", "virtual"),
+                   help="python-can interface (default: socketcan if vcan0 exists, else "
+                        "udp_multicast with hop_limit=0; or $CAN_INTERFACE)")
+    g.add_argument("--channel", help="robot bus channel (vcan0; udp: multicast group)")
+    g.add_argument("--plant-channel", help="plant bus channel (vcan1; may equal --channel)")
+    g.add_argument("--port", type=int, help="udp_multicast: UDP port of the robot bus "
+                                            "(the plant bus uses port + 1)")
+    g.add_argument("--classic-can", action="store_true",
+                   help="classic CAN at 1 Mbit/s instead of CAN FD (checked against the bus budget)")
+    g.add_argument("--data-bitrate", type=int, default=5_000_000,
+                   help="CAN FD data-phase bit rate, bit/s (bus budget)")
+    g.add_argument("--bitrate", type=int, default=1_000_000,
+                   help="arbitration (nominal) bit rate, bit/s (bus budget)")
+    r = p.add_argument_group("run")
+    r.add_argument("--pacing", choices=("lockstep", "realtime"),
+                   help="lockstep: next SYNC when the cycle is complete (deterministic); "
+                        "realtime: SYNC every 1 ms of wall clock (default: realtime on "
+                        "socketcan, lockstep otherwise)")
+    r.add_argument("--config", metavar="SCENARIO.yaml", help="scenario file (as for simulate)")
+    r.add_argument("--duration-s", type=float, help="emulated time (default 3 s or the file's)")
+    r.add_argument("--hold", action="store_true",
+                   help="hold the initial position until Ctrl-C (no trajectory end)")
+    r.add_argument("--variant", choices=("fixed", "float"), help="kernel numerics (default fixed)")
+    r.add_argument("--gains", metavar="GAINS.yaml", help="gains file (default: shipped lwr7 gains)")
+    r.add_argument("--timeout-ms", type=float,
+                   help="silence after which a node counts as failed (default 1000 ms lockstep, "
+                        "where a slow host stalls every node alike; 20 ms realtime)")
+    r.add_argument("--startup-timeout-s", type=float, default=60.0,
+                   help="how long the controller waits for heartbeats and SDO answers")
+
+
+def run_config_from_args(args) -> RunConfig:
+    scenario = (parse_scenario(read_yaml(args.config, "scenario"), 7, args.config)
+                if args.config else default_scenario(7))
+    if args.duration_s is not None:
+        if not args.duration_s > 0:
+            raise ConfigError(f"--duration-s {args.duration_s}: must be > 0")
+        scenario.duration_s = args.duration_s
+    if args.hold:
+        scenario.moves = []
+    if args.variant:
+        scenario.variant = args.variant
+    bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port,
+                     fd=not args.classic_can)
+    timing = (BusTiming(nominal_bitrate_bps=args.bitrate, data_bitrate_bps=args.bitrate, fd=False,
+                        brs=False) if args.classic_can else
+              BusTiming(nominal_bitrate_bps=args.bitrate, data_bitrate_bps=args.data_bitrate))
+    check_budget(robot_bus_budget(timing, 1e-3))
+    if args.classic_can:
+        raise ConfigError("the cyclic frames are CAN FD frames (12-48 bytes); a classic-CAN "
+                          "layout is not implemented")
+    pacing = args.pacing or ("realtime" if bus.robot.interface == "socketcan" else "lockstep")
+    timeout_s = (args.timeout_ms / 1e3 if args.timeout_ms else
+                 (0.02 if pacing == "realtime" else 1.0))
+    cfg = RunConfig(scenario=scenario_to_doc(scenario), bus=bus.to_dict(), pacing=pacing,
+                    timeout_s=timeout_s, startup_timeout_s=args.startup_timeout_s,
+                    gains=args.gains, hold_forever=bool(args.hold))
+    cfg._reason = bus.reason  # for the banner only
+    return cfg
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "launch", help="run the emulated robot as nine processes on a CAN bus",
+        description="Start the seven joint DSPs, the plant and the robot controller as "
+                    "processes on a CAN bus, run a trajectory (default: every axis makes a "
+                    "quintic move, then holds; 3 s) and report.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_run_arguments(p)
+    p.add_argument("--only", metavar="NODES",
+                   help=f"start only these nodes (comma list of {', '.join(NODE_NAMES)}, 'joints')")
+    p.add_argument("--without", metavar="NODES", help="start every node except these")
+    p.add_argument("--out", default="out/launch", metavar="DIR",
+                   help="trace.npz, summary.txt and the node logs go here")
+    p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.set_defaults(run=run)
+
+
+def _progress_line(msg: dict, n_cycles: int | None) -> str:
+    err = msg.get("tracking_error_max_rad", [])
+    errs = " ".join(f"{e * 1e3:5.2f}" for e in err)
+    total = f"/{n_cycles}" if n_cycles else ""
+    return (f"cycle {msg['cycle']:>6}{total}  t {msg['t_s']:6.3f} s  "
+            f"|e| mrad [{errs}]  bus {msg['bus_load'] * 100:4.1f} %  late {msg['late']} "
+            f"missed {msg['missed']} rejected {msg['rejected']}  "
+            f"ok {msg['success_rate'] * 100:5.1f} %")
+
+
+def node_table(reports: dict) -> str:
+    lines = [f"{'node':<17} {'exit':>4} {'cycles':>7} {'late':>5} {'missed':>6} {'rejected':>8} "
+             f"{'ok_%':>6} {'cpu_us/cycle':>12}"]
+    for name in NODE_NAMES:
+        r = reports.get(name)
+        if r is None:
+            continue
+        cycles = r.get("cycles", 0)
+        cpu = r.get("cpu_s")
+        per = f"{cpu / cycles * 1e6:12.0f}" if cpu is not None and cycles else f"{'-':>12}"
+        lines.append(f"{name:<17} {r.get('exit_code', '?'):>4} {cycles:>7} {r.get('late_frames', 0):>5} "
+                     f"{r.get('missed_cycles', 0):>6} {r.get('rejected_frames', 0):>8} "
+                     f"{r.get('success_rate', 1.0) * 100:6.1f} {per}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    from robot_emu.launcher import Launcher, select_nodes
+    config = run_config_from_args(args)
+    names = select_nodes(args.only, args.without)
+    out = Path(args.out)
+    config.trace_dir = str(out.resolve() / "nodes")
+    bus = config.bus_config
+    print(f"robot-emu launch: {len(names)} nodes ({', '.join(names)})\n"
+          f"  {bus.describe()} ({getattr(config, '_reason', '')})\n"
+          f"  pacing {config.pacing}, {config.scenario['variant']}-point kernel, "
+          f"{'hold until Ctrl-C' if config.hold_forever else f'{config.n_cycles} cycles'}",
+          file=sys.stderr)
+    if "robot-controller" not in names:
+        print("  no robot controller started: waiting for yours on the robot bus "
+              "(Ctrl-C to stop)", file=sys.stderr)
+    launcher = Launcher(config, names, run_dir=out / "logs")
+    tty = sys.stderr.isatty()
+    last = {"t": 0.0}
+
+    def on_line(name: str, msg: dict) -> None:
+        if args.quiet:
+            return
+        if msg.get("type") == "progress":
+            line = _progress_line(msg, None if config.hold_forever else config.n_cycles)
+            if tty:
+                print("\r" + line, end="", file=sys.stderr, flush=True)
+            else:
+                print(line, file=sys.stderr, flush=True)
+        elif msg.get("type") == "fault":
+            print(f"\nFAULT at cycle {msg['cycle']}: {msg['message']}", file=sys.stderr)
+
+    launcher.start()
+    result = launcher.wait(on_line)
+    if tty and not args.quiet:
+        print(file=sys.stderr)
+    import json
+    (out / "reports.json").write_text(json.dumps(result.reports, indent=1, default=str))
+    print(node_table(result.reports))
+    controller = result.reports.get("robot-controller")
+    if controller and controller.get("bus_load") is not None:
+        print(f"robot bus load {controller['bus_load'] * 100:.1f} % of the {config.period_s * 1e3:g} ms "
+              f"cycle (frames seen by the controller, worst-case stuffing)")
+    summary_text = ""
+    if all(n in result.reports for n in NODE_NAMES):
+        try:
+            from robot_emu.closed_loop import format_summary, summarize
+            from robot_emu.wiring import Built, merge_traces, load_node_traces
+            trace = merge_traces(*load_node_traces(Path(config.trace_dir)), config.period_s)
+            trace.save(out / "trace.npz")
+            built = Built(config)
+            summary_text = format_summary(summarize(trace, built.trajectory))
+            print(summary_text)
+            print(f"trace: {out / 'trace.npz'}")
+        except (OSError, KeyError, ValueError) as exc:
+            print(f"(no merged trace: {exc})", file=sys.stderr)
+    (out / "summary.txt").write_text(node_table(result.reports) + "\n" + summary_text + "\n")
+    if result.interrupted:
+        print("interrupted: every node stopped", file=sys.stderr)
+        return 130
+    if result.failures:
+        for f in result.failures:
+            print(f"error: {f}", file=sys.stderr)
+        return EXIT_NODE_FAILED
+    return 0

@@ -1,0 +1,224 @@
+"""The launcher: nine node processes on one bus, watched until they finish.
+
+Each node runs as ``python -m robot_emu node NAME --run-config FILE`` and
+writes JSON lines on stdout (``progress`` from the robot controller, one
+``report`` from everybody at exit); stderr goes to a log file per node.
+Children get PR_SET_PDEATHSIG, so they die with the launcher even if it is
+SIGKILLed; on Ctrl-C or SIGTERM they are asked to stop (SIGTERM: safe state,
+report), and what is left after ``grace_s`` is killed.  No orphans.
+"""
+from __future__ import annotations
+
+import ctypes
+import json
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+from robot_emu.wiring import NODE_NAMES, RunConfig
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+@dataclass
+class NodeProcess:
+    name: str
+    popen: subprocess.Popen
+    stderr_path: Path
+    buffer: bytes = b""
+    report: dict | None = None
+    exit_code: int | None = None
+    ended_at_s: float | None = None
+
+    def stderr_tail(self, lines: int = 8) -> str:
+        try:
+            text = self.stderr_path.read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return "\n".join(text[-lines:])
+
+
+@dataclass
+class LaunchResult:
+    reports: dict[str, dict]
+    exit_codes: dict[str, int | None]
+    failures: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    wall_s: float = 0.0
+    run_dir: Path | None = None
+
+    @property
+    def ok(self) -> bool:
+        return not self.failures and not self.interrupted
+
+
+def select_nodes(only: str | None, without: str | None) -> list[str]:
+    """Node names from --only / --without (comma lists; 'joints' means joint-1..7)."""
+    def parse(text: str) -> list[str]:
+        names: list[str] = []
+        for item in (t.strip() for t in text.split(",") if t.strip()):
+            item = {"controller": "robot-controller", "rc": "robot-controller"}.get(item, item)
+            if item == "joints":
+                names += [n for n in NODE_NAMES if n.startswith("joint-")]
+            elif item.isdigit():
+                names.append(f"joint-{item}")
+            elif item in NODE_NAMES:
+                names.append(item)
+            else:
+                from robot_emu.config import ConfigError
+                raise ConfigError(f"node {item!r} does not exist; nodes are "
+                                  f"{', '.join(NODE_NAMES)} (or 'joints')")
+        return names
+    if only and without:
+        from robot_emu.config import ConfigError
+        raise ConfigError("--only and --without exclude each other")
+    if only:
+        chosen = set(parse(only))
+        return [n for n in NODE_NAMES if n in chosen]
+    if without:
+        dropped = set(parse(without))
+        return [n for n in NODE_NAMES if n not in dropped]
+    return list(NODE_NAMES)
+
+
+class Launcher:
+    def __init__(self, config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
+                 run_dir: str | Path | None = None, python: str = sys.executable,
+                 env: dict | None = None, grace_s: float = 3.0):
+        self.config = config
+        self.names = list(names)
+        self.run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix="robot-emu-"))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.python = python
+        self.env = env
+        self.grace_s = grace_s
+        self.procs: dict[str, NodeProcess] = {}
+
+    def start(self) -> None:
+        config_path = self.run_dir / "run_config.json"
+        config_path.write_text(self.config.to_json())
+        # joints and plant first: the controller waits for their heartbeats anyway
+        order = [n for n in self.names if n != "robot-controller"] + \
+                [n for n in self.names if n == "robot-controller"]
+        for name in order:
+            err = self.run_dir / f"{name}.stderr.log"
+            popen = subprocess.Popen(
+                [self.python, "-m", "robot_emu", "node", name, "--run-config", str(config_path),
+                 "--json"],
+                stdout=subprocess.PIPE, stderr=err.open("wb"), stdin=subprocess.DEVNULL,
+                preexec_fn=_die_with_parent, env=self.env)
+            os.set_blocking(popen.stdout.fileno(), False)
+            self.procs[name] = NodeProcess(name, popen, err)
+
+    def _read(self, proc: NodeProcess, on_line: Callable[[str, dict], None] | None) -> None:
+        try:
+            chunk = proc.popen.stdout.read()
+        except (BlockingIOError, ValueError):
+            return
+        if not chunk:
+            return
+        proc.buffer += chunk
+        *lines, proc.buffer = proc.buffer.split(b"\n")
+        for line in lines:
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if msg.get("type") == "report":
+                proc.report = msg
+            if on_line is not None:
+                on_line(proc.name, msg)
+
+    def wait(self, on_line: Callable[[str, dict], None] | None = None,
+             max_wall_s: float | None = None) -> LaunchResult:
+        """Until every node exited; a node that dies early makes the others stop."""
+        t0 = time.monotonic()
+        sel = selectors.DefaultSelector()
+        for proc in self.procs.values():
+            sel.register(proc.popen.stdout, selectors.EVENT_READ, proc)
+        failures: list[str] = []
+        interrupted = False
+        stop_at: float | None = None
+        try:
+            while any(p.exit_code is None for p in self.procs.values()):
+                for key, _ in sel.select(timeout=0.05):
+                    self._read(key.data, on_line)
+                now = time.monotonic()
+                for proc in self.procs.values():
+                    if proc.exit_code is None and proc.popen.poll() is not None:
+                        self._read(proc, on_line)
+                        proc.exit_code = proc.popen.returncode
+                        proc.ended_at_s = now - t0
+                        if proc.exit_code != 0 or proc.report is None:
+                            failures.append(self._describe_death(proc))
+                        if stop_at is None:
+                            # first one out (normally the controller after NMT STOP):
+                            # the rest must follow within the timeout + grace
+                            stop_at = now + self.config.timeout_s * 4 + self.grace_s
+                if stop_at is not None and now > stop_at:
+                    self.terminate()
+                    stop_at = now + self.grace_s * 10
+                if max_wall_s is not None and now - t0 > max_wall_s:
+                    failures.append(f"run did not finish within {max_wall_s} s")
+                    self.terminate()
+                    max_wall_s = None
+        except KeyboardInterrupt:
+            interrupted = True
+            self.terminate()
+        finally:
+            for proc in self.procs.values():
+                self._read(proc, on_line)
+            sel.close()
+        reports = {n: p.report for n, p in self.procs.items() if p.report is not None}
+        for name, rep in reports.items():
+            if rep.get("failure") and rep.get("exit_code", 0) != 0:
+                failures.append(f"{name}: {rep['failure']}")
+        return LaunchResult(reports, {n: p.exit_code for n, p in self.procs.items()},
+                            list(dict.fromkeys(failures)), interrupted,
+                            time.monotonic() - t0, self.run_dir)
+
+    def _describe_death(self, proc: NodeProcess) -> str:
+        code = proc.exit_code
+        how = (f"was killed by {signal.Signals(-code).name}" if code is not None and code < 0
+               else f"exited with status {code}")
+        if proc.report is not None and proc.report.get("failure"):
+            return f"{proc.name} {how}: {proc.report['failure']}"
+        tail = proc.stderr_tail()
+        return f"{proc.name} {how}" + (f"; its stderr ends with:\n{tail}" if tail else "")
+
+    def terminate(self) -> None:
+        """SIGTERM everybody still running, SIGKILL after grace_s."""
+        live = [p for p in self.procs.values() if p.popen.poll() is None]
+        for proc in live:
+            try:
+                proc.popen.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + self.grace_s
+        for proc in live:
+            try:
+                proc.popen.wait(max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.popen.kill()
+                proc.popen.wait()
+            if proc.exit_code is None:
+                self._read(proc, None)
+                proc.exit_code = proc.popen.returncode
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        """Fault injection for tests: kill one node."""
+        self.procs[name].popen.send_signal(sig)
