@@ -89,13 +89,25 @@ def test_cpio_writer_is_readable_by_cpio(tmp_path):
 
 # --- one guest boot: a shell script, several checks ---------------------------------
 
-SHELL_SCRIPT = r"""
+# Wait (up to 30 s) until some socket has a CAN receiver on device $1: a
+# background candump takes a while to start in the slow guest.
+WAIT_RX = r"""
+wait_rx() {
+    i=0
+    until cat /proc/net/can/rcvlist_* | grep -q "^ *$1 "; do
+        i=$((i + 1)); [ $i -gt 300 ] && { echo "no receiver on $1" >&2; return 1; }
+        sleep 0.1
+    done
+}
+"""
+
+SHELL_SCRIPT = WAIT_RX + r"""
 echo '== vcan0'; ip -details link show vcan0
 echo '== vcan1'; ip -details link show vcan1
 echo '== lo'; ip link show lo; ip route show 224.0.0.0/4
 echo '== candump'
 timeout 60 candump -L -n 4 vcan0 > "$TMPDIR/dump" &
-sleep 1
+wait_rx vcan0
 cansend vcan0 123##1AABBCC
 cansend vcan0 123##1AABBCC
 cansend vcan0 123##1AABBCC
@@ -197,9 +209,10 @@ def test_python_can_socketcan_in_the_guest():
     require(importlib.util.find_spec("can") is not None, "python-can is not installed")
     require_guest()
     venv_bin = os.path.dirname(sys.executable)
-    script = ('timeout 120 candump -L -n 1 vcan0,456:7FF > "$TMPDIR/dump" & sleep 1; '
-              'python -c "$PYCAN_SCRIPT"; rc=$?; wait; echo "== candump"; cat "$TMPDIR/dump"; '
-              'exit $rc')
+    script = WAIT_RX + (
+        'timeout 120 candump -L -n 1 vcan0,456:7FF > "$TMPDIR/dump" & wait_rx vcan0\n'
+        'python -c "$PYCAN_SCRIPT"; rc=$?; wait; echo "== candump"; cat "$TMPDIR/dump"\n'
+        'exit $rc\n')
     res = vg.run_in_guest(["sh", "-c", script], timeout_s=300, cwd=str(ROOT),
                           env={"PATH": venv_bin + os.pathsep + os.environ.get("PATH", ""),
                                "PYCAN_SCRIPT": PYCAN_SCRIPT})
