@@ -356,7 +356,7 @@ def prepare(log: Callable[[str], None] = lambda s: None) -> dict:
             log(f"kernel {pkg} already in {kdir}")
         manifest = _read_current(cache)
         assert manifest is not None
-        path = initramfs_path(manifest, build=True)
+        path = initramfs_path(manifest, build=True, prune=True)
         log(f"initramfs {path}")
         _prune_old(cache, keep=pkg)
     return manifest
@@ -542,9 +542,11 @@ class _Cpio:
         return self.buf.getvalue()
 
 
-def initramfs_path(manifest: dict, build: bool = True) -> Path:
+def initramfs_path(manifest: dict, build: bool = True, prune: bool = False) -> Path:
     """The cached initramfs for this kernel, this /init and this busybox,
-    built if missing (and build=True). The name holds a hash of its inputs."""
+    built if missing (and build=True). The name holds a hash of its inputs,
+    so concurrent builders write the same bytes; prune=True (--prepare, under
+    the cache lock) removes initramfs files of other inputs."""
     busybox = find_static_busybox()
     if busybox is None:
         raise PrerequisiteError(f"no static busybox: apt-get install {BUSYBOX_PACKAGE}")
@@ -558,6 +560,10 @@ def initramfs_path(manifest: dict, build: bool = True) -> Path:
         h.update(m.encode() + data)
         mods.append((m, data))
     path = kdir / f"initramfs-{h.hexdigest()[:16]}.cpio"
+    if prune:
+        for old in kdir.glob("initramfs-*.cpio"):
+            if old != path:
+                old.unlink(missing_ok=True)
     if path.is_file() or not build:
         return path
     cpio = _Cpio()
@@ -569,12 +575,15 @@ def initramfs_path(manifest: dict, build: bool = True) -> Path:
     cpio.file("init", init, 0o755)
     for m, data in mods:
         cpio.file(f"lib/modules/{m}", data)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(cpio.finish())
-    os.replace(tmp, path)
-    for old in kdir.glob("initramfs-*.cpio"):
-        if old != path:
-            old.unlink(missing_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix="initramfs-", suffix=".tmp", dir=kdir)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(cpio.finish())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
     return path
 
 
