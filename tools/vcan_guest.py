@@ -762,7 +762,9 @@ def run_in_guest(argv: list[str], *, timeout_s: float, cwd: str | None = None,
             qerr = read("qemu.stderr").strip()
             raise GuestError(f"the guest gave no exit status: {why}"
                              + (f"\nqemu: {qerr}" if qerr else "")
-                             + (f"\nconsole tail:\n{tail}" if tail else ""))
+                             + (f"\nconsole tail:\n{tail}" if tail else
+                                "\nthe console is empty: the kernel never started "
+                                "(too little --memory-mb?)"))
         return GuestResult(int(status), read("stdout"), read("stderr"), boot_s, wall_s)
     finally:
         if proc is not None:
