@@ -10,14 +10,17 @@ How the guest is put together (DESIGN.md section 5):
 
 - kernel: the image package that ``apt-cache depends linux-image-amd64``
   names, fetched with ``apt-get download`` and unpacked with ``dpkg -x`` into
-  the cache (never installed). Only ``vmlinuz`` and the modules the guest
-  loads are kept, decompressed (``.ko.xz``/``.ko.zst``/``.ko.gz`` become
-  ``.ko``) because busybox insmod takes plain ``.ko`` only.
+  the cache (never installed). Only the kernel and the modules the guest
+  loads are kept. The kernel is kept as the uncompressed ELF ``vmlinux``
+  taken out of ``vmlinuz`` when the kernel has CONFIG_PVH: QEMU then enters
+  it directly, which saves the ~5 s the bzImage spends decompressing itself
+  under TCG. Modules are decompressed (``.ko.xz``/``.ko.zst``/``.ko.gz``
+  become ``.ko``) because busybox insmod takes plain ``.ko`` only.
 - initramfs: a static busybox, those modules in dependency order (from
   each module's ``.modinfo``: the unpacked package has no ``modules.dep``)
-  and a generated ``/init``. It is built with the
-  standard library (cpio "newc" writer below) and cached under a hash of its
-  contents, so changing this file or busybox rebuilds it.
+  and a generated ``/init``. It is built with the standard library (cpio
+  "newc" writer below) and cached under a hash of its contents, so changing
+  this file or busybox rebuilds it.
 - ``/init`` loads virtio, 9p and CAN modules, mounts the host ``/`` read-only
   over 9p (tag ``hostroot``) at ``/newroot``, a tmpfs over ``/newroot/run``
   (scratch: ``/run/guest-scratch``, which becomes ``TMPDIR``), a second,
@@ -337,16 +340,22 @@ def _locked(cache: Path):
 def prepare(log: Callable[[str], None] = lambda s: None) -> dict:
     """Fetch and unpack the guest kernel into the cache (if not already
     there) and build the initramfs. Returns the manifest. Idempotent."""
-    missing = [pkg for cmd, pkg in PREPARE_COMMANDS.items() if shutil.which(cmd) is None]
     if find_static_busybox() is None:
-        missing.append(BUSYBOX_PACKAGE)
-    if missing:
-        raise PrerequisiteError(_missing_message(sorted(set(missing))))
+        raise PrerequisiteError(_missing_message([BUSYBOX_PACKAGE]))
     cache = cache_dir()
     with _locked(cache):
-        pkg = kernel_package_name()
-        kdir = cache / pkg
         current = _read_current(cache)
+        missing = [p for cmd, p in PREPARE_COMMANDS.items() if shutil.which(cmd) is None]
+        if missing and current is None:
+            raise PrerequisiteError(_missing_message(sorted(set(missing))))
+        try:
+            pkg = kernel_package_name()
+        except (GuestError, OSError) as exc:
+            if current is None:
+                raise
+            pkg = current["package"]  # e.g. no package lists: keep what is cached
+            log(f"{exc}; keeping the cached {pkg}")
+        kdir = cache / pkg
         if current is None or current["package"] != pkg:
             if not _read_current_dir(kdir):
                 _fetch_kernel(pkg, cache, log)
@@ -397,7 +406,6 @@ def _fetch_kernel(pkg: str, cache: Path, log: Callable[[str], None]) -> None:
         order = resolve_modules(moddir, BOOT_MODULES + CAN_MODULES, OPTIONAL_MODULES)
         stage = work / "stage"
         (stage / "modules").mkdir(parents=True)
-        shutil.copyfile(vmlinuz, stage / "vmlinuz")
         kernel = "vmlinuz"
         config = tree / "boot" / f"config-{kver}"
         if config.is_file() and "\nCONFIG_PVH=y\n" in config.read_text():
@@ -405,6 +413,8 @@ def _fetch_kernel(pkg: str, cache: Path, log: Callable[[str], None]) -> None:
             if elf is not None:
                 (stage / "vmlinux").write_bytes(elf)
                 kernel = "vmlinux"
+        if kernel == "vmlinuz":  # no PVH entry: QEMU boots the bzImage, slower
+            shutil.copyfile(vmlinuz, stage / "vmlinuz")
         names = []
         for name, data in order:
             (stage / "modules" / name).write_bytes(data)
