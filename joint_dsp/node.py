@@ -118,11 +118,17 @@ class JointDspNode(Node):
         timeout_ns = int(self.config.timeout_s * 1e9)
         if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD):
             if self._last_command_ns is not None and self.state == p.JointState.OPERATIONAL:
-                deadlines.append(self._last_command_ns + timeout_ns)
+                deadlines.append(self._last_command_ns + self._command_timeout_ns())
             if self._last_sensors_ns is not None:
-                deadlines.append(self._last_sensors_ns + timeout_ns)
+                deadlines.append(self._last_sensors_ns + self._command_timeout_ns())
         deadlines = [d for d in deadlines if d is not None]
         return min(deadlines) if deadlines else None
+
+    def _command_timeout_ns(self) -> int:
+        # lockstep: a stalled cycle silences everybody; the master diagnoses first
+        # (after timeout_s), the joints only when the master itself is gone
+        factor = 2 if self.config.pacing == "lockstep" else 1
+        return int(factor * self.config.timeout_s * 1e9)
 
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
@@ -136,13 +142,14 @@ class JointDspNode(Node):
                 sensors, self._sensors = self._sensors, None
                 self._run(sensors, None, now_ns, on_time=False)
         if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD):
-            if (self._last_sensors_ns is not None and now_ns - self._last_sensors_ns > timeout_ns):
+            if (self._last_sensors_ns is not None
+                    and now_ns - self._last_sensors_ns > self._command_timeout_ns()):
                 self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT,
                             p.PLANT_NODE_ID, now_ns)
                 self.failure = "sensors (plant) fell silent"
                 self.send_brake(now_ns)
             elif (self.state == p.JointState.OPERATIONAL and self._last_command_ns is not None
-                  and now_ns - self._last_command_ns > timeout_ns):
+                  and now_ns - self._last_command_ns > self._command_timeout_ns()):
                 self._enter(p.JointState.HOLD, p.EmcyCode.COMMUNICATION_TIMEOUT,
                             p.CONTROLLER_NODE_ID, now_ns)
                 self.failure = "COMMAND (robot controller) fell silent"
@@ -237,7 +244,9 @@ class JointDspNode(Node):
         command = self._commands.pop(sensors.cycle16, None)
         if command is not None:
             self._run(sensors, command, now_ns, on_time=True)
-        elif self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD) or self._started:
+        elif self.law is not None and self.state != p.JointState.STOPPED:
+            # configured: the law runs when COMMAND(k) is in (it may come after SENSORS(k),
+            # and NMT START travels before COMMAND on the robot bus, never after)
             self._sensors = sensors
             self._sensors_at_ns = now_ns
         else:

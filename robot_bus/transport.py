@@ -128,8 +128,7 @@ def bus_config(interface: str | None = None, robot_channel: str | None = None,
             reason = f"{robot_channel or 'vcan0'} exists"
         else:
             interface = "udp_multicast"
-            reason = ("no SocketCAN vcan0 on this host; host-local udp_multicast "
-                      "(hop_limit=0, nothing leaves this machine)")
+            reason = "no SocketCAN vcan0 on this host"
     if interface not in INTERFACES:
         raise TransportError(f"interface {interface!r} is not supported; use one of "
                              f"{', '.join(INTERFACES)}")
@@ -145,7 +144,10 @@ def bus_config(interface: str | None = None, robot_channel: str | None = None,
     else:
         robot = BusEndpoint(interface, robot_channel or "robot")
         plant = BusEndpoint(interface, plant_channel or "plant")
-    return BusConfig(robot, plant, fd=fd, reason=reason or f"interface {interface}")
+    reason = reason or f"interface {interface}"
+    if interface == "udp_multicast":
+        reason += "; host-local udp_multicast: hop_limit=0, nothing leaves this machine"
+    return BusConfig(robot, plant, fd=fd, reason=reason)
 
 
 def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] | None = None,

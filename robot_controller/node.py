@@ -219,6 +219,7 @@ class ControllerNode(Node):
         self.phase = "run"
         self._expected = set(p.JOINT_NODE_IDS)
         self._t0_ns = now_ns
+        self._bus_time_s = 0.0      # the load is of the cyclic phase, not of start-up SDO
         self._next_sync_ns = now_ns
         self._next_progress_ns = now_ns
         self._send_cycle(now_ns)
@@ -418,7 +419,9 @@ class ControllerNode(Node):
             text = f"{node_name(e.detail)} fell silent"
         self.emcy_received.append({"node": node_name(node), "code": f"0x{int(e.code):04x}",
                                    "text": text, "cycle": self.cycle})
-        if e.code not in INFORMATIONAL_EMCY and self.phase == "run":
+        blames_us = (e.code == p.EmcyCode.COMMUNICATION_TIMEOUT
+                     and e.detail == p.CONTROLLER_NODE_ID)   # a stalled cycle, not a dead master
+        if e.code not in INFORMATIONAL_EMCY and self.phase == "run" and not blames_us:
             self._fault(f"{node_name(node)} reported {text}", now_ns, [])
 
     def report(self) -> dict:

@@ -1,0 +1,258 @@
+"""The distributed emulator on hosts without SocketCAN: virtual (one process)
+and udp_multicast (nine processes, hop_limit=0), lockstep determinism against
+the single-process loop, fault handling, bad frames, and the launcher CLI.
+
+The same scenarios on real SocketCAN run in tests/test_socketcan_guest.py.
+"""
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from joint_dsp.gains import JointGains
+from robot_bus import protocol as p
+from robot_bus.node import Node
+from robot_bus.transport import bus_config, open_bus
+from robot_emu.closed_loop import ClosedLoop
+from robot_emu.launcher import Launcher
+from robot_emu.wiring import (NODE_NAMES, Built, RunConfig, build_node, load_node_traces,
+                              merge_traces, open_node_buses, run_in_process, trace_from_nodes)
+
+COMPARED = ("q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm",
+            "q1_rad", "q2_rad", "q1_dot_rad_per_s", "q2_dot_rad_per_s", "q1d_rad",
+            "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s", "flags")
+
+
+def short_config(duration_s=0.4, bus=None, **kw) -> RunConfig:
+    cfg = RunConfig(bus=(bus or bus_config("virtual")).to_dict(), **kw)
+    cfg.scenario["duration_s"] = duration_s
+    cfg.scenario["moves"][0]["start_s"] = 0.05
+    cfg.scenario["moves"][0]["duration_s"] = 0.3
+    return cfg
+
+
+def udp_config(duration_s=0.4, **kw) -> RunConfig:
+    port = random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
+    kw.setdefault("timeout_s", 2.0)     # lockstep on a shared, loaded host: be patient
+    return short_config(duration_s, bus_config("udp_multicast", robot_port=port), **kw)
+
+
+def reference_trace(cfg: RunConfig):
+    built = Built(cfg)
+    loop = ClosedLoop(built.model, built.plant(), built.gains, built.trajectory,
+                      variant=built.scenario.variant,
+                      friction_compensation=built.scenario.friction_compensation,
+                      through_wire=True)
+    return loop.run(cfg.scenario["duration_s"])
+
+
+def assert_identical(a, b):
+    assert a.n_cycles == b.n_cycles
+    for name in COMPARED:
+        x, y = a[name], b[name]
+        assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), \
+            f"{name} differs first at cycle {np.argwhere(x != y)[0][0]}"
+
+
+def no_process_mentions(text: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+@pytest.mark.parametrize("variant", ["fixed", "float"])
+def test_lockstep_over_virtual_bus_is_bit_identical_to_the_single_process_loop(variant):
+    cfg = short_config()
+    cfg.scenario["variant"] = variant
+    reports, nodes = run_in_process(cfg)
+    assert all(r["exit_code"] == 0 for r in reports.values()), reports
+    trace = trace_from_nodes(nodes, cfg.period_s)
+    assert trace.n_cycles == cfg.n_cycles
+    assert_identical(trace, reference_trace(cfg))
+    # and the move was really tracked (not a trivially equal standstill)
+    moved = np.abs(trace["q2_rad"][-1] - trace["q2_rad"][0])
+    assert np.all(moved > 0.1)
+
+
+def test_fixed_point_lockstep_twice_gives_bit_identical_traces():
+    cfg = short_config(0.2)
+    a = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
+    b = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
+    assert_identical(a, b)
+
+
+def test_nine_processes_over_udp_multicast_match_the_single_process_loop(tmp_path):
+    cfg = udp_config(0.4)
+    cfg.trace_dir = str(tmp_path / "nodes")
+    launcher = Launcher(cfg, run_dir=tmp_path / "logs")
+    launcher.start()
+    result = launcher.wait(max_wall_s=240)
+    assert result.ok, result.failures
+    assert set(result.reports) == set(NODE_NAMES)
+    for name, r in result.reports.items():
+        assert r["cycles"] == cfg.n_cycles, (name, r)
+        assert r["rejected_frames"] == 0 and r["missed_cycles"] == 0, (name, r)
+    trace = merge_traces(*load_node_traces(cfg.trace_dir), cfg.period_s)
+    assert_identical(trace, reference_trace(cfg))
+    assert all(pr.popen.poll() is not None for pr in launcher.procs.values())
+    assert no_process_mentions(str(tmp_path)) == []
+
+
+def test_a_joint_that_dies_is_named_the_others_hold_and_nothing_is_left_behind(tmp_path):
+    cfg = udp_config(30.0, timeout_s=1.0)          # long: we kill a joint mid-run
+    cfg.trace_dir = str(tmp_path / "nodes")
+    launcher = Launcher(cfg, run_dir=tmp_path / "logs")
+    launcher.start()
+    seen = {"cycle": 0}
+
+    def on_line(name, msg):
+        if msg.get("type") == "progress":
+            seen["cycle"] = msg["cycle"]
+            if msg["cycle"] > 100 and launcher.procs["joint-4"].popen.poll() is None:
+                launcher.kill("joint-4")
+    result = launcher.wait(on_line, max_wall_s=240)
+    assert not result.ok
+    text = "\n".join(result.failures)
+    assert "joint-4" in text and "SIGKILL" in text, text
+    rc = result.reports["robot-controller"]
+    assert rc["exit_code"] == 3 and "joint-4" in rc["failure"], rc
+    assert rc["cycles"] < cfg.n_cycles                     # it stopped the run
+    plant = result.reports["plant"]
+    assert plant["brakes"][3] == 1 and 4 in plant["dead_axes"], plant
+    for a in (1, 2, 3, 5, 6, 7):                           # the others held, then stopped
+        r = result.reports[f"joint-{a}"]
+        assert r["exit_code"] == 0 and r["state"] == "STOPPED", r
+    ctrl = np.load(Path(cfg.trace_dir) / "robot-controller.npz")
+    states = ctrl["status_state"]
+    assert (states[-5:, [0, 1, 2, 4, 5, 6]] == int(p.JointState.HOLD)).all()
+    assert all(pr.popen.poll() is not None for pr in launcher.procs.values())
+    assert no_process_mentions(str(tmp_path)) == []
+
+
+def test_gains_that_break_the_stability_conditions_are_refused_by_the_joint():
+    cfg = short_config(0.1)
+    built = Built(cfg)
+    nodes = {n: build_node(n, built) for n in NODE_NAMES}
+    bad = JointGains(kp_nm_per_rad=-50.0, kd_nms_per_rad=10.0, kt_nm_per_rad=0.0,
+                     ks_nms_per_rad=0.0)       # kP < 0 breaks (27)
+    ctrl = nodes["robot-controller"]
+    ctrl.setups[2] = type(ctrl.setups[2])(bad, 100.0, ctrl.setups[2].position_limits_rad)
+    from robot_bus.node import run_in_process as run_nodes
+    buses = {n: open_node_buses(node, cfg.bus_config) for n, node in nodes.items()}
+    run_nodes(list(nodes.values()), buses, timeout_s=60)
+    assert ctrl.exit_code == 4
+    assert "joint-3 refused commit_gains" in ctrl.failure and "(27)" in ctrl.failure, ctrl.failure
+    assert nodes["joint-3"].gains is None          # nothing of the bad set became active
+    assert nodes["plant"].counters.cycles == 0     # the robot never started
+
+
+class Injector(Node):
+    """Sends malformed and hostile frames onto the robot bus during a run."""
+
+    name = "injector"
+    node_id = 0x30
+
+    def __init__(self, frames):
+        super().__init__(heartbeat_period_s=0)
+        self.frames = list(frames)
+        self.at_ns = None
+
+    def subscriptions(self):
+        return {"robot": [p.SYNC_ID]}
+
+    def start(self, now_ns):
+        pass
+
+    def on_frame(self, role, arbitration_id, data, now_ns):
+        k = p.decode_sync(data)
+        if k >= 50 and self.frames:           # a few per cycle, after start-up
+            for cob, payload, fd in self.frames[:3]:
+                self.send("robot", cob, payload, fd)
+            del self.frames[:3]
+        if k >= 150:
+            self.done = True
+
+
+def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
+    cfg = short_config(0.4)
+    built = Built(cfg)
+    nodes = {n: build_node(n, built, record=True) for n in NODE_NAMES}
+    far, _ = p.encode_command(60, p.CommandMode.TRACK, 0x7F, [50.0] * 7, [0.0] * 7)
+    bad_mode = bytearray(p.encode_command(61, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)[0])
+    bad_mode[2] = 9
+    frames = [(p.COMMAND_ID, b"\x01\x02\x03", True),            # wrong length
+              (0x123, b"\xde\xad\xbe\xef", False),              # unknown ID
+              (p.COMMAND_ID, far, True),                        # set-points beyond the limits
+              (p.COMMAND_ID, bytes(bad_mode), True),            # undefined mode
+              (p.STATUS_BASE + 2, b"\x00" * 3, True),           # STATUS too short
+              (p.SDO_REQUEST_BASE + 5, b"\x99" + b"\x00" * 7, False)]  # bad SDO specifier
+    injector = Injector(frames)
+    all_nodes = list(nodes.values()) + [injector]
+    buses = {n.name: open_node_buses(n, cfg.bus_config) for n in all_nodes}
+    from robot_bus.node import run_in_process as run_nodes
+    run_nodes(all_nodes, buses, timeout_s=120)
+    ctrl = nodes["robot-controller"]
+    assert ctrl.exit_code == 0, ctrl.failure
+    assert ctrl.counters.rejected_by_reason.get("unknown COB-ID") == 1
+    assert ctrl.counters.rejected_by_reason.get("STATUS length") == 1
+    for a in range(1, 8):
+        j = nodes[f"joint-{a}"].counters.rejected_by_reason
+        assert j.get("COMMAND length") == 1 and j.get("COMMAND value") == 1, j
+        assert j.get("set-point out of range") == 1, j
+    # the SDO server answered the bad specifier with an abort instead of dying
+    assert nodes["joint-5"].state == p.JointState.STOPPED
+    # tracking went on as if nothing happened: same trace as without the injector
+    reference = reference_trace(cfg)
+    assert_identical(trace_from_nodes(nodes, cfg.period_s), reference)
+
+
+def robot_emu(*args, timeout=300, **kw):
+    return subprocess.run([sys.executable, "-m", "robot_emu", *args], capture_output=True,
+                          text=True, timeout=timeout, **kw)
+
+
+def test_classic_can_at_1_mbit_is_refused_with_the_bus_time_it_needs():
+    r = robot_emu("launch", "--classic-can", "--interface", "virtual")
+    assert r.returncode == 2
+    assert r.stderr.startswith("error: ") and "µs" in r.stderr and "%" in r.stderr, r.stderr
+
+
+def test_launch_cli_runs_and_reports_then_ctrl_c_stops_everything(tmp_path):
+    port = random.Random(time.time_ns()).randrange(40000, 60000, 2)
+    out = tmp_path / "run"
+    r = robot_emu("launch", "--interface", "udp_multicast", "--port", str(port),
+                  "--duration-s", "0.3", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "udp_multicast" in r.stderr and "hop_limit=0" in r.stderr
+    assert "robot bus load" in r.stdout and "joint-7" in r.stdout
+    assert (out / "trace.npz").exists()
+    # --hold runs until interrupted; SIGINT to the launcher stops all nine
+    proc = subprocess.Popen([sys.executable, "-m", "robot_emu", "launch", "--interface",
+                             "udp_multicast", "--port", str(port + 2), "--hold", "--out",
+                             str(tmp_path / "hold")], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if (tmp_path / "hold" / "logs" / "run_config.json").exists() and \
+                len(no_process_mentions(str(tmp_path / "hold"))) >= 9:
+            break
+        time.sleep(0.2)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGINT)
+    out_text, err_text = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err_text
+    assert "interrupted" in err_text
+    time.sleep(0.5)
+    assert no_process_mentions(str(tmp_path / "hold")) == []
