@@ -612,6 +612,9 @@ def guest_env(extra: dict | None = None) -> dict[str, str]:
     env["TMPDIR"] = GUEST_SCRATCH
     env["MPLCONFIGDIR"] = GUEST_SCRATCH + "/matplotlib"
     env["ROBOT_EMU_IN_GUEST"] = "1"
+    # QEMU 7.2's TCG emulation of AVX2 crashes numpy's AVX2 sort (np.argsort ->
+    # SIGSEGV, seen in Debian 12's qemu-system-x86): keep numpy below x86-64-v3.
+    env["NPY_DISABLE_CPU_FEATURES"] = "X86_V3"
     for k, v in (extra or {}).items():
         if not k or "=" in k:
             raise ValueError(f"bad environment variable name: {k!r}")
