@@ -1,0 +1,856 @@
+#!/usr/bin/env python3
+"""Benchmark of the nine-node emulator on each CAN transport this host has.
+
+Transports (columns of the table):
+
+- ``virtual``: all nine nodes in this process over python-can's virtual bus
+  (``robot_emu.wiring.run_in_process``);
+- ``udp_multicast``: nine processes (``robot_emu.launcher.Launcher``) over
+  host-local UDP multicast (hop_limit 0, nothing leaves this machine), each
+  run on its own random ports;
+- ``socketcan``: nine processes over vcan0 / vcan1, only where vcan0 exists.
+  This host's kernel may have no SocketCAN; then run the column in the QEMU
+  guest of tools/vcan_guest.py::
+
+      python tools/vcan_guest.py -- python tools/bench_bus.py --transport socketcan --quick
+
+What is measured (every run is repeated ``--repeats`` times, default 3; the
+table shows medians over the repeats, latencies pooled over all of them):
+
+1. lockstep (``pacing='lockstep'``: the next SYNC as soon as the cycle is
+   complete): cycles per second = 1 / the median cycle wall time the robot
+   controller measured, and CPU time per cycle per node = the node's
+   ``cpu_s / cycles`` from its report.  In ``virtual`` all nodes share one
+   process, so the report's cpu_s is the whole process; the per-node split
+   there comes from one extra run that times each node's callbacks
+   (``on_frame`` / ``on_timer``) with the thread CPU clock (marked "(cb)"),
+   and what is left (python-can's virtual bus, the round-robin runner) is
+   shown as "bus and runner".
+2. real time (``pacing='realtime'``: SYNC every 1 ms of wall clock, the
+   launch command's 20 ms node timeout): a passive listener records every
+   frame - for udp_multicast and socketcan a separate process on both buses
+   with kernel receive timestamps (on udp_multicast it reads python-can's
+   sockets raw and decodes after the run, a few microseconds per frame, so it
+   does not compete with the nodes for the CPU); for virtual two more virtual
+   buses in the same process, stamped when each frame was sent.
+
+   - latency of a frame = its timestamp - the timestamp of the SYNC of its
+     cycle, per frame type (COMMAND, SENSORS, MOTOR_TORQUE, STATUS, and
+     "cycle done" = the last of the seven STATUS), p50 / p99 / p99.9 / max
+     over every frame of every repeat;
+   - deadline misses at 1 kHz = the 1 ms slots of wall clock from the first
+     to the last SYNC, less the cycles whose seven STATUS were all seen
+     within 1 ms of their SYNC (a controller that falls behind skips slots:
+     it sends no SYNC for them, the cycle number does not jump), as a
+     fraction of the slots; "SYNCs seen / on time" gives the two counts;
+   - SYNC period: time between consecutive SYNCs;
+   - cyclic frames seen / 23 per SYNC: COMMAND, 7 STATUS, 7 SENSORS and 7
+     MOTOR_TORQUE expected per SYNC seen; frames a node never sent (it
+     braked, stopped, or the run ended while it was behind) count as
+     missing too;
+   - UDP drops: datagrams the kernel dropped because a socket's receive
+     buffer was full (/proc/net/udp, sampled while the run lives), on the
+     nodes' sockets / on the listener's;
+   - the nodes' own counters per repeat (late / missed / rejected frames)
+     and the failure that ended a run.  A run that faults ends early (the
+     controller holds for 0.1 s, then NMT STOP): its numbers cover what ran.
+
+Ratios against the first transport measured (normally virtual) are printed
+in parentheses where a ratio means something (cycles/s, CPU per cycle).  The
+script never fails on a timing: a run that faults is reported with its
+failure and its numbers as far as it got.
+
+    python tools/bench_bus.py [--quick] [--repeats N] [--transport virtual,udp_multicast]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import select
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+TRANSPORTS = ("virtual", "udp_multicast", "socketcan")
+LATENCY_ROWS = ("COMMAND", "SENSORS", "MOTOR_TORQUE", "STATUS", "cycle done")
+PERIOD_S = 1e-3
+LISTENER_LINGER_S = 0.3
+NODE_ORDER = ("robot-controller", "plant") + tuple(f"joint-{a}" for a in range(1, 8))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="bench_bus.py", description=__doc__.split("\n\n")[0],
+        epilog=__doc__.split("\n", 1)[1], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--transport", default="all", metavar="LIST",
+                   help="comma list of virtual, udp_multicast, socketcan, or 'all' (default: "
+                        "all; socketcan is reported 'not available' where vcan0 is missing)")
+    p.add_argument("--repeats", type=int, default=3, metavar="N",
+                   help="repeats of every run; medians are shown (default 3)")
+    p.add_argument("--quick", action="store_true",
+                   help="short runs: 300 lockstep cycles, 1 s of real time (default: 2000 "
+                        "cycles, 5 s)")
+    p.add_argument("--lockstep-cycles", type=int, metavar="N",
+                   help="cycles of each lockstep run (overrides --quick)")
+    p.add_argument("--realtime-s", type=float, metavar="S",
+                   help="emulated (= wall) seconds of each real-time run (overrides --quick)")
+    p.add_argument("--no-lockstep", action="store_true", help="skip the lockstep runs")
+    p.add_argument("--no-realtime", action="store_true", help="skip the real-time runs")
+    p.add_argument("--blas-threads", type=int, default=1, metavar="N",
+                   help="OPENBLAS_NUM_THREADS / OMP_NUM_THREADS for every node (default 1: "
+                        "nine processes with a BLAS thread pool each spend their start-up "
+                        "fighting over a small machine's cores; 0: leave the environment "
+                        "alone). Start-up is not part of any number in the table")
+    p.add_argument("--json", metavar="FILE", help="also write every measurement as JSON")
+    p.add_argument("--keep", metavar="DIR", help="keep the node logs and listener records here")
+    p.add_argument("--listen", metavar="SPEC.json", help=argparse.SUPPRESS)  # internal
+    return p
+
+
+def log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+# --- the passive listener ---------------------------------------------------------------
+
+def _enlarge_receive_buffer(bus, size: int = 8 << 20) -> None:
+    """Fewer drops while this process is descheduled (python-can keeps the socket private)."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None) or getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
+            return
+        except OSError:
+            continue
+
+
+def listen(spec_path: str) -> int:
+    """Listener process: record (time, bus, COB-ID, length, first 4 bytes) of every frame.
+
+    Never sends.  The buses are opened with ``open_bus`` like a node's; on
+    udp_multicast the datagrams are then read straight from python-can's socket
+    (kernel timestamp, raw bytes) and decoded only after the run, so the
+    listener costs a few microseconds per frame instead of competing with the
+    nodes for the CPU.  Ends on SIGTERM (the bench sends it LISTENER_LINGER_S
+    after the last node exited) or after spec['max_s']; writes spec['out'] (npz)."""
+    import struct
+
+    from robot_bus.transport import BusConfig, open_bus
+    spec = json.loads(Path(spec_path).read_text())
+    cfg = BusConfig.from_dict(spec["bus"])
+    buses = [(0, open_bus(cfg.robot, fd=cfg.fd))]
+    if not cfg.plant.same_bus(cfg.robot):
+        buses.append((1, open_bus(cfg.plant, fd=cfg.fd)))
+    for _, b in buses:
+        _enlarge_receive_buffer(b)
+    stop = {"now": False}
+
+    def on_term(_signum, _frame):
+        stop["now"] = True
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    records: list = []          # (t, role, frame or raw datagram)
+    raw_udp = cfg.robot.interface == "udp_multicast"
+    sockets = {}
+    for r, b in buses:
+        sock = getattr(getattr(b, "_multicast", None), "_socket", None) if raw_udp else None
+        sockets[b.fileno()] = (r, b, sock if isinstance(sock, socket.socket) else None)
+    anc_size = socket.CMSG_SPACE(struct.calcsize("@ll"))
+    so_timestampns = 35
+    print("ready", flush=True)
+    end = time.monotonic() + spec["max_s"]
+    ports = {e.port for e in (cfg.robot, cfg.plant) if e.port}
+    own_inodes = {os.fstat(fd).st_ino for fd in sockets}
+    drops: dict[int, tuple[int, int]] = {}
+    next_drops = 0.0
+    while not stop["now"] and time.monotonic() < end:
+        if raw_udp and time.monotonic() >= next_drops:   # the nodes' sockets, while they live
+            drops.update(udp_socket_drops(ports))
+            next_drops = time.monotonic() + 0.2
+        try:
+            ready = select.select(list(sockets), [], [], 0.1)[0]
+        except InterruptedError:
+            continue
+        for fd in ready:
+            r, bus, sock = sockets[fd]
+            while True:
+                if sock is not None:
+                    try:
+                        data, anc, _flags, _addr = sock.recvmsg(4096, anc_size,
+                                                                socket.MSG_DONTWAIT)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    ts = time.time()
+                    for level, kind, cdata in anc:
+                        if level == socket.SOL_SOCKET and kind == so_timestampns:
+                            sec, nsec = struct.unpack("@ll", cdata[:struct.calcsize("@ll")])
+                            ts = sec + nsec * 1e-9
+                    records.append((ts, r, data))
+                    continue
+                try:
+                    msg = bus.recv(0.0)
+                except Exception:   # noqa: BLE001 - a datagram python-can cannot decode
+                    continue
+                if msg is None:
+                    break
+                records.append((msg.timestamp, r, msg))
+    if raw_udp:
+        drops.update(udp_socket_drops(ports))
+    for _, b in buses:
+        b.shutdown()
+    _save_records(records, spec["out"])
+    if raw_udp:
+        Path(spec["out"] + ".drops.json").write_text(json.dumps({
+            "listener": sum(d for i, (_, d) in drops.items() if i in own_inodes),
+            "nodes": sum(d for i, (_, d) in drops.items() if i not in own_inodes),
+            "node_sockets": sum(1 for i in drops if i not in own_inodes)}))
+    return 0
+
+
+def _save_records(records, out) -> None:
+    import numpy as np
+    from can.interfaces.udp_multicast.utils import unpack_message
+    rows = []
+    for ts, r, item in records:
+        if isinstance(item, (bytes, bytearray)):
+            try:
+                item = unpack_message(item)
+            except Exception:   # noqa: BLE001 - not a frame
+                continue
+        d = bytes(item.data)
+        rows.append((ts, r, item.arbitration_id & 0x7FF, min(len(d), 255),
+                     int.from_bytes(d[:4].ljust(4, b"\0"), "little")))
+    cols = list(zip(*rows)) if rows else [[]] * 5
+    np.savez(out, t=np.array(cols[0], dtype=np.float64), bus=np.array(cols[1], dtype=np.int8),
+             id=np.array(cols[2], dtype=np.uint16), length=np.array(cols[3], dtype=np.uint8),
+             head=np.array(cols[4], dtype=np.uint32))
+
+
+def udp_socket_drops(ports) -> dict[int, tuple[int, int]]:
+    """inode -> (local port, datagrams the kernel dropped) of the UDP sockets on ``ports``
+    (/proc/net/udp's last column: a full receive buffer)."""
+    out = {}
+    for path in ("/proc/net/udp", "/proc/net/udp6"):
+        try:
+            lines = Path(path).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            f = line.split()
+            try:
+                port = int(f[1].rsplit(":", 1)[1], 16)
+                if port in ports:
+                    out[int(f[9])] = (port, int(f[-1]))
+            except (IndexError, ValueError):
+                continue
+    return out
+
+
+class ListenerProcess:
+    def __init__(self, bus: dict, out: Path, max_s: float, env: dict):
+        self.out = out
+        spec = out.with_suffix(".spec.json")
+        spec.write_text(json.dumps({"bus": bus, "out": str(out), "max_s": max_s}))
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--listen",
+                                      str(spec)], stdout=subprocess.PIPE, text=True, env=env,
+                                     cwd=str(REPO))
+        line = self.proc.stdout.readline()
+        if line.strip() != "ready":
+            self.proc.kill()
+            raise RuntimeError(f"the listener did not start (said {line!r})")
+
+    def finish(self, timeout_s: float = 60.0):
+        time.sleep(LISTENER_LINGER_S)       # the last frames in flight
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        import numpy as np
+        with np.load(self.out) as f:
+            rec = {k: f[k] for k in f.files}
+        try:
+            rec["drops"] = json.loads(Path(str(self.out) + ".drops.json").read_text())
+        except (OSError, ValueError):
+            pass
+        return rec
+
+
+def drain_virtual(buses) -> dict:
+    import numpy as np
+    rows = []
+    for r, bus in buses:
+        while True:
+            msg = bus.recv(0.0)
+            if msg is None:
+                break
+            d = bytes(msg.data)
+            rows.append((msg.timestamp, r, msg.arbitration_id & 0x7FF, len(d),
+                         int.from_bytes(d[:4].ljust(4, b"\0"), "little")))
+    rows.sort()
+    cols = list(zip(*rows)) if rows else [[]] * 5
+    return {"t": np.array(cols[0], dtype=np.float64), "bus": np.array(cols[1], dtype=np.int8),
+            "id": np.array(cols[2], dtype=np.uint16), "length": np.array(cols[3], dtype=np.uint8),
+            "head": np.array(cols[4], dtype=np.uint32)}
+
+
+# --- analysis of a listener record -------------------------------------------------------
+
+def analyze(rec: dict, period_s: float = PERIOD_S) -> dict:
+    """Latencies from SYNC per frame type, cycle completion, deadline misses."""
+    import numpy as np
+    from robot_bus import protocol as p
+    order = np.argsort(rec["t"], kind="stable")
+    t = rec["t"][order]
+    ids = rec["id"][order].astype(int)
+    head = rec["head"][order].astype(np.int64)
+    sync_t: dict[int, float] = {}
+    latest_sync = None
+    lat = {name: [] for name in LATENCY_ROWS}
+    status_t: dict[int, dict[int, float]] = {}
+    seen_keys: set = set()
+    seen = {"SYNC": 0, "COMMAND": 0, "STATUS": 0, "SENSORS": 0, "MOTOR_TORQUE": 0}
+    for ti, i, h in zip(t.tolist(), ids.tolist(), head.tolist()):
+        if i == p.SYNC_ID:
+            if h not in sync_t:
+                sync_t[h] = ti
+                seen["SYNC"] += 1
+            latest_sync = h
+            continue
+        base, node = i & 0x780, i & 0x7F
+        if i == p.COMMAND_ID:
+            name = "COMMAND"
+        elif node in p.JOINT_NODE_IDS and base == p.STATUS_BASE:
+            name = "STATUS"
+        elif node in p.JOINT_NODE_IDS and base == p.SENSORS_BASE:
+            name = "SENSORS"
+        elif node in p.JOINT_NODE_IDS and base == p.MOTOR_TORQUE_BASE:
+            name = "MOTOR_TORQUE"
+        else:
+            continue
+        if latest_sync is None:
+            continue
+        k = p.unwrap_cycle16(h & 0xFFFF, latest_sync)
+        if k not in sync_t:
+            continue
+        if (name, node, k) in seen_keys:    # a repeat (e.g. the brake frame after STOP)
+            continue
+        seen_keys.add((name, node, k))
+        seen[name] += 1
+        lat[name].append(ti - sync_t[k])
+        if name == "STATUS":
+            status_t.setdefault(k, {}).setdefault(node, ti)
+    if not sync_t:
+        return {"cycles": 0}
+    first, last = min(sync_t), max(sync_t)
+    # the 1 kHz slots of wall clock from the first to the last SYNC: a controller
+    # that falls behind skips slots (it sends no SYNC for them; the cycle number
+    # does not jump), so slots without a SYNC are misses too
+    t_first, t_last = sync_t[first], sync_t[last]
+    slots = max(last - first + 1, int((t_last - t_first) / period_s + 0.5) + 1)
+    done = []
+    on_time = 0
+    for k in range(first, last + 1):
+        st = status_t.get(k, {})
+        if k not in sync_t or len(st) < p.N_AXES:
+            continue
+        d = max(st.values()) - sync_t[k]
+        done.append(d)
+        if d <= period_s:
+            on_time += 1
+    late = slots - on_time
+    lat["cycle done"] = done
+    syncs = sorted(sync_t)
+    periods = [sync_t[b] - sync_t[a] for a, b in zip(syncs, syncs[1:]) if b == a + 1]
+    expected = {"SYNC": slots, "COMMAND": len(sync_t), "STATUS": p.N_AXES * len(sync_t),
+                "SENSORS": p.N_AXES * len(sync_t), "MOTOR_TORQUE": p.N_AXES * len(sync_t)}
+    return {"cycles": len(sync_t), "slots": slots, "missed_deadlines": late,
+            "skipped_syncs": slots - len(sync_t), "on_time": on_time,
+            "latency_s": {k: v for k, v in lat.items()}, "sync_period_s": periods,
+            "seen": seen, "expected": expected}
+
+
+def percentiles(values) -> dict | None:
+    import numpy as np
+    if len(values) == 0:
+        return None
+    a = np.asarray(values, dtype=float)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "p99.9": float(np.percentile(a, 99.9)), "max": float(a.max()), "n": int(a.size)}
+
+
+# --- runs --------------------------------------------------------------------------------
+
+def run_config(transport: str, pacing: str, n_cycles: int, port: int | None):
+    from robot_bus.transport import bus_config
+    from robot_emu.config import default_scenario
+    from robot_emu.wiring import RunConfig, scenario_to_doc
+    scenario = default_scenario(7)
+    scenario.duration_s = n_cycles * PERIOD_S
+    bus = bus_config(transport, robot_port=port) if transport == "udp_multicast" else \
+        bus_config(transport)
+    # the launch command's defaults: 20 ms node timeout in real time, 1 s in lockstep
+    return RunConfig(scenario=scenario_to_doc(scenario), bus=bus.to_dict(), pacing=pacing,
+                     period_s=PERIOD_S, timeout_s=0.02 if pacing == "realtime" else 1.0,
+                     startup_timeout_s=180.0, progress_interval_s=3600.0)
+
+
+def node_summary(reports: dict) -> dict:
+    keys = ("exit_code", "failure", "cycles", "cpu_s", "late_frames", "missed_cycles",
+            "rejected_frames", "rejected_by_reason", "success_rate", "frames_received",
+            "frames_sent")
+    return {n: {k: r.get(k) for k in keys} for n, r in reports.items()}
+
+
+class CallbackTimer:
+    """Thread-CPU time spent in each node's callbacks (virtual: one process for all),
+    from the node's first cycle on (as the reports' cpu_s), so start-up (SDO gain
+    validation) is not counted."""
+
+    def __init__(self):
+        self.cpu_ns: dict[str, int] = {}
+
+    def instrument(self, node):
+        clock = time.thread_time_ns
+        self.cpu_ns[node.name] = 0
+        window = node.window
+        for attr in ("on_frame", "on_timer", "next_deadline_ns"):
+            inner = getattr(node, attr)
+
+            def wrapped(*a, _inner=inner, _name=node.name):
+                t0 = clock()
+                try:
+                    return _inner(*a)
+                finally:
+                    if window.cpu_at_first_cycle_s is not None:
+                        self.cpu_ns[_name] += clock() - t0
+            setattr(node, attr, wrapped)
+        return node
+
+
+def run_virtual(pacing: str, n_cycles: int, work: Path, *, timer: CallbackTimer | None = None,
+                listen_frames: bool = False) -> dict:
+    import robot_emu.wiring as wiring
+    from robot_bus.transport import open_bus
+    config = run_config("virtual", pacing, n_cycles, None)
+    listeners = []
+    if listen_frames:
+        bus = config.bus_config
+        listeners = [(0, open_bus(bus.robot)), (1, open_bus(bus.plant))]
+    original = wiring.build_node
+    if timer is not None:
+        wiring.build_node = lambda *a, **kw: timer.instrument(original(*a, **kw))
+    t0, c0 = time.perf_counter(), time.process_time()
+    failure = None
+    try:
+        reports, _nodes = wiring.run_in_process(config, timeout_s=600.0)
+    except Exception as exc:   # noqa: BLE001 - a bench reports, it does not stop
+        reports, failure = {}, f"{type(exc).__name__}: {exc}"
+    finally:
+        wiring.build_node = original
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out = {"transport": "virtual", "pacing": pacing, "wall_s": wall, "process_cpu_s": cpu,
+           "nodes": node_summary(reports), "failures": [failure] if failure else []}
+    for name, r in reports.items():
+        if r.get("failure") and r.get("exit_code"):
+            out["failures"].append(f"{name}: {r['failure']}")
+    ctrl = reports.get("robot-controller", {})
+    out["cycle_wall_us_median"] = ctrl.get("cycle_wall_us_median")
+    # process CPU during the cycles: the controller's cpu_s runs from its first cycle
+    out["cycles"] = ctrl.get("cycles", 0)
+    out["cpu_s_all"] = ctrl.get("cpu_s")
+    if timer is not None:
+        out["callback_cpu_s"] = {n: v / 1e9 for n, v in timer.cpu_ns.items()}
+    if listeners:
+        out["analysis"] = analyze(drain_virtual(listeners))
+        for _, b in listeners:
+            b.shutdown()
+    return out
+
+
+def run_launcher(transport: str, pacing: str, n_cycles: int, work: Path, env: dict,
+                 listen_frames: bool) -> dict:
+    from robot_emu.launcher import Launcher
+    port = random.randint(40000, 59998) if transport == "udp_multicast" else None
+    config = run_config(transport, pacing, n_cycles, port)
+    run_dir = Path(tempfile.mkdtemp(prefix=f"{transport}-{pacing}-", dir=work))
+    listener = None
+    if listen_frames:
+        listener = ListenerProcess(config.bus, run_dir / "frames.npz",
+                                   max_s=600.0, env=env)
+    launcher = Launcher(config, run_dir=run_dir / "logs", env=env)
+    t0 = time.perf_counter()
+    try:
+        launcher.start()
+        result = launcher.wait(max_wall_s=900.0)
+    except BaseException:
+        launcher.terminate()
+        if listener is not None:
+            listener.proc.kill()
+        raise
+    wall = time.perf_counter() - t0
+    out = {"transport": transport, "pacing": pacing, "wall_s": wall, "port": port,
+           "nodes": node_summary(result.reports), "failures": list(result.failures),
+           "run_dir": str(run_dir)}
+    ctrl = result.reports.get("robot-controller", {})
+    out["cycle_wall_us_median"] = ctrl.get("cycle_wall_us_median")
+    out["cycles"] = ctrl.get("cycles", 0)
+    if listener is not None:
+        try:
+            rec = listener.finish()
+            out["analysis"] = analyze(rec)
+            out["udp_drops"] = rec.get("drops")
+        except (OSError, RuntimeError, ValueError) as exc:
+            out["failures"].append(f"listener: {exc}")
+    return out
+
+
+def socketcan_status() -> tuple[bool, str]:
+    from robot_bus.transport import socketcan_available
+    if socketcan_available("vcan0") and socketcan_available("vcan1"):
+        return True, ""
+    guest = REPO / "tools" / "vcan_guest.py"
+    how = ("run this column in the QEMU guest: python tools/vcan_guest.py -- python "
+           "tools/bench_bus.py --transport socketcan --quick"
+           if guest.exists() else "it needs a kernel with SocketCAN and vcan0/vcan1")
+    return False, f"no SocketCAN vcan0/vcan1 on this host; {how}"
+
+
+# --- the table ---------------------------------------------------------------------------
+
+def _median(values):
+    values = [v for v in values if v is not None]
+    return statistics.median(values) if values else None
+
+
+def _range(values):
+    values = [v for v in values if v is not None]
+    return (min(values), max(values)) if values else None
+
+
+def summarize(runs: list[dict]) -> dict:
+    """Medians over the repeats of one (transport, pacing)."""
+    s: dict = {"repeats": len(runs), "failures": [f for r in runs for f in r["failures"]]}
+    cps = [1e6 / r["cycle_wall_us_median"] if r.get("cycle_wall_us_median") else None
+           for r in runs]
+    s["cycles_per_s"] = _median(cps)
+    s["cycles_per_s_range"] = _range(cps)
+    s["cycles"] = _median([r.get("cycles") for r in runs])
+    cpu = {}
+    for name in NODE_ORDER:
+        vals = []
+        for r in runs:
+            n = r["nodes"].get(name)
+            if n and n.get("cpu_s") is not None and n.get("cycles"):
+                vals.append(n["cpu_s"] / n["cycles"])
+        cpu[name] = _median(vals)
+    s["cpu_s_per_cycle"] = cpu
+    if runs and runs[0]["transport"] == "virtual":
+        s["cpu_all_s_per_cycle"] = _median([r["cpu_s_all"] / r["cycles"] if r.get("cycles")
+                                            and r.get("cpu_s_all") else None for r in runs])
+    else:
+        joints = [v for k, v in cpu.items() if v is not None]
+        s["cpu_all_s_per_cycle"] = sum(joints) if len(joints) == len(NODE_ORDER) else None
+    counters = {}
+    for name in NODE_ORDER:
+        agg = {"late_frames": [], "missed_cycles": [], "rejected_frames": [], "exit_code": []}
+        reasons: dict = {}
+        for r in runs:
+            n = r["nodes"].get(name)
+            if not n:
+                continue
+            for k in agg:
+                agg[k].append(n.get(k))
+            for reason, c in (n.get("rejected_by_reason") or {}).items():
+                reasons[reason] = reasons.get(reason, 0) + c
+        counters[name] = {k: v for k, v in agg.items()}
+        counters[name]["rejected_by_reason"] = reasons
+    s["counters"] = counters
+    analyses = [r["analysis"] for r in runs if r.get("analysis", {}).get("cycles")]
+    if analyses:
+        pooled = {k: [] for k in LATENCY_ROWS}
+        for a in analyses:
+            for k in LATENCY_ROWS:
+                pooled[k] += a["latency_s"][k]
+        s["latency"] = {k: percentiles(v) for k, v in pooled.items()}
+        rates = [a["missed_deadlines"] / a["slots"] for a in analyses]
+        s["miss_rate"] = _median(rates)
+        s["miss_rate_range"] = _range(rates)
+        s["skipped_syncs"] = [a["skipped_syncs"] for a in analyses]
+        s["sync_period"] = percentiles([x for a in analyses for x in a["sync_period_s"]])
+        seen = sum(sum(a["seen"].values()) for a in analyses)
+        expected = sum(sum(a["expected"].values()) for a in analyses)
+        s["listener_seen_fraction"] = seen / expected if expected else None
+        s["slots"] = [a["slots"] for a in analyses]
+        s["on_time"] = [a["on_time"] for a in analyses]
+        s["sync_cycles"] = [a["cycles"] for a in analyses]
+    drops = [r.get("udp_drops") for r in runs if r.get("udp_drops")]
+    if drops:
+        s["udp_drops"] = drops
+    return s
+
+
+def _fmt_rate(v, ref=None) -> str:
+    if v is None:
+        return "-"
+    text = f"{v:,.0f}" if v >= 100 else f"{v:.1f}"
+    if ref:
+        text += f" ({v / ref:.2f}x)"
+    return text
+
+
+def _fmt_us(v, ref=None) -> str:
+    if v is None:
+        return "-"
+    text = f"{v * 1e6:,.0f}"
+    if ref:
+        text += f" ({v / ref:.2f}x)"
+    return text
+
+
+def _fmt_pct(p) -> str:
+    if p is None:
+        return "-"
+    return f"{p['p50'] * 1e6:,.0f} / {p['p99'] * 1e6:,.0f} / {p['p99.9'] * 1e6:,.0f} / " \
+           f"{p['max'] * 1e6:,.0f}"
+
+
+def table(results: dict, transports: list[str], unavailable: dict, args, meta: dict) -> str:
+    cols = transports + [t for t in unavailable if t not in transports]
+    lines: list = [f"bench_bus: {meta['host']}", f"  {meta['mode']}"]
+
+    def row(label, cells):     # laid out at the end, when every cell's width is known
+        return (label, [str(c) for c in cells])
+
+    def cell(t, fn):
+        if t in unavailable:
+            return "not available"
+        return fn(t)
+    lines.append(row("", cols))
+    lines.append(("-",))
+    ref_t = next((t for t in transports if t not in unavailable), None)
+    lock = {t: results.get(t, {}).get("lockstep") for t in cols}
+    rt = {t: results.get(t, {}).get("realtime") for t in cols}
+    if not args.no_lockstep:
+        ref = lock.get(ref_t) or {}
+        lines.append(f"lockstep ({args.lockstep_cycles} cycles, medians of {args.repeats})")
+        lines.append(row("  cycles/s", [cell(t, lambda t: _fmt_rate(
+            (lock[t] or {}).get("cycles_per_s"),
+            ref.get("cycles_per_s") if t != ref_t else None)) for t in cols]))
+        lines.append(row("  CPU us/cycle, all nine", [cell(t, lambda t: _fmt_us(
+            (lock[t] or {}).get("cpu_all_s_per_cycle"),
+            ref.get("cpu_all_s_per_cycle") if t != ref_t else None)) for t in cols]))
+        for name in NODE_ORDER:
+            def per_node(t, name=name):
+                s = lock[t] or {}
+                if t == "virtual":
+                    split = s.get("callback_cpu_s_per_cycle", {}).get(name)
+                    return _fmt_us(split) + " (cb)" if split is not None else "-"
+                return _fmt_us(s.get("cpu_s_per_cycle", {}).get(name))
+            lines.append(row(f"    {name}", [cell(t, per_node) for t in cols]))
+        if "virtual" in cols and (lock.get("virtual") or {}).get("bus_runner_s_per_cycle"):
+            lines.append(row("    bus and runner (virtual)", [
+                _fmt_us(lock["virtual"]["bus_runner_s_per_cycle"]) + " (rest)"
+                if t == "virtual" else "" for t in cols]))
+    if not args.no_realtime:
+        lines.append(f"real time at 1 kHz ({args.realtime_cycles} cycles, {args.repeats} "
+                     f"repeats; latencies from SYNC in us: p50 / p99 / p99.9 / max, pooled)")
+
+        def miss(t):
+            s = rt[t] or {}
+            if s.get("miss_rate") is None:
+                return "-"
+            lo, hi = s["miss_rate_range"]
+            return f"{100 * s['miss_rate']:.1f} % ({100 * lo:.1f}-{100 * hi:.1f})"
+        lines.append(row("  deadline misses (1 ms slots)", [cell(t, miss) for t in cols]))
+        lines.append(row("  SYNCs seen / on time, per run", [cell(t, lambda t: " ".join(
+            f"{a}/{b}" for a, b in zip((rt[t] or {}).get("sync_cycles", []),
+                                       (rt[t] or {}).get("on_time", []))) or "-")
+            for t in cols]))
+        for name in LATENCY_ROWS:
+            lines.append(row(f"  {name}", [cell(t, lambda t, name=name: _fmt_pct(
+                ((rt[t] or {}).get("latency") or {}).get(name))) for t in cols]))
+        lines.append(row("  SYNC period", [cell(t, lambda t: _fmt_pct((rt[t] or {}).get(
+            "sync_period"))) for t in cols]))
+        lines.append(row("  1 ms slots without SYNC/run", [cell(t, lambda t: ", ".join(
+            str(x) for x in (rt[t] or {}).get("skipped_syncs", [])) or "-") for t in cols]))
+        lines.append(row("  cyclic frames seen / 23 per SYNC", [cell(t, lambda t: (
+            f"{100 * (rt[t] or {})['listener_seen_fraction']:.1f} %"
+            if (rt[t] or {}).get("listener_seen_fraction") is not None else "-")) for t in cols]))
+        lines.append(row("  UDP drops: nodes/listener", [cell(t, lambda t: " ".join(
+            f"{d['nodes']}/{d['listener']}" for d in (rt[t] or {}).get("udp_drops", [])) or "-")
+            for t in cols]))
+        lines.append(row("  CPU us/cycle, all nine", [cell(t, lambda t: _fmt_us(
+            (rt[t] or {}).get("cpu_all_s_per_cycle"))) for t in cols]))
+
+        def counter(t, node, key):
+            s = (rt[t] or {}).get("counters", {}).get(node, {})
+            vals = s.get(key, [])
+            return "/".join(str(v) for v in vals) if vals else "-"
+        lines.append("  node counters per repeat (late / missed / rejected)")
+        for name in NODE_ORDER:
+            lines.append(row(f"    {name}", [cell(t, lambda t, name=name: " ".join(
+                f"{a}/{b}/{c}" for a, b, c in zip(
+                    (rt[t] or {}).get("counters", {}).get(name, {}).get("late_frames", []),
+                    (rt[t] or {}).get("counters", {}).get(name, {}).get("missed_cycles", []),
+                    (rt[t] or {}).get("counters", {}).get(name, {}).get("rejected_frames", [])))
+                or "-") for t in cols]))
+    notes = []
+    for t in cols:
+        if t in unavailable:
+            notes.append(f"{t}: not available: {unavailable[t]}")
+        for pacing in ("lockstep", "realtime"):
+            s = results.get(t, {}).get(pacing) or {}
+            fails = list(dict.fromkeys(s.get("failures", [])))
+            # the launcher names a failure twice ("X exited with status 3: why" and
+            # "X: why"): keep the longer
+            fails = [f for f in fails if not any(g != f and g.endswith(f.split(": ", 1)[-1])
+                                                 and len(g) > len(f) for g in fails)]
+            for f in fails[:4]:
+                notes.append(f"{t} {pacing}: {f.splitlines()[0]}")
+            if len(fails) > 4:
+                notes.append(f"{t} {pacing}: ... {len(fails) - 4} more")
+            reasons = {}
+            for node, c in (s.get("counters") or {}).items():
+                for reason, n in c.get("rejected_by_reason", {}).items():
+                    reasons[f"{node}: {reason}"] = n
+            if reasons:
+                notes.append(f"{t} {pacing} rejected frames: " +
+                             ", ".join(f"{k} x{v}" for k, v in sorted(reasons.items())))
+    rows = [x for x in lines if isinstance(x, tuple) and len(x) == 2]
+    label_w = max(len(r[0]) for r in rows) + 2
+    widths = [max(len(r[1][i]) for r in rows if i < len(r[1])) + 3 for i in range(len(cols))]
+    text = []
+    for x in lines:
+        if isinstance(x, str):
+            text.append(x)
+        elif len(x) == 1:
+            text.append("-" * (label_w + sum(widths)))
+        else:
+            text.append(f"{x[0]:<{label_w}}" + "".join(f"{c:>{w}}" for c, w in zip(x[1], widths)))
+    if notes:
+        text.append("")
+        text += notes
+    return "\n".join(text)
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.listen:
+        return listen(args.listen)
+    if args.blas_threads:
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ[var] = str(args.blas_threads)
+    if args.repeats < 1:
+        print("error: --repeats must be >= 1", file=sys.stderr)
+        return 2
+    args.lockstep_cycles = args.lockstep_cycles or (300 if args.quick else 2000)
+    realtime_s = args.realtime_s or (1.0 if args.quick else 5.0)
+    args.realtime_cycles = int(round(realtime_s / PERIOD_S))
+    wanted = list(TRANSPORTS) if args.transport == "all" else \
+        [t.strip() for t in args.transport.split(",") if t.strip()]
+    bad = [t for t in wanted if t not in TRANSPORTS]
+    if bad:
+        print(f"error: unknown transport {', '.join(bad)}; use {', '.join(TRANSPORTS)}",
+              file=sys.stderr)
+        return 2
+    unavailable = {}
+    if "socketcan" in wanted:
+        ok, why = socketcan_status()
+        if not ok:
+            unavailable["socketcan"] = why
+    transports = [t for t in wanted if t not in unavailable]
+    work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench-bus-"))
+    work.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
+                                     else "")
+    plan = []
+    for t in transports:
+        if not args.no_lockstep:
+            plan += [(t, "lockstep", args.lockstep_cycles, i) for i in range(args.repeats)]
+            if t == "virtual":
+                plan.append((t, "lockstep-split", args.lockstep_cycles, 0))
+        if not args.no_realtime:
+            plan += [(t, "realtime", args.realtime_cycles, i) for i in range(args.repeats)]
+    raw: dict = {t: {"lockstep": [], "realtime": [], "split": None} for t in transports}
+    t_start = time.perf_counter()
+    for step, (t, pacing, n, i) in enumerate(plan, 1):
+        what = {"lockstep-split": "lockstep, per-node CPU split (instrumented)"}.get(pacing, pacing)
+        log(f"[{step}/{len(plan)}] {t}: {what}, {n} cycles, repeat {i + 1}/"
+            f"{1 if pacing == 'lockstep-split' else args.repeats} "
+            f"({time.perf_counter() - t_start:.0f} s so far)")
+        if t == "virtual":
+            timer = CallbackTimer() if pacing == "lockstep-split" else None
+            r = run_virtual("lockstep" if timer else pacing, n, work, timer=timer,
+                            listen_frames=pacing == "realtime")
+        else:
+            r = run_launcher(t, pacing, n, work, env, listen_frames=pacing == "realtime")
+        cps = 1e6 / r["cycle_wall_us_median"] if r.get("cycle_wall_us_median") else None
+        extra = ""
+        if r.get("analysis", {}).get("cycles"):
+            a = r["analysis"]
+            extra = f", deadline misses {a['missed_deadlines']}/{a['slots']}"
+        log(f"    {r.get('cycles', 0)} cycles, {_fmt_rate(cps)} cycles/s (median cycle), "
+            f"{r['wall_s']:.1f} s wall incl. start-up{extra}"
+            + (f"; FAILED: {r['failures'][0].splitlines()[0]}" if r["failures"] else ""))
+        if pacing == "lockstep-split":
+            raw[t]["split"] = r
+        else:
+            raw[t][pacing].append(r)
+    results: dict = {}
+    for t in transports:
+        results[t] = {}
+        for pacing in ("lockstep", "realtime"):
+            if raw[t][pacing]:
+                results[t][pacing] = summarize(raw[t][pacing])
+        split = raw[t]["split"]
+        if split and split.get("cycles") and "lockstep" in results[t]:
+            n = split["cycles"]
+            per = {k: v / n for k, v in split["callback_cpu_s"].items()}
+            results[t]["lockstep"]["callback_cpu_s_per_cycle"] = per
+            total = split["cpu_s_all"] / n if split.get("cpu_s_all") else None
+            if total is not None:
+                results[t]["lockstep"]["bus_runner_s_per_cycle"] = total - sum(per.values())
+    load = os.getloadavg()
+    meta = {"host": f"{os.cpu_count()} CPUs, load average {load[0]:.1f} / {load[1]:.1f} / "
+                    f"{load[2]:.1f} at the end, python {sys.version.split()[0]}, "
+                    f"{time.perf_counter() - t_start:.0f} s total",
+            "mode": f"{'quick' if args.quick else 'full'} mode; BLAS threads per process: "
+                    f"{args.blas_threads or 'as the environment says'}; "
+                    + ("in the QEMU guest (TCG: every number is emulated-CPU time); "
+                       if os.environ.get("ROBOT_EMU_IN_GUEST") else "")
+                    + "ratios vs the first column in ()"}
+    print(table(results, wanted, unavailable, args, meta))
+    if args.json:
+        def slim(run):   # the per-frame latency lists stay out of the JSON
+            if not run or "analysis" not in run:
+                return run
+            a = {k: v for k, v in run["analysis"].items()
+                 if k not in ("latency_s", "sync_period_s")}
+            return {**run, "analysis": a}
+        runs = {t: {"lockstep": [slim(r) for r in v["lockstep"]],
+                    "realtime": [slim(r) for r in v["realtime"]], "split": slim(v["split"])}
+                for t, v in raw.items()}
+        Path(args.json).write_text(json.dumps({"meta": meta, "results": results,
+                                               "unavailable": unavailable, "runs": runs},
+                                              indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
