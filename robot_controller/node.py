@@ -346,7 +346,10 @@ class ControllerNode(Node):
             self.counters.reject("unknown COB-ID")
             return
         name = kind.name
-        if not (self.own_frames_echo and name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST")):
+        # bus load per cycle: what the cycle carries; heartbeats come per wall-clock time
+        # (10 Hz, ~0.5 % of the bus in real time) and would inflate a slow lockstep run
+        if name != "HEARTBEAT" and not (self.own_frames_echo and
+                                        name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST")):
             self._account(len(data), kind.fd)
         try:
             if name == "STATUS":

@@ -110,7 +110,8 @@ def parse_gains_file(doc: Any, model: RobotModel, source: str, *, validate: bool
                      period_s, filter_s, source)
 
 
-def load_gains(path: str | None, model: RobotModel, *, strict_passivity: bool = False) -> GainsFile:
+def load_gains(path: str | None, model: RobotModel, *, strict_passivity: bool = False,
+               validate: bool = True) -> GainsFile:
     """The gains file at ``path``, or the shipped default for the shipped robot."""
     if path is None:
         if model.name != "lwr7":
@@ -119,9 +120,9 @@ def load_gains(path: str | None, model: RobotModel, *, strict_passivity: bool = 
         ref = resources.files("robot_emu") / "data" / DEFAULT_GAINS_RESOURCE
         return parse_gains_file(yaml.safe_load(ref.read_text()), model,
                                 f"<default {DEFAULT_GAINS_RESOURCE}>",
-                                strict_passivity=strict_passivity)
+                                strict_passivity=strict_passivity, validate=validate)
     return parse_gains_file(read_yaml(path, "gains file"), model, str(path),
-                            strict_passivity=strict_passivity)
+                            strict_passivity=strict_passivity, validate=validate)
 
 
 def _number(value: Any, where: str, *, positive: bool = False) -> float:

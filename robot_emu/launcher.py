@@ -109,6 +109,9 @@ class Launcher:
         self.procs: dict[str, NodeProcess] = {}
 
     def start(self) -> None:
+        from robot_emu.wiring import prepare
+        if self.config.derived is None:
+            self.config = prepare(self.config)
         config_path = self.run_dir / "run_config.json"
         config_path.write_text(self.config.to_json())
         # joints and plant first: the controller waits for their heartbeats anyway

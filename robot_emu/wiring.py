@@ -60,6 +60,7 @@ class RunConfig:
     trace_dir: str | None = None
     progress_interval_s: float = 0.25
     hold_forever: bool = False          # no trajectory end: run until stopped
+    derived: dict | None = None         # filled by prepare(): per-node data computed once
 
     def __post_init__(self):
         if self.pacing not in ("lockstep", "realtime"):
@@ -86,17 +87,40 @@ class RunConfig:
 
 
 class Built:
-    """The parsed model, scenario, gains of a RunConfig (parsed once per process)."""
+    """The parsed model, scenario and gains of a RunConfig, built lazily.
+
+    With ``config.derived`` (filled once by ``prepare`` in the launcher) a node
+    process takes its joint configuration and the plant's sub-steps from it
+    instead of recomputing the model's extrema and validating every gain: on a
+    slow target (the QEMU guest is ~100x slower) that is minutes per process.
+    """
 
     def __init__(self, config: RunConfig):
         self.config = config
-        self.model = load_model(config.urdf, config.drives)
-        if self.model.n_joints != p.N_AXES:
-            raise ConfigError(f"the bus protocol carries {p.N_AXES} axes; "
-                              f"{self.model.name} has {self.model.n_joints}")
         self.scenario = parse_scenario(config.scenario, p.N_AXES, "run configuration")
-        self.trajectory = self.scenario.trajectory(self.model)
-        self.gains = list(load_gains(config.gains, self.model).gains)
+        self._model = self._trajectory = self._gains = None
+
+    @property
+    def model(self):
+        if self._model is None:
+            self._model = load_model(self.config.urdf, self.config.drives)
+            if self._model.n_joints != p.N_AXES:
+                raise ConfigError(f"the bus protocol carries {p.N_AXES} axes; "
+                                  f"{self._model.name} has {self._model.n_joints}")
+        return self._model
+
+    @property
+    def trajectory(self):
+        if self._trajectory is None:
+            self._trajectory = self.scenario.trajectory(self.model)
+        return self._trajectory
+
+    @property
+    def gains(self):
+        if self._gains is None:
+            validate = self.config.derived is None   # prepare() validated them already
+            self._gains = list(load_gains(self.config.gains, self.model, validate=validate).gains)
+        return self._gains
 
     def friction_compensation(self, axis0: int) -> FrictionCompensation:
         if not self.scenario.friction_compensation:
@@ -107,6 +131,8 @@ class Built:
                                     viscous_nms_per_rad=d.viscous_friction_nms_per_rad)
 
     def joint_config(self, axis: int) -> JointNodeConfig:
+        if self.config.derived is not None:
+            return JointNodeConfig.from_dict(self.config.derived["joints"][axis - 1])
         a = axis - 1
         d = self.model.drives[a]
         c = self.config
@@ -122,7 +148,8 @@ class Built:
     def plant(self) -> FlexibleJointPlant:
         s = self.scenario
         noise = SENSOR_NOISE if s.sensor_noise else {}
-        plant = FlexibleJointPlant(self.model, friction=s.friction,
+        substeps = self.config.derived["plant_substeps"] if self.config.derived else None
+        plant = FlexibleJointPlant(self.model, friction=s.friction, substeps_per_period=substeps,
                                    sensor_model=SensorModel(self.model, seed=s.seed, **noise))
         plant.reset(self.trajectory.sample(0.0))
         return plant
@@ -134,6 +161,22 @@ class Built:
             lo, hi = d.position_limits_rad
             out.append(JointSetup(g, d.motor_torque_limit_nm, (float(lo), float(hi))))
         return out
+
+
+def prepare(config: RunConfig) -> RunConfig:
+    """Validate everything once and store what every node would recompute.
+
+    Raises ConfigError (or a package's own error) for a bad model, scenario or
+    gains file before any process starts.
+    """
+    config = RunConfig.from_json(config.to_json())
+    config.derived = None
+    built = Built(config)
+    built.gains, built.trajectory                    # validates both
+    plant = FlexibleJointPlant(built.model)          # computes the fastest mode once
+    config.derived = {"joints": [built.joint_config(a).to_dict() for a in p.JOINT_NODE_IDS],
+                      "plant_substeps": plant.substeps_for(config.period_s)}
+    return config
 
 
 def bus_time_function(fd: bool = True):

@@ -58,6 +58,20 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_config_from_args(args) -> RunConfig:
+    if getattr(args, "launch_config", None):
+        # a run configuration written by an earlier launch (logs/run_config.json) or by
+        # robot_emu.wiring.prepare: the same run again; bus and pacing flags still apply
+        try:
+            cfg = RunConfig.from_json(Path(args.launch_config).read_text())
+        except (OSError, ValueError, TypeError) as exc:
+            raise ConfigError(f"{args.launch_config}: not a run configuration ({exc})") from exc
+        if args.interface or args.channel or args.port:
+            cfg.bus = bus_config(args.interface, args.channel, args.plant_channel,
+                                 robot_port=args.port).to_dict()
+        if args.pacing:
+            cfg.pacing = args.pacing
+        cfg._reason = f"from {args.launch_config}"
+        return cfg
     scenario = (parse_scenario(read_yaml(args.config, "scenario"), 7, args.config)
                 if args.config else default_scenario(7))
     if args.duration_s is not None:
@@ -98,6 +112,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--only", metavar="NODES",
                    help=f"start only these nodes (comma list of {', '.join(NODE_NAMES)}, 'joints')")
     p.add_argument("--without", metavar="NODES", help="start every node except these")
+    p.add_argument("--run-config", dest="launch_config", metavar="RUN.json",
+                   help="replay a run configuration (an earlier run's logs/run_config.json) "
+                        "instead of the scenario flags")
     p.add_argument("--out", default="out/launch", metavar="DIR",
                    help="trace.npz, summary.txt and the node logs go here")
     p.add_argument("--quiet", action="store_true", help="no live progress")

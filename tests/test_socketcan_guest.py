@@ -1,0 +1,250 @@
+"""The distributed emulator on real SocketCAN, in a QEMU guest (tools/vcan_guest.py).
+
+One guest boot per module runs tests/guest/socketcan_scenario.py: the nine
+processes in lockstep on vcan0/vcan1 while can-utils' candump records both
+buses and cansend/cangen inject bad frames.  The tests here read what came
+back:
+
+- the trace of the move equals, bit for bit, the same run configuration in
+  one process (virtual) and over nine udp_multicast processes on the host;
+- every frame of the candump capture decodes with the codec and with
+  cantools, and every cycle is complete (SYNC, COMMAND, seven STATUS on
+  vcan0; seven SENSORS and seven MOTOR_TORQUE on vcan1);
+- the injected frames were rejected and counted, and the robot stayed safe.
+
+In CI these must run (conftest.require fails instead of skipping).
+"""
+import importlib.util
+import json
+import os
+import random
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from conftest import IN_CI, require
+from robot_bus import protocol as p
+from robot_bus.transport import bus_config
+from robot_emu.closed_loop import Trace
+from robot_emu.launcher import Launcher
+from robot_emu.config import parse_scenario, read_yaml
+from robot_emu.wiring import RunConfig, load_node_traces, merge_traces, prepare, run_in_process, \
+    scenario_to_doc, trace_from_nodes
+
+ROOT = Path(__file__).resolve().parents[1]
+DBC = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
+COMPARED = ("q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm",
+            "q1_rad", "q2_rad", "q1d_rad", "tau_dot_est_nm_per_s", "flags")
+
+
+def _load_tool():
+    spec = importlib.util.spec_from_file_location("vcan_guest", ROOT / "tools" / "vcan_guest.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def guest_run(tmp_path_factory):
+    reuse = os.environ.get("ROBOT_EMU_GUEST_RESULTS")   # a kept earlier run (development only)
+    if reuse and not IN_CI:
+        return Path(reuse)
+    vg = _load_tool()
+    ok, reason = vg.guest_available(prepare_if_missing=True)
+    require(ok, reason)
+    out = tmp_path_factory.mktemp("guest")
+    scenario = parse_scenario(read_yaml(ROOT / "tests" / "guest" / "short_move.yaml", "scenario"),
+                              p.N_AXES, "short_move.yaml")
+    cfg = prepare(RunConfig(scenario=scenario_to_doc(scenario),
+                            bus=bus_config("socketcan").to_dict(), pacing="lockstep",
+                            timeout_s=30.0, startup_timeout_s=900.0))
+    run_config = out / "run_config.prepared.json"
+    run_config.write_text(cfg.to_json())
+    t0 = time.monotonic()
+    result = vg.run_in_guest([sys.executable, str(ROOT / "tests" / "guest" / "socketcan_scenario.py")],
+                             timeout_s=1800, cwd=str(ROOT), keep_logs=out,
+                             env={"GUEST_RUN_CONFIG": str(run_config)})
+    (out / "guest.stdout").write_text(result.stdout)
+    (out / "guest.stderr").write_text(result.stderr)
+    print(f"guest run: {time.monotonic() - t0:.0f} s (boot {result.boot_s:.1f} s)")
+    launch_err = (out / "launch.stderr").read_text() if (out / "launch.stderr").exists() else ""
+    assert result.returncode == 0, (f"guest scenario exited {result.returncode}\n"
+                                    f"{result.stderr[-3000:]}\nlaunch:\n{launch_err[-3000:]}")
+    return out
+
+
+def run_config_of(guest_dir: Path) -> RunConfig:
+    return RunConfig.from_json((guest_dir / "run_config.json").read_text())
+
+
+def assert_identical(a: Trace, b: Trace, what: str) -> None:
+    assert a.n_cycles == b.n_cycles, what
+    for name in COMPARED:
+        x, y = a[name], b[name]
+        assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), \
+            f"{what}: {name} differs first at cycle {np.argwhere(x != y)[0][0]}"
+
+
+def test_socketcan_lockstep_tracks_the_move_on_all_axes(guest_run):
+    cfg = run_config_of(guest_run)
+    assert cfg.bus["interface"] == "socketcan" and cfg.pacing == "lockstep"
+    trace = Trace.load(guest_run / "trace.npz")
+    assert trace.n_cycles == cfg.n_cycles
+    q2, q2d = trace["q2_rad"], trace["q2d_rad"]
+    move = q2d[-1] - q2d[0]
+    assert np.all(np.abs(move) > np.radians(2.5))                      # every axis was moved
+    went = (q2[-1] - q2[0]) / move
+    assert np.all(went > 0.7), went                                    # and followed (0.35 s
+    assert np.all(np.abs(q2[-1] - q2d[-1]) < 0.3 * np.abs(move))      # of 3-10 Hz joints)
+    reports = json.loads((guest_run / "reports.json").read_text())
+    assert all(r["exit_code"] == 0 for r in reports.values()), reports
+
+
+def test_socketcan_trace_matches_one_process_and_udp_multicast(guest_run, tmp_path):
+    guest = Trace.load(guest_run / "trace.npz")
+    cfg = run_config_of(guest_run)
+    local = RunConfig.from_json(cfg.to_json())
+    local.bus = bus_config("virtual").to_dict()
+    local.trace_dir = None
+    reports, nodes = run_in_process(local)
+    assert_identical(guest, trace_from_nodes(nodes, local.period_s), "socketcan vs virtual")
+    udp = RunConfig.from_json(cfg.to_json())
+    udp.bus = bus_config("udp_multicast",
+                         robot_port=random.Random().randrange(40000, 60000, 2)).to_dict()
+    udp.timeout_s = 2.0
+    udp.trace_dir = str(tmp_path / "nodes")
+    launcher = Launcher(udp, run_dir=tmp_path / "logs")
+    launcher.start()
+    result = launcher.wait(max_wall_s=300)
+    assert result.ok, result.failures
+    assert_identical(guest, merge_traces(*load_node_traces(udp.trace_dir), udp.period_s),
+                     "socketcan vs udp_multicast")
+
+
+def read_capture(path: Path) -> list[can.Message]:
+    return list(can.LogReader(str(path)))
+
+
+INJECTED_UNKNOWN = {0x123, 0x7F0}
+
+
+def codec_fields(kind, value) -> dict:
+    """The codec's physical values under the DBC's signal names."""
+    n = kind.name
+    if n == "SYNC":
+        return {"cycle": value}
+    if n == "COMMAND":
+        d = {"cycle16": value.cycle16, "mode": int(value.mode)}
+        for a in p.JOINT_NODE_IDS:
+            d[f"q2d_{a}"] = value.q2d_rad[a - 1]
+            d[f"gravity_{a}"] = value.gravity_nm[a - 1]
+            d[f"enable_{a}"] = int(value.enabled(a))
+        return d
+    if n == "STATUS":
+        return {"cycle16": value.cycle16, "state": int(value.state), "flags": value.flags,
+                "q2": value.q2_rad, "tau": value.tau_nm, "tau_m": value.tau_m_nm}
+    if n == "SENSORS":
+        return {"cycle16": value.cycle16, "q1": value.q1_rad, "q2": value.q2_rad,
+                "tau": value.tau_nm}
+    if n == "MOTOR_TORQUE":
+        return {"cycle16": value.cycle16, "flags": value.flags, "tau_m": value.tau_m_nm,
+                "brake": int(value.brake)}
+    return {}
+
+
+def test_every_captured_frame_decodes_with_the_codec_and_cantools(guest_run):
+    cantools = pytest.importorskip("cantools")
+    db = cantools.database.load_file(str(DBC))
+    frames = read_capture(guest_run / "vcan0.log") + read_capture(guest_run / "vcan1.log")
+    assert len(frames) > 16 * run_config_of(guest_run).n_cycles
+    undecodable = []
+    checked = defaultdict(int)
+    for msg in frames:
+        data = bytes(msg.data)
+        try:
+            kind, value = p.decode(msg.arbitration_id, data)
+        except p.ProtocolError:
+            undecodable.append((msg.arbitration_id, len(data)))
+            continue
+        decoded = db.decode_message(msg.arbitration_id, data, decode_choices=False)
+        for name, expected in codec_fields(kind, value).items():
+            assert decoded[name] == expected, (kind.name, name, decoded[name], expected)
+        if kind.fd:
+            assert msg.is_fd and msg.bitrate_switch, msg
+        checked[kind.name] += 1
+    assert {"SYNC", "COMMAND", "STATUS", "SENSORS", "MOTOR_TORQUE", "HEARTBEAT", "NMT",
+            "SDO_REQUEST", "SDO_RESPONSE"} <= set(checked), checked
+    # exactly the injected frames do not decode: 0x123, 5 x 0x7F0, 1+3 short COMMANDs,
+    # one short STATUS (the out-of-range COMMAND decodes: its values are refused later)
+    assert sorted(undecodable) == sorted([(0x123, 4)] + [(0x7F0, 8)] * 5 + [(0x200, 3)]
+                                         + [(0x200, 5)] * 3 + [(0x181, 1)]), undecodable
+
+
+def test_capture_has_complete_cycles(guest_run):
+    cfg = run_config_of(guest_run)
+    robot = [m for m in read_capture(guest_run / "vcan0.log")]
+    plant = [m for m in read_capture(guest_run / "vcan1.log")]
+    per_cycle = defaultdict(list)
+    sync_cycles = []
+    hostile = []
+    current = None
+    for m in robot:
+        try:
+            kind, value = p.decode(m.arbitration_id, bytes(m.data))
+        except p.ProtocolError:
+            continue
+        if kind.name == "SYNC":
+            current = value
+            sync_cycles.append(value)
+            per_cycle[current].append("SYNC")
+        elif kind.name == "COMMAND" and current is not None:
+            if max(abs(q) for q in value.q2d_rad) > 100:    # the injected out-of-range one
+                hostile.append(value)
+                continue
+            assert value.cycle16 == p.cycle16(current)
+            per_cycle[current].append("COMMAND")
+        elif kind.name == "STATUS" and current is not None:
+            assert value.cycle16 == p.cycle16(current), "STATUS of another cycle"
+            per_cycle[current].append(f"STATUS{kind.node_id}")
+    assert len(hostile) == 1
+    assert sync_cycles == list(range(cfg.n_cycles))             # consecutive, none lost
+    expected = ["SYNC", "COMMAND"] + [f"STATUS{a}" for a in p.JOINT_NODE_IDS]
+    for k in sync_cycles:
+        got = per_cycle[k]
+        assert got[:2] == ["SYNC", "COMMAND"], (k, got)
+        assert sorted(got) == sorted(expected), (k, got)
+    counts = defaultdict(int)
+    for m in plant:
+        kind, value = p.decode(m.arbitration_id, bytes(m.data))
+        counts[kind.name] += 1
+    assert counts["SENSORS"] == 7 * cfg.n_cycles
+    assert counts["MOTOR_TORQUE"] >= 7 * cfg.n_cycles
+
+
+def test_injected_frames_are_rejected_counted_and_the_robot_stays_safe(guest_run):
+    injected = (guest_run / "injected.txt").read_text().splitlines()
+    assert len(injected) == 6
+    reports = json.loads((guest_run / "reports.json").read_text())
+    ctrl = reports["robot-controller"]["rejected_by_reason"]
+    assert ctrl.get("unknown COB-ID", 0) == 1 + 5, ctrl          # 0x123 and five 0x7F0
+    assert ctrl.get("STATUS length", 0) == 1, ctrl
+    # on socketcan the master sees no echo of its own frames: the injected COMMANDs
+    # (three cangen, two cansend) are counted as coming from another master
+    assert ctrl.get("COMMAND from another master", 0) == 5, ctrl
+    for a in p.JOINT_NODE_IDS:
+        j = reports[f"joint-{a}"]["rejected_by_reason"]
+        assert j.get("COMMAND length", 0) == 1 + 3, j              # cansend + cangen x3
+        assert j.get("set-point out of range", 0) == 1, j
+    # safe: nobody faulted, every joint stayed OPERATIONAL to the end (STATUS in the trace)
+    ctrl_trace = np.load(guest_run / "robot-controller.npz") \
+        if (guest_run / "robot-controller.npz").exists() else None
+    if ctrl_trace is not None:
+        assert (ctrl_trace["status_state"] == int(p.JointState.OPERATIONAL)).all()
+    assert reports["robot-controller"]["failure"] is None
+    assert all(reports[f"joint-{a}"]["state"] == "STOPPED" for a in p.JOINT_NODE_IDS)
