@@ -220,7 +220,7 @@ class ControllerNode(Node):
         self._expected = set(p.JOINT_NODE_IDS)
         self._t0_ns = now_ns
         self._bus_time_s = 0.0      # the load is of the cyclic phase, not of start-up SDO
-        self._next_sync_ns = now_ns
+        self._next_sync_ns = now_ns + int(self.config.period_s * 1e9)   # cycle 0 goes now
         self._next_progress_ns = now_ns
         self._send_cycle(now_ns)
 

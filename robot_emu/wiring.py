@@ -247,6 +247,17 @@ def run_in_process(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
     return {n: node.report() for n, node in nodes.items()}, nodes
 
 
+def simulate_realtime(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
+                      cost_ns=lambda name: 20_000, max_sim_s: float = 60.0) -> tuple[dict, dict]:
+    """All nodes on simulated CAN FD buses in simulated time (robot_bus.simulation)."""
+    from robot_bus.simulation import SimulatedBus
+    built = Built(config)
+    nodes = {n: build_node(n, built, record=True) for n in names}
+    sim = SimulatedBus(list(nodes.values()), cost_ns=cost_ns, bus_time_s=bus_time_function())
+    sim.run(max_sim_s)
+    return {n: node.report() for n, node in nodes.items()}, nodes
+
+
 def node_trace_arrays(node) -> dict[str, np.ndarray]:
     return {k: np.asarray(v) for k, v in node.trace.items()}
 

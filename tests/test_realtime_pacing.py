@@ -1,0 +1,91 @@
+"""Real-time pacing, deterministically: the nine nodes on simulated CAN FD
+buses in simulated time (robot_bus.simulation).  Each node is a processor
+that spends a given time per frame; the robot bus carries one frame at a time
+for its worst-case bit time.  This checks the pacing logic (absolute SYNC
+deadlines, late and missed frames, success rates, timeouts) independently of
+how loaded the test machine is; tools/bench_bus.py measures the real thing.
+"""
+import numpy as np
+import pytest
+
+from robot_bus import protocol as p
+from robot_bus.bustime import robot_bus_budget
+from robot_emu.wiring import RunConfig, run_in_process, simulate_realtime, trace_from_nodes
+
+COMPARED = ("q2d_rad", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm", "q2_rad", "flags")
+FAST_NS = 20_000          # 20 µs per frame: a DSP that keeps up
+
+
+def config(duration_s=0.2) -> RunConfig:
+    cfg = RunConfig(pacing="realtime", timeout_s=0.02)
+    cfg.scenario["duration_s"] = duration_s
+    cfg.scenario["moves"][0]["start_s"] = 0.02
+    return cfg
+
+
+@pytest.fixture(scope="module")
+def on_time():
+    return simulate_realtime(config(), cost_ns=lambda name: FAST_NS)
+
+
+def test_sync_is_sent_on_absolute_1ms_deadlines_and_nothing_is_late(on_time):
+    reports, nodes = on_time
+    ctrl = nodes["robot-controller"]
+    spacing = np.diff(np.array(ctrl._cycle_wall_ns))
+    assert spacing.size == 199 and np.all(spacing == 1_000_000)
+    for name, r in reports.items():
+        assert r["exit_code"] == 0 and r["cycles"] == 200, (name, r)
+        assert r["late_frames"] == 0 and r["missed_cycles"] == 0 and r["success_rate"] == 1.0
+    # the load the controller measured is the worst-case model of docs/protocol.md
+    assert reports["robot-controller"]["bus_load"] == pytest.approx(
+        robot_bus_budget().load_fraction, abs=1e-9)
+
+
+def test_real_time_with_every_frame_on_time_computes_what_lockstep_computes(on_time):
+    cfg = config()
+    cfg.pacing = "lockstep"
+    lock = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
+    rt = trace_from_nodes(on_time[1], cfg.period_s)
+    for name in COMPARED:
+        assert np.array_equal(rt[name], lock[name]), name
+
+
+def test_one_late_status_is_counted_and_forgiven():
+    calls = {"n": 0}
+
+    def cost(name):            # joint 3 stalls once for 2.5 ms, around cycle 100
+        if name == "joint-3":
+            calls["n"] += 1
+            if calls["n"] == 260:
+                return 2_500_000
+        return FAST_NS
+    reports, nodes = simulate_realtime(config(), cost_ns=cost)
+    ctrl = reports["robot-controller"]
+    assert ctrl["exit_code"] == 0, ctrl["failure"]
+    # 2.5 ms of stall plus working off the queued frames: a handful of cycles
+    assert 2 <= ctrl["missed_cycles"] <= 6 and ctrl["late_frames"] >= 1
+    assert reports["plant"]["late_frames"] >= 1            # its MOTOR_TORQUE came late too
+    window = nodes["robot-controller"].window
+    assert window.consecutive_misses == 0                 # recovered
+
+
+def test_a_joint_that_falls_silent_is_detected_within_ten_cycles():
+    calls = {"n": 0}
+
+    def cost(name):            # joint 5 hangs from its ~100th frame on
+        if name == "joint-5":
+            calls["n"] += 1
+            if calls["n"] >= 200:
+                return 10_000_000_000
+        return FAST_NS
+    reports, nodes = simulate_realtime(config(0.3), cost_ns=cost, max_sim_s=5.0)
+    ctrl = reports["robot-controller"]
+    assert ctrl["exit_code"] == 3 and "joint-5" in ctrl["failure"], ctrl
+    trace = nodes["robot-controller"].trace
+    status = np.array(trace["status_state"])
+    last_seen = np.max(np.nonzero(~np.isnan(status[:, 4]))[0])
+    fault_cycle = len(trace["cycle"]) - 1 - round(0.1 / 1e-3)     # then 0.1 s of HOLD
+    assert 10 <= fault_cycle - last_seen <= 12
+    held = status[-20:, [0, 1, 2, 3, 5, 6]]
+    assert np.all(held == int(p.JointState.HOLD))          # the others hold
+    assert reports["plant"]["brakes"][4] == 1              # joint 5's brake is engaged
