@@ -230,6 +230,10 @@ class JointDspNode(Node):
                 self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full,
                           p.SENSORS_BASE + self.axis, now_ns)
                 return
+            if self._sensors is not None:   # the previous cycle never got its COMMAND:
+                self.counters.late_frames += 1   # run it now, still as that cycle
+                old, self._sensors = self._sensors, None
+                self._run(old, None, now_ns, on_time=False)
             if d > 1:
                 self.counters.missed_cycles += d - 1
             self._cycle_full += d
@@ -237,10 +241,6 @@ class JointDspNode(Node):
             self._cycle_full = sensors.cycle16
         self._last_sensor_cycle = sensors.cycle16
         self._last_sensors_ns = now_ns
-        if self._sensors is not None:   # the previous cycle never got its COMMAND
-            self.counters.late_frames += 1
-            old, self._sensors = self._sensors, None
-            self._run(old, None, now_ns, on_time=False)
         command = self._commands.pop(sensors.cycle16, None)
         if command is not None:
             self._run(sensors, command, now_ns, on_time=True)
@@ -339,6 +339,8 @@ class JointDspNode(Node):
             self.nmt_state = p.NmtState.STOPPED
             self._started = False
             self.send_brake(now_ns)
+            self.send("robot", p.HEARTBEAT_BASE + self.node_id,
+                      p.encode_heartbeat(p.NmtState.STOPPED))
             if self.config.exit_on_stop:
                 self.done = True
         elif command == p.NmtCommand.PRE_OPERATIONAL:

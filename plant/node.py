@@ -205,6 +205,10 @@ class PlantNode(Node):
             self.counters.reject("MOTOR_TORQUE stale")
             return
         if self._torque[a] is not None:
+            if torque.brake:           # a joint going to its safe state mid-cycle
+                self.brakes[a] = True
+                self.plant.set_brakes(self.brakes)
+                return
             self.counters.reject("MOTOR_TORQUE duplicate")
             return
         self._torque[a] = torque

@@ -13,7 +13,9 @@ never touches a bus.  Two runners move frames:
 from __future__ import annotations
 
 import collections
+import os
 import select
+import sys
 import signal
 import time
 from dataclasses import dataclass, field
@@ -157,7 +159,13 @@ def _flush(node: Node, buses: Mapping[str, can.BusABC]) -> None:
     node.outbox.clear()
 
 
+_FRAME_LOG = os.environ.get("ROBOT_EMU_FRAME_LOG") == "1"
+
+
 def _deliver(node: Node, role: str, msg: can.Message, now_ns: int) -> None:
+    if _FRAME_LOG:
+        print(f"{now_ns} rx {role} 0x{msg.arbitration_id:03x} {bytes(msg.data[:4]).hex()}",
+              file=sys.stderr)
     if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
         node.counters.reject("not a standard data frame")
         return

@@ -170,7 +170,7 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
     elif endpoint.interface == "socketcan":
         kwargs["receive_own_messages"] = receive_own_messages
     try:
-        return can.Bus(interface=endpoint.interface, channel=endpoint.channel, **kwargs)
+        bus = can.Bus(interface=endpoint.interface, channel=endpoint.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
         hint = ""
         if endpoint.interface == "socketcan":
@@ -179,6 +179,30 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
                     f"mtu 72 up`; this host's kernel may have no SocketCAN at all: use "
                     f"--interface udp_multicast or tools/vcan_guest.py)")
         raise TransportError(f"cannot open {endpoint.describe()}: {exc}{hint}") from exc
+    if endpoint.interface == "udp_multicast":
+        _enlarge_receive_buffer(bus)
+    return bus
+
+
+UDP_RECEIVE_BUFFER_BYTES = 8 << 20
+
+
+def _enlarge_receive_buffer(bus) -> None:
+    """Every udp_multicast node receives every frame; the default ~200 kB socket
+    buffer (~250 datagrams) overflows when a node is busy for ~10 ms (a gain
+    validation, a loaded host) and frames are lost.  8 MB holds seconds of traffic."""
+    import socket
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if option is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, option, UDP_RECEIVE_BUFFER_BYTES)
+            return
+        except OSError:
+            continue
 
 
 def with_ports(config: BusConfig, robot_port: int) -> BusConfig:

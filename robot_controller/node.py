@@ -119,6 +119,7 @@ class ControllerNode(Node):
         self._q2d_wire = np.zeros(p.N_AXES)
         self._hold_until_cycle: int | None = None
         self._expected: set[int] = set(p.JOINT_NODE_IDS)
+        self._seen_operational: set[int] = set()
         self.emcy_received: list[dict] = []
         self.record = record
         self.trace: dict[str, list] = {k: [] for k in (
@@ -293,8 +294,14 @@ class ControllerNode(Node):
                             f"({self.config.missing_cycles_to_fault} cycles without STATUS)",
                             now_ns, silent)
             else:
+                for a, s in self.status.items():
+                    if s.state == p.JointState.OPERATIONAL:
+                        self._seen_operational.add(a)
+                # a joint that has not tracked yet (real time: COMMAND(0) came after its
+                # grace) is still starting; only one that was OPERATIONAL can leave it
                 left = [(a, s.state) for a, s in sorted(self.status.items())
-                        if s.state != p.JointState.OPERATIONAL]
+                        if s.state != p.JointState.OPERATIONAL and (
+                            a in self._seen_operational or self.cycle >= 100)]
                 if left:
                     self._fault(f"{node_name(left[0][0])} left OPERATIONAL: {left[0][1].name}",
                                 now_ns, [])

@@ -117,13 +117,18 @@ class Launcher:
         # joints and plant first: the controller waits for their heartbeats anyway
         order = [n for n in self.names if n != "robot-controller"] + \
                 [n for n in self.names if n == "robot-controller"]
+        env = dict(os.environ if self.env is None else self.env)
+        # nine processes on a few cores: BLAS thread pools only fight each other
+        # (scipy's expm on 8x8 matrices took 400x longer with the default pool)
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            env.setdefault(var, "1")
         for name in order:
             err = self.run_dir / f"{name}.stderr.log"
             popen = subprocess.Popen(
                 [self.python, "-m", "robot_emu", "node", name, "--run-config", str(config_path),
                  "--json"],
                 stdout=subprocess.PIPE, stderr=err.open("wb"), stdin=subprocess.DEVNULL,
-                preexec_fn=_die_with_parent, env=self.env)
+                preexec_fn=_die_with_parent, env=env)
             os.set_blocking(popen.stdout.fileno(), False)
             self.procs[name] = NodeProcess(name, popen, err)
 

@@ -256,3 +256,54 @@ def test_launch_cli_runs_and_reports_then_ctrl_c_stops_everything(tmp_path):
     assert "interrupted" in err_text
     time.sleep(0.5)
     assert no_process_mentions(str(tmp_path / "hold")) == []
+
+
+def test_when_the_controller_dies_the_joints_hold_then_brake_and_the_plant_brakes(tmp_path):
+    cfg = udp_config(30.0, timeout_s=0.5)
+    launcher = Launcher(cfg, run_dir=tmp_path / "logs")
+    launcher.start()
+
+    def on_line(name, msg):
+        if msg.get("type") == "progress" and msg["cycle"] > 100 and \
+                launcher.procs["robot-controller"].popen.poll() is None:
+            launcher.kill("robot-controller")
+    result = launcher.wait(on_line, max_wall_s=240)
+    assert any("robot-controller was killed by SIGKILL" in f for f in result.failures), \
+        result.failures
+    plant = result.reports["plant"]
+    assert "SYNC" in plant["failure"] and plant["brakes"] == [1] * 7, plant
+    for a in range(1, 8):
+        r = result.reports[f"joint-{a}"]
+        assert r["failure"] in ("COMMAND (robot controller) fell silent",
+                                "sensors (plant) fell silent"), r
+        assert any(e.startswith("0x8130") for e in r["emcy_sent"]), r
+    assert no_process_mentions(str(tmp_path)) == []
+
+
+def test_a_node_started_by_hand_takes_the_place_of_one_left_out(tmp_path):
+    """HIL: --without joint-3, and 'your' joint 3 (here: robot-emu node) joins the bus."""
+    cfg = udp_config(0.3)
+    cfg.trace_dir = str(tmp_path / "nodes")
+    names = [n for n in NODE_NAMES if n != "joint-3"]
+    launcher = Launcher(cfg, names, run_dir=tmp_path / "logs")
+    launcher.start()
+    own = subprocess.Popen([sys.executable, "-m", "robot_emu", "node", "joint-3", "--run-config",
+                            str(tmp_path / "logs" / "run_config.json"), "--json"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    result = launcher.wait(max_wall_s=240)
+    out, err = own.communicate(timeout=60)
+    assert own.returncode == 0, err
+    assert result.ok, result.failures
+    assert '"axis": 3' in out and '"state": "STOPPED"' in out
+    trace = merge_traces(*load_node_traces(cfg.trace_dir), cfg.period_s)
+    assert_identical(trace, reference_trace(cfg))
+
+
+def test_bus_config_takes_python_cans_environment_and_says_why():
+    cfg = bus_config(environ={"CAN_INTERFACE": "virtual", "CAN_CHANNEL": "mybus"})
+    assert cfg.robot.interface == "virtual" and cfg.robot.channel == "mybus"
+    assert "CAN_INTERFACE" in cfg.reason
+    udp = bus_config("udp_multicast", robot_port=47000, environ={})
+    assert (udp.robot.port, udp.plant.port) == (47000, 47001) and "hop_limit=0" in udp.reason
+    with pytest.raises(Exception, match="not supported"):
+        bus_config("pcan", environ={})
