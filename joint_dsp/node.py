@@ -88,6 +88,7 @@ class JointDspNode(Node):
         self.torque_limit_nm = config.motor_torque_rating_nm
         self.position_min_rad, self.position_max_rad = config.position_limits_rad
         self.law: JointLaw | None = None
+        self._pending_config: LawConfig | None = None
         self._started = False                  # NMT START seen
         self._commands: dict[int, p.Command] = {}   # cycle16 -> command not yet used
         self._sensors: p.SensorsFrame | None = None  # waiting for its COMMAND
@@ -182,6 +183,9 @@ class JointDspNode(Node):
             self.counters.reject("unexpected COB-ID")
 
     def _on_command(self, data: bytes, now_ns: int) -> None:
+        if self._pending_config is not None:    # committed gains take effect from here
+            self.law.set_config(self._pending_config)
+            self._pending_config = None
         try:
             command = p.decode_command(data)
         except p.FrameLengthError:
@@ -471,20 +475,26 @@ class JointDspNode(Node):
         return abort
 
     def _apply_law(self) -> int | None:
-        cfg = LawConfig(gains=self.gains, stiffness_nm_per_rad=self.config.stiffness_nm_per_rad,
-                        motor_torque_limit_nm=self.torque_limit_nm,
-                        friction_compensation=self.config.friction_compensation,
-                        derivative_filter_s=self.config.derivative_filter_s,
-                        period_s=self.config.period_s)
+        """Check the new law configuration now; a running joint switches to it with the
+        next COMMAND (robot-bus order), so the switch cycle does not depend on timing."""
+        cfg = self._law_config()
         try:
             if self.law is None:
                 self.law = JointLaw(cfg, self.config.variant)
             else:
-                self.law.set_config(cfg)
+                JointLaw(cfg, self.config.variant)      # validates; raises on refusal
+                self._pending_config = cfg
         except JointDspError as exc:
             self.failure = f"gains refused by the kernel: {exc}"
             return p.SdoAbort.VALUE_RANGE
         return None
+
+    def _law_config(self) -> LawConfig:
+        return LawConfig(gains=self.gains, stiffness_nm_per_rad=self.config.stiffness_nm_per_rad,
+                        motor_torque_limit_nm=self.torque_limit_nm,
+                        friction_compensation=self.config.friction_compensation,
+                        derivative_filter_s=self.config.derivative_filter_s,
+                        period_s=self.config.period_s)
 
     def report(self) -> dict:
         r = super().report()

@@ -35,9 +35,11 @@ EXIT_OK = 0
 EXIT_FAULT = 3
 EXIT_CONFIG = 4
 # EMCY codes that are only reports about rejected frames: counted, not a fault.
+# PARAMETER_REFUSED: the SDO abort that follows it says what happens (start-up: an error;
+# while running: the joint keeps its gains).
 INFORMATIONAL_EMCY = {p.EmcyCode.FRAME_LENGTH, p.EmcyCode.FRAME_RANGE, p.EmcyCode.FRAME_STALE,
                       p.EmcyCode.SETPOINT_OUT_OF_RANGE, p.EmcyCode.TORQUE_SATURATED,
-                      p.EmcyCode.NO_ERROR}
+                      p.EmcyCode.NO_ERROR, p.EmcyCode.PARAMETER_REFUSED}
 
 
 def node_name(node_id: int) -> str:
@@ -94,8 +96,13 @@ class ControllerNode(Node):
     def __init__(self, central: CentralTerms, trajectory: Trajectory,
                  setups: Sequence[JointSetup], config: ControllerConfig = ControllerConfig(),
                  progress: Callable[[dict], None] | None = None, record: bool = False,
-                 bus_time_of: Callable[[int, bool], float] | None = None):
+                 bus_time_of: Callable[[int, bool], float] | None = None,
+                 gain_changes: Sequence[tuple[float, int, JointGains]] = ()):
         super().__init__()
+        # (time_s, axis, gains): uploads requested while running
+        self._gain_changes = sorted(gain_changes, key=lambda c: c[0])
+        self.gain_requests: list[dict] = []
+        self._sdo_ready: set[int] = set()
         if len(setups) != p.N_AXES:
             raise p.RobotBusError(f"need a JointSetup for each of {p.N_AXES} axes, got {len(setups)}")
         self.central = central
@@ -207,6 +214,11 @@ class ControllerNode(Node):
 
     def _send_next_sdo(self, node: int, now_ns: int) -> None:
         queue = self._sdo_queue[node]
+        if queue and self.phase in ("run", "hold"):
+            # while cycling, SDO requests go out just before SYNC (one step per joint and
+            # cycle) so a gain change lands on the same cycle in every run (lockstep)
+            self._sdo_ready.add(node)
+            return
         if queue:
             obj, value = queue[0]
             self.send("robot", p.SDO_REQUEST_BASE + node, p.encode_sdo_download(obj, value))
@@ -236,6 +248,14 @@ class ControllerNode(Node):
             return
         self.cycle = k
         self.status = {}
+        while (self.phase == "run" and self._gain_changes
+               and self._gain_changes[0][0] <= k * c.period_s + 1e-12):
+            _, axis, gains = self._gain_changes.pop(0)
+            self.request_gains(axis, gains, now_ns)
+        for axis in sorted(self._sdo_ready):
+            obj, value = self._sdo_queue[axis][0]
+            self.send("robot", p.SDO_REQUEST_BASE + axis, p.encode_sdo_download(obj, value))
+        self._sdo_ready.clear()
         if self.phase == "run":
             mode = p.CommandMode.TRACK
             self._q2d = self.trajectory.sample(k * c.period_s)
@@ -401,6 +421,32 @@ class ControllerNode(Node):
             if not self.done:
                 self._send_cycle(now_ns)
 
+    def request_gains(self, axis: int, gains: JointGains, now_ns: int) -> None:
+        """Upload new gains to joint ``axis`` while running (on request).
+
+        Staged over SDO and applied by the joint at its commit, atomically, or
+        refused (stability conditions) while it keeps its gains; the outcome goes
+        to ``gain_requests`` and the report.  Cycles go on meanwhile.
+        """
+        o = p.JOINT_OBJECT_BY_NAME
+        writes = [(o["kp_nm_per_rad"], gains.kp_nm_per_rad), (o["kd_nms_per_rad"], gains.kd_nms_per_rad),
+                  (o["kt_nm_per_rad"], gains.kt_nm_per_rad), (o["ks_nms_per_rad"], gains.ks_nms_per_rad),
+                  (o["commit_gains"], 1)]
+        queue = self._sdo_queue.setdefault(axis, [])
+        idle = not queue
+        queue.extend(writes)
+        self.gain_requests.append({"axis": axis, "gains": vars(wire_gains(gains)).copy(),
+                                   "requested_cycle": self.cycle, "result": None})
+        if idle:
+            self._send_next_sdo(axis, now_ns)
+
+    def _gain_request_done(self, axis: int, result: str) -> None:
+        for r in self.gain_requests:
+            if r["axis"] == axis and r["result"] is None:
+                r["result"] = result
+                r["done_cycle"] = self.cycle
+                return
+
     def _on_sdo_response(self, node: int, frame: p.SdoFrame, now_ns: int) -> None:
         queue = self._sdo_queue.get(node)
         if not queue:
@@ -413,10 +459,22 @@ class ControllerNode(Node):
         if frame.is_abort:
             why = [e for e in self.emcy_received if e["node"] == node_name(node)]
             extra = f"; its EMCY: {why[-1]['text']}" if why else ""
-            self._config_error(f"{node_name(node)} refused {obj.name} = {value}: "
-                               f"{p.abort_name(frame.abort_code)} (0x{frame.abort_code:08x}){extra}")
+            message = (f"{node_name(node)} refused {obj.name} = {value}: "
+                       f"{p.abort_name(frame.abort_code)} (0x{frame.abort_code:08x}){extra}")
+            if self.phase in ("run", "hold"):
+                # a request while running: drop the rest of it; the joint kept its gains
+                while queue and queue[0][0].name != "commit_gains":
+                    queue.pop(0)
+                if queue:
+                    queue.pop(0)
+                self._gain_request_done(node, "refused: " + message)
+                self._send_next_sdo(node, now_ns)
+                return
+            self._config_error(message)
             return
         queue.pop(0)
+        if obj.name == "commit_gains" and self.phase in ("run", "hold"):
+            self._gain_request_done(node, "applied")
         self._send_next_sdo(node, now_ns)
 
     def _on_emcy(self, node: int, e: p.Emergency, now_ns: int) -> None:
@@ -438,6 +496,7 @@ class ControllerNode(Node):
         r = super().report()
         walls = np.diff(np.array(self._cycle_wall_ns, dtype=np.int64)) / 1e3
         r.update(cycles_sent=self.cycle + 1 if self.cycle >= 0 else 0, phase=self.phase,
+                 gain_requests=self.gain_requests,
                  emcy_received=self.emcy_received, foreign_master_frames=self.foreign_master_frames,
                  bus_load=(self._bus_time_s / (self._bus_time_cycles * self.config.period_s)
                            if self._bus_time_cycles else 0.0),

@@ -166,7 +166,9 @@ class Scenario:
 
 
 SCENARIO_KEYS = {"initial_q2_deg", "moves", "duration_s", "variant", "friction",
-                 "friction_compensation", "sensor_noise", "seed"}
+                 "friction_compensation", "sensor_noise", "seed", "gain_changes"}
+GAIN_CHANGE_KEYS = {"at_s", "axis", "kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad",
+                    "ks_nms_per_rad"}
 MOVE_KEYS = {"kind", "axes", "target_deg", "start_s", "duration_s"}
 
 
@@ -208,7 +210,18 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
         if key in doc and not isinstance(doc[key], bool):
             raise ConfigError(f"{source}: {key} = {doc[key]!r}: must be true or false")
         flags[key] = doc.get(key, Scenario.__dataclass_fields__[key].default)
-    return Scenario(initial_q2_rad=initial_rad, moves=moves,
+    changes = []
+    for i, ch in enumerate(doc.get("gain_changes", []) or []):
+        where = f"{source}: gain_changes[{i}]"
+        if not isinstance(ch, dict) or set(ch) != GAIN_CHANGE_KEYS:
+            raise ConfigError(f"{where}: a gain change is a mapping with exactly the keys "
+                              f"{sorted(GAIN_CHANGE_KEYS)} (the robot controller uploads it "
+                              f"over SDO at at_s)")
+        axis = _axis_list([ch["axis"]], n_axes, where)[0]
+        changes.append({"at_s": _number(ch["at_s"], f"{where}: at_s"), "axis": axis + 1,
+                        **{k: _number(ch[k], f"{where}: {k}") for k in GAIN_CHANGE_KEYS
+                           if k.endswith("_per_rad")}})
+    return Scenario(initial_q2_rad=initial_rad, moves=moves, extra={"gain_changes": changes},
                     duration_s=_number(doc.get("duration_s", 3.0), f"{source}: duration_s",
                                        positive=True),
                     variant=variant, seed=int(doc.get("seed", 0)), **flags)

@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from joint_dsp.gains import JointGains
 from joint_dsp.kernel import FrictionCompensation
 from joint_dsp.node import JointDspNode, JointNodeConfig
 from plant import FlexibleJointPlant, SensorModel
@@ -41,7 +42,7 @@ def scenario_to_doc(s: Scenario) -> dict:
                        "start_s": m.start_s, "duration_s": m.duration_s} for m in s.moves],
             "duration_s": s.duration_s, "variant": s.variant, "friction": s.friction,
             "friction_compensation": s.friction_compensation, "sensor_noise": s.sensor_noise,
-            "seed": s.seed}
+            "seed": s.seed, "gain_changes": list(s.extra.get("gain_changes", []))}
 
 
 @dataclass
@@ -201,8 +202,13 @@ def build_node(name: str, built: Built, record: bool = False, progress=None):
                                timeout_s=c.timeout_s, startup_timeout_s=c.startup_timeout_s,
                                hold_after_fault_s=c.hold_after_fault_s,
                                progress_interval_s=c.progress_interval_s)
+        changes = [(ch["at_s"], ch["axis"],
+                    JointGains(ch["kp_nm_per_rad"], ch["kd_nms_per_rad"], ch["kt_nm_per_rad"],
+                               ch["ks_nms_per_rad"]))
+                   for ch in built.scenario.extra.get("gain_changes", [])]
         node = ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
-                              progress=progress, record=record, bus_time_of=bus_time_function())
+                              progress=progress, record=record, bus_time_of=bus_time_function(),
+                              gain_changes=changes)
         node.own_frames_echo = c.bus_config.robot.interface == "udp_multicast"
         return node
     if name == "plant":

@@ -307,3 +307,35 @@ def test_bus_config_takes_python_cans_environment_and_says_why():
     assert (udp.robot.port, udp.plant.port) == (47000, 47001) and "hop_limit=0" in udp.reason
     with pytest.raises(Exception, match="not supported"):
         bus_config("pcan", environ={})
+
+
+def test_gains_uploaded_on_request_while_running_switch_on_a_deterministic_cycle(tmp_path):
+    new = {"kp_nm_per_rad": 3000.0, "kd_nms_per_rad": 200.0, "kt_nm_per_rad": 2000.0,
+           "ks_nms_per_rad": 20.0}
+    bad = {"kp_nm_per_rad": -5.0, "kd_nms_per_rad": 1.0, "kt_nm_per_rad": 0.0,
+           "ks_nms_per_rad": 0.0}
+    cfg = short_config(0.25)
+    plain = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
+    cfg.scenario["gain_changes"] = [dict(at_s=0.1, axis=2, **new), dict(at_s=0.15, axis=3, **bad)]
+    reports, nodes = run_in_process(cfg)
+    requests = reports["robot-controller"]["gain_requests"]
+    assert requests[0]["result"] == "applied" and requests[0]["done_cycle"] == 104
+    assert requests[1]["result"].startswith("refused") and "(27)" in requests[1]["result"]
+    assert reports["robot-controller"]["exit_code"] == 0       # a refusal is not a fault
+    assert vars(nodes["joint-2"].gains) == new                  # float32-exact values
+    assert nodes["joint-3"].gains == Built(cfg).gains[2].__class__(
+        *(p.float32(v) for v in vars(Built(cfg).gains[2]).values()))   # kept its gains
+    changed = trace_from_nodes(nodes, cfg.period_s)
+    tau = changed["tau_m_nm"][:, 1], plain["tau_m_nm"][:, 1]
+    # SDO steps go out one per cycle just before SYNC: four writes from cycle 100,
+    # the commit before SYNC(104), the law switches on COMMAND(104)
+    assert np.array_equal(tau[0][:104], tau[1][:104]) and tau[0][104] != tau[1][104]
+    # and the same on nine processes over udp_multicast
+    udp = udp_config(0.25)
+    udp.scenario = cfg.scenario
+    udp.trace_dir = str(tmp_path / "nodes")
+    launcher = Launcher(udp, run_dir=tmp_path / "logs")
+    launcher.start()
+    result = launcher.wait(max_wall_s=240)
+    assert result.ok, result.failures
+    assert_identical(merge_traces(*load_node_traces(udp.trace_dir), udp.period_s), changed)
