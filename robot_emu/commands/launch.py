@@ -23,9 +23,8 @@ from robot_emu.wiring import NODE_NAMES, RunConfig, scenario_to_doc
 EXIT_NODE_FAILED = 1
 
 
-def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    """Flags shared by `launch` and `node`: bus, pacing, scenario."""
-    g = p.add_argument_group("bus")
+def add_bus_arguments(g) -> None:
+    """The bus flags of every command that opens a bus (launch, node, monitor)."""
     g.add_argument("--interface", choices=("socketcan", "udp_multicast", "virtual"),
                    help="python-can interface (default: socketcan if vcan0 exists, else "
                         "udp_multicast with hop_limit=0; or $CAN_INTERFACE)")
@@ -33,6 +32,12 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--plant-channel", help="plant bus channel (vcan1; may equal --channel)")
     g.add_argument("--port", type=int, help="udp_multicast: UDP port of the robot bus "
                                             "(the plant bus uses port + 1)")
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags shared by `launch` and `node`: bus, pacing, scenario."""
+    g = p.add_argument_group("bus")
+    add_bus_arguments(g)
     g.add_argument("--classic-can", action="store_true",
                    help="classic CAN at 1 Mbit/s instead of CAN FD (checked against the bus budget)")
     g.add_argument("--data-bitrate", type=int, default=5_000_000,

@@ -20,6 +20,7 @@ import can
 
 from robot_bus.bustime import BusTiming
 from robot_bus.transport import TransportError, bus_config, open_bus
+from robot_emu.commands.launch import add_bus_arguments
 from robot_emu.config import ConfigError
 from robot_emu.monitor_view import BusMonitor, bus_of, render
 
@@ -39,13 +40,7 @@ def add_parser(subparsers) -> None:
                     "decode. Never sends a frame.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     g = p.add_argument_group("bus (as for launch)")
-    g.add_argument("--interface", choices=("socketcan", "udp_multicast", "virtual"),
-                   help="python-can interface (default: socketcan if vcan0 exists, else "
-                        "udp_multicast with hop_limit=0; or $CAN_INTERFACE)")
-    g.add_argument("--channel", help="robot bus channel (vcan0; udp: multicast group)")
-    g.add_argument("--plant-channel", help="plant bus channel (vcan1; may equal --channel)")
-    g.add_argument("--port", type=int, help="udp_multicast: UDP port of the robot bus "
-                                            "(the plant bus uses port + 1)")
+    add_bus_arguments(g)
     g.add_argument("--plant", action="store_true",
                    help="also open the plant bus: SENSORS (q1, q2, tau) and MOTOR_TORQUE")
     g.add_argument("--bitrate", type=int, default=1_000_000,
