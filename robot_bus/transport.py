@@ -19,8 +19,8 @@ Interfaces:
 - ``virtual``: in one process (tests, the single-process harness).
 
 Interface and channels come from flags, a config file, or python-can's own
-environment (``CAN_INTERFACE``, ``CAN_CHANNEL``); ``default_bus_config`` picks
-socketcan when vcan0 exists, else udp_multicast, and says why.
+configuration (``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/.canrc``, ``/etc/can.conf``);
+``bus_config`` picks socketcan when vcan0 exists, else udp_multicast, and says why.
 """
 from __future__ import annotations
 
@@ -115,13 +115,22 @@ def bus_config(interface: str | None = None, robot_channel: str | None = None,
                plant_port: int | None = None, fd: bool = True,
                environ: Mapping[str, str] | None = None) -> BusConfig:
     """Build a BusConfig from flags, then python-can's environment, then the defaults."""
-    env = os.environ if environ is None else environ
     reason = ""
-    if interface is None and env.get("CAN_INTERFACE"):
-        interface = env["CAN_INTERFACE"]
+    if interface is None and environ is None:
+        # python-can's own configuration: CAN_INTERFACE / CAN_CHANNEL, then
+        # /etc/can.conf, ~/.can, ~/.canrc
+        found = {**can.util.load_file_config(), **can.util.load_environment_config()}
+        found.setdefault("interface", found.get("bustype"))
+        if found.get("interface"):
+            interface = found["interface"]
+            reason = "from python-can's configuration (CAN_INTERFACE or ~/.canrc)"
+            if robot_channel is None and found.get("channel") is not None:
+                robot_channel = str(found["channel"])
+    elif interface is None and environ.get("CAN_INTERFACE"):
+        interface = environ["CAN_INTERFACE"]
         reason = "from CAN_INTERFACE"
-        if robot_channel is None and env.get("CAN_CHANNEL"):
-            robot_channel = env["CAN_CHANNEL"]
+        if robot_channel is None and environ.get("CAN_CHANNEL"):
+            robot_channel = environ["CAN_CHANNEL"]
     if interface is None:
         if socketcan_available(robot_channel or "vcan0"):
             interface = "socketcan"

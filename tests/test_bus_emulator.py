@@ -339,3 +339,13 @@ def test_gains_uploaded_on_request_while_running_switch_on_a_deterministic_cycle
     result = launcher.wait(max_wall_s=240)
     assert result.ok, result.failures
     assert_identical(merge_traces(*load_node_traces(udp.trace_dir), udp.period_s), changed)
+
+
+def test_bus_config_reads_python_cans_own_config_file(tmp_path, monkeypatch):
+    (tmp_path / ".canrc").write_text("[default]\ninterface = virtual\nchannel = fromfile\n")
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.delenv("CAN_CHANNEL", raising=False)
+    cfg = bus_config()
+    assert (cfg.robot.interface, cfg.robot.channel) == ("virtual", "fromfile")
+    assert "python-can" in cfg.reason
