@@ -224,8 +224,7 @@ class JointDspNode(Node):
         try:
             sensors = p.decode_sensors(data)
         except p.ProtocolError as exc:
-            self.counters.reject("SENSORS " + ("length" if isinstance(exc, p.FrameLengthError)
-                                               else "value"))
+            self.reject_malformed("SENSORS", exc)
             return
         if self._last_sensor_cycle is not None:
             d = p.cycle_delta(sensors.cycle16, self._cycle_full)
@@ -406,8 +405,8 @@ class JointDspNode(Node):
             "success_rate_percent": round(self.window.success_rate * 100),
         }
         if name in self._staged:
-            active = self.gains if self.gains is not None else None
-            return getattr(active, name) if active is not None else self._staged[name]
+            # the active gains once committed, else what is staged so far
+            return getattr(self.gains, name) if self.gains is not None else self._staged[name]
         return values[name]
 
     def _write(self, name: str, value, now_ns: int) -> int | None:

@@ -193,8 +193,7 @@ class PlantNode(Node):
         try:
             torque = p.decode_motor_torque(data)
         except p.ProtocolError as exc:
-            self.counters.reject("MOTOR_TORQUE " + ("length" if isinstance(exc, p.FrameLengthError)
-                                                    else "value"))
+            self.reject_malformed("MOTOR_TORQUE", exc)
             return
         if torque.brake and (self.integrated or self.cycle is None):
             self.brakes[a] = True      # a stopping joint asks for its brake between cycles

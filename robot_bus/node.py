@@ -132,6 +132,11 @@ class Node:
                 "emcy_sent": [f"0x{c:04x}/{d}" for c, d in self.emcy_sent]}
 
     # --- helpers ---------------------------------------------------------------------
+    def reject_malformed(self, frame: str, exc: p.ProtocolError) -> None:
+        """Count a frame the codec refused, as '<FRAME> length' or '<FRAME> value'."""
+        what = "length" if isinstance(exc, p.FrameLengthError) else "value"
+        self.counters.reject(f"{frame} {what}")
+
     def send(self, role: str, arbitration_id: int, data: bytes, fd: bool = False) -> None:
         self.outbox.append(Outgoing(role, arbitration_id, data, fd))
 

@@ -115,7 +115,6 @@ class ControllerNode(Node):
         self.cycle = -1
         self.heard: set[int] = set()
         self._sdo_queue: dict[int, list] = {}
-        self._sdo_sent_ns: dict[int, int] = {}
         self._phase_started_ns = 0
         self._cycle_sent_ns = 0
         self._next_sync_ns = 0
@@ -135,8 +134,7 @@ class ControllerNode(Node):
         self._row: dict | None = None
         self._err_max = np.zeros(p.N_AXES)
         self._next_progress_ns = 0
-        self._bus_time_s = 0.0
-        self._bus_time_cycles = 0
+        self._bus_time_s = 0.0        # robot-bus time of the frames of the closed cycles
         self._cycle_wall_ns: list[int] = []
         self.foreign_master_frames = 0
         # udp_multicast loops every frame back to its sender; socketcan does not
@@ -222,7 +220,6 @@ class ControllerNode(Node):
         if queue:
             obj, value = queue[0]
             self.send("robot", p.SDO_REQUEST_BASE + node, p.encode_sdo_download(obj, value))
-            self._sdo_sent_ns[node] = now_ns
         elif self.phase == "configure" and not any(self._sdo_queue.values()):
             self._begin_run(now_ns)
 
@@ -284,7 +281,6 @@ class ControllerNode(Node):
         """Cycle `self.cycle` ends: every STATUS in (lockstep) or its deadline (real time)."""
         missing = [a for a in self._expected if a not in self.status]
         self.counters.cycles += 1
-        self._bus_time_cycles += 1
         self.window.record(not missing)
         if missing:
             self.counters.missed_cycles += 1
@@ -326,14 +322,18 @@ class ControllerNode(Node):
                     self._fault(f"{node_name(left[0][0])} left OPERATIONAL: {left[0][1].name}",
                                 now_ns, [])
 
+    @property
+    def bus_load(self) -> float:
+        """Robot-bus time per cycle over the period, since the run began (0 before)."""
+        cycles = self.counters.cycles
+        return self._bus_time_s / (cycles * self.config.period_s) if cycles else 0.0
+
     def progress_report(self, now_ns: int) -> dict:
-        load = (self._bus_time_s / (self._bus_time_cycles * self.config.period_s)
-                if self._bus_time_cycles else 0.0)
         return {"type": "progress", "cycle": self.cycle, "n_cycles": self.config.n_cycles,
                 "t_s": self.cycle * self.config.period_s, "phase": self.phase,
                 "wall_s": (now_ns - self._t0_ns) / 1e9,
                 "tracking_error_max_rad": self._err_max.tolist(),
-                "bus_load": load, "late": self.counters.late_frames,
+                "bus_load": self.bus_load, "late": self.counters.late_frames,
                 "missed": self.counters.missed_cycles, "rejected": self.counters.rejected_frames,
                 "success_rate": self.window.success_rate}
 
@@ -398,8 +398,7 @@ class ControllerNode(Node):
             else:
                 self.counters.reject(f"{name} on the robot bus")
         except p.ProtocolError as exc:
-            self.counters.reject(f"{name} " + ("length" if isinstance(exc, p.FrameLengthError)
-                                               else "value"))
+            self.reject_malformed(name, exc)
 
     def _on_status(self, axis: int, status: p.Status, now_ns: int) -> None:
         if self.phase not in ("run", "hold"):
@@ -498,7 +497,6 @@ class ControllerNode(Node):
         r.update(cycles_sent=self.cycle + 1 if self.cycle >= 0 else 0, phase=self.phase,
                  gain_requests=self.gain_requests,
                  emcy_received=self.emcy_received, foreign_master_frames=self.foreign_master_frames,
-                 bus_load=(self._bus_time_s / (self._bus_time_cycles * self.config.period_s)
-                           if self._bus_time_cycles else 0.0),
+                 bus_load=self.bus_load,
                  cycle_wall_us_median=float(np.median(walls)) if walls.size else None)
         return r

@@ -180,10 +180,10 @@ def prepare(config: RunConfig) -> RunConfig:
     return config
 
 
-def bus_time_function(fd: bool = True):
-    """(data_len, fd) -> seconds on the robot bus, from robot_bus.bustime."""
+def bus_time_function():
+    """(data_len, fd) -> seconds on the default CAN FD robot bus, from robot_bus.bustime."""
     from robot_bus.bustime import BusTiming, frame_time_s
-    timing = BusTiming() if fd else BusTiming(fd=False, brs=False, data_bitrate_bps=1_000_000)
+    timing = BusTiming()
     cache: dict = {}
 
     def bus_time(length: int, is_fd: bool) -> float:
