@@ -16,3 +16,40 @@ def require(condition: bool, reason: str) -> None:
     if IN_CI:
         pytest.fail(f"environment missing in CI (CI=true): {reason}")
     pytest.skip(reason)
+
+
+# Every signal of a closed-loop Trace that two runs of one scenario must share
+# bit for bit (robot_emu.closed_loop.TRACE_SIGNALS without gain_index, which the
+# bus nodes do not record).
+TRACE_COMPARED = ("q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm",
+                  "tau_m_nm", "q1_rad", "q2_rad", "q1_dot_rad_per_s", "q2_dot_rad_per_s",
+                  "q1d_rad", "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s", "flags")
+
+
+def assert_traces_identical(a, b, what: str = "") -> None:
+    """Two Traces equal bit for bit (NaN where both are NaN); names the first difference."""
+    import numpy as np
+    prefix = f"{what}: " if what else ""
+    assert a.n_cycles == b.n_cycles, f"{prefix}{a.n_cycles} against {b.n_cycles} cycles"
+    for name in TRACE_COMPARED:
+        x, y = a[name], b[name]
+        same = x == y
+        if x.dtype.kind == "f":
+            same |= np.isnan(x) & np.isnan(y)
+        if not same.all():
+            cycle, axis = np.argwhere(~same)[0]
+            raise AssertionError(f"{prefix}{name} differs first at cycle {cycle}, axis {axis + 1}: "
+                                 f"{x[cycle, axis]!r} against {y[cycle, axis]!r}")
+
+
+def load_vcan_guest_tool():
+    """tools/vcan_guest.py as a module (it is a script, not part of the package)."""
+    import importlib.util
+    import sys
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "tools" / "vcan_guest.py"
+    spec = importlib.util.spec_from_file_location("vcan_guest", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses looks the module up
+    spec.loader.exec_module(mod)
+    return mod

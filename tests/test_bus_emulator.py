@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import assert_traces_identical
+
 from joint_dsp.gains import JointGains
 from robot_bus import protocol as p
 from robot_bus.node import Node
@@ -23,11 +25,6 @@ from robot_emu.closed_loop import ClosedLoop
 from robot_emu.launcher import Launcher
 from robot_emu.wiring import (NODE_NAMES, Built, RunConfig, build_node, load_node_traces,
                               merge_traces, open_node_buses, run_in_process, trace_from_nodes)
-
-COMPARED = ("q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm",
-            "q1_rad", "q2_rad", "q1_dot_rad_per_s", "q2_dot_rad_per_s", "q1d_rad",
-            "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s", "flags")
-
 
 def short_config(duration_s=0.4, bus=None, **kw) -> RunConfig:
     cfg = RunConfig(bus=(bus or bus_config("virtual")).to_dict(), **kw)
@@ -52,14 +49,6 @@ def reference_trace(cfg: RunConfig):
     return loop.run(cfg.scenario["duration_s"])
 
 
-def assert_identical(a, b):
-    assert a.n_cycles == b.n_cycles
-    for name in COMPARED:
-        x, y = a[name], b[name]
-        assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), \
-            f"{name} differs first at cycle {np.argwhere(x != y)[0][0]}"
-
-
 def no_process_mentions(text: str) -> list[int]:
     pids = []
     for d in Path("/proc").iterdir():
@@ -80,7 +69,7 @@ def test_lockstep_over_virtual_bus_is_bit_identical_to_the_single_process_loop(v
     assert all(r["exit_code"] == 0 for r in reports.values()), reports
     trace = trace_from_nodes(nodes, cfg.period_s)
     assert trace.n_cycles == cfg.n_cycles
-    assert_identical(trace, reference_trace(cfg))
+    assert_traces_identical(trace, reference_trace(cfg))
     # and the move was really tracked (not a trivially equal standstill)
     moved = np.abs(trace["q2_rad"][-1] - trace["q2_rad"][0])
     assert np.all(moved > 0.1)
@@ -90,7 +79,7 @@ def test_fixed_point_lockstep_twice_gives_bit_identical_traces():
     cfg = short_config(0.2)
     a = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
     b = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
-    assert_identical(a, b)
+    assert_traces_identical(a, b)
 
 
 def test_nine_processes_over_udp_multicast_match_the_single_process_loop(tmp_path):
@@ -105,7 +94,7 @@ def test_nine_processes_over_udp_multicast_match_the_single_process_loop(tmp_pat
         assert r["cycles"] == cfg.n_cycles, (name, r)
         assert r["rejected_frames"] == 0 and r["missed_cycles"] == 0, (name, r)
     trace = merge_traces(*load_node_traces(cfg.trace_dir), cfg.period_s)
-    assert_identical(trace, reference_trace(cfg))
+    assert_traces_identical(trace, reference_trace(cfg))
     assert all(pr.popen.poll() is not None for pr in launcher.procs.values())
     assert no_process_mentions(str(tmp_path)) == []
 
@@ -215,7 +204,7 @@ def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
     assert nodes["joint-5"].state == p.JointState.STOPPED
     # tracking went on as if nothing happened: same trace as without the injector
     reference = reference_trace(cfg)
-    assert_identical(trace_from_nodes(nodes, cfg.period_s), reference)
+    assert_traces_identical(trace_from_nodes(nodes, cfg.period_s), reference)
 
 
 def robot_emu(*args, timeout=300, **kw):
@@ -296,7 +285,7 @@ def test_a_node_started_by_hand_takes_the_place_of_one_left_out(tmp_path):
     assert result.ok, result.failures
     assert '"axis": 3' in out and '"state": "STOPPED"' in out
     trace = merge_traces(*load_node_traces(cfg.trace_dir), cfg.period_s)
-    assert_identical(trace, reference_trace(cfg))
+    assert_traces_identical(trace, reference_trace(cfg))
 
 
 def test_bus_config_takes_python_cans_environment_and_says_why():
@@ -338,7 +327,7 @@ def test_gains_uploaded_on_request_while_running_switch_on_a_deterministic_cycle
     launcher.start()
     result = launcher.wait(max_wall_s=240)
     assert result.ok, result.failures
-    assert_identical(merge_traces(*load_node_traces(udp.trace_dir), udp.period_s), changed)
+    assert_traces_identical(merge_traces(*load_node_traces(udp.trace_dir), udp.period_s), changed)
 
 
 def test_bus_config_reads_python_cans_own_config_file(tmp_path, monkeypatch):

@@ -8,11 +8,12 @@ how loaded the test machine is; tools/bench_bus.py measures the real thing.
 import numpy as np
 import pytest
 
+from conftest import assert_traces_identical
+
 from robot_bus import protocol as p
 from robot_bus.bustime import robot_bus_budget
 from robot_emu.wiring import RunConfig, run_in_process, simulate_realtime, trace_from_nodes
 
-COMPARED = ("q2d_rad", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm", "q2_rad", "flags")
 FAST_NS = 20_000          # 20 µs per frame: a DSP that keeps up
 
 
@@ -46,8 +47,7 @@ def test_real_time_with_every_frame_on_time_computes_what_lockstep_computes(on_t
     cfg.pacing = "lockstep"
     lock = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
     rt = trace_from_nodes(on_time[1], cfg.period_s)
-    for name in COMPARED:
-        assert np.array_equal(rt[name], lock[name]), name
+    assert_traces_identical(rt, lock, "real time against lockstep")
 
 
 def test_one_late_status_is_counted_and_forgiven():

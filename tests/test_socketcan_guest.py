@@ -14,7 +14,6 @@ back:
 
 In CI these must run (conftest.require fails instead of skipping).
 """
-import importlib.util
 import json
 import os
 import random
@@ -27,7 +26,7 @@ import can
 import numpy as np
 import pytest
 
-from conftest import IN_CI, require
+from conftest import IN_CI, assert_traces_identical, load_vcan_guest_tool, require
 from robot_bus import protocol as p
 from robot_bus.transport import bus_config
 from robot_emu.closed_loop import Trace
@@ -38,16 +37,6 @@ from robot_emu.wiring import RunConfig, load_node_traces, merge_traces, prepare,
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
-COMPARED = ("q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm",
-            "q1_rad", "q2_rad", "q1d_rad", "tau_dot_est_nm_per_s", "flags")
-
-
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("vcan_guest", ROOT / "tools" / "vcan_guest.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +44,7 @@ def guest_run(tmp_path_factory):
     reuse = os.environ.get("ROBOT_EMU_GUEST_RESULTS")   # a kept earlier run (development only)
     if reuse and not IN_CI:
         return Path(reuse)
-    vg = _load_tool()
+    vg = load_vcan_guest_tool()
     ok, reason = vg.guest_available(prepare_if_missing=True)
     require(ok, reason)
     out = tmp_path_factory.mktemp("guest")
@@ -83,14 +72,6 @@ def run_config_of(guest_dir: Path) -> RunConfig:
     return RunConfig.from_json((guest_dir / "run_config.json").read_text())
 
 
-def assert_identical(a: Trace, b: Trace, what: str) -> None:
-    assert a.n_cycles == b.n_cycles, what
-    for name in COMPARED:
-        x, y = a[name], b[name]
-        assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), \
-            f"{what}: {name} differs first at cycle {np.argwhere(x != y)[0][0]}"
-
-
 def test_socketcan_lockstep_tracks_the_move_on_all_axes(guest_run):
     cfg = run_config_of(guest_run)
     assert cfg.bus["interface"] == "socketcan" and cfg.pacing == "lockstep"
@@ -113,7 +94,7 @@ def test_socketcan_trace_matches_one_process_and_udp_multicast(guest_run, tmp_pa
     local.bus = bus_config("virtual").to_dict()
     local.trace_dir = None
     reports, nodes = run_in_process(local)
-    assert_identical(guest, trace_from_nodes(nodes, local.period_s), "socketcan vs virtual")
+    assert_traces_identical(guest, trace_from_nodes(nodes, local.period_s), "socketcan vs virtual")
     udp = RunConfig.from_json(cfg.to_json())
     udp.bus = bus_config("udp_multicast",
                          robot_port=random.Random().randrange(40000, 60000, 2)).to_dict()
@@ -123,7 +104,7 @@ def test_socketcan_trace_matches_one_process_and_udp_multicast(guest_run, tmp_pa
     launcher.start()
     result = launcher.wait(max_wall_s=300)
     assert result.ok, result.failures
-    assert_identical(guest, merge_traces(*load_node_traces(udp.trace_dir), udp.period_s),
+    assert_traces_identical(guest, merge_traces(*load_node_traces(udp.trace_dir), udp.period_s),
                      "socketcan vs udp_multicast")
 
 

@@ -15,21 +15,13 @@ from pathlib import Path
 
 import pytest
 
-from conftest import require
+from conftest import load_vcan_guest_tool, require
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "vcan_guest.py"
 
 
-def _load_tool():
-    spec = importlib.util.spec_from_file_location("vcan_guest", TOOL)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses looks the module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-vg = _load_tool()
+vg = load_vcan_guest_tool()
 
 
 def require_guest():
