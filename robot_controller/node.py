@@ -18,6 +18,7 @@ exits with ``EXIT_FAULT`` naming the failed node.  Never imports the plant.
 """
 from __future__ import annotations
 
+import collections
 import math
 import time
 from dataclasses import dataclass, field
@@ -135,7 +136,8 @@ class ControllerNode(Node):
         self._err_max = np.zeros(p.N_AXES)
         self._next_progress_ns = 0
         self._bus_time_s = 0.0        # robot-bus time of the frames of the closed cycles
-        self._cycle_wall_ns: list[int] = []
+        # SYNC send times of the last 100 s at 1 kHz (bounded: --hold runs for ever)
+        self._cycle_wall_ns: collections.deque[int] = collections.deque(maxlen=100_000)
         self.foreign_master_frames = 0
         # udp_multicast loops every frame back to its sender; socketcan does not
         self.own_frames_echo = False

@@ -157,7 +157,8 @@ def run(args) -> int:
     config = run_config_from_args(args)
     names = select_nodes(args.only, args.without)
     out = Path(args.out)
-    config.trace_dir = str(out.resolve() / "nodes")
+    # a --hold run has no end: its nodes do not record (their records would grow for ever)
+    config.trace_dir = None if config.hold_forever else str(out.resolve() / "nodes")
     bus = config.bus_config
     print(f"robot-emu launch: {len(names)} nodes ({', '.join(names)})\n"
           f"  {bus.describe()} ({getattr(config, '_reason', '')})\n"
@@ -195,7 +196,7 @@ def run(args) -> int:
         print(f"robot bus load {controller['bus_load'] * 100:.1f} % of the {config.period_s * 1e3:g} ms "
               f"cycle (frames seen by the controller, worst-case stuffing)")
     summary_text = ""
-    if all(n in result.reports for n in NODE_NAMES):
+    if config.trace_dir is not None and all(n in result.reports for n in NODE_NAMES):
         try:
             from robot_emu.closed_loop import format_summary, summarize
             from robot_emu.wiring import Built, merge_traces, load_node_traces
