@@ -189,26 +189,30 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
                     f"--interface udp_multicast or tools/vcan_guest.py)")
         raise TransportError(f"cannot open {endpoint.describe()}: {exc}{hint}") from exc
     if endpoint.interface == "udp_multicast":
-        _enlarge_receive_buffer(bus)
+        enlarge_receive_buffer(bus)
     return bus
 
 
 UDP_RECEIVE_BUFFER_BYTES = 8 << 20
 
 
-def _enlarge_receive_buffer(bus) -> None:
-    """Every udp_multicast node receives every frame; the default ~200 kB socket
+def enlarge_receive_buffer(bus, size_bytes: int = UDP_RECEIVE_BUFFER_BYTES) -> None:
+    """Give a bus's socket (udp_multicast or socketcan) a larger receive buffer.
+
+    Every udp_multicast node receives every frame; the default ~200 kB socket
     buffer (~250 datagrams) overflows when a node is busy for ~10 ms (a gain
-    validation, a loaded host) and frames are lost.  8 MB holds seconds of traffic."""
+    validation, a loaded host) and frames are lost.  8 MB holds seconds of
+    traffic.  python-can keeps the socket private, hence the attribute walk.
+    """
     import socket
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is None:
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None) or getattr(bus, "socket", None)
+    if not isinstance(sock, socket.socket):
         return
     for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
         if option is None:
             continue
         try:
-            sock.setsockopt(socket.SOL_SOCKET, option, UDP_RECEIVE_BUFFER_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, option, size_bytes)
             return
         except OSError:
             continue

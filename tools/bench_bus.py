@@ -124,19 +124,6 @@ def log(text: str) -> None:
 
 # --- the passive listener ---------------------------------------------------------------
 
-def _enlarge_receive_buffer(bus, size: int = 8 << 20) -> None:
-    """Fewer drops while this process is descheduled (python-can keeps the socket private)."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None) or getattr(bus, "socket", None)
-    if not isinstance(sock, socket.socket):
-        return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", 33), socket.SO_RCVBUF):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, size)
-            return
-        except OSError:
-            continue
-
-
 def listen(spec_path: str) -> int:
     """Listener process: record (time, bus, COB-ID, length, first 4 bytes) of every frame.
 
@@ -148,14 +135,14 @@ def listen(spec_path: str) -> int:
     after the last node exited) or after spec['max_s']; writes spec['out'] (npz)."""
     import struct
 
-    from robot_bus.transport import BusConfig, open_bus
+    from robot_bus.transport import BusConfig, enlarge_receive_buffer, open_bus
     spec = json.loads(Path(spec_path).read_text())
     cfg = BusConfig.from_dict(spec["bus"])
     buses = [(0, open_bus(cfg.robot, fd=cfg.fd))]
     if not cfg.plant.same_bus(cfg.robot):
         buses.append((1, open_bus(cfg.plant, fd=cfg.fd)))
     for _, b in buses:
-        _enlarge_receive_buffer(b)
+        enlarge_receive_buffer(b)
     stop = {"now": False}
 
     def on_term(_signum, _frame):
