@@ -1,0 +1,80 @@
+"""One captured CAN frame, independent of file format and transport.
+
+``time_ns`` is an integer: the kernel's receive timestamp where the interface
+gives one (SocketCAN ``SO_TIMESTAMPNS``), else the receiver's clock.  python-can
+keeps time as float seconds (about 0.24 us resolution today), so conversions
+to and from ``can.Message`` round to the nearest nanosecond.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import can
+
+#: CAN FD data lengths (DLC 9..15 -> 12..64 bytes)
+FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+class CaptureError(Exception):
+    """A capture that cannot be read, written or replayed as asked."""
+
+
+class CapturedFrame(NamedTuple):
+    time_ns: int             # receive time, ns since the Unix epoch
+    channel: str             # capture channel name: "vcan0", "robot_bus", ...
+    arbitration_id: int
+    data: bytes
+    is_fd: bool = False
+    is_extended: bool = False
+    bitrate_switch: bool = False
+    error_state_indicator: bool = False
+    is_error: bool = False
+    is_remote: bool = False
+    is_rx: bool = True       # False: sent by the capturing process itself (ros2_socketcan "to_can_bus")
+
+    @classmethod
+    def from_message(cls, msg: can.Message, channel: str | None = None,
+                     time_ns: int | None = None) -> "CapturedFrame":
+        if time_ns is None:
+            time_ns = round(msg.timestamp * 1e9)
+        ch = channel if channel is not None else (str(msg.channel) if msg.channel is not None else "can0")
+        data = bytes(msg.data) if msg.data is not None else b""
+        if msg.is_remote_frame:
+            data = b""
+        return cls(int(time_ns), ch, msg.arbitration_id, data, bool(msg.is_fd),
+                   bool(msg.is_extended_id), bool(msg.bitrate_switch),
+                   bool(msg.error_state_indicator), bool(msg.is_error_frame),
+                   bool(msg.is_remote_frame), bool(msg.is_rx))
+
+    def to_message(self, channel: str | None = None) -> can.Message:
+        dlc = None
+        if self.is_remote:
+            dlc = 0
+        return can.Message(timestamp=self.time_ns / 1e9, arbitration_id=self.arbitration_id,
+                           is_extended_id=self.is_extended, is_remote_frame=self.is_remote,
+                           is_error_frame=self.is_error, channel=channel or self.channel,
+                           dlc=dlc, data=self.data, is_fd=self.is_fd,
+                           bitrate_switch=self.bitrate_switch,
+                           error_state_indicator=self.error_state_indicator, is_rx=self.is_rx,
+                           check=False)
+
+    def describe(self) -> str:
+        ident = f"{self.arbitration_id:08X}" if self.is_extended else f"{self.arbitration_id:03X}"
+        sep = "##" if self.is_fd else "#"
+        return f"({self.time_ns / 1e9:.6f}) {self.channel} {ident}{sep}{self.data.hex().upper()}"
+
+
+def check_frame(frame: CapturedFrame) -> None:
+    """Refuse a frame no CAN controller could send (wrong length for its kind)."""
+    n = len(frame.data)
+    if frame.is_fd:
+        if n not in FD_LENGTHS:
+            raise CaptureError(f"{frame.describe()}: a CAN FD frame carries one of "
+                               f"{FD_LENGTHS} bytes, not {n}")
+    elif n > 8:
+        raise CaptureError(f"{frame.describe()}: a classic CAN frame carries at most 8 bytes, "
+                           f"not {n}")
+    limit = 0x1FFFFFFF if frame.is_extended else 0x7FF
+    if not 0 <= frame.arbitration_id <= limit:
+        raise CaptureError(f"{frame.describe()}: identifier {frame.arbitration_id:#x} does not "
+                           f"fit {'29' if frame.is_extended else '11'} bits")

@@ -1,0 +1,222 @@
+"""ROS 2 message types of a capture, and a fast CDR codec for the raw frames.
+
+Raw frames use the types ros2_socketcan publishes, so Foxglove and rosbag2
+tooling open a capture as they would a recording of ``ros2_socketcan``:
+
+- classic frames: ``can_msgs/msg/Frame`` on ``/<channel>/from_can_bus``
+- CAN FD frames: ``ros2_socketcan_msgs/msg/FdFrame`` on ``/<channel>/from_can_bus_fd``
+
+Frames the capturing process sent itself (``is_rx`` False: a replay that
+records what it plays) go to ``/<channel>/to_can_bus[_fd]``, ros2_socketcan's
+topics for frames sent to the bus; direction is kept by topic.  Those types have
+no field for the FD flags, so ``header.frame_id`` carries the channel name
+followed by space-separated flag tokens: ``"vcan0"``, ``"vcan0 brs"``,
+``"vcan0 brs esi"``.  ``header.stamp``, the MCAP ``log_time`` and
+``publish_time`` are all the receive time in ns.
+
+Encoding the raw frames goes through precompiled ``struct`` layouts (the
+recorder writes tens of thousands per second); the tests check every byte
+against mcap_ros2's own serializer, and everything else (decoded channels) is
+encoded by mcap_ros2 itself.
+"""
+from __future__ import annotations
+
+import struct
+from functools import lru_cache
+
+from .frames import CaptureError, CapturedFrame
+
+CDR_LE = b"\x00\x01\x00\x00"
+SCHEMA_ENCODING = "ros2msg"
+MESSAGE_ENCODING = "cdr"
+SEPARATOR = "=" * 80 + "\n"
+
+_HEADER_DEPS = ("MSG: std_msgs/Header\n"
+                "builtin_interfaces/Time stamp\n"
+                "string frame_id\n" + SEPARATOR +
+                "MSG: builtin_interfaces/Time\n"
+                "int32 sec\n"
+                "uint32 nanosec\n")
+
+FRAME_TYPE = "can_msgs/msg/Frame"
+FRAME_SCHEMA = ("std_msgs/Header header\n"
+                "uint32 id\n"
+                "bool is_rtr\n"
+                "bool is_extended\n"
+                "bool is_error\n"
+                "uint8 dlc\n"
+                "uint8[8] data\n" + SEPARATOR + _HEADER_DEPS)
+
+FD_FRAME_TYPE = "ros2_socketcan_msgs/msg/FdFrame"
+FD_FRAME_SCHEMA = ("std_msgs/Header header\n"
+                   "uint32 id\n"
+                   "bool is_extended\n"
+                   "bool is_error\n"
+                   "uint8 len\n"
+                   "uint8[<=64] data\n" + SEPARATOR + _HEADER_DEPS)
+
+JOINT_STATE_TYPE = "sensor_msgs/msg/JointState"
+JOINT_STATE_SCHEMA = ("std_msgs/Header header\n"
+                      "string[] name\n"
+                      "float64[] position\n"
+                      "float64[] velocity\n"
+                      "float64[] effort\n" + SEPARATOR + _HEADER_DEPS)
+
+SET_POINTS_TYPE = "robot_emu_msgs/msg/SetPoints"
+SET_POINTS_SCHEMA = ("# The robot controller's COMMAND of one cycle, decoded\n"
+                     "std_msgs/Header header\n"
+                     "uint32 cycle\n"
+                     "string mode\n"
+                     "uint8 enable_mask\n"
+                     "float64[] q2d_rad\n"
+                     "float64[] gravity_nm\n" + SEPARATOR + _HEADER_DEPS)
+
+BUS_CYCLE_STATS_TYPE = "robot_emu_msgs/msg/BusCycleStats"
+BUS_CYCLE_STATS_SCHEMA = ("# Frames seen on one bus between two SYNCs\n"
+                          "std_msgs/Header header\n"
+                          "string channel\n"
+                          "uint32 cycle\n"
+                          "uint32 frames\n"
+                          "uint32 payload_bytes\n"
+                          "float64 bus_time_us\n"
+                          "float64 load\n"
+                          "uint32 missing_frames\n"
+                          "uint32 undecodable_frames\n" + SEPARATOR + _HEADER_DEPS)
+
+RECORDER_STATS_TYPE = "robot_emu_msgs/msg/RecorderStats"
+RECORDER_STATS_SCHEMA = ("# The recorder's counters, once a second and at the end\n"
+                         "std_msgs/Header header\n"
+                         "string channel\n"
+                         "uint64 frames\n"
+                         "uint64 interface_drops\n"
+                         "uint64 rejected\n" + SEPARATOR + _HEADER_DEPS)
+
+DECODED_SCHEMAS = {
+    JOINT_STATE_TYPE: JOINT_STATE_SCHEMA,
+    SET_POINTS_TYPE: SET_POINTS_SCHEMA,
+    BUS_CYCLE_STATS_TYPE: BUS_CYCLE_STATS_SCHEMA,
+    RECORDER_STATS_TYPE: RECORDER_STATS_SCHEMA,
+}
+
+FLAG_TOKENS = ("brs", "esi")
+
+
+def raw_topic(channel: str, is_fd: bool, is_rx: bool = True) -> str:
+    direction = "from_can_bus" if is_rx else "to_can_bus"
+    return f"/{channel}/{direction}{'_fd' if is_fd else ''}"
+
+
+def parse_raw_topic(topic: str) -> tuple[str, bool, bool] | None:
+    """(channel, is_fd, is_rx) of a raw-frame topic, None for any other topic."""
+    parts = topic.strip("/").split("/")
+    if len(parts) != 2:
+        return None
+    channel, leaf = parts
+    is_fd = leaf.endswith("_fd")
+    base = leaf[:-3] if is_fd else leaf
+    if base not in ("from_can_bus", "to_can_bus"):
+        return None
+    return channel, is_fd, base == "from_can_bus"
+
+
+def frame_id_for(channel: str, bitrate_switch: bool, error_state_indicator: bool) -> str:
+    tokens = [channel]
+    if bitrate_switch:
+        tokens.append("brs")
+    if error_state_indicator:
+        tokens.append("esi")
+    return " ".join(tokens)
+
+
+def parse_frame_id(frame_id: str) -> tuple[str, bool, bool]:
+    """(channel, brs, esi) from ``header.frame_id``."""
+    channel, *tokens = frame_id.split(" ") if frame_id else ("",)
+    unknown = set(tokens) - set(FLAG_TOKENS)
+    if unknown:
+        raise CaptureError(f"frame_id {frame_id!r}: unknown flag tokens {sorted(unknown)}; "
+                           f"known: {', '.join(FLAG_TOKENS)}")
+    return channel, "brs" in tokens, "esi" in tokens
+
+
+@lru_cache(maxsize=256)
+def _prefix(frame_id: str) -> tuple[bytes, int]:
+    """CDR bytes of the frame_id string (length, chars, NUL, padding to 4)."""
+    raw = frame_id.encode() + b"\x00"
+    pad = (-(8 + 4 + len(raw))) % 4
+    return struct.pack("<I", len(raw)) + raw + b"\x00" * pad, pad
+
+
+_TIME = struct.Struct("<4siI")
+_CLASSIC_TAIL = struct.Struct("<I???B8s")        # id, rtr, ext, err, dlc, data[8]
+
+
+def encode_frame(frame: CapturedFrame) -> bytes:
+    """CDR payload of ``frame`` as can_msgs/msg/Frame or ros2_socketcan_msgs/msg/FdFrame."""
+    t = frame.time_ns
+    fid, _ = _prefix(frame_id_for(frame.channel, frame.bitrate_switch,
+                                  frame.error_state_indicator))
+    data = frame.data
+    try:
+        head = _TIME.pack(CDR_LE, t // 1_000_000_000, t % 1_000_000_000)
+        if frame.is_fd:
+            return (head + fid + _FD_BODY.pack(frame.arbitration_id, frame.is_extended,
+                                               frame.is_error, len(data), len(data)) + data)
+        return head + fid + _CLASSIC_TAIL.pack(frame.arbitration_id, frame.is_remote,
+                                               frame.is_extended, frame.is_error, len(data), data)
+    except struct.error as exc:
+        raise CaptureError(f"{frame.describe()}: does not fit a ROS 2 CAN message ({exc}; "
+                           f"time 0..2**31 s, id < 2**32, data <= 64 bytes)") from exc
+
+
+# id u32 | is_extended | is_error | len u8 | 1 pad byte (sequence length aligns to 4) | u32 n
+_FD_BODY = struct.Struct("<I??BxI")
+
+
+def decode_frame(payload: bytes, *, is_fd: bool, is_rx: bool = True,
+                 log_time_ns: int | None = None) -> CapturedFrame:
+    """The inverse of ``encode_frame`` (also reads what other ROS 2 tools write)."""
+    try:
+        if payload[:2] != b"\x00\x01":
+            raise CaptureError(f"CDR payload starts with {payload[:4].hex()}, expected "
+                               f"little-endian CDR 00010000")
+        _, sec, nsec = _TIME.unpack_from(payload, 0)
+        (n,) = struct.unpack_from("<I", payload, 12)
+        frame_id = payload[16:16 + n - 1].decode()
+        offset = 16 + n
+        offset += (-(offset - 4)) % 4
+        channel, brs, esi = parse_frame_id(frame_id)
+        time_ns = sec * 1_000_000_000 + nsec if log_time_ns is None else log_time_ns
+        if is_fd:
+            ident, ext, err, length, count = _FD_BODY.unpack_from(payload, offset)
+            start = offset + _FD_BODY.size
+            data = payload[start:start + count]
+            if len(data) != count or length != count:
+                raise CaptureError(f"FdFrame: len {length}, {count} data bytes declared, "
+                                   f"{len(data)} present")
+            return CapturedFrame(time_ns, channel, ident, bytes(data), True, ext, brs, esi, err,
+                                 False, is_rx)
+        ident, rtr, ext, err, dlc, data8 = _CLASSIC_TAIL.unpack_from(payload, offset)
+        if dlc > 8:
+            raise CaptureError(f"Frame: dlc {dlc} > 8")
+        return CapturedFrame(time_ns, channel, ident, b"" if rtr else bytes(data8[:dlc]), False,
+                             ext, False, False, err, rtr, is_rx)
+    except struct.error as exc:
+        raise CaptureError(f"truncated CAN frame message ({len(payload)} bytes): {exc}") from exc
+
+
+@lru_cache(maxsize=None)
+def encoder_for(type_name: str):
+    """mcap_ros2's CDR encoder for one of DECODED_SCHEMAS (dicts in, bytes out)."""
+    from mcap_ros2._dynamic import serialize_dynamic
+    return serialize_dynamic(type_name, DECODED_SCHEMAS[type_name])[type_name]
+
+
+@lru_cache(maxsize=None)
+def decoder_for(type_name: str, schema_text: str):
+    from mcap_ros2._dynamic import generate_dynamic
+    return generate_dynamic(type_name, schema_text)[type_name]
+
+
+def header(time_ns: int, frame_id: str = "") -> dict:
+    return {"stamp": {"sec": time_ns // 1_000_000_000, "nanosec": time_ns % 1_000_000_000},
+            "frame_id": frame_id}

@@ -1,0 +1,242 @@
+"""Writing captures: raw frames and decoded channels into MCAP.
+
+Crash safety: messages collect in a chunk that goes to the file when it
+exceeds ``chunk_size_bytes`` or is older than ``flush_interval_s``, whichever
+comes first, and the file is unbuffered, so a chunk written is in the kernel.
+A recorder killed with SIGKILL loses at most that last open chunk; what came
+before reads back (``reader.iter_frames`` reads a file without its summary).
+A clean close (Ctrl-C, SIGTERM) writes the summary and index.
+
+Rotation (like python-can's SizedRotatingLogger): with ``max_bytes`` or
+``max_duration_s`` a new file ``<stem>_001.mcap``, ``<stem>_002.mcap`` ... is
+started when the current one is full; each file carries the same metadata and
+attachments, so each one describes itself.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from mcap.writer import CompressionType, Writer
+
+from .frames import CaptureError, CapturedFrame
+from . import ros2
+
+DEFAULT_CHUNK_SIZE_BYTES = 256 * 1024
+DEFAULT_FLUSH_INTERVAL_S = 0.25
+PROFILE = "ros2"
+LIBRARY = "robot-emu capture"
+
+COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4,
+                "none": CompressionType.NONE}
+
+
+@dataclass(frozen=True)
+class Attachment:
+    name: str
+    media_type: str
+    data: bytes
+
+
+@dataclass
+class WriterStats:
+    frames: int = 0
+    messages: int = 0
+    files: list[Path] = field(default_factory=list)
+    frames_by_topic: dict[str, int] = field(default_factory=dict)
+
+
+class _WriteThrough:
+    """A file whose every write goes to the kernel at once (mcap would buffer a raw file)."""
+
+    def __init__(self, path: Path):
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._offset = 0
+
+    def write(self, data) -> int:
+        view = memoryview(data)
+        while view:
+            n = os.write(self._fd, view)
+            view = view[n:]
+            self._offset += n
+        return len(data)
+
+    def tell(self) -> int:
+        return self._offset
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def rotated_path(path: Path, index: int) -> Path:
+    return path.with_name(f"{path.stem}_{index:03d}{path.suffix}")
+
+
+class CaptureWriter:
+    """Raw frames (``write_frame``) and decoded messages (``write_message``) into MCAP."""
+
+    def __init__(self, path: str | Path, *, metadata: Mapping[str, Mapping[str, str]] | None = None,
+                 attachments: Sequence[Attachment] = (),
+                 chunk_size_bytes: int = DEFAULT_CHUNK_SIZE_BYTES,
+                 flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+                 compression: str = "zstd", max_bytes: int | None = None,
+                 max_duration_s: float | None = None, clock=time.monotonic):
+        self.path = Path(path)
+        if self.path.suffix != ".mcap":
+            raise CaptureError(f"{self.path}: an MCAP capture's name ends in .mcap")
+        if compression not in COMPRESSIONS:
+            raise CaptureError(f"compression {compression!r}: use one of {', '.join(COMPRESSIONS)}")
+        if chunk_size_bytes < 1024:
+            raise CaptureError(f"chunk size {chunk_size_bytes} B is below 1024 B")
+        if flush_interval_s <= 0:
+            raise CaptureError(f"flush interval {flush_interval_s} s must be > 0")
+        if max_bytes is not None and max_bytes < 4 * chunk_size_bytes:
+            raise CaptureError(f"rotation size {max_bytes} B must hold at least four chunks "
+                               f"({4 * chunk_size_bytes} B)")
+        if max_duration_s is not None and max_duration_s <= 0:
+            raise CaptureError(f"rotation time {max_duration_s} s must be > 0")
+        self.metadata = {k: dict(v) for k, v in (metadata or {}).items()}
+        self.attachments = list(attachments)
+        self.chunk_size_bytes = chunk_size_bytes
+        self.flush_interval_s = flush_interval_s
+        self.compression = COMPRESSIONS[compression]
+        self.max_bytes = max_bytes
+        self.max_duration_s = max_duration_s
+        self.rotating = max_bytes is not None or max_duration_s is not None
+        self.stats = WriterStats()
+        self._clock = clock
+        self._file_index = 0
+        self._writer: Writer | None = None
+        self._closed = False
+        self._open_next()
+
+    # --- files ---------------------------------------------------------------------
+
+    def _open_next(self) -> None:
+        path = rotated_path(self.path, self._file_index) if self.rotating else self.path
+        self._file_index += 1
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._stream = _WriteThrough(path)
+        w = Writer(self._stream, chunk_size=self.chunk_size_bytes, compression=self.compression)
+        w.start(profile=PROFILE, library=LIBRARY)
+        self._writer = w
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple, int] = {}
+        self._topic_channels: dict[str, int] = {}
+        self._file_started = self._clock()
+        self._last_flush = self._file_started
+        self._first_log_ns: int | None = None
+        self.stats.files.append(path)
+        now_ns = time.time_ns()
+        for name, values in self.metadata.items():
+            w.add_metadata(name, values)
+        for a in self.attachments:
+            w.add_attachment(create_time=now_ns, log_time=now_ns, name=a.name,
+                             media_type=a.media_type, data=a.data)
+
+    def _schema(self, type_name: str, text: str) -> int:
+        sid = self._schemas.get(type_name)
+        if sid is None:
+            sid = self._writer.register_schema(type_name, ros2.SCHEMA_ENCODING, text.encode())
+            self._schemas[type_name] = sid
+        return sid
+
+    def _raw_channel(self, frame: CapturedFrame) -> int:
+        key = (frame.channel, frame.is_fd, frame.is_rx)
+        cid = self._channels.get(key)
+        if cid is None:
+            if frame.is_fd:
+                sid = self._schema(ros2.FD_FRAME_TYPE, ros2.FD_FRAME_SCHEMA)
+            else:
+                sid = self._schema(ros2.FRAME_TYPE, ros2.FRAME_SCHEMA)
+            topic = ros2.raw_topic(frame.channel, frame.is_fd, frame.is_rx)
+            cid = self._writer.register_channel(topic, ros2.MESSAGE_ENCODING, sid)
+            self._channels[key] = cid
+        return cid
+
+    def _topic_channel(self, topic: str, type_name: str) -> int:
+        cid = self._topic_channels.get(topic)
+        if cid is None:
+            sid = self._schema(type_name, ros2.DECODED_SCHEMAS[type_name])
+            cid = self._writer.register_channel(topic, ros2.MESSAGE_ENCODING, sid)
+            self._topic_channels[topic] = cid
+        return cid
+
+    # --- writing -------------------------------------------------------------------
+
+    def write_frame(self, frame: CapturedFrame) -> None:
+        cid = self._raw_channel(frame)
+        t = frame.time_ns
+        self._writer.add_message(cid, t, ros2.encode_frame(frame), t, self.stats.frames & 0xFFFFFFFF)
+        self.stats.frames += 1
+        self._after_write(t)
+
+    def write_message(self, topic: str, type_name: str, time_ns: int, message: dict) -> None:
+        cid = self._topic_channel(topic, type_name)
+        data = ros2.encoder_for(type_name)(message)
+        self._writer.add_message(cid, time_ns, data, time_ns, 0)
+        self.stats.messages += 1
+        self._after_write(time_ns)
+
+    def _after_write(self, time_ns: int) -> None:
+        if self._first_log_ns is None:
+            self._first_log_ns = time_ns
+        self.poll()
+
+    def poll(self) -> None:
+        """Close the open chunk when it is too old; rotate when the file is full.
+
+        Call it also when nothing arrives, so an idle bus still gets its last
+        frames onto disk within ``flush_interval_s``.
+        """
+        if self._closed:
+            return
+        now = self._clock()
+        if now - self._last_flush >= self.flush_interval_s:
+            self._writer.flush()
+            self._last_flush = now
+        if self.rotating:
+            full = self.max_bytes is not None and self._stream.tell() >= self.max_bytes
+            old = self.max_duration_s is not None and now - self._file_started >= self.max_duration_s
+            if full or old:
+                self._finish_file()
+                self._open_next()
+
+    def add_metadata(self, name: str, values: Mapping[str, str], *, every_file: bool = False) -> None:
+        """Metadata into the current file (and, ``every_file``, into later rotated ones)."""
+        values = {str(k): str(v) for k, v in values.items()}
+        if every_file:
+            self.metadata[name] = values
+        self._writer.add_metadata(name, values)
+
+    def _finish_file(self) -> None:
+        self._writer.finish()
+        self._stream.close()
+
+    def close(self, final_metadata: Mapping[str, Mapping[str, str]] | None = None) -> list[Path]:
+        """Write the summary and index; returns the files written."""
+        if not self._closed:
+            for name, values in (final_metadata or {}).items():
+                self._writer.add_metadata(name, {str(k): str(v) for k, v in values.items()})
+            self._finish_file()
+            self._closed = True
+        return list(self.stats.files)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def json_attachment(name: str, value) -> Attachment:
+    return Attachment(name, "application/json", json.dumps(value, indent=1, sort_keys=True).encode())
