@@ -13,11 +13,11 @@ from plant import PlantError
 from robot_controller import RobotControllerError, TrajectoryError
 from robot_emu import __version__
 from robot_bus.protocol import RobotBusError
-from robot_emu.commands import gains, launch, monitor, node, simulate
+from robot_emu.commands import gains, launch, monitor, node, record, simulate
 from robot_emu.config import ConfigError
 from robot_model import RobotModelError
 
-COMMANDS = (simulate, gains, launch, node, monitor)
+COMMANDS = (simulate, gains, launch, node, monitor, record)
 EXPECTED_ERRORS = (ConfigError, JointDspError, PlantError, RobotModelError, RobotControllerError,
                    TrajectoryError, RobotBusError, OSError)
 

@@ -11,11 +11,13 @@ from typing import NamedTuple
 
 import can
 
+from ..protocol import RobotBusError
+
 #: CAN FD data lengths (DLC 9..15 -> 12..64 bytes)
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 
-class CaptureError(Exception):
+class CaptureError(RobotBusError):
     """A capture that cannot be read, written or replayed as asked."""
 
 
