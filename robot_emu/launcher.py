@@ -230,3 +230,64 @@ class Launcher:
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         """Fault injection for tests: kill one node."""
         self.procs[name].popen.send_signal(sig)
+
+
+class RecorderProcess:
+    """`robot-emu record` beside the nodes (`launch --record`): its own process, so
+    recording never runs in a node's loop.  Started and subscribed before any node
+    sends; stopped with SIGINT after the last node, so its file is complete."""
+
+    def __init__(self, config: RunConfig, out: str | Path, run_dir: str | Path, *,
+                 python: str = sys.executable, extra_args: Sequence[str] = (),
+                 ready_timeout_s: float = 60.0):
+        self.out = Path(out)
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        config_path = self.run_dir / "run_config.json"
+        config_path.write_text(config.to_json())
+        ready = self.run_dir / "recorder.ready"
+        ready.unlink(missing_ok=True)
+        self.stderr_path = self.run_dir / "recorder.stderr.log"
+        self.popen = subprocess.Popen(
+            [python, "-m", "robot_emu", "record", str(self.out), "--run-config", str(config_path),
+             "--ready-file", str(ready), "--json", "--quiet", "--force", *extra_args],
+            stdout=subprocess.PIPE, stderr=self.stderr_path.open("wb"), stdin=subprocess.DEVNULL,
+            preexec_fn=_die_with_parent)
+        deadline = time.monotonic() + ready_timeout_s
+        while not ready.exists():
+            if self.popen.poll() is not None:
+                raise RuntimeError(f"the recorder exited with status {self.popen.returncode} "
+                                   f"before it was ready: {self._stderr_tail()}")
+            if time.monotonic() > deadline:
+                self.popen.kill()
+                raise RuntimeError(f"the recorder was not ready within {ready_timeout_s} s")
+            time.sleep(0.02)
+        self.report: dict | None = None
+
+    def _stderr_tail(self, lines: int = 6) -> str:
+        try:
+            return "\n".join(self.stderr_path.read_text(errors="replace").splitlines()[-lines:])
+        except OSError:
+            return ""
+
+    def stop(self, timeout_s: float = 60.0) -> str:
+        """SIGINT, wait, and the recorder's summary line (or what went wrong)."""
+        if self.popen.poll() is None:
+            self.popen.send_signal(signal.SIGINT)
+        try:
+            out, _ = self.popen.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            out, _ = self.popen.communicate()
+            return f"the recorder did not stop within {timeout_s} s and was killed"
+        for line in out.decode(errors="replace").splitlines():
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if msg.get("type") == "report":
+                self.report = msg
+        tail = self._stderr_tail(3)
+        if self.popen.returncode not in (0, 1) or self.report is None:
+            return f"the recorder exited with status {self.popen.returncode}: {tail}"
+        return tail.splitlines()[-1] if tail else "recorded"

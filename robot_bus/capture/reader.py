@@ -9,6 +9,7 @@ its base name ``out.mcap``.
 from __future__ import annotations
 
 import json
+import re
 import struct
 from collections import Counter
 from dataclasses import dataclass, field
@@ -31,9 +32,11 @@ def capture_files(path: str | Path) -> list[Path]:
     path = Path(path)
     if path.is_file():
         return [path]
-    rotated = sorted(path.parent.glob(f"{path.stem}_[0-9][0-9][0-9]{path.suffix}"))
+    pattern = re.compile(re.escape(path.stem) + r"_(\d{3,})" + re.escape(path.suffix) + "$")
+    rotated = sorted(((int(m.group(1)), f) for f in path.parent.glob(f"{path.stem}_*{path.suffix}")
+                      if (m := pattern.match(f.name))), key=lambda x: x[0])
     if rotated:
-        return rotated
+        return [f for _, f in rotated]
     raise CaptureError(f"{path}: no such capture (nor a rotated set {path.stem}_000{path.suffix} ...)")
 
 

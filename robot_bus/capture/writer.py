@@ -9,8 +9,9 @@ A clean close (Ctrl-C, SIGTERM) writes the summary and index.
 
 Rotation (like python-can's SizedRotatingLogger): with ``max_bytes`` or
 ``max_duration_s`` a new file ``<stem>_001.mcap``, ``<stem>_002.mcap`` ... is
-started when the current one is full; each file carries the same metadata and
-attachments, so each one describes itself.
+started when the current one is full (``max_bytes`` counts the messages, not the
+metadata and attachments each file starts with); each file carries the same
+metadata and attachments, so each one describes itself.
 """
 from __future__ import annotations
 
@@ -142,6 +143,7 @@ class CaptureWriter:
         for a in self.attachments:
             w.add_attachment(create_time=now_ns, log_time=now_ns, name=a.name,
                              media_type=a.media_type, data=a.data)
+        self._header_bytes = self._stream.tell()   # rotation size counts what comes after
 
     def _schema(self, type_name: str, text: str) -> int:
         sid = self._schemas.get(type_name)
@@ -205,7 +207,8 @@ class CaptureWriter:
             self._writer.flush()
             self._last_flush = now
         if self.rotating:
-            full = self.max_bytes is not None and self._stream.tell() >= self.max_bytes
+            full = (self.max_bytes is not None and
+                    self._stream.tell() - self._header_bytes >= self.max_bytes)
             old = self.max_duration_s is not None and now - self._file_started >= self.max_duration_s
             if full or old:
                 self._finish_file()

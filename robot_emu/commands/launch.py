@@ -123,6 +123,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--out", default="out/launch", metavar="DIR",
                    help="trace.npz, summary.txt and the node logs go here")
     p.add_argument("--quiet", action="store_true", help="no live progress")
+    p.add_argument("--record", metavar="OUT.mcap",
+                   help="record both buses into this MCAP capture, from a recorder process "
+                        "of its own started before the nodes (see `robot-emu record`)")
     p.set_defaults(run=run)
 
 
@@ -168,6 +171,21 @@ def run(args) -> int:
     if "robot-controller" not in names:
         print("  no robot controller started: waiting for yours on the robot bus "
               "(Ctrl-C to stop)", file=sys.stderr)
+    recorder = None
+    if args.record:
+        from robot_emu.launcher import RecorderProcess
+        from robot_emu.wiring import prepare
+        if bus.robot.interface == "virtual":
+            raise ConfigError("--record: the virtual interface lives inside one process; "
+                              "use socketcan or udp_multicast")
+        reason = getattr(config, "_reason", "")
+        config = prepare(config)   # once: the recorder attaches what the nodes run
+        config._reason = reason
+        try:
+            recorder = RecorderProcess(config, args.record, out / "logs")
+        except RuntimeError as exc:
+            raise ConfigError(f"--record {args.record}: {exc}") from exc
+        print(f"  recording both buses to {args.record}", file=sys.stderr)
     launcher = Launcher(config, names, run_dir=out / "logs")
     tty = sys.stderr.isatty()
     last = {"t": 0.0}
@@ -184,8 +202,14 @@ def run(args) -> int:
         elif msg.get("type") == "fault":
             print(f"\nFAULT at cycle {msg['cycle']}: {msg['message']}", file=sys.stderr)
 
-    launcher.start()
-    result = launcher.wait(on_line)
+    try:
+        launcher.start()
+        result = launcher.wait(on_line)
+    finally:
+        if recorder is not None:
+            record_summary = recorder.stop()
+    if recorder is not None:
+        print(f"\n{record_summary}", file=sys.stderr)
     if tty and not args.quiet:
         print(file=sys.stderr)
     import json
@@ -212,6 +236,8 @@ def run(args) -> int:
     if result.interrupted:
         print("interrupted: every node stopped", file=sys.stderr)
         return 130
+    if recorder is not None and recorder.report is None:
+        result.failures.append(f"recorder: {record_summary}")
     if result.failures:
         for f in result.failures:
             print(f"error: {f}", file=sys.stderr)
