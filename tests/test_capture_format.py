@@ -104,6 +104,7 @@ def test_capture_reads_back_with_the_mcap_library_and_foxglove_decoders(tmp_path
     assert sorted((t, i, d) for t, i, d, _ in got) == sorted(
         (ros2.raw_topic(f.channel, f.is_fd), f.arbitration_id, f.data) for f in frames)
     assert {fid for *_, fid in got} == {"vcan0 brs", "vcan0"}
+    assert w._fast is not None      # the one-struct message path, not mcap's per-field one
     cap = Capture(path)
     assert not cap.truncated
     assert list(cap.frames()) == frames

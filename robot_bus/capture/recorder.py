@@ -11,10 +11,13 @@ Sources:
   (``SO_TIMESTAMPNS``; python-can turns it into a float) and the socket's
   receive-queue drop counter (``SO_RXQ_OVFL``), which the recorder writes into
   the capture.
-- ``PythonCanSource``: any python-can bus (udp_multicast, virtual) through
-  ``robot_bus.transport.open_bus``; time from ``Message.timestamp``.  These
-  interfaces report no drops, so none are counted (udp_multicast: the kernel's
-  ``RcvbufErrors`` in /proc/net/snmp is host-wide, not this socket's).
+- ``UdpMulticastSource``: a python-can udp_multicast bus opened by
+  ``robot_bus.transport.open_bus`` (so hop_limit=0), read straight from its
+  socket: the same kernel ``SO_TIMESTAMPNS`` as integer ns and ``SO_RXQ_OVFL``
+  drops, and python-can's msgpack datagrams unpacked without building a
+  ``can.Message`` (a third of the cost per frame).
+- ``PythonCanSource``: any other python-can bus (virtual); time from
+  ``Message.timestamp``; no drop counter.
 """
 from __future__ import annotations
 
@@ -127,6 +130,61 @@ class SocketcanSource:
         self._sock.close()
 
 
+class UdpMulticastSource:
+    """python-can udp_multicast, read from the bus's own socket (see the module doc)."""
+
+    def __init__(self, name: str, role: str, endpoint: BusEndpoint, fd: bool = True):
+        import msgpack
+        self.name, self.role, self.endpoint = name, role, endpoint
+        self._bus = open_bus(endpoint, fd=fd)      # hop_limit=0: never beyond this host
+        sock = getattr(getattr(self._bus, "_multicast", None), "_socket", None)
+        if not isinstance(sock, socket.socket):
+            self._bus.shutdown()
+            raise CaptureError("python-can's udp_multicast bus has no _multicast._socket; "
+                               "use PythonCanSource")
+        self._sock = sock
+        sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+        sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+        sock.setblocking(False)
+        self._unpack = msgpack.unpackb
+        self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
+        self.drops = 0
+        self.malformed = 0
+
+    def fileno(self) -> int:
+        return self._sock.fileno()
+
+    def read(self, limit: int = READ_BATCH) -> list[CapturedFrame]:
+        out = []
+        sock, name, anc, unpack = self._sock, self.name, self._anc, self._unpack
+        for _ in range(limit):
+            try:
+                raw, ancdata, _flags, _addr = sock.recvmsg(4096, anc)
+            except (BlockingIOError, InterruptedError):
+                break
+            t_ns = None
+            for level, kind, cdata in ancdata:
+                if level == socket.SOL_SOCKET:
+                    if kind == SO_TIMESTAMPNS:
+                        sec, nsec = _TIMESPEC.unpack_from(cdata)
+                        t_ns = sec * 1_000_000_000 + nsec
+                    elif kind == SO_RXQ_OVFL:
+                        self.drops = _U32.unpack_from(cdata)[0]
+            try:
+                d = unpack(raw, raw=False)
+                out.append(CapturedFrame(
+                    t_ns if t_ns is not None else time.time_ns(), name, d["arbitration_id"],
+                    bytes(d["data"]) if not d["is_remote_frame"] else b"", d["is_fd"],
+                    d["is_extended_id"], d["bitrate_switch"], d["error_state_indicator"],
+                    d["is_error_frame"], d["is_remote_frame"], True))
+            except Exception:   # not a python-can datagram (msgpack raises several kinds)
+                self.malformed += 1
+        return out
+
+    def close(self) -> None:
+        self._bus.shutdown()
+
+
 class PythonCanSource:
     """Any python-can bus; time from Message.timestamp (float s) rounded to ns."""
 
@@ -173,6 +231,8 @@ def open_sources(bus: BusConfig, roles: Sequence[str] = ("robot", "plant")) -> l
         name = capture_channel_name(ep.interface, ep.channel, role)
         if ep.interface == "socketcan":
             sources.append(SocketcanSource(name, role, ep.channel))
+        elif ep.interface == "udp_multicast":
+            sources.append(UdpMulticastSource(name, role, ep, fd=bus.fd))
         else:
             sources.append(PythonCanSource(name, role, ep, fd=bus.fd))
     return sources
@@ -245,6 +305,7 @@ class Recorder:
         self.report = RecorderReport(frames={s.name: 0 for s in self.sources},
                                      drops={s.name: 0 for s in self.sources})
         self._stop_reason = ""
+        self._rejected = 0        # frames the capture format cannot hold
         self._drops_at_start = {s.name: s.drops for s in self.sources}
 
     def stop(self, reason: str = "stop") -> None:
@@ -278,7 +339,7 @@ class Recorder:
                 write(frame)
                 written += 1
             except CaptureError:
-                self.report.rejected += 1
+                self._rejected += 1
                 continue
             if decoder is not None:
                 for topic, type_name, t_ns, msg in decoder.feed(frame):
@@ -286,6 +347,7 @@ class Recorder:
         self.report.frames[source.name] += written
 
     def _write_stats(self, now_ns: int) -> None:
+        self.report.rejected = self._rejected + sum(getattr(s, "malformed", 0) for s in self.sources)
         for s in self.sources:
             self.report.drops[s.name] = s.drops - self._drops_at_start[s.name]
             self.writer.write_message(

@@ -17,11 +17,16 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from .frames import CaptureError, CapturedFrame
@@ -78,6 +83,83 @@ class _WriteThrough:
             self._fd = -1
 
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish
+
+
+class _FastChunkBuilder(ChunkBuilder):
+    """mcap's ChunkBuilder with a one-struct-call message path.
+
+    mcap's own path builds a Message object and writes it field by field
+    (about 10 us a frame, most of the recorder's time).  This writes the same
+    bytes (MCAP spec: Message record) into one bytearray.  The tests read
+    every file back with the mcap library.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.buffer = bytearray()
+
+    @property
+    def count(self):
+        return len(self.buffer)
+
+    def end(self):
+        data = bytes(self.buffer)
+        self.buffer.clear()
+        return data
+
+    def _append_record(self, record) -> None:
+        rb = RecordBuilder()
+        record.write(rb)
+        self.buffer += rb.end()
+
+    def add_channel(self, channel) -> None:
+        self._append_record(channel)
+
+    def add_schema(self, schema) -> None:
+        self._append_record(schema)
+
+    def add_message(self, message) -> None:
+        self.add_raw(message.channel_id, message.sequence, message.log_time,
+                     message.publish_time, message.data)
+
+    def add_raw(self, channel_id: int, sequence: int, log_time: int, publish_time: int,
+                data: bytes) -> None:
+        if self.num_messages == 0:
+            self.message_start_time = log_time
+        elif log_time < self.message_start_time:
+            self.message_start_time = log_time
+        if log_time > self.message_end_time:
+            self.message_end_time = log_time
+        index = self.message_indices.get(channel_id)
+        if index is None:
+            index = self.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, len(self.buffer)))
+        self.num_messages += 1
+        self.buffer += _MESSAGE_HEAD.pack(Opcode.MESSAGE, 22 + len(data), channel_id, sequence,
+                                          log_time, publish_time)
+        self.buffer += data
+
+    def reset(self):
+        self.message_end_time = 0
+        self.message_indices.clear()
+        self.message_start_time = 0
+        self.buffer.clear()
+        self.num_messages = 0
+
+
+def _install_fast_path(w: Writer):
+    """(chunk builder, statistics, finalize) of a Writer, or None if mcap changed inside."""
+    try:
+        if not isinstance(w._Writer__chunk_builder, ChunkBuilder):
+            return None
+        builder = _FastChunkBuilder()
+        w._Writer__chunk_builder = builder
+        return builder, w._Writer__statistics, w._Writer__maybe_finalize_chunk
+    except AttributeError:
+        return None
+
+
 def rotated_path(path: Path, index: int) -> Path:
     return path.with_name(f"{path.stem}_{index:03d}{path.suffix}")
 
@@ -130,6 +212,7 @@ class CaptureWriter:
         w = Writer(self._stream, chunk_size=self.chunk_size_bytes, compression=self.compression)
         w.start(profile=PROFILE, library=LIBRARY)
         self._writer = w
+        self._fast = _install_fast_path(w)
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple, int] = {}
         self._topic_channels: dict[str, int] = {}
@@ -178,9 +261,25 @@ class CaptureWriter:
     def write_frame(self, frame: CapturedFrame) -> None:
         cid = self._raw_channel(frame)
         t = frame.time_ns
-        self._writer.add_message(cid, t, ros2.encode_frame(frame), t, self.stats.frames & 0xFFFFFFFF)
+        seq = self.stats.frames & 0xFFFFFFFF
+        fast = self._fast
+        if fast is None:
+            self._writer.add_message(cid, t, ros2.encode_frame(frame), t, seq)
+        else:
+            # what Writer.add_message does, without a Message object per frame
+            builder, st, maybe_finalize = fast
+            if st.message_count == 0 or t < st.message_start_time:
+                st.message_start_time = t
+            if t > st.message_end_time:
+                st.message_end_time = t
+            st.channel_message_counts[cid] += 1
+            st.message_count += 1
+            builder.add_raw(cid, seq, t, t, ros2.encode_frame(frame))
+            maybe_finalize()
         self.stats.frames += 1
-        self._after_write(t)
+        if self._first_log_ns is None:
+            self._first_log_ns = t
+        self.poll()
 
     def write_message(self, topic: str, type_name: str, time_ns: int, message: dict) -> None:
         cid = self._topic_channel(topic, type_name)
