@@ -239,7 +239,7 @@ class RecorderProcess:
 
     def __init__(self, config: RunConfig, out: str | Path, run_dir: str | Path, *,
                  python: str = sys.executable, extra_args: Sequence[str] = (),
-                 ready_timeout_s: float = 60.0):
+                 ready_timeout_s: float | None = None):
         self.out = Path(out)
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -253,6 +253,8 @@ class RecorderProcess:
              "--ready-file", str(ready), "--json", "--quiet", "--force", *extra_args],
             stdout=subprocess.PIPE, stderr=self.stderr_path.open("wb"), stdin=subprocess.DEVNULL,
             preexec_fn=_die_with_parent)
+        # a slow target (the QEMU guest) takes tens of seconds to import Python packages
+        ready_timeout_s = ready_timeout_s or max(120.0, config.startup_timeout_s)
         deadline = time.monotonic() + ready_timeout_s
         while not ready.exists():
             if self.popen.poll() is not None:

@@ -133,7 +133,8 @@ class SocketcanSource:
 class UdpMulticastSource:
     """python-can udp_multicast, read from the bus's own socket (see the module doc)."""
 
-    def __init__(self, name: str, role: str, endpoint: BusEndpoint, fd: bool = True):
+    def __init__(self, name: str, role: str, endpoint: BusEndpoint, fd: bool = True,
+                 receive_buffer_bytes: int = 8 << 20):
         import msgpack
         self.name, self.role, self.endpoint = name, role, endpoint
         self._bus = open_bus(endpoint, fd=fd)      # hop_limit=0: never beyond this host
@@ -146,6 +147,7 @@ class UdpMulticastSource:
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
         sock.setblocking(False)
+        enlarge_receive_buffer(self._bus, receive_buffer_bytes)
         self._unpack = msgpack.unpackb
         self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
         self.drops = 0
@@ -219,7 +221,8 @@ class PythonCanSource:
         self._bus.shutdown()
 
 
-def open_sources(bus: BusConfig, roles: Sequence[str] = ("robot", "plant")) -> list:
+def open_sources(bus: BusConfig, roles: Sequence[str] = ("robot", "plant"), *,
+                 receive_buffer_bytes: int = 8 << 20) -> list:
     """One source per distinct bus of ``roles`` (robot and plant may be one bus)."""
     sources = []
     seen: list[BusEndpoint] = []
@@ -230,9 +233,10 @@ def open_sources(bus: BusConfig, roles: Sequence[str] = ("robot", "plant")) -> l
         seen.append(ep)
         name = capture_channel_name(ep.interface, ep.channel, role)
         if ep.interface == "socketcan":
-            sources.append(SocketcanSource(name, role, ep.channel))
+            sources.append(SocketcanSource(name, role, ep.channel, receive_buffer_bytes))
         elif ep.interface == "udp_multicast":
-            sources.append(UdpMulticastSource(name, role, ep, fd=bus.fd))
+            sources.append(UdpMulticastSource(name, role, ep, fd=bus.fd,
+                                              receive_buffer_bytes=receive_buffer_bytes))
         else:
             sources.append(PythonCanSource(name, role, ep, fd=bus.fd))
     return sources

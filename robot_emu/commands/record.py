@@ -58,6 +58,9 @@ def add_parser(subparsers) -> None:
                    help="start a new file OUT_NNN.mcap when this one reaches this size")
     f.add_argument("--rotate-time-s", type=float,
                    help="start a new file OUT_NNN.mcap after this long")
+    f.add_argument("--receive-buffer-kib", type=float, default=8192,
+                   help="socket receive buffer per bus; what the recorder can fall behind by "
+                        "before the interface drops frames (counted and reported)")
     f.add_argument("--no-decode", action="store_true",
                    help="raw frames only (no joint states, set-points, bus statistics)")
     f.add_argument("--force", action="store_true", help="overwrite OUT.mcap if it exists")
@@ -82,7 +85,7 @@ def run(args) -> int:
     if out.exists() and not args.force:
         raise ConfigError(f"{out} exists; choose another name or pass --force")
     for name in ("duration_s", "max_frames", "chunk_size_kib", "flush_interval_s",
-                 "rotate_size_mib", "rotate_time_s"):
+                 "rotate_size_mib", "rotate_time_s", "receive_buffer_kib"):
         _positive("--" + name.replace("_", "-"), getattr(args, name), "")
     roles = [r.strip() for r in args.buses.split(",") if r.strip()]
     if not roles or any(r not in ("robot", "plant") for r in roles):
@@ -105,7 +108,7 @@ def run(args) -> int:
         raise ConfigError("the virtual interface lives inside one process; a recorder of its "
                           "own cannot hear it (use socketcan or udp_multicast, or "
                           "robot_emu.capture_run.record_in_process)")
-    sources = open_sources(bus, roles)
+    sources = open_sources(bus, roles, receive_buffer_bytes=int(args.receive_buffer_kib * 1024))
     decoder = None
     if not args.no_decode:
         from robot_emu.capture_run import decoder_for_sources
