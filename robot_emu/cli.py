@@ -12,14 +12,15 @@ from joint_dsp.errors import JointDspError
 from plant import PlantError
 from robot_controller import RobotControllerError, TrajectoryError
 from robot_emu import __version__
+from robot_bus.capture import CaptureError
 from robot_bus.protocol import RobotBusError
-from robot_emu.commands import gains, launch, monitor, node, record, simulate
+from robot_emu.commands import gains, launch, monitor, node, record, replay, simulate
 from robot_emu.config import ConfigError
 from robot_model import RobotModelError
 
-COMMANDS = (simulate, gains, launch, node, monitor, record)
+COMMANDS = (simulate, gains, launch, node, monitor, record, replay)
 EXPECTED_ERRORS = (ConfigError, JointDspError, PlantError, RobotModelError, RobotControllerError,
-                   TrajectoryError, RobotBusError, OSError)
+                   TrajectoryError, RobotBusError, CaptureError, OSError)
 
 
 def build_parser() -> argparse.ArgumentParser:

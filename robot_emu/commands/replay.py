@@ -1,0 +1,216 @@
+"""`robot-emu replay IN.mcap`: play a capture onto a live bus.
+
+Original timing or ``--speed``, ``--loop``, a time window, ID / node / channel
+filters, canplayer-style channel remap (``vcan0=can0``) and gap skipping; the
+timing error of every frame is measured and reported (robot_bus.capture.replay).
+With ``--check`` (robot_emu.regression, when installed) the replay becomes a
+regression test of live nodes against the recorded answers.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from robot_bus.capture import CaptureError
+from robot_bus.capture import replay as rp
+from robot_bus.transport import TransportError, bus_config
+from robot_emu.commands.launch import add_bus_arguments
+
+EXIT_SEND_FAILED = 1
+EXIT_INTERRUPTED = 130
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser(
+        "replay", help="play a capture (MCAP) onto a live bus with its original timing",
+        description="Send the raw CAN frames of a capture onto live buses, each at its "
+                    "recorded time (relative to the first frame sent) divided by --speed. "
+                    "Capture channels go to the bus of the same role under the current bus "
+                    "flags (robot_bus / plant_bus, or a channel the capture's metadata names, "
+                    "e.g. vcan0 -> the robot bus); --remap sends them elsewhere. Error frames "
+                    "cannot be sent by most interfaces and are skipped and counted; remote "
+                    "frames are sent. At the end: frames sent per channel, skipped, failed, "
+                    "and the timing error (the instant right before bus.send minus the due "
+                    "instant) p50/p99/max.",
+        epilog="examples: robot-emu replay run.mcap --speed 2 --loop 3; "
+               "robot-emu replay run.mcap --nodes robot-controller --start-s 1 --end-s 2; "
+               "robot-emu replay candump.mcap --remap can0=robot_bus --ids 0x080,0x181-0x187",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("capture", metavar="IN.mcap",
+                   help="the capture (a file, or the base name of a rotated set)")
+    s = p.add_argument_group("which frames")
+    s.add_argument("--start-s", type=float, metavar="S",
+                   help="first frame to send: S seconds after the capture's first frame")
+    s.add_argument("--end-s", type=float, metavar="S",
+                   help="send frames before S seconds after the capture's first frame")
+    s.add_argument("--ids", metavar="LIST",
+                   help="only these CAN IDs: comma list of IDs and inclusive ranges, "
+                        "e.g. 0x080,0x200,0x181-0x187")
+    s.add_argument("--nodes", metavar="LIST",
+                   help="only frames these nodes send: robot-controller (SYNC, COMMAND, NMT, "
+                        "SDO requests, its heartbeat/EMCY), plant (SENSORS, ...), joint-N "
+                        "(STATUS, MOTOR_TORQUE, SDO responses, heartbeat, EMCY); 'joints' = all 7")
+    s.add_argument("--channels", metavar="LIST",
+                   help="only these capture channels (comma list, e.g. robot_bus or vcan0)")
+    w = p.add_argument_group("where (bus flags as for launch)")
+    add_bus_arguments(w)
+    w.add_argument("--remap", action="append", metavar="SRC=DST", default=[],
+                   help="send capture channel SRC to DST, like canplayer (repeatable). DST "
+                        "robot_bus/plant_bus or a channel the capture lists -> that role's bus "
+                        "of the bus flags; any other name -> that SocketCAN device")
+    t = p.add_argument_group("timing")
+    t.add_argument("--speed", type=float, default=1.0,
+                   help="replay speed factor (> 0): 2 plays twice as fast")
+    t.add_argument("--loop", type=int, default=1, metavar="N",
+                   help="play the selection N times; 0 = until Ctrl-C")
+    t.add_argument("--loop-gap-s", type=float, default=0.0, metavar="S",
+                   help="pause between a repetition's last frame and the next one's first "
+                        "(canplayer's is 0)")
+    t.add_argument("--skip-gaps-s", type=float, metavar="S",
+                   help="shorten every gap longer than S seconds (capture time) to S")
+    t.add_argument("--spin-us", type=float, default=rp.DEFAULT_SPIN_US,
+                   help="sleep until this long before a frame is due, then busy-wait "
+                        "(more: better timing on a loaded host, more CPU)")
+    t.add_argument("--rt-priority", type=int, metavar="P",
+                   help="try SCHED_FIFO at priority P while replaying (needs CAP_SYS_NICE; "
+                        "a refusal is reported, not fatal)")
+    t.add_argument("--cpu", type=int, metavar="N", help="try to pin the replay to CPU N")
+    o = p.add_argument_group("output")
+    o.add_argument("--timing-csv", metavar="FILE",
+                   help="write every frame's timing: loop, index, channel, id, due offset, "
+                        "error and bus.send time (ns)")
+    o.add_argument("--dry-run", action="store_true",
+                   help="show what would be sent where, and the schedule's length; send nothing")
+    o.add_argument("--quiet", action="store_true", help="no progress line once a second")
+    try:
+        from robot_emu import regression
+    except ImportError:     # the regression mode lands separately
+        regression = None
+    if regression is not None:
+        regression.add_arguments(p)
+    p.set_defaults(run=run)
+
+
+def _list(text: str | None) -> frozenset[str] | None:
+    if text is None:
+        return None
+    items = frozenset(t.strip() for t in text.split(",") if t.strip())
+    if not items:
+        raise CaptureError(f"--channels {text!r}: no channel given")
+    return items
+
+
+def selection_from_args(args) -> rp.Selection:
+    return rp.Selection(start_s=args.start_s, end_s=args.end_s, channels=_list(args.channels),
+                        ids=rp.parse_ids(args.ids) if args.ids is not None else None,
+                        nodes=rp.parse_nodes(args.nodes) if args.nodes is not None else None)
+
+
+def prepare_plan(args) -> tuple[rp.Plan, rp.Selected, object]:
+    """Everything before the first frame: read, select, schedule, resolve (no bus opened)."""
+    from robot_bus.capture.reader import Capture
+    if args.loop < 0:
+        raise CaptureError(f"--loop {args.loop}: must be >= 0 (0 = until Ctrl-C)")
+    if not args.spin_us >= 0:
+        raise CaptureError(f"--spin-us {args.spin_us}: must be >= 0")
+    rp.schedule_ns([], args.speed, args.skip_gaps_s)   # flag errors before reading a large file
+    remap = rp.parse_remap(args.remap)
+    selection = selection_from_args(args)
+    selection.check()
+    capture = Capture(args.capture)
+    selected = rp.select_from_capture(capture, selection)
+    if not selected.frames:
+        raise CaptureError(f"{args.capture}: nothing to replay: {rp.explain_empty(selected, selection)}")
+    bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
+    targets = rp.resolve_targets(sorted({f.channel for f in selected.frames}), remap,
+                                 rp.capture_channel_roles(capture.metadata), bus)
+    plan = rp.Plan.build(selected, targets, speed=args.speed, skip_gaps_s=args.skip_gaps_s,
+                         loops=args.loop, loop_gap_s=args.loop_gap_s)
+    return plan, selected, bus
+
+
+def describe_plan(plan: rp.Plan, selected: rp.Selected, args) -> str:
+    per = {}
+    for f in plan.frames:
+        per[f.channel] = per.get(f.channel, 0) + 1
+    lines = [f"robot-emu replay {args.capture}: {len(plan.frames)} of {selected.total} frames, "
+             f"{plan.duration_s:.3f} s per pass at speed {args.speed:g}, "
+             f"{'until Ctrl-C' if plan.loops == 0 else f'{plan.loops} pass(es)'}"]
+    for ch, t in plan.targets.items():
+        via = f" (as {t.name})" if t.name != ch else ""
+        lines.append(f"  {ch}{via} -> {t.endpoint.describe()} [{t.why}]: {per.get(ch, 0)} frames")
+    if sum(selected.skipped.values()):
+        lines.append(f"  skipped: {selected.describe_skipped()}")
+    return "\n".join(lines)
+
+
+def report_table(plan: rp.Plan, selected: rp.Selected, report: rp.ReplayReport) -> str:
+    cw = max([7] + [len(ch) for ch in plan.targets])
+    bw = max([3] + [len(t.endpoint.describe()) for t in plan.targets.values()])
+    lines = [f"{'channel':<{cw}} {'bus':<{bw}} {'sent':>8} {'failed':>7}"]
+    for ch, t in plan.targets.items():
+        lines.append(f"{ch:<{cw}} {t.endpoint.describe():<{bw}} {report.sent.get(ch, 0):>8} "
+                     f"{report.failed.get(ch, 0):>7}")
+    lines.append(f"{'all':<{cw}} {'':<{bw}} {report.total_sent:>8} {report.total_failed:>7}")
+    skipped = sum(selected.skipped.values())
+    lines.append(f"skipped (filtered, per pass): {skipped}"
+                 + (f" ({selected.describe_skipped()})" if skipped else ""))
+    tm, st = report.timing, report.send_time
+    kept = "" if len(report.error_ns) == tm.count else f" (percentiles of the last {len(report.error_ns)})"
+    lines.append(f"timing error (before bus.send - due): p50 {tm.p50_ns / 1e3:.1f} us, "
+                 f"p99 {tm.p99_ns / 1e3:.1f} us, max {tm.max_ns / 1e3:.1f} us over "
+                 f"{tm.count} frames{kept}")
+    lines.append(f"bus.send took: p50 {st.p50_ns / 1e3:.1f} us, p99 {st.p99_ns / 1e3:.1f} us, "
+                 f"max {st.max_ns / 1e3:.1f} us")
+    lines.append(f"{report.loops_done} whole pass(es) in {report.duration_s:.3f} s; stopped by "
+                 f"{report.stopped_by}" + (f"; {', '.join(report.notes)}" if report.notes else ""))
+    for ch, e in report.errors.items():
+        lines.append(f"first send failure on {ch}: {e}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    if getattr(args, "check", False):
+        from robot_emu import regression
+        return regression.run(args)
+    plan, selected, _bus = prepare_plan(args)
+    print(describe_plan(plan, selected, args), file=sys.stderr)
+    if args.dry_run:
+        return 0
+    try:
+        buses = rp.open_buses(plan.targets, fd=_bus.fd)
+    except TransportError as exc:
+        socketcan = sorted(ch for ch, t in plan.targets.items() if t.endpoint.interface == "socketcan")
+        hint = (f"; to replay {', '.join(socketcan)} onto the emulator's buses here, add e.g. "
+                f"--remap {socketcan[0]}=robot_bus" if socketcan else "")
+        raise CaptureError(f"{exc}{hint}") from exc
+    tty = sys.stderr.isatty()
+
+    def progress(sent: int, total: int | None, loop: int) -> None:
+        of = f"/{total}" if total else f" (pass {loop + 1})"
+        line = f"replay: {sent}{of} frames sent"
+        print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
+
+    notes, undo = rp.realtime_setup(priority=args.rt_priority, cpu=args.cpu)
+    try:
+        report = rp.play(plan, buses, spin_ns=round(args.spin_us * 1e3),
+                         on_progress=None if args.quiet else progress)
+    finally:
+        undo()
+        rp.close_buses(buses.values())
+    report.notes = notes
+    if tty and not args.quiet:
+        print(file=sys.stderr)
+    print(report_table(plan, selected, report))
+    if args.timing_csv:
+        rp.write_timing_csv(args.timing_csv, plan, report)
+        print(f"timing: {args.timing_csv}")
+    if report.interrupted:
+        print(f"interrupted ({report.stopped_by}) after {report.total_sent} frames",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    if report.total_failed:
+        print(f"error: {report.total_failed} frame(s) could not be sent (see the table)",
+              file=sys.stderr)
+        return EXIT_SEND_FAILED
+    return 0
