@@ -72,16 +72,22 @@ SET_POINTS_SCHEMA = ("# The robot controller's COMMAND of one cycle, decoded\n"
                      "float64[] gravity_nm\n" + SEPARATOR + _HEADER_DEPS)
 
 BUS_CYCLE_STATS_TYPE = "robot_emu_msgs/msg/BusCycleStats"
-BUS_CYCLE_STATS_SCHEMA = ("# Frames seen on one bus between two SYNCs\n"
+BUS_CYCLE_STATS_SCHEMA = ("# Frames seen on one bus in one cycle (robot_bus.capture.decoded)\n"
                           "std_msgs/Header header\n"
                           "string channel\n"
                           "uint32 cycle\n"
-                          "uint32 frames\n"
+                          "uint32 frames              # arrived in the cycle's window, any kind\n"
                           "uint32 payload_bytes\n"
-                          "float64 bus_time_us\n"
-                          "float64 load\n"
-                          "uint32 missing_frames\n"
-                          "uint32 undecodable_frames\n" + SEPARATOR + _HEADER_DEPS)
+                          "float64 bus_time_us        # worst-case wire time of those frames\n"
+                          "float64 period_us          # nominal cycle period\n"
+                          "float64 load               # bus_time_us / period_us\n"
+                          "float64 measured_period_us # to the next cycle's start (NaN: last)\n"
+                          "uint32 expected_frames     # cyclic frames per cycle on this bus\n"
+                          "uint32 missing_frames      # expected ones this cycle lacks\n"
+                          "uint32 undecodable_frames\n"
+                          "uint32 late_frames         # of this cycle, arrived in the next one\n"
+                          "uint32 stale_frames        # repeated, or of a cycle already emitted\n"
+                          + SEPARATOR + _HEADER_DEPS)
 
 RECORDER_STATS_TYPE = "robot_emu_msgs/msg/RecorderStats"
 RECORDER_STATS_SCHEMA = ("# The recorder's counters, once a second and at the end\n"
@@ -206,9 +212,174 @@ def decode_frame(payload: bytes, *, is_fd: bool, is_rx: bool = True,
 
 @lru_cache(maxsize=None)
 def encoder_for(type_name: str):
-    """mcap_ros2's CDR encoder for one of DECODED_SCHEMAS (dicts in, bytes out)."""
+    """A CDR encoder for one of DECODED_SCHEMAS (dicts in, bytes out).
+
+    The decoded channels are written once per cycle and bus, so mcap_ros2's
+    serializer (30-60 us a message) would cost the recorder more than the raw
+    frames do: flat schemas get ``FlatEncoder`` (struct layouts, byte for byte
+    mcap_ros2's output, tests/test_capture_decoded.py), anything else mcap_ros2's.
+    """
+    fast = FlatEncoder.compile(type_name, DECODED_SCHEMAS[type_name])
+    return fast if fast is not None else _mcap_ros2_encoder(type_name, DECODED_SCHEMAS[type_name])
+
+
+@lru_cache(maxsize=None)
+def _mcap_ros2_encoder(type_name: str, schema_text: str):
     from mcap_ros2._dynamic import serialize_dynamic
-    return serialize_dynamic(type_name, DECODED_SCHEMAS[type_name])[type_name]
+    return serialize_dynamic(type_name, schema_text)[type_name]
+
+
+# primitive type -> (struct code, size = CDR alignment)
+_PRIMITIVES = {"bool": ("?", 1), "byte": ("B", 1), "char": ("B", 1), "uint8": ("B", 1),
+               "int8": ("b", 1), "uint16": ("H", 2), "int16": ("h", 2), "uint32": ("I", 4),
+               "int32": ("i", 4), "uint64": ("Q", 8), "int64": ("q", 8), "float32": ("f", 4),
+               "float64": ("d", 8)}
+_HEADER_FIELDS = (("header.stamp.sec", "int32"), ("header.stamp.nanosec", "uint32"),
+                  ("header.frame_id", "string"))
+_PRIM, _STR, _PRIM_SEQ, _STR_SEQ = range(4)
+
+
+class FlatEncoder:
+    """CDR (little endian) of a message whose fields are primitives, strings,
+    unbounded sequences of those, and std_msgs/Header: one ``struct`` layout
+    per combination of string and sequence lengths (cached).  A message that
+    does not fit the fast path (a missing field, which mcap_ros2 fills with
+    its default; a value of another type; an object instead of a dict) goes
+    to mcap_ros2's serializer, so the result is always mcap_ros2's."""
+
+    def __init__(self, type_name: str, schema_text: str, plan):
+        self.type_name, self.schema_text = type_name, schema_text
+        self.plan = plan          # [(path tuple, kind, struct code, size)]
+        self._layouts: dict[tuple, struct.Struct] = {}
+        self._strings: dict[str, bytes] = {}
+        self._sequences: dict[tuple, tuple] = {}
+        self._fast = self._generate()
+
+    @classmethod
+    def compile(cls, type_name: str, schema_text: str) -> "FlatEncoder | None":
+        """None if the schema has anything else (nested types, arrays, constants)."""
+        main = schema_text.split(SEPARATOR, 1)[0]
+        plan = []
+        for line in main.splitlines():
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.split()
+            if len(parts) != 2 or "=" in line:
+                return None
+            field_type, name = parts
+            if field_type in ("std_msgs/Header", "Header") and name == "header":
+                fields = _HEADER_FIELDS
+            else:
+                fields = ((name, field_type),)
+            for field_name, t in fields:
+                path = tuple(field_name.split("."))
+                seq = t.endswith("[]")
+                base = t[:-2] if seq else t
+                if base == "string":
+                    plan.append((path, _STR_SEQ if seq else _STR, "", 4))
+                elif base in _PRIMITIVES:
+                    code, size = _PRIMITIVES[base]
+                    plan.append((path, _PRIM_SEQ if seq else _PRIM, code, size))
+                else:
+                    return None
+        return cls(type_name, schema_text, plan)
+
+    def _layout(self, key: tuple) -> struct.Struct:
+        fmt, offset, lengths = ["<4s"], 0, iter(key)
+
+        def align(size):
+            nonlocal offset
+            pad = (-offset) % size
+            if pad:
+                fmt.append(f"{pad}x")
+            offset += pad
+
+        for _path, kind, code, size in self.plan:
+            if kind == _PRIM:
+                align(size)
+                fmt.append(code)
+                offset += size
+            elif kind == _STR:
+                n = next(lengths)
+                align(4)
+                fmt.append(f"I{n}s")
+                offset += 4 + n
+            elif kind == _PRIM_SEQ:
+                n = next(lengths)
+                align(4)
+                fmt.append("I")
+                offset += 4
+                if n:
+                    align(size)
+                    fmt.append(f"{n}{code}")
+                    offset += n * size
+            else:
+                count = next(lengths)
+                align(4)
+                fmt.append("I")
+                offset += 4
+                for _ in range(count):
+                    n = next(lengths)
+                    align(4)
+                    fmt.append(f"I{n}s")
+                    offset += 4 + n
+        layout = struct.Struct("".join(fmt))
+        if len(self._layouts) > 1024:       # lengths vary little; never grow without bound
+            self._layouts.clear()          # (cleared in place: _fast holds this dict)
+        self._layouts[key] = layout
+        return layout
+
+    def _string(self, text: str) -> bytes:
+        b = text.encode() + b"\x00"
+        if len(self._strings) < 4096:       # names, frame ids, modes: a handful
+            self._strings[text] = b
+        return b
+
+    def _sequence(self, texts) -> tuple[tuple, tuple]:
+        encoded = [self._strings.get(x) or self._string(x) for x in texts]
+        value = ((len(encoded), *[len(b) for b in encoded]),
+                 (len(encoded), *[y for b in encoded for y in (len(b), b)]))
+        if len(self._sequences) < 256:      # joint names: one or two
+            self._sequences[tuple(texts)] = value
+        return value
+
+    def _generate(self):
+        """Straight-line Python for this plan (no per-field dispatch at run time)."""
+        lines, key, args = [], [], ["CDR_LE"]
+        for i, (path, kind, _code, _size) in enumerate(self.plan):
+            ref = "m" + "".join(f"[{name!r}]" for name in path)
+            if kind == _PRIM:
+                args.append(ref)
+            elif kind == _PRIM_SEQ:
+                lines.append(f"    v{i} = {ref}")
+                key.append(f"len(v{i})")
+                args += [f"len(v{i})", f"*v{i}"]
+            elif kind == _STR:
+                lines.append(f"    v{i} = {ref}")
+                lines.append(f"    b{i} = strings.get(v{i}) or string(v{i})")
+                key.append(f"len(b{i})")
+                args += [f"len(b{i})", f"b{i}"]
+            else:   # (key part, pack arguments) of the whole sequence, cached
+                lines.append(f"    v{i} = {ref}")
+                lines.append(f"    t{i} = sequences.get(tuple(v{i})) or sequence(v{i})")
+                key.append(f"*t{i}[0]")
+                args.append(f"*t{i}[1]")
+        src = ("def fast(m):\n" + "\n".join(lines) + "\n"
+               f"    key = ({', '.join(key)}{',' if len(key) == 1 else ''})\n"
+               "    layout = layouts.get(key) or make_layout(key)\n"
+               f"    return layout.pack({', '.join(args)})\n")
+        scope = {"CDR_LE": CDR_LE, "strings": self._strings, "string": self._string,
+                 "sequences": self._sequences, "sequence": self._sequence,
+                 "layouts": self._layouts, "make_layout": self._layout}
+        exec(compile(src, f"<FlatEncoder {self.type_name}>", "exec"), scope)
+        return scope["fast"]
+
+    def __call__(self, message) -> bytes:
+        try:
+            return self._fast(message)
+        except (KeyError, TypeError, AttributeError, struct.error):
+            return _mcap_ros2_encoder(self.type_name, self.schema_text)(message)
 
 
 @lru_cache(maxsize=None)

@@ -1,0 +1,463 @@
+"""Decoded channels of a capture: per-cycle joint states, set-points, bus statistics.
+
+``CycleDecoder`` turns raw frames, in the order one bus delivered them, into
+ROS 2 messages (dicts for ``ros2.encoder_for``) that Foxglove plots.  The
+recorder calls ``feed`` for every frame it writes and ``finish`` at the end;
+``robot-emu capture plot`` runs it over a capture's raw frames when the file
+has no decoded topics.
+
+Cycles
+------
+Every channel (bus) is cut into cycles on its own, by arrival order:
+
+- a cycle k starts at SYNC(k) (any SYNC with another counter starts a new
+  cycle, also one going backwards: a restarted controller);
+- on a bus without SYNC (the plant bus) it starts at the first frame whose
+  16-bit cycle field is newer than the open cycle.  On a bus that has carried
+  SYNC, only a frame of exactly the next cycle may open it (so a dropped SYNC
+  costs that SYNC, not the cycle, and a garbled counter cannot jump ahead).
+
+The 16-bit counters are unwrapped against the channel's open cycle
+(``protocol.unwrap_cycle16``).  Arrival statistics (frames, payload, bus time,
+undecodable) belong to the cycle in whose window the frame arrived.  Slot
+contents (SENSORS of axis 3, COMMAND ...) belong to the cycle their counter
+names: a frame of the previous cycle that arrives late still fills its slot,
+because a cycle is emitted only when the one after the next begins (or at
+``finish``); older or repeated ones are counted as stale.  Frames before a
+channel's first cycle (start-up: heartbeats, SDO) belong to no cycle.
+
+Per cycle and channel the decoder emits (message time: the receive time of
+the frame that opened the cycle, SYNC on the robot bus, normally SENSORS of
+axis 1 on the plant bus):
+
+- ``/robot_emu/joint_states``: link position q2 (SENSORS, Q7.24 rad) and joint
+  torque tau (SENSORS, Q15.16 N m) as position / effort; velocity is empty;
+- ``/robot_emu/motor_states``: motor position q1 (SENSORS) and the motor
+  torque command tau_m (MOTOR_TORQUE, Q15.16 N m);
+- ``/robot_emu/joint_status``: q2 and tau as the joints reported them in STATUS
+  (Q7.24 rad, 0.01 N m);
+- ``/robot_emu/set_points``: the controller's COMMAND (only for a cycle that
+  has one);
+- ``/robot_emu/bus_stats``: one BusCycleStats per channel.
+
+An axis whose frame is missing from a cycle is NaN in that slot, so plots
+show a gap.  Values are the wire values exactly (raw integer x LSB, as the
+codec computes them).  Bad frames never raise: wrong length, an enumeration
+or reserved bit the codec would refuse, an unknown COB-ID, extended, remote
+or error frames all count as undecodable.
+"""
+from __future__ import annotations
+
+import math
+import struct
+from typing import Mapping
+
+from .. import protocol as p
+from ..bustime import BusBudgetError, BusTiming, frame_time_s
+from . import ros2
+from .frames import FD_LENGTHS, CaptureError, CapturedFrame
+
+JOINT_STATES_TOPIC = "/robot_emu/joint_states"
+MOTOR_STATES_TOPIC = "/robot_emu/motor_states"
+JOINT_STATUS_TOPIC = "/robot_emu/joint_status"
+SET_POINTS_TOPIC = "/robot_emu/set_points"
+BUS_STATS_TOPIC = "/robot_emu/bus_stats"
+DECODED_TOPICS = (JOINT_STATES_TOPIC, MOTOR_STATES_TOPIC, JOINT_STATUS_TOPIC, SET_POINTS_TOPIC,
+                  BUS_STATS_TOPIC)
+
+JOINT_NAMES = tuple(f"joint_{a}" for a in p.JOINT_NODE_IDS)
+ROLES = ("robot", "plant", "robot+plant")
+DEFAULT_PERIOD_S = 1e-3        # the protocol's nominal cycle (docs/protocol.md, "The cycle")
+
+N = p.N_AXES
+NAN = math.nan
+# frame kinds the decoder looks at (small ints: the hot path compares them)
+K_SYNC, K_COMMAND, K_STATUS, K_SENSORS, K_MOTOR, K_SERVICE = range(6)
+_KIND_NAME = {K_SYNC: "SYNC", K_COMMAND: "COMMAND", K_STATUS: "STATUS", K_SENSORS: "SENSORS",
+              K_MOTOR: "MOTOR_TORQUE"}
+# frames expected per cycle, from the protocol's own cycle tables
+_EXPECTED = {name: count for name, _l, _fd, count in p.ROBOT_BUS_CYCLE + p.PLANT_BUS_CYCLE}
+_ROBOT_KINDS = (K_SYNC, K_COMMAND, K_STATUS)
+_PLANT_KINDS = (K_SENSORS, K_MOTOR)
+_ROLE_KINDS = {"robot": _ROBOT_KINDS, "plant": _PLANT_KINDS,
+               "robot+plant": _ROBOT_KINDS + _PLANT_KINDS}
+
+
+def _id_table() -> dict[int, tuple[int, int]]:
+    """COB-ID -> (kind, axis index 0..6) for every standard id of the protocol."""
+    table = {p.SYNC_ID: (K_SYNC, 0), p.COMMAND_ID: (K_COMMAND, 0)}
+    for a in range(N):
+        table[p.STATUS_BASE + a + 1] = (K_STATUS, a)
+        table[p.SENSORS_BASE + a + 1] = (K_SENSORS, a)
+        table[p.MOTOR_TORQUE_BASE + a + 1] = (K_MOTOR, a)
+    for i in range(0x800):
+        if i not in table:
+            try:
+                p.classify(i)
+            except p.UnknownFrameError:
+                continue
+            table[i] = (K_SERVICE, 0)
+    return table
+
+
+_IDS = _id_table()
+_LENGTH = {K_SYNC: p.SYNC_LENGTH, K_COMMAND: p.COMMAND_LENGTH, K_STATUS: p.STATUS_LENGTH,
+           K_SENSORS: p.SENSORS_LENGTH, K_MOTOR: p.MOTOR_TORQUE_LENGTH}
+_SYNC = struct.Struct("<I")
+_COMMAND = struct.Struct("<HBB" + "ih" * N + "H")
+_STATUS = struct.Struct("<HBBihh")
+_SENSORS = struct.Struct("<HBBiii")
+_MOTOR = struct.Struct("<HBBi")
+_JOINT_STATE_MAX = int(max(p.JointState))
+_SENSOR_BITS = int(p.SensorStatus.BRAKE_ENGAGED | p.SensorStatus.TORQUE_HELD)
+_MOTOR_BITS = int(p.MotorControl.BRAKE)
+_MODES = {m.value: m.name for m in p.CommandMode}
+QPOS = p.POSITION_LSB_RAD
+QTAU = p.PLANT_TORQUE_LSB_NM
+BTAU = p.BUS_TORQUE_LSB_NM
+
+
+class _Cycle:
+    """One cycle of one channel: arrival counters and the frames' payloads by slot."""
+
+    __slots__ = ("cycle", "c16", "start_ns", "next_start_ns", "frames", "payload_bytes",
+                 "bus_time_s", "undecodable", "stale", "late", "sync", "command", "status",
+                 "sensors", "motor")
+
+    def __init__(self, cycle: int, start_ns: int):
+        self.cycle = cycle
+        self.c16 = cycle & 0xFFFF
+        self.start_ns = start_ns
+        self.next_start_ns = None
+        self.frames = self.payload_bytes = self.undecodable = self.stale = self.late = 0
+        self.bus_time_s = 0.0
+        self.sync = False
+        self.command = None
+        self.status = [None] * N
+        self.sensors = [None] * N
+        self.motor = [None] * N
+
+
+class _Channel:
+    __slots__ = ("name", "role", "kinds", "kinds_seen", "has_sync", "cur", "prev", "pre_cycle")
+
+    def __init__(self, name: str, role: str | None):
+        self.name = name
+        self.role = role
+        self.kinds = _ROLE_KINDS.get(role) if role is not None else None
+        self.kinds_seen = set()
+        self.has_sync = False
+        self.cur: _Cycle | None = None
+        self.prev: _Cycle | None = None
+        self.pre_cycle = 0          # frames before the first cycle
+
+
+class CycleDecoder:
+    """Raw frames in, per-cycle decoded messages out (see the module docstring).
+
+    ``roles``: capture channel name -> "robot", "plant" or "robot+plant" (what
+    the channel carries, for the frames expected per cycle).  A channel not
+    named there expects the cyclic frame kinds it has carried so far.
+    ``period_s``: the nominal cycle period the bus load is taken against.
+    ``timing``: bit rates for the bus time (``robot_bus.bustime``; default
+    CAN FD 1 / 5 Mbit/s).  FD frames with BRS count at the data rate, FD
+    frames without BRS and classic frames at the nominal rate.
+    """
+
+    def __init__(self, roles: Mapping[str, str], *, period_s: float = DEFAULT_PERIOD_S,
+                 timing: BusTiming = BusTiming()):
+        for name, role in roles.items():
+            if role not in ROLES:
+                raise CaptureError(f"channel {name!r}: role {role!r} is not one of "
+                                   f"{', '.join(ROLES)}")
+        if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
+            raise CaptureError(f"period_s = {period_s!r}: must be a number of seconds > 0")
+        self.roles = dict(roles)
+        self.period_s = float(period_s)
+        self.timing = timing
+        self._channels: dict[str, _Channel] = {}
+        self._first_cycle: int | None = None     # unwrap reference for a channel's first frame
+        # bus time by data length: classic, FD without BRS, FD with BRS (None: no such
+        # length).  FD frames are timed as FD even if ``timing`` is a classic bus.
+        self._fd_timing = BusTiming(timing.nominal_bitrate_bps, timing.data_bitrate_bps)
+        self._no_brs_timing = BusTiming(timing.nominal_bitrate_bps, timing.data_bitrate_bps,
+                                        brs=False)
+        self._time_classic = [self._frame_time(n, timing, False) for n in range(65)]
+        self._time_fd = [self._frame_time(n, self._no_brs_timing, True) for n in range(65)]
+        self._time_brs = [self._frame_time(n, self._fd_timing, True) for n in range(65)]
+        self.frames = 0                  # every frame fed
+        self.undecodable = 0             # of which undecodable (also before any cycle)
+        self.cycles_emitted = 0
+
+    @staticmethod
+    def _frame_time(n: int, timing: BusTiming, fd: bool) -> float | None:
+        try:
+            return frame_time_s(n, timing, fd=fd)
+        except BusBudgetError:
+            return None
+
+    def _bus_time(self, n: int, is_fd: bool, brs: bool, extended: bool) -> float:
+        """The rare path: extended ids, and lengths no controller sends (rounded up)."""
+        if is_fd:
+            n = next((x for x in FD_LENGTHS if x >= n), 64)
+            timing = self._fd_timing if brs else self._no_brs_timing
+        else:
+            n, timing = min(n, 8), self._fd_timing
+        return frame_time_s(n, timing, fd=is_fd, extended=extended)
+
+    def _channel(self, name: str) -> _Channel:
+        ch = _Channel(name, self.roles.get(name))
+        self._channels[name] = ch
+        return ch
+
+    # --- the hot path ---------------------------------------------------------------
+
+    def feed(self, frame: CapturedFrame) -> list:
+        """Take one frame; returns the messages of the cycles it completed
+        ``[(topic, type_name, time_ns, msg_dict)]`` (usually none)."""
+        t_ns, chname, ident, data, is_fd, ext, brs, _esi, err, rtr, _rx = frame
+        self.frames += 1
+        ch = self._channels.get(chname)
+        if ch is None:
+            ch = self._channel(chname)
+        n = len(data)
+        bt = None
+        if ext or err or rtr:       # the protocol sends none of these
+            kind_axis = None
+        else:
+            kind_axis = _IDS.get(ident)
+            if n <= 64:
+                bt = ((self._time_brs if brs else self._time_fd) if is_fd
+                      else self._time_classic)[n]
+        if bt is None:
+            bt = self._bus_time(n, is_fd, brs, ext)
+        out = _EMPTY
+        if kind_axis is None:
+            self.undecodable += 1
+            cyc = ch.cur
+            if cyc is None:
+                ch.pre_cycle += 1
+                return out
+            cyc.frames += 1
+            cyc.payload_bytes += n
+            cyc.bus_time_s += bt
+            cyc.undecodable += 1
+            return out
+        kind, axis = kind_axis
+        if kind == K_SERVICE:
+            cyc = ch.cur
+            if not _service_ok(ident, data):
+                self.undecodable += 1
+                if cyc is not None:
+                    cyc.undecodable += 1
+            if cyc is None:
+                ch.pre_cycle += 1
+                return out
+            cyc.frames += 1
+            cyc.payload_bytes += n
+            cyc.bus_time_s += bt
+            return out
+        # a cyclic frame: check what the codec checks (length, enumerations, reserved bits)
+        if n != _LENGTH[kind] or not _cyclic_ok(kind, data):
+            self.undecodable += 1
+            cyc = ch.cur
+            if cyc is None:
+                ch.pre_cycle += 1
+                return out
+            cyc.frames += 1
+            cyc.payload_bytes += n
+            cyc.bus_time_s += bt
+            cyc.undecodable += 1
+            return out
+        if kind not in ch.kinds_seen:
+            ch.kinds_seen.add(kind)
+        cur = ch.cur
+        late = False
+        if kind == K_SYNC:
+            k = _SYNC.unpack(data)[0]
+            ch.has_sync = True
+            if cur is not None and k == cur.cycle:
+                target = cur
+            elif cur is not None and ch.prev is not None and k == ch.prev.cycle:
+                target, late = ch.prev, True
+            else:
+                out = self._open(ch, k, t_ns)
+                cur = target = ch.cur
+        else:
+            c16 = data[0] | data[1] << 8
+            if cur is not None and c16 == cur.c16:
+                target = cur
+            elif cur is not None and ch.prev is not None and c16 == ch.prev.c16:
+                target, late = ch.prev, True
+            else:
+                ref = cur.cycle if cur is not None else (self._first_cycle
+                                                         if self._first_cycle is not None else c16)
+                k = p.unwrap_cycle16(c16, ref)
+                ahead = k - cur.cycle if cur is not None else 1
+                if ahead > 0 and (not ch.has_sync or ahead == 1):
+                    out = self._open(ch, k, t_ns)
+                    cur = target = ch.cur
+                else:
+                    target = None
+        cur.frames += 1
+        cur.payload_bytes += n
+        cur.bus_time_s += bt
+        if target is None:
+            cur.stale += 1
+            return out
+        if kind == K_SENSORS:
+            slots = target.sensors
+        elif kind == K_MOTOR:
+            slots = target.motor
+        elif kind == K_STATUS:
+            slots = target.status
+        elif kind == K_COMMAND:
+            if target.command is None:
+                target.command = data
+                target.late += late
+            else:
+                cur.stale += 1
+            return out
+        else:   # SYNC
+            if target.sync:
+                cur.stale += 1
+            else:
+                target.sync = True
+                target.late += late
+            return out
+        if slots[axis] is None:
+            slots[axis] = data
+            target.late += late
+        else:
+            cur.stale += 1       # a repeated frame (e.g. a joint's brake frame after NMT STOP)
+        return out
+
+    def _open(self, ch: _Channel, k: int, t_ns: int) -> list:
+        """Cycle k begins on ch: emit what is now too old to receive late frames."""
+        out = []
+        cur, prev = ch.cur, ch.prev
+        if self._first_cycle is None:
+            self._first_cycle = k
+        if cur is not None and k < cur.cycle:   # counter went back (restart): flush all
+            if prev is not None:
+                out += self._emit(ch, prev)
+            cur.next_start_ns = t_ns
+            out += self._emit(ch, cur)
+            ch.prev = None
+        else:
+            if prev is not None:
+                out += self._emit(ch, prev)
+            if cur is not None:
+                cur.next_start_ns = t_ns
+            ch.prev = cur
+        ch.cur = _Cycle(k, t_ns)
+        return out
+
+    def finish(self) -> list:
+        """The messages of every cycle still open (the last two of each channel)."""
+        out = []
+        for ch in self._channels.values():
+            for cyc in (ch.prev, ch.cur):
+                if cyc is not None:
+                    out += self._emit(ch, cyc)
+            ch.prev = ch.cur = None
+        return out
+
+    # --- per cycle ------------------------------------------------------------------
+
+    def _expected(self, ch: _Channel) -> tuple:
+        return ch.kinds if ch.kinds is not None else tuple(sorted(ch.kinds_seen))
+
+    def _emit(self, ch: _Channel, c: _Cycle) -> list:
+        self.cycles_emitted += 1
+        t = c.start_ns
+        head = {"stamp": {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000},
+                "frame_id": ""}
+        out = []
+        kinds = self._expected(ch)
+        expected = missing = 0
+        for kind in kinds:
+            count = _EXPECTED[_KIND_NAME[kind]]
+            expected += count
+            if kind == K_SYNC:
+                missing += 0 if c.sync else 1
+            elif kind == K_COMMAND:
+                missing += 0 if c.command is not None else 1
+            else:
+                slots = c.status if kind == K_STATUS else c.sensors if kind == K_SENSORS else c.motor
+                missing += slots.count(None)
+        sensors, motor, status = c.sensors, c.motor, c.status
+        any_sensors = sensors.count(None) < N
+        any_motor = motor.count(None) < N
+        if any_sensors or K_SENSORS in kinds:
+            q1, q2, tau = [NAN] * N, [NAN] * N, [NAN] * N
+            for a, d in enumerate(sensors):
+                if d is not None:
+                    _c, _s, _r, r1, r2, rt = _SENSORS.unpack(d)
+                    q1[a], q2[a], tau[a] = r1 * QPOS, r2 * QPOS, rt * QTAU
+            out.append((JOINT_STATES_TOPIC, ros2.JOINT_STATE_TYPE, t,
+                        {"header": head, "name": list(JOINT_NAMES), "position": q2,
+                         "velocity": [], "effort": tau}))
+        else:
+            q1 = None
+        if any_sensors or any_motor or K_MOTOR in kinds:
+            tau_m = [NAN] * N
+            for a, d in enumerate(motor):
+                if d is not None:
+                    tau_m[a] = _MOTOR.unpack(d)[3] * QTAU
+            out.append((MOTOR_STATES_TOPIC, ros2.JOINT_STATE_TYPE, t,
+                        {"header": head, "name": list(JOINT_NAMES),
+                         "position": q1 if q1 is not None else [NAN] * N,
+                         "velocity": [], "effort": tau_m}))
+        if status.count(None) < N or K_STATUS in kinds:
+            sq2, stau = [NAN] * N, [NAN] * N
+            for a, d in enumerate(status):
+                if d is not None:
+                    _c, _st, _f, r2, rt, _rm = _STATUS.unpack(d)
+                    sq2[a], stau[a] = r2 * QPOS, rt * BTAU
+            out.append((JOINT_STATUS_TOPIC, ros2.JOINT_STATE_TYPE, t,
+                        {"header": head, "name": list(JOINT_NAMES), "position": sq2,
+                         "velocity": [], "effort": stau}))
+        if c.command is not None:
+            v = _COMMAND.unpack(c.command)
+            out.append((SET_POINTS_TOPIC, ros2.SET_POINTS_TYPE, t,
+                        {"header": head, "cycle": c.cycle & 0xFFFFFFFF, "mode": _MODES[v[1]],
+                         "enable_mask": v[2],
+                         "q2d_rad": [r * QPOS for r in v[3:3 + 2 * N:2]],
+                         "gravity_nm": [r * BTAU for r in v[4:4 + 2 * N:2]]}))
+        measured = (NAN if c.next_start_ns is None
+                    else (c.next_start_ns - c.start_ns) / 1e3)
+        out.append((BUS_STATS_TOPIC, ros2.BUS_CYCLE_STATS_TYPE, t,
+                    {"header": {"stamp": head["stamp"], "frame_id": ch.name},
+                     "channel": ch.name, "cycle": c.cycle & 0xFFFFFFFF, "frames": c.frames,
+                     "payload_bytes": c.payload_bytes, "bus_time_us": c.bus_time_s * 1e6,
+                     "period_us": self.period_s * 1e6, "load": c.bus_time_s / self.period_s,
+                     "measured_period_us": measured, "expected_frames": expected,
+                     "missing_frames": missing, "undecodable_frames": c.undecodable,
+                     "late_frames": c.late, "stale_frames": c.stale}))
+        return out
+
+
+_EMPTY: tuple = ()
+
+
+def _cyclic_ok(kind: int, data: bytes) -> bool:
+    """What the codec's decoders refuse besides the length (enumerations, undefined bits)."""
+    if kind == K_SENSORS:
+        return not data[2] & ~_SENSOR_BITS
+    if kind == K_MOTOR:
+        return not data[3] & ~_MOTOR_BITS
+    if kind == K_STATUS:
+        return data[2] <= _JOINT_STATE_MAX
+    if kind == K_COMMAND:
+        return data[2] in _MODES and data[3] < 1 << N
+    return True
+
+
+def _service_ok(ident: int, data: bytes) -> bool:
+    """Service frames are rare: the codec itself decides."""
+    try:
+        p.decode(ident, data)
+    except p.ProtocolError:
+        return False
+    return True
