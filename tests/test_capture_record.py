@@ -129,12 +129,13 @@ def test_a_recording_stopped_by_ctrl_c_or_sigterm_is_complete(tmp_path, sig):
         sender.close()
     assert proc.returncode == 0, err
     report = json.loads(out.strip().splitlines()[-1])
-    assert report["stopped_by"] == sig.name and report["frames"] == {"robot_bus": 2000}
+    assert report["stopped_by"] == sig.name and report["frames"] == {"robot_bus": 2000}, (report, err)
     with open(path, "rb") as f:                 # the index is there: the seeking reader uses it
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.channel_message_counts
-    assert sync_cycles(path) == list(range(2000))
-    assert "recorded 2000 frames" in err
+    cycles = sync_cycles(path)
+    assert cycles == list(range(2000)), (len(cycles), err)
+    assert "recorded 2000 frames" in err, err
 
 
 def test_a_killed_recorder_loses_at_most_its_open_chunk(tmp_path):
