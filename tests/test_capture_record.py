@@ -65,7 +65,7 @@ def test_launch_record_captures_every_frame_of_every_cycle_and_describes_itself(
     np.testing.assert_array_equal(sensors_q2, trace["q2_meas_rad"][:n_cycles])
     # self-describing: the run configuration the nodes ran, versions, channels, counters
     assert cap.attachment("run_config.json") == (out / "logs" / "run_config.json").read_bytes()
-    assert b"BO_ 384" in cap.attachment("robot_bus.dbc") or b"BO_" in cap.attachment("robot_bus.dbc")
+    assert cap.attachment("robot_bus.dbc") == (ROOT / "robot_bus" / "data" / "robot_bus.dbc").read_bytes()
     meta = cap.metadata
     assert meta[META_CAPTURE]["protocol_version"] == p.PROTOCOL_VERSION
     channels = json.loads(meta[META_CAPTURE]["channels"])

@@ -58,7 +58,7 @@ def add_parser(subparsers) -> None:
                    help="start a new file OUT_NNN.mcap when this one reaches this size")
     f.add_argument("--rotate-time-s", type=float,
                    help="start a new file OUT_NNN.mcap after this long")
-    f.add_argument("--receive-buffer-kib", type=float, default=8192,
+    f.add_argument("--receive-buffer-kib", type=float, default=32768,
                    help="socket receive buffer per bus; what the recorder can fall behind by "
                         "before the interface drops frames (counted and reported)")
     f.add_argument("--no-decode", action="store_true",
