@@ -15,6 +15,7 @@ back:
 In CI these must run (conftest.require fails instead of skipping).
 """
 import json
+import subprocess
 import os
 import random
 import sys
@@ -55,10 +56,12 @@ def guest_run(tmp_path_factory):
                             timeout_s=30.0, startup_timeout_s=900.0))
     run_config = out / "run_config.prepared.json"
     run_config.write_text(cfg.to_json())
+    play_log = make_play_log(out)
     t0 = time.monotonic()
     result = vg.run_in_guest([sys.executable, str(ROOT / "tests" / "guest" / "socketcan_scenario.py")],
                              timeout_s=1800, cwd=str(ROOT), keep_logs=out,
-                             env={"GUEST_RUN_CONFIG": str(run_config)})
+                             env={"GUEST_RUN_CONFIG": str(run_config),
+                                  "GUEST_PLAY_LOG": str(play_log)})
     (out / "guest.stdout").write_text(result.stdout)
     (out / "guest.stderr").write_text(result.stderr)
     print(f"guest run: {time.monotonic() - t0:.0f} s (boot {result.boot_s:.1f} s)")
@@ -66,6 +69,20 @@ def guest_run(tmp_path_factory):
     assert result.returncode == 0, (f"guest scenario exited {result.returncode}\n"
                                     f"{result.stderr[-3000:]}\nlaunch:\n{launch_err[-3000:]}")
     return out
+
+
+def make_play_log(out: Path) -> Path:
+    """A short run recorded on the host, converted by robot-emu to a candump log for canplayer."""
+    from robot_emu.capture_run import record_in_process
+    cap = out / "play.mcap"
+    record_in_process(prepare(RunConfig(scenario=scenario_to_doc(parse_scenario(
+        {"duration_s": 0.05}, p.N_AXES, "play")), bus=bus_config("virtual").to_dict())), cap)
+    log = out / "play.log"
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "convert", str(cap), str(log),
+                        "--remap", "robot_bus=vcan0,plant_bus=vcan1", "--quiet"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    return log
 
 
 def run_config_of(guest_dir: Path) -> RunConfig:
@@ -229,3 +246,84 @@ def test_injected_frames_are_rejected_counted_and_the_robot_stays_safe(guest_run
         assert (ctrl_trace["status_state"] == int(p.JointState.OPERATIONAL)).all()
     assert reports["robot-controller"]["failure"] is None
     assert all(reports[f"joint-{a}"]["state"] == "STOPPED" for a in p.JOINT_NODE_IDS)
+
+
+# --- captures on real SocketCAN (issue 4) -------------------------------------------
+
+def candump_frames(path: Path) -> list[can.Message]:
+    """A candump -L log read by python-can's own reader."""
+    return list(can.io.CanutilsLogReader(str(path)))
+
+
+def frame_key(f) -> tuple:
+    return (f.arbitration_id, bytes(f.data), f.is_fd, f.bitrate_switch, f.error_state_indicator,
+            f.is_extended_id if isinstance(f, can.Message) else f.is_extended)
+
+
+def test_launch_record_on_socketcan_holds_what_candump_saw_with_the_same_kernel_time(guest_run):
+    from robot_bus.capture.reader import Capture
+    from robot_bus.capture import META_RECORDER
+    cap = Capture(guest_run / "launch.mcap")
+    assert not cap.truncated
+    assert set(cap.channel_names()) == {"vcan0", "vcan1"}
+    for channel in ("vcan0", "vcan1"):
+        dumped = [m for m in candump_frames(guest_run / f"{channel}.log")]
+        recorded = list(cap.frames(channels=[channel]))
+        # candump started before and stopped after the recorder: the recording is a
+        # contiguous run of candump's frames, and holds every cycle's frames
+        keys_d = [frame_key(m) for m in dumped]
+        keys_r = [frame_key(f) for f in recorded]
+        start = keys_d.index(keys_r[0])
+        assert keys_d[start:start + len(keys_r)] == keys_r, channel
+        # both read the kernel's receive timestamp of the same skb: candump in us, we in ns
+        for m, f in zip(dumped[start:start + len(recorded)], recorded):
+            assert abs(round(m.timestamp * 1e6) - f.time_ns // 1000) <= 1, (m, f)
+    rec = json.loads(cap.metadata[META_RECORDER]["interface_drops"])
+    assert rec == {"vcan0": 0, "vcan1": 0}
+    assert cap.json_attachment("run_config.json")["bus"]["interface"] == "socketcan"
+
+
+def test_canplayer_playback_is_recorded_frame_for_frame_also_remapped(guest_run):
+    """canplayer plays the log as logged (vcan0, vcan1), then vcan1=vcan0 (the log's vcan0
+    frames onto vcan1); robot-emu record records both buses."""
+    from robot_bus.capture.reader import Capture
+    played = candump_frames(guest_run / "play.log")
+    logged = {ch: [m for m in played if m.channel == ch] for ch in ("vcan0", "vcan1")}
+    assert len(logged["vcan0"]) > 300 and len(logged["vcan1"]) > 500
+    cap = Capture(guest_run / "played.mcap")
+    assert not cap.truncated
+    got = {ch: list(cap.frames(channels=[ch])) for ch in ("vcan0", "vcan1")}
+    assert [frame_key(f) for f in got["vcan0"]] == [frame_key(m) for m in logged["vcan0"]]
+    assert [frame_key(f) for f in got["vcan1"]] == [frame_key(m) for m in
+                                                    logged["vcan1"] + logged["vcan0"]]
+    # canplayer keeps the log's timing: gaps within 20 ms of the log's (median; TCG guest)
+    gaps_log = np.diff([m.timestamp for m in logged["vcan0"]])
+    gaps_rec = np.diff([f.time_ns for f in got["vcan0"]]) / 1e9
+    assert np.median(np.abs(gaps_rec - gaps_log)) < 0.02
+
+
+def test_a_stalled_recorder_counts_the_frames_its_socket_dropped(guest_run):
+    from robot_bus.capture.reader import Capture
+    from robot_bus.capture import META_RECORDER
+    assert (guest_run / "drops.exit").read_text().strip() == "1"     # record exits 1 on drops
+    cap = Capture(guest_run / "drops.mcap")
+    meta = cap.metadata[META_RECORDER]
+    drops = json.loads(meta["interface_drops"])["vcan0"]
+    recorded = sum(1 for f in cap.frames() if f.arbitration_id == 0x7F1)
+    assert drops > 0 and recorded > 0
+    assert recorded + drops == 5000, (recorded, drops)
+    err = (guest_run / "drops.record.stderr").read_text()
+    assert "dropped frames" in err and f"vcan0 {drops}" in err
+
+
+def test_candump_of_a_live_run_converts_to_mcap_and_passes_replay_check(guest_run, tmp_path):
+    mcap_path = tmp_path / "candump.mcap"
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "convert", str(guest_run / "both.log"),
+                        str(mcap_path), "--run-config", str(guest_run / "run_config.json")],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "replay", str(mcap_path), "--as",
+                        "robot-controller", "--check"],
+                       capture_output=True, text=True, timeout=900, cwd=ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "identical" in (r.stdout + r.stderr)

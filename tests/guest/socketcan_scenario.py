@@ -1,11 +1,18 @@
 """Runs INSIDE the QEMU guest (tools/vcan_guest.py): the emulator on real SocketCAN.
 
-1. candump -L records vcan0 (robot bus) and vcan1 (plant bus);
-2. `robot-emu launch --run-config $GUEST_RUN_CONFIG` runs the nine processes in
-   lockstep on socketcan (the host prepared that configuration: validating gains
-   and the model's extrema take seconds on the host, many minutes in the guest);
+1. candump -L records vcan0 (robot bus) and vcan1 (plant bus), each alone and
+   both into one log;
+2. `robot-emu launch --run-config $GUEST_RUN_CONFIG --record launch.mcap` runs the
+   nine processes in lockstep on socketcan beside a recorder (the host prepared
+   that configuration: validating gains and the model's extrema take seconds on
+   the host, many minutes in the guest);
 3. once the robot is cycling, cansend/cangen inject bad frames onto vcan0;
-4. everything the host test checks is copied, flat, into $GUEST_OUT.
+4. canplayer plays $GUEST_PLAY_LOG (a capture the host converted to a candump
+   log) onto vcan0, and again remapped `vcan1=vcan0`, while `robot-emu record`
+   records both buses;
+5. a recorder stopped with SIGSTOP while cangen floods vcan0 must count the
+   frames its socket dropped;
+6. everything the host test checks is copied, flat, into $GUEST_OUT.
 Exit status: the launcher's.
 """
 import os
@@ -43,6 +50,48 @@ def wait_receiver(iface: str, timeout_s: float = 60.0) -> None:
     raise SystemExit(f"no CAN receiver on {iface} after {timeout_s} s")
 
 
+def start_recorder(out: Path, *args: str) -> subprocess.Popen:
+    ready = SCRATCH / f"{out.stem}.ready"
+    proc = subprocess.Popen([sys.executable, "-m", "robot_emu", "record", str(out),
+                             "--interface", "socketcan", "--ready-file", str(ready), "--json",
+                             "--quiet", *args],
+                            stdout=open(OUT / f"{out.stem}.record.stdout", "w"),
+                            stderr=open(OUT / f"{out.stem}.record.stderr", "w"))
+    t_end = time.monotonic() + 600
+    while not ready.exists():
+        if proc.poll() is not None or time.monotonic() > t_end:
+            raise SystemExit(f"recorder for {out.name} did not start")
+        time.sleep(0.1)
+    return proc
+
+
+def play_and_record() -> None:
+    """canplayer onto vcan0 as logged, then remapped onto vcan1, recorded by robot-emu."""
+    play_log = os.environ["GUEST_PLAY_LOG"]
+    rec = start_recorder(OUT / "played.mcap")
+    subprocess.run(["canplayer", "-I", play_log], check=True, timeout=600)
+    subprocess.run(["canplayer", "-I", play_log, "vcan1=vcan0"], check=True, timeout=600)
+    time.sleep(1.0)
+    rec.send_signal(signal.SIGINT)
+    rec.wait(timeout=300)
+
+
+FLOOD_FRAMES = 5000
+
+
+def recorder_drops() -> None:
+    """A stalled recorder with a small socket buffer: the kernel drops, the recorder counts."""
+    rec = start_recorder(OUT / "drops.mcap", "--buses", "robot", "--receive-buffer-kib", "64",
+                         "--no-decode")
+    rec.send_signal(signal.SIGSTOP)
+    subprocess.run(["cangen", "vcan0", "-I", "7F1", "-L", "8", "-D", "i", "-g", "0",
+                    "-n", str(FLOOD_FRAMES)], check=True, timeout=600)
+    rec.send_signal(signal.SIGCONT)
+    time.sleep(2.0)
+    rec.send_signal(signal.SIGINT)
+    (OUT / "drops.exit").write_text(f"{rec.wait(timeout=300)}\n")
+
+
 def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     dumps = []
@@ -50,10 +99,12 @@ def main() -> int:
         dumps.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", iface],
                                       stdout=open(OUT / f"{iface}.log", "w")))
         wait_receiver(iface)
+    dumps.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "vcan0", "vcan1"],
+                                  stdout=open(OUT / "both.log", "w")))
     run = SCRATCH / "launch"
     launch = subprocess.Popen(
         [sys.executable, "-m", "robot_emu", "launch", "--run-config",
-         os.environ["GUEST_RUN_CONFIG"], "--out", str(run)],
+         os.environ["GUEST_RUN_CONFIG"], "--out", str(run), "--record", str(OUT / "launch.mcap")],
         stdout=open(OUT / "launch.stdout", "w"), stderr=open(OUT / "launch.stderr", "w"))
     # inject once the robot cycles: the first STATUS of joint 7 on the bus
     while True:
@@ -75,6 +126,8 @@ def main() -> int:
     for d in dumps:
         d.send_signal(signal.SIGINT)
         d.wait(timeout=30)
+    play_and_record()
+    recorder_drops()
     for src, dst in ((run / "trace.npz", "trace.npz"), (run / "reports.json", "reports.json"),
                      (run / "logs" / "run_config.json", "run_config.json")):
         if src.exists():
