@@ -363,6 +363,7 @@ def test_bad_input_names_the_problem(call, message):
     (["--ids", "0x7F0"], r"no frame is left after the filters .* ID not selected"),
     (["--remap", "vcan0"], "write CAPTURE_CHANNEL=BUS_CHANNEL"),
     (["--channels", "vcan3"], r"vcan3 not in .*\(its channels: plant_bus, robot_bus\)"),
+    (["--rt-priority", "120"], r"--rt-priority 120: SCHED_FIFO priorities are 1-99"),
 ])
 def test_cli_bad_input_exits_2_naming_the_problem(recorded, capsys, argv, message):
     from robot_emu.cli import main
@@ -404,6 +405,7 @@ def test_cli_replays_onto_udp_multicast_end_to_end(recorded, tmp_path):
     assert [key(m) for m in got] == [key(f) for f in want]
     assert "robot_bus" in proc.stdout and f"{len(want)}" in proc.stdout
     assert "timing error (before bus.send - due): p50" in proc.stdout
+    assert "SCHED_FIFO" in proc.stdout       # tried by default; granted or refused, it is said
     assert len(csv.read_text().splitlines()) == len(want) + 1
 
 
@@ -417,7 +419,7 @@ def test_ctrl_c_stops_an_endless_cli_replay_with_the_report(recorded):
         proc = subprocess.Popen(
             [sys.executable, "-m", "robot_emu", "replay", str(recorded), "--interface",
              "udp_multicast", "--port", str(port), "--channels", "robot_bus", "--loop", "0",
-             "--speed", "5", "--quiet"],
+             "--speed", "5", "--quiet", "--rt-priority", "0"],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             got = [listener.recv(60)]

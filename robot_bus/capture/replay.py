@@ -43,12 +43,15 @@ from ..transport import BusConfig, BusEndpoint, open_bus
 from .frames import CaptureError, CapturedFrame
 
 DEFAULT_SPIN_US = 300          # sleep until this long before a frame is due, then spin
+DEFAULT_RT_PRIORITY = 10       # SCHED_FIFO, tried by robot-emu replay; low among RT tasks
 START_DELAY_NS = 2_000_000     # the first frame is due this long after play() starts
 MAX_TIMING_SAMPLES = 2_000_000  # per-frame samples kept (2 x 8 bytes each)
 STOP_POLL_S = 0.1              # a long sleep wakes this often to see Ctrl-C / progress
 PROGRESS_SLACK_NS = 200_000    # progress is printed only in a wait at least this long ...
 PROGRESS_FORCE_NS = 1_000_000_000  # ... or when it is this overdue (no such wait came)
 PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+BUSY_WINDOW_NS = 100_000_000   # the spin budget is counted per window of this length
+RT_BUSY_FRACTION = 0.6         # under SCHED_FIFO/RR: spin only while awake less than this share of a window
 
 #: skip reasons, in the order a frame is tested
 SKIP_TIME, SKIP_CHANNEL, SKIP_ERROR, SKIP_ID, SKIP_NODE = (
@@ -478,6 +481,20 @@ def realtime_setup(*, priority: int | None = None, cpu: int | None = None) -> tu
     return notes, undo_all
 
 
+def host_steal_ns() -> int | None:
+    """CPU time this (virtual) machine's hypervisor took away, summed over CPUs (/proc/stat).
+
+    Steal stalls every process for milliseconds, real-time priority or not;
+    the replay reports how much of it fell into its run.  None if unknown.
+    """
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return int(fields[8]) * 1_000_000_000 // os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def open_buses(targets: Mapping[str, Target], *, fd: bool = True) -> dict[str, can.BusABC]:
     """capture channel -> bus; one bus per distinct endpoint.  Closes all on failure."""
     by_endpoint: dict[BusEndpoint, can.BusABC] = {}
@@ -515,16 +532,27 @@ def play(plan: Plan, buses: Mapping[str, can.BusABC], *, spin_ns: int = DEFAULT_
          on_progress: Callable[[int, int | None, int], None] | None = None,
          progress_interval_s: float = 1.0, stop: _Stop | None = None,
          handle_signals: bool = True, start_delay_ns: int = START_DELAY_NS,
-         max_samples: int = MAX_TIMING_SAMPLES) -> ReplayReport:
+         max_samples: int = MAX_TIMING_SAMPLES,
+         max_busy_fraction: float | None = None) -> ReplayReport:
     """Send ``plan`` through ``buses`` (capture channel -> python-can bus).
 
     ``on_progress(frames_sent, frames_total or None, loop)`` is called about
     every ``progress_interval_s``, in a wait long enough not to delay a frame.
     SIGINT/SIGTERM (main thread only) or ``stop.reason = ...`` end the replay
     after the frame in flight; the report is complete either way.
+
+    ``max_busy_fraction``: the share of every 100 ms the loop may spend awake
+    (spinning, sending); past it, frames are waited for by sleeping alone for
+    the rest of the window.  Default: 0.6 under SCHED_FIFO/RR, where the
+    kernel's RT throttling (95 % of each second) would otherwise stop a
+    dense replay for 50 ms; no limit otherwise.
     """
     if spin_ns < 0:
         raise CaptureError(f"--spin-us {spin_ns / 1e3}: must be >= 0")
+    if max_busy_fraction is None:
+        rt = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+        max_busy_fraction = RT_BUSY_FRACTION if rt else 1.0
+    budget_ns = round(max(0.0, min(1.0, max_busy_fraction)) * BUSY_WINDOW_NS)
     frames, offsets = plan.frames, plan.offsets_ns
     n = len(frames)
     channels = sorted({f.channel for f in frames})
@@ -563,6 +591,7 @@ def play(plan: Plan, buses: Mapping[str, can.BusABC], *, spin_ns: int = DEFAULT_
     t_start = perf()
     t0 = t_start + start_delay_ns
     next_progress = t_start + interval_ns
+    win_start, slept = t_start, 0   # the spin budget's window, and the time slept in it
     try:
         while not stop and (loops == 0 or k < loops):
             base = t0 + k * period
@@ -572,7 +601,10 @@ def play(plan: Plan, buses: Mapping[str, can.BusABC], *, spin_ns: int = DEFAULT_
                 if now >= next_progress + PROGRESS_FORCE_NS and on_progress is not None:
                     on_progress(g, total, k)
                     next_progress = now + interval_ns
-                wake = due - spin_ns
+                if now - win_start >= BUSY_WINDOW_NS:
+                    win_start, slept = now, 0
+                # awake (not sleeping) longer than the budget: no spinning this window
+                wake = due - spin_ns if (now - win_start) - slept < budget_ns else due
                 while now < wake:
                     if stop:
                         break
@@ -584,7 +616,9 @@ def play(plan: Plan, buses: Mapping[str, can.BusABC], *, spin_ns: int = DEFAULT_
                         continue
                     left = wake - now
                     sleep((left if left < poll_ns else poll_ns) * 1e-9)
-                    now = perf()
+                    t = perf()
+                    slept += t - now
+                    now = t
                 if stop:
                     break
                 t = perf()

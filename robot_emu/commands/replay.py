@@ -71,9 +71,10 @@ def add_parser(subparsers) -> None:
     t.add_argument("--spin-us", type=float, default=rp.DEFAULT_SPIN_US,
                    help="sleep until this long before a frame is due, then busy-wait "
                         "(more: better timing on a loaded host, more CPU)")
-    t.add_argument("--rt-priority", type=int, metavar="P",
-                   help="try SCHED_FIFO at priority P while replaying (needs CAP_SYS_NICE; "
-                        "a refusal is reported, not fatal)")
+    t.add_argument("--rt-priority", type=int, default=rp.DEFAULT_RT_PRIORITY, metavar="P",
+                   help="try SCHED_FIFO at priority P (1-99) while replaying; 0: do not try. "
+                        "Needs root or CAP_SYS_NICE; a refusal is reported, not fatal (the "
+                        "replay then runs at normal priority)")
     t.add_argument("--cpu", type=int, metavar="N", help="try to pin the replay to CPU N")
     o = p.add_argument_group("output")
     o.add_argument("--timing-csv", metavar="FILE",
@@ -113,6 +114,9 @@ def prepare_plan(args) -> tuple[rp.Plan, rp.Selected, object]:
         raise CaptureError(f"--loop {args.loop}: must be >= 0 (0 = until Ctrl-C)")
     if not args.spin_us >= 0:
         raise CaptureError(f"--spin-us {args.spin_us}: must be >= 0")
+    if not 0 <= args.rt_priority <= 99:
+        raise CaptureError(f"--rt-priority {args.rt_priority}: SCHED_FIFO priorities are 1-99 "
+                           f"(0: do not try)")
     rp.schedule_ns([], args.speed, args.skip_gaps_s)   # flag errors before reading a large file
     remap = rp.parse_remap(args.remap)
     selection = selection_from_args(args)
@@ -187,17 +191,23 @@ def run(args) -> int:
     tty = sys.stderr.isatty()
 
     def progress(sent: int, total: int | None, loop: int) -> None:
-        of = f"/{total}" if total else f" (pass {loop + 1})"
-        line = f"replay: {sent}{of} frames sent"
+        line = (f"replay: {sent}/{total} frames sent" if total else
+                f"replay: {sent} frames sent, pass {loop + 1}")
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
-    notes, undo = rp.realtime_setup(priority=args.rt_priority, cpu=args.cpu)
+    notes, undo = rp.realtime_setup(priority=args.rt_priority or None, cpu=args.cpu)
+    steal_before = rp.host_steal_ns()
     try:
         report = rp.play(plan, buses, spin_ns=round(args.spin_us * 1e3),
                          on_progress=None if args.quiet else progress)
     finally:
         undo()
         rp.close_buses(buses.values())
+    steal_after = rp.host_steal_ns()
+    if steal_before is not None and steal_after is not None and steal_after > steal_before:
+        # a virtual machine's stalls show up as timing errors no priority can prevent
+        notes.append(f"hypervisor steal {(steal_after - steal_before) / 1e6:.0f} ms (all CPUs) "
+                     f"during the replay")
     report.notes = notes
     if tty and not args.quiet:
         print(file=sys.stderr)
