@@ -838,15 +838,17 @@ class _Check:
         self._expire_unmatched(final)
 
     def _expire_unmatched(self, final: bool) -> None:
-        """Live answers the recording never gets to: unexpected."""
+        """Live answers the recording never gets to: unexpected.
+
+        A cyclic one once the capture is two cycles further on; any other (SDO, EMCY) only
+        at the end: with nodes as processes a recorder may have written an answer after
+        several later requests to other nodes, while the live one came at once.
+        """
         for key in list(self.unmatched_live):
-            frame, cycle, position, waits = self.unmatched_live[key]
+            frame, cycle, position, _waits = self.unmatched_live[key]
             kind = p.classify(frame.arbitration_id)
-            if kind.name in CYCLIC:
-                old = self.recorded_cycle is not None and cycle is not None and \
-                    self.recorded_cycle > cycle + 1
-            else:
-                old = self.waits > waits + 2
+            old = (kind.name in CYCLIC and self.recorded_cycle is not None
+                   and cycle is not None and self.recorded_cycle > cycle + 2)
             if final or old:
                 del self.unmatched_live[key]
                 self._differ(Difference("unexpected", cycle, kind.name, frame.arbitration_id,

@@ -434,10 +434,22 @@ def cli(*argv, timeout=300):
                           capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
 
 
-def test_cli_check_exit_status_0_when_identical(recorded):
-    r = cli(recorded, "--as", "robot-controller", "--check")
+def test_cli_check_of_a_capture_recorded_by_launch_record(tmp_path):
+    """Nine processes over udp_multicast recorded by launch's own recorder process, then
+    checked through the command line: exit status 0, bit-identical."""
+    port = random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
+    capture = tmp_path / "launched.mcap"
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    launch = subprocess.run(
+        [sys.executable, "-m", "robot_emu", "launch", "--interface", "udp_multicast", "--port",
+         str(port), "--pacing", "lockstep", "--duration-s", "0.15", "--quiet", "--out",
+         str(tmp_path / "launch"), "--record", str(capture)],
+        capture_output=True, text=True, timeout=300, env=env, cwd=ROOT)
+    assert launch.returncode == 0, launch.stdout + launch.stderr
+    r = cli(capture, "--as", "robot-controller", "--check")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "result: bit-identical" in r.stdout
+    assert "start-up and 150 cycles" in r.stdout
 
 
 def test_cli_bad_input_is_exit_status_2(recorded, tmp_path):
