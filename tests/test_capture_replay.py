@@ -373,6 +373,25 @@ def test_cli_bad_input_exits_2_naming_the_problem(recorded, capsys, argv, messag
     assert err.startswith("error: ") and __import__("re").search(message, err), err
 
 
+def test_cli_names_the_remap_when_a_channel_is_no_bus_here(tmp_path, capsys):
+    from robot_emu.cli import main
+    path = write_capture(tmp_path / "dump.mcap", synthetic(5, channel="replaytest9"))
+    rc = main(["replay", str(path), "--interface", "udp_multicast", "--port", str(unique_port()),
+               "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot open socketcan replaytest9" in err
+    assert "--remap replaytest9=robot_bus" in err
+
+
+def test_an_endless_loop_of_one_instant_is_refused():
+    frames = synthetic(1)
+    targets = rp.resolve_targets(["robot_bus"], {}, {}, virtual_config("one"))
+    with pytest.raises(CaptureError, match="give --loop-gap-s"):
+        rp.Plan.build(rp.select_frames(frames, rp.Selection()), targets, loops=0)
+    assert rp.Plan.build(rp.select_frames(frames, rp.Selection()), targets, loops=0,
+                         loop_gap_s=0.001).period_ns == 1_000_000
+
+
 def test_cli_dry_run_shows_the_plan_and_sends_nothing(recorded, capsys):
     from robot_emu.cli import main
     assert main(["replay", str(recorded), "--interface", "virtual", "--dry-run",

@@ -359,6 +359,10 @@ class Plan:
             raise CaptureError(f"--loop {self.loops}: must be a whole number >= 0 (0 = until Ctrl-C)")
         if self.loop_gap_ns < 0:
             raise CaptureError(f"--loop-gap-s {self.loop_gap_ns / 1e9}: must be >= 0")
+        if self.loops == 0 and self.period_ns == 0:
+            # every pass due at the same instant: an endless busy loop, not a replay
+            raise CaptureError("--loop 0 of frames that are all due at one instant would repeat "
+                               "without pause; give --loop-gap-s (e.g. 0.001)")
         missing = sorted({f.channel for f in self.frames} - set(self.targets))
         if missing:
             raise CaptureError(f"plan: no bus for channel(s) {', '.join(missing)}")
