@@ -291,6 +291,31 @@ def test_a_late_frame_fills_its_cycle_and_an_older_one_is_stale():
     assert status1["position"][1] == p.position_to_wire(q2_of(1, 1)) * p.POSITION_LSB_RAD
 
 
+def test_frames_late_by_several_cycles_fill_their_cycle_within_late_cycles():
+    frames = []
+    for k in range(8):
+        frames += cycle_frames(k, k * 1_000_000)
+    # STATUS(1) of axis 4 comes during cycle 5 (a real-time joint on a loaded host)
+    i = next(i for i, f in enumerate(frames) if f.arbitration_id == p.STATUS_BASE + 4
+             and p.decode_status(f.data).cycle16 == 1)
+    late = frames.pop(i)
+    j = next(j for j, f in enumerate(frames) if f.arbitration_id == p.SYNC_ID
+             and p.decode_sync(f.data) == 5)
+    frames.insert(j + 1, late._replace(time_ns=frames[j].time_ns + 1))
+    # it arrives in the 4th cycle after its own: open with late_cycles >= 4
+    for late_cycles, (missing, n_late, stale) in ((8, (0, 1, 0)), (4, (0, 1, 0)), (3, (1, 0, 1))):
+        _d, out = decode_all(frames, late_cycles=late_cycles)
+        robot = stats_of(out, "robot_bus")
+        assert (robot[1]["missing_frames"], robot[1]["late_frames"], robot[5]["stale_frames"]) \
+            == (missing, n_late, stale), late_cycles
+        status1 = [m for topic, _ty, _t, m in out if topic == JOINT_STATUS_TOPIC][1]
+        assert math.isnan(status1["position"][3]) == bool(missing)
+        assert robot[5]["frames"] == 10
+    # messages come in cycle order per topic whatever the grace
+    _d, out = decode_all(frames)
+    assert [m["cycle"] for topic, _ty, _t, m in out if topic == SET_POINTS_TOPIC] == list(range(8))
+
+
 def test_cycle_counters_unwrap_across_the_16_bit_boundary():
     frames = []
     for i, k in enumerate(range(65534, 65538)):
@@ -365,6 +390,8 @@ def test_bad_roles_are_refused_by_name():
         CycleDecoder({"vcan0": "bus"})
     with pytest.raises(CaptureError, match="period_s"):
         CycleDecoder({}, period_s=0)
+    with pytest.raises(CaptureError, match="late_cycles"):
+        CycleDecoder({}, late_cycles=-1)
 
 
 # --- the fast CDR encoder of the decoded channels ----------------------------------

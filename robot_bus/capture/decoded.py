@@ -21,9 +21,9 @@ The 16-bit counters are unwrapped against the channel's open cycle
 (``protocol.unwrap_cycle16``).  Arrival statistics (frames, payload, bus time,
 undecodable) belong to the cycle in whose window the frame arrived.  Slot
 contents (SENSORS of axis 3, COMMAND ...) belong to the cycle their counter
-names: a frame of the previous cycle that arrives late still fills its slot,
-because a cycle is emitted only when the one after the next begins (or at
-``finish``); older or repeated ones are counted as stale.  Frames before a
+names: a frame of an earlier cycle that arrives late still fills its slot,
+because a cycle is emitted only ``late_cycles`` (8) cycles after the next one
+began (or at ``finish``); older or repeated ones are counted as stale.  Frames before a
 channel's first cycle (start-up: heartbeats, SDO) belong to no cycle.
 
 Per cycle and channel the decoder emits (message time: the receive time of
@@ -68,11 +68,14 @@ DECODED_TOPICS = (JOINT_STATES_TOPIC, MOTOR_STATES_TOPIC, JOINT_STATUS_TOPIC, SE
 JOINT_NAMES = tuple(f"joint_{a}" for a in p.JOINT_NODE_IDS)
 ROLES = ("robot", "plant", "robot+plant")
 DEFAULT_PERIOD_S = 1e-3        # the protocol's nominal cycle (docs/protocol.md, "The cycle")
+# A real-time run on a loaded host answers a few cycles late; 8 cycles = 8 ms at 1 kHz.
+LATE_CYCLES = 8
 
 N = p.N_AXES
 NAN = math.nan
-# frame kinds the decoder looks at (small ints: the hot path compares them)
-K_SYNC, K_COMMAND, K_STATUS, K_SENSORS, K_MOTOR, K_SERVICE = range(6)
+# frame kinds the decoder looks at (small ints: the hot path compares them); the
+# per-axis kinds come first and double as the index of their slots in a _Cycle
+K_STATUS, K_SENSORS, K_MOTOR, K_SYNC, K_COMMAND, K_SERVICE = range(6)
 _KIND_NAME = {K_SYNC: "SYNC", K_COMMAND: "COMMAND", K_STATUS: "STATUS", K_SENSORS: "SENSORS",
               K_MOTOR: "MOTOR_TORQUE"}
 # frames expected per cycle, from the protocol's own cycle tables
@@ -83,34 +86,40 @@ _ROLE_KINDS = {"robot": _ROBOT_KINDS, "plant": _PLANT_KINDS,
                "robot+plant": _ROBOT_KINDS + _PLANT_KINDS}
 
 
-def _id_table() -> dict[int, tuple[int, int]]:
-    """COB-ID -> (kind, axis index 0..6) for every standard id of the protocol."""
-    table = {p.SYNC_ID: (K_SYNC, 0), p.COMMAND_ID: (K_COMMAND, 0)}
+_JOINT_STATE_MAX = int(max(p.JointState))
+_SENSOR_BITS = int(p.SensorStatus.BRAKE_ENGAGED | p.SensorStatus.TORQUE_HELD)
+_MOTOR_BITS = int(p.MotorControl.BRAKE)
+
+
+def _id_table() -> dict[int, tuple]:
+    """COB-ID -> (kind, axis index 0..6, length, byte, forbidden bits, highest value) for
+    every standard id of the protocol: what the codec checks besides the length is
+    that one byte (SENSORS status, MOTOR_TORQUE control, STATUS state) has no
+    forbidden bits and is at most the highest value (COMMAND: ``_command_ok``)."""
+    table = {p.SYNC_ID: (K_SYNC, 0, p.SYNC_LENGTH, 0, 0, 255),
+             p.COMMAND_ID: (K_COMMAND, 0, p.COMMAND_LENGTH, 0, 0, 255)}
     for a in range(N):
-        table[p.STATUS_BASE + a + 1] = (K_STATUS, a)
-        table[p.SENSORS_BASE + a + 1] = (K_SENSORS, a)
-        table[p.MOTOR_TORQUE_BASE + a + 1] = (K_MOTOR, a)
+        table[p.STATUS_BASE + a + 1] = (K_STATUS, a, p.STATUS_LENGTH, 2, 0, _JOINT_STATE_MAX)
+        table[p.SENSORS_BASE + a + 1] = (K_SENSORS, a, p.SENSORS_LENGTH, 2,
+                                         0xFF & ~_SENSOR_BITS, 255)
+        table[p.MOTOR_TORQUE_BASE + a + 1] = (K_MOTOR, a, p.MOTOR_TORQUE_LENGTH, 3,
+                                              0xFF & ~_MOTOR_BITS, 255)
     for i in range(0x800):
         if i not in table:
             try:
                 p.classify(i)
             except p.UnknownFrameError:
                 continue
-            table[i] = (K_SERVICE, 0)
+            table[i] = (K_SERVICE, 0, 0, 0, 0, 255)
     return table
 
 
 _IDS = _id_table()
-_LENGTH = {K_SYNC: p.SYNC_LENGTH, K_COMMAND: p.COMMAND_LENGTH, K_STATUS: p.STATUS_LENGTH,
-           K_SENSORS: p.SENSORS_LENGTH, K_MOTOR: p.MOTOR_TORQUE_LENGTH}
 _SYNC = struct.Struct("<I")
 _COMMAND = struct.Struct("<HBB" + "ih" * N + "H")
 _STATUS = struct.Struct("<HBBihh")
 _SENSORS = struct.Struct("<HBBiii")
 _MOTOR = struct.Struct("<HBBi")
-_JOINT_STATE_MAX = int(max(p.JointState))
-_SENSOR_BITS = int(p.SensorStatus.BRAKE_ENGAGED | p.SensorStatus.TORQUE_HELD)
-_MOTOR_BITS = int(p.MotorControl.BRAKE)
 _MODES = {m.value: m.name for m in p.CommandMode}
 QPOS = p.POSITION_LSB_RAD
 QTAU = p.PLANT_TORQUE_LSB_NM
@@ -122,7 +131,7 @@ class _Cycle:
 
     __slots__ = ("cycle", "c16", "start_ns", "next_start_ns", "frames", "payload_bytes",
                  "bus_time_s", "undecodable", "stale", "late", "sync", "command", "status",
-                 "sensors", "motor")
+                 "sensors", "motor", "slots")
 
     def __init__(self, cycle: int, start_ns: int):
         self.cycle = cycle
@@ -136,10 +145,11 @@ class _Cycle:
         self.status = [None] * N
         self.sensors = [None] * N
         self.motor = [None] * N
+        self.slots = (self.status, self.sensors, self.motor)   # indexed by K_STATUS ..
 
 
 class _Channel:
-    __slots__ = ("name", "role", "kinds", "kinds_seen", "has_sync", "cur", "prev", "pre_cycle")
+    __slots__ = ("name", "role", "kinds", "kinds_seen", "has_sync", "cur", "older", "pre_cycle")
 
     def __init__(self, name: str, role: str | None):
         self.name = name
@@ -148,7 +158,7 @@ class _Channel:
         self.kinds_seen = set()
         self.has_sync = False
         self.cur: _Cycle | None = None
-        self.prev: _Cycle | None = None
+        self.older: list[_Cycle] = []   # still open for late frames, oldest first
         self.pre_cycle = 0          # frames before the first cycle
 
 
@@ -162,17 +172,22 @@ class CycleDecoder:
     ``timing``: bit rates for the bus time (``robot_bus.bustime``; default
     CAN FD 1 / 5 Mbit/s).  FD frames with BRS count at the data rate, FD
     frames without BRS and classic frames at the nominal rate.
+    ``late_cycles``: how many cycles a cycle stays open for late frames after
+    the next one began (its messages come that much later).
     """
 
     def __init__(self, roles: Mapping[str, str], *, period_s: float = DEFAULT_PERIOD_S,
-                 timing: BusTiming = BusTiming()):
+                 timing: BusTiming = BusTiming(), late_cycles: int = LATE_CYCLES):
         for name, role in roles.items():
             if role not in ROLES:
                 raise CaptureError(f"channel {name!r}: role {role!r} is not one of "
                                    f"{', '.join(ROLES)}")
         if not (isinstance(period_s, (int, float)) and math.isfinite(period_s) and period_s > 0):
             raise CaptureError(f"period_s = {period_s!r}: must be a number of seconds > 0")
+        if isinstance(late_cycles, bool) or not isinstance(late_cycles, int) or late_cycles < 0:
+            raise CaptureError(f"late_cycles = {late_cycles!r}: must be a whole number >= 0")
         self.roles = dict(roles)
+        self.late_cycles = late_cycles
         self.period_s = float(period_s)
         self.timing = timing
         self._channels: dict[str, _Channel] = {}
@@ -214,81 +229,62 @@ class CycleDecoder:
 
     def feed(self, frame: CapturedFrame) -> list:
         """Take one frame; returns the messages of the cycles it completed
-        ``[(topic, type_name, time_ns, msg_dict)]`` (usually none)."""
+        ``[(topic, type_name, time_ns, msg_dict)]`` (an empty tuple when none)."""
         t_ns, chname, ident, data, is_fd, ext, brs, _esi, err, rtr, _rx = frame
         self.frames += 1
-        ch = self._channels.get(chname)
-        if ch is None:
-            ch = self._channel(chname)
+        ch = self._channels.get(chname) or self._channel(chname)
         n = len(data)
-        bt = None
-        if ext or err or rtr:       # the protocol sends none of these
-            kind_axis = None
+        entry = None if ext or err or rtr else _IDS.get(ident)   # the protocol sends none of these
+        if n <= 64 and not ext:
+            bt = ((self._time_brs if brs else self._time_fd) if is_fd else self._time_classic)[n]
+            if bt is None:
+                bt = self._bus_time(n, is_fd, brs, ext)
         else:
-            kind_axis = _IDS.get(ident)
-            if n <= 64:
-                bt = ((self._time_brs if brs else self._time_fd) if is_fd
-                      else self._time_classic)[n]
-        if bt is None:
             bt = self._bus_time(n, is_fd, brs, ext)
-        out = _EMPTY
-        if kind_axis is None:
-            self.undecodable += 1
-            cyc = ch.cur
-            if cyc is None:
-                ch.pre_cycle += 1
-                return out
-            cyc.frames += 1
-            cyc.payload_bytes += n
-            cyc.bus_time_s += bt
-            cyc.undecodable += 1
-            return out
-        kind, axis = kind_axis
+        if entry is None:
+            return self._undecodable(ch, n, bt)
+        kind, axis, length, byte, forbidden, highest = entry
         if kind == K_SERVICE:
-            cyc = ch.cur
             if not _service_ok(ident, data):
-                self.undecodable += 1
-                if cyc is not None:
-                    cyc.undecodable += 1
-            if cyc is None:
-                ch.pre_cycle += 1
-                return out
-            cyc.frames += 1
-            cyc.payload_bytes += n
-            cyc.bus_time_s += bt
-            return out
-        # a cyclic frame: check what the codec checks (length, enumerations, reserved bits)
-        if n != _LENGTH[kind] or not _cyclic_ok(kind, data):
-            self.undecodable += 1
+                return self._undecodable(ch, n, bt)
             cyc = ch.cur
             if cyc is None:
                 ch.pre_cycle += 1
-                return out
-            cyc.frames += 1
-            cyc.payload_bytes += n
-            cyc.bus_time_s += bt
-            cyc.undecodable += 1
-            return out
-        if kind not in ch.kinds_seen:
+            else:
+                cyc.frames += 1
+                cyc.payload_bytes += n
+                cyc.bus_time_s += bt
+            return _EMPTY
+        # a cyclic frame: what the codec checks (length, enumerations, undefined bits)
+        if n != length:
+            return self._undecodable(ch, n, bt)
+        b = data[byte]
+        if b & forbidden or b > highest or (kind == K_COMMAND and not _command_ok(data)):
+            return self._undecodable(ch, n, bt)
+        if ch.kinds is None:
             ch.kinds_seen.add(kind)
         cur = ch.cur
+        out = _EMPTY
         late = False
         if kind == K_SYNC:
             k = _SYNC.unpack(data)[0]
             ch.has_sync = True
             if cur is not None and k == cur.cycle:
                 target = cur
-            elif cur is not None and ch.prev is not None and k == ch.prev.cycle:
-                target, late = ch.prev, True
             else:
-                out = self._open(ch, k, t_ns)
-                cur = target = ch.cur
+                target = next((c for c in reversed(ch.older) if c.cycle == k), None)
+                if target is not None:
+                    late = True
+                else:
+                    out = self._open(ch, k, t_ns)
+                    cur = target = ch.cur
         else:
             c16 = data[0] | data[1] << 8
             if cur is not None and c16 == cur.c16:
                 target = cur
-            elif cur is not None and ch.prev is not None and c16 == ch.prev.c16:
-                target, late = ch.prev, True
+            elif ch.older and (target := next((c for c in reversed(ch.older) if c.c16 == c16),
+                                              None)) is not None:
+                late = True
             else:
                 ref = cur.cycle if cur is not None else (self._first_cycle
                                                          if self._first_cycle is not None else c16)
@@ -304,63 +300,64 @@ class CycleDecoder:
         cur.bus_time_s += bt
         if target is None:
             cur.stale += 1
-            return out
-        if kind == K_SENSORS:
-            slots = target.sensors
-        elif kind == K_MOTOR:
-            slots = target.motor
-        elif kind == K_STATUS:
-            slots = target.status
+        elif kind <= K_MOTOR:
+            slots = target.slots[kind]
+            if slots[axis] is None:
+                slots[axis] = data
+                target.late += late
+            else:
+                cur.stale += 1    # a repeated frame (e.g. a joint's brake frame after NMT STOP)
         elif kind == K_COMMAND:
             if target.command is None:
                 target.command = data
                 target.late += late
             else:
                 cur.stale += 1
-            return out
-        else:   # SYNC
-            if target.sync:
-                cur.stale += 1
-            else:
-                target.sync = True
-                target.late += late
-            return out
-        if slots[axis] is None:
-            slots[axis] = data
-            target.late += late
+        elif target.sync:         # SYNC
+            cur.stale += 1
         else:
-            cur.stale += 1       # a repeated frame (e.g. a joint's brake frame after NMT STOP)
+            target.sync = True
+            target.late += late
         return out
+
+    def _undecodable(self, ch: _Channel, n: int, bt: float) -> tuple:
+        self.undecodable += 1
+        cyc = ch.cur
+        if cyc is None:
+            ch.pre_cycle += 1
+        else:
+            cyc.frames += 1
+            cyc.payload_bytes += n
+            cyc.bus_time_s += bt
+            cyc.undecodable += 1
+        return _EMPTY
 
     def _open(self, ch: _Channel, k: int, t_ns: int) -> list:
         """Cycle k begins on ch: emit what is now too old to receive late frames."""
         out = []
-        cur, prev = ch.cur, ch.prev
+        cur, older = ch.cur, ch.older
         if self._first_cycle is None:
             self._first_cycle = k
-        if cur is not None and k < cur.cycle:   # counter went back (restart): flush all
-            if prev is not None:
-                out += self._emit(ch, prev)
+        if cur is not None:
             cur.next_start_ns = t_ns
-            out += self._emit(ch, cur)
-            ch.prev = None
+            older.append(cur)
+        if cur is not None and k < cur.cycle:   # counter went back (restart): flush all
+            for c in older:
+                out += self._emit(ch, c)
+            older.clear()
         else:
-            if prev is not None:
-                out += self._emit(ch, prev)
-            if cur is not None:
-                cur.next_start_ns = t_ns
-            ch.prev = cur
+            while older and older[0].cycle < k - self.late_cycles:
+                out += self._emit(ch, older.pop(0))
         ch.cur = _Cycle(k, t_ns)
         return out
 
     def finish(self) -> list:
-        """The messages of every cycle still open (the last two of each channel)."""
+        """The messages of every cycle still open (the last few of each channel)."""
         out = []
         for ch in self._channels.values():
-            for cyc in (ch.prev, ch.cur):
-                if cyc is not None:
-                    out += self._emit(ch, cyc)
-            ch.prev = ch.cur = None
+            for cyc in ch.older + ([ch.cur] if ch.cur is not None else []):
+                out += self._emit(ch, cyc)
+            ch.older, ch.cur = [], None
         return out
 
     # --- per cycle ------------------------------------------------------------------
@@ -384,8 +381,7 @@ class CycleDecoder:
             elif kind == K_COMMAND:
                 missing += 0 if c.command is not None else 1
             else:
-                slots = c.status if kind == K_STATUS else c.sensors if kind == K_SENSORS else c.motor
-                missing += slots.count(None)
+                missing += c.slots[kind].count(None)
         sensors, motor, status = c.sensors, c.motor, c.status
         any_sensors = sensors.count(None) < N
         any_motor = motor.count(None) < N
@@ -441,17 +437,9 @@ class CycleDecoder:
 _EMPTY: tuple = ()
 
 
-def _cyclic_ok(kind: int, data: bytes) -> bool:
-    """What the codec's decoders refuse besides the length (enumerations, undefined bits)."""
-    if kind == K_SENSORS:
-        return not data[2] & ~_SENSOR_BITS
-    if kind == K_MOTOR:
-        return not data[3] & ~_MOTOR_BITS
-    if kind == K_STATUS:
-        return data[2] <= _JOINT_STATE_MAX
-    if kind == K_COMMAND:
-        return data[2] in _MODES and data[3] < 1 << N
-    return True
+def _command_ok(data: bytes) -> bool:
+    """COMMAND's mode is a CommandMode, its enable mask has no bit beyond axis 7."""
+    return data[2] in _MODES and data[3] < 1 << N
 
 
 def _service_ok(ident: int, data: bytes) -> bool:
