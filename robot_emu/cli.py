@@ -14,11 +14,12 @@ from robot_controller import RobotControllerError, TrajectoryError
 from robot_emu import __version__
 from robot_bus.capture import CaptureError
 from robot_bus.protocol import RobotBusError
-from robot_emu.commands import convert, gains, launch, monitor, node, record, replay, simulate
+from robot_emu.commands import (capture, convert, gains, launch, monitor, node, record, replay,
+                                simulate)
 from robot_emu.config import ConfigError
 from robot_model import RobotModelError
 
-COMMANDS = (simulate, gains, launch, node, monitor, record, replay, convert)
+COMMANDS = (simulate, gains, launch, node, monitor, record, replay, convert, capture)
 EXPECTED_ERRORS = (ConfigError, JointDspError, PlantError, RobotModelError, RobotControllerError,
                    TrajectoryError, RobotBusError, CaptureError, OSError)
 
