@@ -167,7 +167,7 @@ def test_synthetic_frames_survive_every_format_as_far_as_it_can_hold_them(tmp_pa
     if fmt != ".mcap":
         # python-can's own reader reads what we wrote
         assert_frames_match(fmt, SYNTHETIC, read_with_python_can(mid), "python-can reads ")
-    remap = {".asc": ("--remap", "can0=vcan0,can1=vcan1,can2=robot_bus")}.get(fmt, ())
+    remap = {".asc": ("--remap", "vcan0=can0,vcan1=can1,robot_bus=can2")}.get(fmt, ())
     assert cli(mid, back, *remap) == 0
     after = list(Capture(back).frames())
     if remap:
@@ -211,7 +211,7 @@ def test_the_warnings_count_exactly_what_each_format_lost(tmp_path, synthetic, c
     assert r["lost"]["the error frame's data"] == sum(f.is_error and bool(f.data) for f in SYNTHETIC)
     r, err = report(".asc")
     assert r["channel_numbers"] == {"vcan0": 1, "vcan1": 2, "robot_bus": 3}
-    assert "--remap can2=robot_bus" in err
+    assert "--remap robot_bus=can2" in err
     assert f"absolute times are {(T0_NS % 1_000_000) / 1000:.3f} us early" in err
     assert r["lost"]["the error frame's id"] == sum(f.is_error and f.arbitration_id > 0
                                                     for f in SYNTHETIC)
@@ -231,8 +231,8 @@ def test_a_recorded_run_survives_every_format(tmp_path, run_capture, fmt):
     mid, back = tmp_path / f"run{fmt}", tmp_path / "back.mcap"
     assert cli(run_capture, mid) == 0
     # channels: plant_bus, robot_bus -> numbers 1, 2 in .asc/.blf/.trc
-    remap = {".log": [], ".csv": ["--remap", "can0=mixed"], ".db": ["--remap", "can0=mixed"]}.get(
-        fmt, ["--remap", "can0=plant_bus,can1=robot_bus"])
+    remap = {".log": [], ".csv": ["--remap", "mixed=can0"], ".db": ["--remap", "mixed=can0"]}.get(
+        fmt, ["--remap", "plant_bus=can0,robot_bus=can1"])
     assert cli(mid, back, *remap) == 0
     after = list(Capture(back).frames())
     kept = [f for f in before if not (fmt == ".trc" and f.is_fd)]
@@ -306,7 +306,7 @@ def test_a_candump_of_a_run_with_its_run_config_describes_itself(tmp_path, run_c
     """candump -L of vcan0/vcan1 -> MCAP: roles from the COB-IDs, run_config.json attached."""
     from robot_emu.wiring import RunConfig
     log = tmp_path / "run.log"
-    assert cli(run_capture, log, "--remap", "robot_bus=vcan0,plant_bus=vcan1") == 0
+    assert cli(run_capture, log, "--remap", "vcan0=robot_bus,vcan1=plant_bus") == 0
     run_json = tmp_path / "run_config.json"
     run_json.write_bytes(Capture(run_capture).attachment("run_config.json"))
     out = tmp_path / "from_candump.mcap"
@@ -363,7 +363,7 @@ def test_time_window_ids_and_remap_select_what_they_say(tmp_path, run_capture):
                                                          or 0x181 <= f.arbitration_id <= 0x183)]
     for out in (tmp_path / "w.mcap", tmp_path / "w.log"):
         assert cli(run_capture, out, "--start-s", start_s, "--end-s", end_s,
-                   "--ids", "0x080,0x181-0x183", "--remap", "robot_bus=can7") == 0
+                   "--ids", "0x080,0x181-0x183", "--remap", "can7=robot_bus") == 0
         got = list(Capture(out).frames()) if out.suffix == ".mcap" else read_with_python_can(out)
         assert len(got) == len(want) > 10
         assert all(g.channel == "can7" and g.arbitration_id == w.arbitration_id
@@ -371,7 +371,7 @@ def test_time_window_ids_and_remap_select_what_they_say(tmp_path, run_capture):
 
 
 def test_mcap_to_mcap_keeps_metadata_and_attachments_renamed(tmp_path, run_capture):
-    assert cli(run_capture, tmp_path / "r.mcap", "--remap", "robot_bus=vcan0") == 0
+    assert cli(run_capture, tmp_path / "r.mcap", "--remap", "vcan0=robot_bus") == 0
     src, dst = Capture(run_capture), Capture(tmp_path / "r.mcap")
     assert dst.attachment_names() == src.attachment_names()
     assert dst.attachment("run_config.json") == src.attachment("run_config.json")
@@ -388,8 +388,8 @@ def test_bad_input_and_output_are_refused_by_name(tmp_path, synthetic, capsys):
         ((synthetic, tmp_path / "x.mcap"), "exists; pass --force"),
         ((synthetic, synthetic, "--force"), "is the input itself"),
         ((synthetic, tmp_path / "z.log", "--run-config", "nowhere.json"), "--run-config"),
-        ((synthetic, tmp_path / "z.log", "--remap", "vcan0"), "IN_CHANNEL=OUT_CHANNEL"),
-        ((synthetic, tmp_path / "z.log", "--remap", "nosuch=a"), "no such channel"),
+        ((synthetic, tmp_path / "z.log", "--remap", "vcan0"), "OUT_CHANNEL=IN_CHANNEL"),
+        ((synthetic, tmp_path / "z.log", "--remap", "a=nosuch"), "no such channel"),
         ((synthetic, tmp_path / "z.log", "--ids", "0x80-0x10"), "not a range"),
         ((synthetic, tmp_path / "z.log", "--start-s", "2", "--end-s", "1"), "not before"),
     ]

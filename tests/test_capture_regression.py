@@ -23,15 +23,18 @@ import yaml
 from test_bus_emulator import short_config
 
 from robot_bus import protocol as p
+from robot_bus.node import Node, run_in_process as run_nodes
 from robot_bus.capture import CaptureError, CapturedFrame
 from robot_bus.capture.reader import Capture
+from robot_bus.capture.recorder import (PythonCanSource, Recorder, capture_attachments,
+                                        capture_metadata)
 from robot_bus.capture.writer import Attachment, CaptureWriter
-from robot_bus.transport import bus_config
+from robot_bus.transport import bus_config, open_bus
 from robot_emu import regression
 from robot_emu.capture_run import record_in_process
 from robot_emu.commands.launch import add_bus_arguments
 from robot_emu.config import ConfigError
-from robot_emu.wiring import RunConfig, prepare
+from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, open_node_buses, prepare
 
 ROOT = Path(__file__).resolve().parents[1]
 CYCLES_S = 0.2          # 200 lockstep cycles: the move starts at 0.05 s
@@ -426,6 +429,77 @@ def test_no_launch_checks_a_joint_that_is_already_on_the_bus(recorded, base_conf
     assert rep["compared"]["MOTOR_TORQUE"] == sum(f.arbitration_id == 0x303 for f in cap)
 
 
+# --- somebody else on the bus ------------------------------------------------------------
+
+class Injector(Node):
+    """A third party on the robot bus (cansend, a fault injector): at SYNC(at_cycle) it sends
+    a 3-byte COMMAND, a 1-byte STATUS of joint 1 and an unknown COB-ID."""
+
+    name = "injector"
+
+    def __init__(self, at_cycle: int):
+        super().__init__(heartbeat_period_s=0)
+        self.at_cycle = at_cycle
+
+    def subscriptions(self):
+        return {"robot": [p.SYNC_ID, p.NMT_ID]}
+
+    def start(self, now_ns):
+        pass
+
+    def on_frame(self, role, arbitration_id, data, now_ns):
+        if arbitration_id == p.SYNC_ID and p.decode_sync(data) == self.at_cycle:
+            self.send("robot", p.COMMAND_ID, bytes((1, 2, 3)), fd=True)
+            self.send("robot", p.STATUS_BASE + 1, b"\0", fd=True)
+            self.send("robot", 0x123, bytes.fromhex("DEADBEEF"))
+        elif arbitration_id == p.NMT_ID and p.decode_nmt(data)[0] == p.NmtCommand.STOP:
+            self.done = True
+
+
+def record_with_injector(path: Path, config: RunConfig, injector: Node) -> Path:
+    """record_in_process with one more node on the robot bus."""
+    bus = config.bus_config
+    sources = [PythonCanSource(f"{role}_bus", role, bus.endpoint(role), fd=bus.fd)
+               for role in ("robot", "plant")]
+    writer = CaptureWriter(path, metadata=capture_metadata(bus, sources),
+                           attachments=capture_attachments(config.to_json()))
+    recorder = Recorder(sources, writer)
+    built = Built(config)
+    nodes = [build_node(n, built) for n in NODE_NAMES]
+    buses = {n.name: open_node_buses(n, bus) for n in nodes}
+    buses[injector.name] = {"robot": open_bus(bus.robot, fd=bus.fd)}
+    try:
+        run_nodes(nodes + [injector], buses, timeout_s=300)
+        recorder.drain()
+        recorder.stop("end of run")
+    finally:
+        for b in buses.values():
+            for bb in set(b.values()):
+                bb.shutdown()
+        recorder.finish()
+    assert all(n.exit_code == 0 for n in nodes), [n.report() for n in nodes]
+    return path
+
+
+def test_frames_somebody_else_injected_are_replayed_or_left_out(base_config, tmp_path, capsys):
+    """The joints' EMCYs about an injected 3-byte COMMAND are answers like any other (the
+    COMMAND is replayed); the injected 1-byte STATUS no node of ours sends is not an answer."""
+    path = record_with_injector(tmp_path / "injected.mcap", base_config, Injector(at_cycle=100))
+    cap = list(Capture(path).frames())
+    emcy = [f for f in cap if p.EMCY_BASE + 1 <= f.arbitration_id <= p.EMCY_BASE + 7]
+    assert len(emcy) == 7
+    assert {p.decode_emcy(f.data).code for f in emcy} == {p.EmcyCode.FRAME_LENGTH}
+    assert sum(f.arbitration_id == 0x181 and len(f.data) == 1 for f in cap) == 1
+    code, out, rep = check(capsys, path, "--check")
+    assert code == 0, out
+    assert rep["compared"]["EMCY"] == 7
+    refused = ("recorded frames on an answer's COB-ID that the codec refuses (not sent by a "
+               "node: injected?)")
+    assert rep["not_compared"][refused] == 1
+    assert f"not compared: 1 {refused}" in out
+    assert rep["replayed_frames"] == sum(f.arbitration_id in CONTROLLER_IDS for f in cap)
+
+
 # --- the command line ---------------------------------------------------------------------
 
 def cli(*argv, timeout=300):
@@ -450,6 +524,22 @@ def test_cli_check_of_a_capture_recorded_by_launch_record(tmp_path):
     assert r.returncode == 0, r.stdout + r.stderr
     assert "result: bit-identical" in r.stdout
     assert "start-up and 150 cycles" in r.stdout
+
+
+def test_cli_check_of_a_candump_log_converted_to_mcap(recorded, base_config, tmp_path):
+    """candump -L log (microsecond times, vcan0/vcan1) -> MCAP with --run-config -> check."""
+    log, back = tmp_path / "run.log", tmp_path / "from_candump.mcap"
+    run_config = tmp_path / "run.json"
+    run_config.write_text(base_config.to_json())
+    for argv in (["convert", recorded, log, "--remap", "vcan0=robot_bus,vcan1=plant_bus"],
+                 ["convert", log, back, "--run-config", run_config]):
+        r = subprocess.run([sys.executable, "-m", "robot_emu", *map(str, argv)],
+                           capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert r.returncode == 0, r.stdout + r.stderr
+    assert Capture(back).channel_names() == ["vcan0", "vcan1"]
+    r = cli(back, "--joint", "3")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "result: bit-identical" in r.stdout
 
 
 def test_cli_bad_input_is_exit_status_2(recorded, tmp_path):

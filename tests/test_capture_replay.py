@@ -240,13 +240,13 @@ def test_remap_sends_a_channel_to_another_bus(recorded):
 def test_remap_targets_resolve_like_canplayer_with_roles_from_the_capture():
     cfg = bus_config("udp_multicast", robot_port=47000)
     roles = {"vcan0": "robot", "vcan1": "plant"}       # a capture recorded on SocketCAN
-    t = rp.resolve_targets(["vcan0", "vcan1", "can7"], rp.parse_remap(["vcan1=can0"]), roles, cfg)
+    t = rp.resolve_targets(["vcan0", "vcan1", "can7"], rp.parse_remap(["can0=vcan1"]), roles, cfg)
     assert t["vcan0"].endpoint == cfg.robot                       # listed: its role's bus here
     assert t["vcan1"].endpoint == BusEndpoint("socketcan", "can0")    # a device name
     assert t["can7"].endpoint == BusEndpoint("socketcan", "can7")     # no metadata: a device
-    t = rp.resolve_targets(["can7"], rp.parse_remap(["can7=plant_bus"]), {}, cfg)
+    t = rp.resolve_targets(["can7"], rp.parse_remap(["plant_bus=can7"]), {}, cfg)
     assert t["can7"].endpoint == cfg.plant
-    t = rp.resolve_targets(["robot_bus"], rp.parse_remap(["robot_bus=vcan1"]), roles, cfg)
+    t = rp.resolve_targets(["robot_bus"], rp.parse_remap(["vcan1=robot_bus"]), roles, cfg)
     assert t["robot_bus"].endpoint == cfg.plant                   # vcan1 is the capture's plant bus
     with pytest.raises(CaptureError, match=r"vcan9 is not a channel .* vcan0, vcan1"):
         rp.resolve_targets(["vcan0", "vcan1"], {"vcan9": "can0"}, roles, cfg)
@@ -254,10 +254,10 @@ def test_remap_targets_resolve_like_canplayer_with_roles_from_the_capture():
 
 @pytest.mark.parametrize("bad", ["vcan0", "=can0", "vcan0=", "a=b=c"])
 def test_bad_remap_syntax_is_named(bad):
-    with pytest.raises(CaptureError, match=r"--remap .*CAPTURE_CHANNEL=BUS_CHANNEL"):
+    with pytest.raises(CaptureError, match=r"--remap .*BUS_CHANNEL=CAPTURE_CHANNEL"):
         rp.parse_remap([bad])
     with pytest.raises(CaptureError, match="remapped twice"):
-        rp.parse_remap(["a=b", "a=c"])
+        rp.parse_remap(["b=a", "c=a"])
 
 
 # --- when ----------------------------------------------------------------------------------
@@ -361,7 +361,7 @@ def test_bad_input_names_the_problem(call, message):
     (["--start-s", "3", "--end-s", "1"], "--start-s 3.0 is not before --end-s 1.0"),
     (["--start-s", "30"], r"--start-s 30.0 is after the capture's last frame"),
     (["--ids", "0x7F0"], r"no frame is left after the filters .* ID not selected"),
-    (["--remap", "vcan0"], "write CAPTURE_CHANNEL=BUS_CHANNEL"),
+    (["--remap", "vcan0"], "write BUS_CHANNEL=CAPTURE_CHANNEL"),
     (["--channels", "vcan3"], r"vcan3 not in .*\(its channels: plant_bus, robot_bus\)"),
     (["--rt-priority", "120"], r"--rt-priority 120: SCHED_FIFO priorities are 1-99"),
 ])
@@ -380,7 +380,7 @@ def test_cli_names_the_remap_when_a_channel_is_no_bus_here(tmp_path, capsys):
                "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "cannot open socketcan replaytest9" in err
-    assert "--remap replaytest9=robot_bus" in err
+    assert "--remap robot_bus=replaytest9" in err
 
 
 def test_an_endless_loop_of_one_instant_is_refused():

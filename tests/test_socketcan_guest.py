@@ -79,7 +79,7 @@ def make_play_log(out: Path) -> Path:
         {"duration_s": 0.05}, p.N_AXES, "play")), bus=bus_config("virtual").to_dict())), cap)
     log = out / "play.log"
     r = subprocess.run([sys.executable, "-m", "robot_emu", "convert", str(cap), str(log),
-                        "--remap", "robot_bus=vcan0,plant_bus=vcan1", "--quiet"],
+                        "--remap", "vcan0=robot_bus,vcan1=plant_bus", "--quiet"],
                        capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert r.returncode == 0, r.stderr
     return log

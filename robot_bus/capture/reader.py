@@ -193,7 +193,7 @@ class Capture:
                 reader = make_reader(f)
                 for schema, ch, msg in reader.iter_messages(
                         topics=sorted(wanted) if wanted is not None else None,
-                        start_time=start_ns, end_time=end_ns, log_time_order=True):
+                        starting_at=start_ns, ending_before=end_ns, log_time_order=True):
                     yield ch, schema, msg
 
     def frames(self, *, start_ns: int | None = None, end_ns: int | None = None,

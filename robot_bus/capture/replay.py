@@ -268,17 +268,20 @@ def schedule_ns(times_ns: Sequence[int], speed: float = 1.0,
 # --- where ------------------------------------------------------------------------------
 
 def parse_remap(items: Iterable[str] | None) -> dict[str, str]:
-    """canplayer-style ``SRC=DST`` assignments (capture channel = bus channel)."""
+    """canplayer's ``<write-if>=<log-if>`` assignments: ``DST=SRC`` sends the capture's
+    channel SRC to the bus channel DST (``can0=vcan0``: vcan0's frames onto can0).
+    Returned as {SRC: DST}."""
     out: dict[str, str] = {}
     for item in items or ():
-        src, sep, dst = item.partition("=")
+        dst, sep, src = item.partition("=")
         src, dst = src.strip(), dst.strip()
-        if not sep or not src or not dst or "=" in dst:
-            raise CaptureError(f"--remap {item!r}: write CAPTURE_CHANNEL=BUS_CHANNEL, as "
-                               f"canplayer does (e.g. vcan0=can0, robot_bus=vcan0)")
+        if not sep or not src or not dst or "=" in src:
+            raise CaptureError(f"--remap {item!r}: write BUS_CHANNEL=CAPTURE_CHANNEL, as "
+                               f"canplayer does (<write-if>=<log-if>; e.g. can0=vcan0 sends the "
+                               f"capture's vcan0 frames to can0, vcan0=robot_bus)")
         if src in out:
-            raise CaptureError(f"--remap: channel {src!r} is remapped twice ({src}={out[src]}, "
-                               f"{item})")
+            raise CaptureError(f"--remap: capture channel {src!r} is remapped twice "
+                               f"({out[src]}={src}, {item})")
         out[src] = dst
     return out
 

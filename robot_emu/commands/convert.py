@@ -144,18 +144,19 @@ def parse_ids(text: str) -> tuple[tuple[int, int], ...]:
 
 
 def parse_remap(items) -> dict[str, str]:
-    """``SRC=DST`` items (repeatable, or comma separated): channel SRC is named DST in OUT."""
+    """``DST=SRC`` items, canplayer's order (repeatable, or comma separated): IN's channel
+    SRC is named DST in OUT.  Returned as {SRC: DST}."""
     out: dict[str, str] = {}
     for item in (part.strip() for text in items or () for part in text.split(",")):
         if not item:
             continue
-        src, sep, dst = item.partition("=")
+        dst, sep, src = item.partition("=")
         src, dst = src.strip(), dst.strip()
-        if not sep or not src or not dst or "=" in dst:
-            raise CaptureError(f"--remap {item!r}: write IN_CHANNEL=OUT_CHANNEL, as canplayer "
-                               f"does (e.g. vcan0=robot_bus, can1=plant_bus)")
+        if not sep or not src or not dst or "=" in src:
+            raise CaptureError(f"--remap {item!r}: write OUT_CHANNEL=IN_CHANNEL, canplayer's "
+                               f"order (<write-if>=<log-if>; e.g. robot_bus=vcan0, plant_bus=can1)")
         if src in out:
-            raise CaptureError(f"--remap: channel {src!r} is renamed twice ({src}={out[src]}, "
+            raise CaptureError(f"--remap: channel {src!r} is renamed twice ({out[src]}={src}, "
                                f"{item})")
         if channel_name(dst) != dst:
             raise CaptureError(f"--remap {item!r}: {dst!r} cannot name a capture channel (no "
@@ -644,7 +645,7 @@ def _channel_notes(report: ConvertReport, dfmt: Format, numbers, dst: Path) -> N
         note = f"{dst.suffix} holds channel numbers: {text}"
         if renamed:
             note += (" (read back as " + ", ".join(back[n] for n in names) + "; restore the "
-                     "names with " + " ".join(f"--remap {b}={n}" for n, b in renamed.items())
+                     "names with " + " ".join(f"--remap {n}={b}" for n, b in renamed.items())
                      + ")")
         report.notes.append(note)
 
@@ -659,7 +660,7 @@ def add_parser(subparsers) -> None:
                     ".db), through python-can's own readers and writers; also .mcap to .mcap "
                     "(filter, rename, re-chunk). The suffix names the format. Warns, with "
                     "counts, about everything OUT cannot hold that IN had (see --formats). "
-                    "Example: robot-emu convert candump.log run.mcap --remap vcan0=robot_bus "
+                    "Example: robot-emu convert candump.log run.mcap --remap robot_bus=vcan0 "
                     "--run-config logs/run_config.json",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("source", metavar="IN", nargs="?",
@@ -673,10 +674,10 @@ def add_parser(subparsers) -> None:
     s.add_argument("--ids", metavar="LIST",
                    help="only these CAN IDs: comma list of IDs and inclusive ranges, "
                         "e.g. 0x080,0x200,0x181-0x187")
-    s.add_argument("--remap", action="append", metavar="SRC=DST", default=[],
-                   help="name IN's channel SRC DST in OUT, like canplayer (repeatable or "
-                        "comma separated: vcan0=robot_bus,vcan1=plant_bus; channels of "
-                        ".asc/.blf/.trc read as can0, can1 ...)")
+    s.add_argument("--remap", action="append", metavar="DST=SRC", default=[],
+                   help="name IN's channel SRC DST in OUT, canplayer's order <write-if>=<log-if> "
+                        "(repeatable or comma separated: robot_bus=vcan0,plant_bus=vcan1; "
+                        "channels of .asc/.blf/.trc read as can0, can1 ...)")
     o = p.add_argument_group("output")
     o.add_argument("--run-config", metavar="RUN.json",
                    help="attach this run configuration (a launch's logs/run_config.json) as "

@@ -1,7 +1,7 @@
 """`robot-emu replay IN.mcap`: play a capture onto a live bus.
 
 Original timing or ``--speed``, ``--loop``, a time window, ID / node / channel
-filters, canplayer-style channel remap (``vcan0=can0``) and gap skipping; the
+filters, canplayer-style channel remap (``can0=vcan0``: the capture's vcan0 onto can0) and gap skipping; the
 timing error of every frame is measured and reported (robot_bus.capture.replay).
 With ``--check`` (robot_emu.regression, when installed) the replay becomes a
 regression test of live nodes against the recorded answers.
@@ -34,7 +34,7 @@ def add_parser(subparsers) -> None:
                     "instant) p50/p99/max.",
         epilog="examples: robot-emu replay run.mcap --speed 2 --loop 3; "
                "robot-emu replay run.mcap --nodes robot-controller --start-s 1 --end-s 2; "
-               "robot-emu replay candump.mcap --remap can0=robot_bus --ids 0x080,0x181-0x187",
+               "robot-emu replay candump.mcap --remap robot_bus=can0 --ids 0x080,0x181-0x187",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("capture", metavar="IN.mcap",
                    help="the capture (a file, or the base name of a rotated set)")
@@ -54,8 +54,9 @@ def add_parser(subparsers) -> None:
                    help="only these capture channels (comma list, e.g. robot_bus or vcan0)")
     w = p.add_argument_group("where (bus flags as for launch)")
     add_bus_arguments(w)
-    w.add_argument("--remap", action="append", metavar="SRC=DST", default=[],
-                   help="send capture channel SRC to DST, like canplayer (repeatable). DST "
+    w.add_argument("--remap", action="append", metavar="DST=SRC", default=[],
+                   help="send capture channel SRC to bus channel DST, canplayer's order "
+                        "<write-if>=<log-if>: can0=vcan0 (repeatable). DST "
                         "robot_bus/plant_bus or a channel the capture lists -> that role's bus "
                         "of the bus flags; any other name -> that SocketCAN device")
     t = p.add_argument_group("timing")
@@ -186,7 +187,7 @@ def run(args) -> int:
     except TransportError as exc:
         socketcan = sorted(ch for ch, t in plan.targets.items() if t.endpoint.interface == "socketcan")
         hint = (f"; to replay {', '.join(socketcan)} onto the emulator's buses here, add e.g. "
-                f"--remap {socketcan[0]}=robot_bus" if socketcan else "")
+                f"--remap robot_bus={socketcan[0]}" if socketcan else "")
         raise CaptureError(f"{exc}{hint}") from exc
     tty = sys.stderr.isatty()
 
