@@ -22,6 +22,14 @@ Sections:
   timer slack, gc on) and under the same SCHED_FIFO priority as ours, so the
   ratios compare like with like.  Medians over the repetitions.
 
+- ``record``: frames/s the recorder sustains.  The write path alone
+  (``Recorder`` + ``CaptureWriter`` fed from memory with synthetic emulator
+  traffic, 23 cyclic frames per cycle; CPU time, per compression, raw frames
+  only and with the decoded channels) and bytes per frame on disk; then
+  ``robot-emu record`` end to end on udp_multicast (hop_limit=0, a unique
+  port) against a sender at 16k/s (the full emulator), 50k/s and full speed:
+  frames recorded, interface drops the recorder counted, frames lost.
+
 A section is a function ``(args) -> None`` registered with ``@section("name")``;
 add one without touching the others.
 """
@@ -29,9 +37,12 @@ from __future__ import annotations
 
 import argparse
 import array
+import json
 import os
 import random
+import signal
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -236,6 +247,159 @@ def dense_replay(args, rp, cfg, open_bus) -> None:
                   f"{cpu * 100:6.0f} {((rp.host_steal_ns() or 0) - steal0) / 1e6:8.0f}", flush=True)
     finally:
         bus.shutdown()
+
+
+# ---------------------------------------------------------------- recording throughput
+
+def _cycle_frames(k: int, t0_ns: int, robot: str, plant: str):
+    """One emulator cycle's 23 cyclic frames (what the recorder sees 1000 times a second)."""
+    from robot_bus import protocol as p
+    from robot_bus.capture.frames import CapturedFrame
+    out = [CapturedFrame(t0_ns, robot, p.SYNC_ID, p.encode_sync(k), True, False, True),
+           CapturedFrame(t0_ns + 5_000, robot, p.COMMAND_ID,
+                         p.encode_command(k, p.CommandMode.TRACK, 0x7F, [0.1 * k % 1] * 7,
+                                          [1.0] * 7)[0], True, False, True)]
+    for a in p.JOINT_NODE_IDS:
+        out.append(CapturedFrame(t0_ns + 10_000 + a, plant, p.SENSORS_BASE + a,
+                                 p.encode_sensors(k, 0, 0.01 * a, 0.01 * a + 1e-4 * k, 0.5), True,
+                                 False, True))
+        out.append(CapturedFrame(t0_ns + 20_000 + a, plant, p.MOTOR_TORQUE_BASE + a,
+                                 p.encode_motor_torque(k, 0, 0, 0.3 * a), True, False, True))
+        out.append(CapturedFrame(t0_ns + 30_000 + a, robot, p.STATUS_BASE + a,
+                                 p.encode_status(k, p.JointState.OPERATIONAL, 0, 0.01 * a, 0.5,
+                                                 0.3 * a), True, False, True))
+    return out
+
+
+class _ListSource:
+    drops = 0
+
+    def __init__(self, name, role, frames):
+        self.name, self.role, self.frames, self.i = name, role, frames, 0
+
+    def fileno(self):
+        return None
+
+    def read(self, limit=512):
+        batch = self.frames[self.i:self.i + limit]
+        self.i += limit
+        return batch
+
+    def close(self):
+        pass
+
+
+def bench_write_path(n_cycles: int, reps: int, tmp: Path) -> list[dict]:
+    """Recorder + CaptureWriter on one core, frames from memory: the recorder's own cost."""
+    from robot_bus.capture.recorder import Recorder
+    from robot_bus.capture.writer import CaptureWriter
+    from robot_emu.capture_run import decoder_for_sources
+    frames = [f for k in range(n_cycles)
+              for f in _cycle_frames(k, 1_765_000_000_000_000_000 + k * 1_000_000, "vcan0", "vcan1")]
+    rows = []
+    for compression in ("zstd", "lz4", "none"):
+        for decode in (False, True):
+            rates, size = [], 0
+            for _ in range(reps):
+                path = tmp / f"write_{compression}_{decode}.mcap"
+                src = _ListSource("vcan0", "robot", frames)
+                writer = CaptureWriter(path, compression=compression)
+                dec = decoder_for_sources([src, _ListSource("vcan1", "plant", [])]) if decode else None
+                rec = Recorder([src], writer, decoder=dec)
+                cpu0 = time.process_time()
+                rec.drain()
+                rec.finish()
+                rates.append(len(frames) / (time.process_time() - cpu0))
+                size = path.stat().st_size
+            rows.append({"what": f"write path, {compression}, {'decoded' if decode else 'raw'}",
+                         "frames_per_s": statistics.median(rates),
+                         "bytes_per_frame": size / len(frames), "drops": 0})
+    return rows
+
+
+def bench_udp_recorder(n_frames: int, decode: bool, tmp: Path, rate_per_s: float | None) -> dict:
+    """`robot-emu record` on udp_multicast (hop_limit=0) against a sender at ``rate_per_s``.
+
+    The sender sends a burst every millisecond (None: as fast as it can).  Loopback
+    multicast passes the kernel's per-CPU backlog (net.core.netdev_max_backlog,
+    1000): a sender at full speed overflows it, and those losses never reach the
+    recorder's socket counter; they show as "lost".
+    """
+    import can
+    from can.interfaces.udp_multicast.utils import pack_message
+    from robot_bus.capture.reader import Capture
+    from robot_bus.transport import bus_config, open_bus
+    port = random.Random(time.time_ns()).randrange(40000, 60000, 2)
+    path = tmp / f"udp_{decode}_{rate_per_s}.mcap"
+    ready = tmp / f"udp_{decode}_{rate_per_s}.ready"
+    cmd = [sys.executable, "-m", "robot_emu", "record", str(path), "--interface", "udp_multicast",
+           "--port", str(port), "--buses", "robot", "--ready-file", str(ready), "--json",
+           "--quiet", "--force"] + ([] if decode else ["--no-decode"])
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    while not ready.exists():
+        if proc.poll() is not None:
+            raise SystemExit(f"recorder failed: {proc.communicate()[1]}")
+        time.sleep(0.02)
+    bus = open_bus(bus_config("udp_multicast", robot_port=port).robot)   # hop_limit=0
+    cyc = _cycle_frames(0, 0, "x", "x")
+    packed = [pack_message(f.to_message()) for f in cyc]
+    send = bus._multicast.send        # python-can's own socket; no Message per frame
+    t0 = time.perf_counter()
+    if rate_per_s is None:
+        for i in range(n_frames):
+            send(packed[i % len(packed)])
+    else:
+        per_ms = max(1, round(rate_per_s / 1000))
+        i = 0
+        next_t = t0
+        while i < n_frames:
+            for _ in range(min(per_ms, n_frames - i)):
+                send(packed[i % len(packed)])
+                i += 1
+            next_t += 1e-3
+            while time.perf_counter() < next_t:
+                pass
+    send_s = time.perf_counter() - t0
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    bus.shutdown()
+    cap = Capture(path)
+    times = [f.time_ns for f in cap.frames()]
+    recorded = len(times)
+    span_s = (times[-1] - times[0]) / 1e9 if recorded > 1 else float("nan")
+    if not out.strip():
+        raise SystemExit(f"recorder gave no report (exit {proc.returncode}): {err[-2000:]}")
+    report = json.loads(out.strip().splitlines()[-1])
+    rate = "full speed" if rate_per_s is None else f"{rate_per_s / 1000:.0f}k/s"
+    return {"what": f"udp_multicast, sender {rate}, {'decoded' if decode else 'raw'}",
+            "frames_per_s": recorded / span_s if span_s > 0 else float("nan"),
+            "sender_frames_per_s": n_frames / send_s,
+            "bytes_per_frame": path.stat().st_size / max(recorded, 1),
+            "drops": report["drops"]["robot_bus"], "lost": n_frames - recorded}
+
+
+@section("record")
+def section_record(args) -> None:
+    with tempfile.TemporaryDirectory(prefix="bench_capture_") as d:
+        tmp = Path(d)
+        n_cycles = 500 if args.quick else 3000
+        reps = 1 if args.quick else 3
+        rows = bench_write_path(n_cycles, reps, tmp)
+        n_udp = 20_000 if args.quick else 200_000
+        for rate in (16_000, 50_000, None):
+            for decode in (False, True):
+                rows.append(bench_udp_recorder(n_udp, decode, tmp, rate))
+    print(f"\nrecording ({'quick' if args.quick else 'full'}; write path: CPU time, "
+          f"{n_cycles} emulator cycles x 23 frames, median of {reps}; udp: {n_udp} frames from a "
+          f"sender in 1 ms bursts, rate = frames / their receive-time span)")
+    print(f"{'':46} {'frames/s':>10} {'B/frame':>8} {'drops':>6} {'lost':>6} {'sender/s':>9}")
+    for r in rows:
+        print(f"{r['what']:46} {r['frames_per_s']:10.0f} {r['bytes_per_frame']:8.1f} "
+              f"{r['drops']:>6} {r.get('lost', 0):>6} "
+              f"{r.get('sender_frames_per_s', float('nan')):9.0f}")
+    print("goal: >= 50,000 frames/s on one core (the full emulator makes ~16,000); "
+          "socketcan: run in the QEMU guest (tools/vcan_guest.py)")
 
 
 def main(argv=None) -> int:
