@@ -63,6 +63,19 @@ def software_version() -> str:
         return "unknown"
 
 
+def _receive_time_ns(ancdata, source) -> int:
+    """The kernel's receive time (SO_TIMESTAMPNS); updates ``source.drops`` (SO_RXQ_OVFL)."""
+    t_ns = None
+    for level, kind, cdata in ancdata:
+        if level == socket.SOL_SOCKET:
+            if kind == SO_TIMESTAMPNS:
+                sec, nsec = _TIMESPEC.unpack_from(cdata)
+                t_ns = sec * 1_000_000_000 + nsec
+            elif kind == SO_RXQ_OVFL:
+                source.drops = _U32.unpack_from(cdata)[0]
+    return t_ns if t_ns is not None else time.time_ns()
+
+
 class SocketcanSource:
     """A raw CAN_RAW socket with kernel timestamps and the drop counter."""
 
@@ -104,16 +117,7 @@ class SocketcanSource:
                 raw, ancdata, flags, _addr = sock.recvmsg(CANFD_MTU, anc)
             except (BlockingIOError, InterruptedError):
                 break
-            t_ns = None
-            for level, kind, cdata in ancdata:
-                if level == socket.SOL_SOCKET:
-                    if kind == SO_TIMESTAMPNS:
-                        sec, nsec = _TIMESPEC.unpack_from(cdata)
-                        t_ns = sec * 1_000_000_000 + nsec
-                    elif kind == SO_RXQ_OVFL:
-                        self.drops = _U32.unpack_from(cdata)[0]
-            if t_ns is None:
-                t_ns = time.time_ns()
+            t_ns = _receive_time_ns(ancdata, self)
             can_id, length, fd_flags, _r0, _r1 = _FRAME_HEAD.unpack_from(raw)
             is_fd = len(raw) == CANFD_MTU
             ext = bool(can_id & CAN_EFF_FLAG)
@@ -164,18 +168,11 @@ class UdpMulticastSource:
                 raw, ancdata, _flags, _addr = sock.recvmsg(4096, anc)
             except (BlockingIOError, InterruptedError):
                 break
-            t_ns = None
-            for level, kind, cdata in ancdata:
-                if level == socket.SOL_SOCKET:
-                    if kind == SO_TIMESTAMPNS:
-                        sec, nsec = _TIMESPEC.unpack_from(cdata)
-                        t_ns = sec * 1_000_000_000 + nsec
-                    elif kind == SO_RXQ_OVFL:
-                        self.drops = _U32.unpack_from(cdata)[0]
+            t_ns = _receive_time_ns(ancdata, self)
             try:
                 d = unpack(raw, raw=False)
                 out.append(CapturedFrame(
-                    t_ns if t_ns is not None else time.time_ns(), name, d["arbitration_id"],
+                    t_ns, name, d["arbitration_id"],
                     bytes(d["data"]) if not d["is_remote_frame"] else b"", d["is_fd"],
                     d["is_extended_id"], d["bitrate_switch"], d["error_state_indicator"],
                     d["is_error_frame"], d["is_remote_frame"], True))

@@ -30,6 +30,7 @@ import can
 from can.util import channel2int
 
 from robot_bus.capture import META_CAPTURE, META_RECORDER, CaptureError
+from robot_bus.capture import replay as replay_selection
 from robot_bus.capture.frames import CapturedFrame, check_frame
 from robot_bus.capture.plugin import DEFAULT_CHANNEL, channel_name, channel_roles
 from robot_bus.capture.reader import Capture
@@ -121,26 +122,7 @@ def formats_table() -> str:
 
 # --- options ---------------------------------------------------------------------------
 
-def parse_ids(text: str) -> tuple[tuple[int, int], ...]:
-    """``0x080,0x200,0x181-0x187`` -> inclusive ranges (the spelling of replay --ids)."""
-    ranges = []
-    for item in (t.strip() for t in text.split(",")):
-        if not item:
-            continue
-        lo_text, sep, hi_text = item.partition("-")
-        try:
-            lo = int(lo_text.strip(), 0)
-            hi = int(hi_text.strip(), 0) if sep else lo
-        except ValueError:
-            raise CaptureError(f"--ids {text!r}: {item!r} is not an identifier or a range; "
-                               f"write e.g. 0x080,0x200,0x181-0x187") from None
-        if not 0 <= lo <= hi <= 0x1FFFFFFF:
-            raise CaptureError(f"--ids {text!r}: {item!r} is not a range of CAN identifiers "
-                               f"(0 <= low <= high <= 0x1FFFFFFF)")
-        ranges.append((lo, hi))
-    if not ranges:
-        raise CaptureError(f"--ids {text!r}: no identifier given; write e.g. 0x080,0x181-0x187")
-    return tuple(ranges)
+parse_ids = replay_selection.parse_ids     # one spelling of --ids for replay and convert
 
 
 def parse_remap(items) -> dict[str, str]:
