@@ -280,6 +280,14 @@ def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, st
     raise AssertionError(n)   # every kind of protocol.classify is listed above
 
 
+def frame_decodes(frame: CapturedFrame) -> bool:
+    try:
+        p.decode(frame.arbitration_id, frame.data)
+    except p.ProtocolError:
+        return False
+    return True
+
+
 def field_differences(recorded: CapturedFrame, live: CapturedFrame) -> list[FieldDifference]:
     """What differs between two frames of one COB-ID, field by field ([] if identical)."""
     out = []
@@ -905,6 +913,12 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
                 role = plant_role if kind.name == "SENSORS" else "robot"
                 check.play(role, frame, kind)
             elif cob in plan.answers:
+                if not frame_decodes(frame):
+                    # no node of this protocol sends a frame its codec refuses: somebody
+                    # else's on the bus (cansend, a fault injector), not an answer
+                    report.not_compared["recorded frames on an answer's COB-ID that the codec "
+                                        "refuses (not sent by a node: injected?)"] += 1
+                    continue
                 if kind.name == "HEARTBEAT":
                     if not check.compared_heartbeat(frame):
                         report.not_compared["heartbeats after boot-up (their number follows "
