@@ -900,7 +900,6 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
     nodes_end = False
     try:
         _await_live_nodes(live, plan, bus is not None, check)
-        plant_role = "plant"
         for position, frame, kind in _bus_frames(capture, channel_roles):
             check.position = position
             cob = frame.arbitration_id
@@ -910,8 +909,7 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
                 except p.ProtocolError:
                     pass
             if cob in plan.inputs:
-                role = plant_role if kind.name == "SENSORS" else "robot"
-                check.play(role, frame, kind)
+                check.play("plant" if kind.name == "SENSORS" else "robot", frame, kind)
             elif cob in plan.answers:
                 if not frame_decodes(frame):
                     # no node of this protocol sends a frame its codec refuses: somebody
@@ -934,7 +932,7 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
             check.unmatched_live.clear()
         else:
             check.wait(final=False)
-            # answers to the last frames (NMT STOP: brakes, stopped heartbeats) and extras
+            # answers to the last frames (after NMT STOP: the joints' brake requests), extras
             for role, msg in live.receive(SETTLE_S if bus is not None else 0.0):
                 check._on_live(role, msg)
             check.wait(final=True)
