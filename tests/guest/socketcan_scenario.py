@@ -40,6 +40,11 @@ INJECT = [
 ]
 
 
+# candump's socket buffer: with the default (~200 kB) a candump on the TCG guest,
+# descheduled beside nine nodes and a recorder, once lost two cycles' frames
+CANDUMP_BUFFER = str(16 << 20)
+
+
 def wait_receiver(iface: str, timeout_s: float = 60.0) -> None:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -96,10 +101,10 @@ def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     dumps = []
     for iface in ("vcan0", "vcan1"):
-        dumps.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", iface],
+        dumps.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "-r", CANDUMP_BUFFER, iface],
                                       stdout=open(OUT / f"{iface}.log", "w")))
         wait_receiver(iface)
-    dumps.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "vcan0", "vcan1"],
+    dumps.append(subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "-r", CANDUMP_BUFFER, "vcan0", "vcan1"],
                                   stdout=open(OUT / "both.log", "w")))
     run = SCRATCH / "launch"
     launch = subprocess.Popen(
