@@ -863,6 +863,39 @@ class _Check:
                                         kind.node_id, position, live=frame.describe()))
 
 
+FOREIGN_INPUT = ("frames on the robot controller's COB-IDs that it did not send (the codec "
+                 "refuses them, or a second COMMAND of a cycle or one of another cycle: "
+                 "cansend, a fault injector); not replayed")
+FOREIGN_REACTION = ("EMCYs complaining about a frame within 2 cycles after such a foreign one "
+                    "(their cycle stamp depends on when it arrived against the other bus)")
+FOREIGN_REACTION_CYCLES = 2
+COMPLAINTS = (p.EmcyCode.FRAME_LENGTH, p.EmcyCode.FRAME_RANGE, p.EmcyCode.FRAME_STALE,
+              p.EmcyCode.SETPOINT_OUT_OF_RANGE)
+
+
+def _foreign(frame: CapturedFrame, kind: p.FrameKind, cycle: int | None,
+             command_seen: bool) -> bool:
+    """A frame on an input COB-ID that the recorded node cannot have sent.
+
+    The controller sends only frames its codec decodes, and one COMMAND per cycle,
+    stamped with that cycle.  Replaying somebody else's frames would make the live
+    nodes' reactions depend on when they arrive against frames on the other bus,
+    which lockstep does not fix (seen in the QEMU guest: EMCYs one cycle apart).
+    """
+    if not frame_decodes(frame):
+        return True
+    if kind.name == "COMMAND" and cycle is not None:
+        return command_seen or int.from_bytes(frame.data[:2], "little") != p.cycle16(cycle)
+    return False
+
+
+def _complaint(frame: CapturedFrame) -> bool:
+    try:
+        return p.decode_emcy(frame.data).code in COMPLAINTS
+    except p.ProtocolError:
+        return False
+
+
 def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
                   joints: Sequence[int] | None = None, run_config: RunConfig | None = None,
                   bus: BusConfig | None = None, launch: bool = True,
@@ -900,17 +933,32 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
     nodes_end = False
     try:
         _await_live_nodes(live, plan, bus is not None, check)
+        command_seen = False          # the recorded cycle's COMMAND was played
+        foreign_at: int | None = None  # recorded cycle of the last frame not replayed as foreign
         for position, frame, kind in _bus_frames(capture, channel_roles):
             check.position = position
             cob = frame.arbitration_id
             if kind.name == "SYNC":
                 try:
                     check.recorded_cycle = p.decode_sync(frame.data)
+                    command_seen = False
                 except p.ProtocolError:
                     pass
             if cob in plan.inputs:
+                if _foreign(frame, kind, check.recorded_cycle, command_seen):
+                    # not the recorded controller's: somebody else's on its COB-ID
+                    report.not_compared[FOREIGN_INPUT] += 1
+                    foreign_at = check.recorded_cycle
+                    continue
+                command_seen |= kind.name == "COMMAND"
                 check.play("plant" if kind.name == "SENSORS" else "robot", frame, kind)
             elif cob in plan.answers:
+                if (kind.name == "EMCY" and foreign_at is not None
+                        and check.recorded_cycle is not None
+                        and check.recorded_cycle - foreign_at <= FOREIGN_REACTION_CYCLES
+                        and _complaint(frame)):
+                    report.not_compared[FOREIGN_REACTION] += 1
+                    continue
                 if not frame_decodes(frame):
                     # no node of this protocol sends a frame its codec refuses: somebody
                     # else's on the bus (cansend, a fault injector), not an answer

@@ -481,9 +481,12 @@ def record_with_injector(path: Path, config: RunConfig, injector: Node) -> Path:
     return path
 
 
-def test_frames_somebody_else_injected_are_replayed_or_left_out(base_config, tmp_path, capsys):
-    """The joints' EMCYs about an injected 3-byte COMMAND are answers like any other (the
-    COMMAND is replayed); the injected 1-byte STATUS no node of ours sends is not an answer."""
+def test_frames_somebody_else_injected_are_left_out_with_the_complaints_about_them(
+        base_config, tmp_path, capsys):
+    """Only the recorded controller is replayed: an injected 3-byte COMMAND is not (the
+    controller never sends one), nor compared the joints' EMCYs about it (their cycle stamp
+    depends on when it arrived against the plant bus; in the QEMU guest they came one cycle
+    apart); the injected 1-byte STATUS no node of ours sends is not an answer."""
     path = record_with_injector(tmp_path / "injected.mcap", base_config, Injector(at_cycle=100))
     cap = list(Capture(path).frames())
     emcy = [f for f in cap if p.EMCY_BASE + 1 <= f.arbitration_id <= p.EMCY_BASE + 7]
@@ -492,12 +495,27 @@ def test_frames_somebody_else_injected_are_replayed_or_left_out(base_config, tmp
     assert sum(f.arbitration_id == 0x181 and len(f.data) == 1 for f in cap) == 1
     code, out, rep = check(capsys, path, "--check")
     assert code == 0, out
-    assert rep["compared"]["EMCY"] == 7
+    assert rep["compared"].get("EMCY", 0) == 0
     refused = ("recorded frames on an answer's COB-ID that the codec refuses (not sent by a "
                "node: injected?)")
     assert rep["not_compared"][refused] == 1
+    assert rep["not_compared"][regression.FOREIGN_INPUT] == 1
+    assert rep["not_compared"][regression.FOREIGN_REACTION] == 7
     assert f"not compared: 1 {refused}" in out
-    assert rep["replayed_frames"] == sum(f.arbitration_id in CONTROLLER_IDS for f in cap)
+    injected_command = sum(f.arbitration_id == p.COMMAND_ID and len(f.data) == 3 for f in cap)
+    assert injected_command == 1
+    assert rep["replayed_frames"] == sum(f.arbitration_id in CONTROLLER_IDS for f in cap) - 1
+
+
+def test_a_foreign_command_is_told_from_the_controllers_by_its_cycle_stamp():
+    ok = p.encode_command(5, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)[0]
+    other = p.encode_command(1, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)[0]
+    kind = p.classify(p.COMMAND_ID)
+    frame = lambda data: CapturedFrame(0, "robot_bus", p.COMMAND_ID, data, True)
+    assert not regression._foreign(frame(ok), kind, 5, command_seen=False)
+    assert regression._foreign(frame(ok), kind, 5, command_seen=True)        # a second one
+    assert regression._foreign(frame(other), kind, 5, command_seen=False)    # another cycle
+    assert regression._foreign(frame(ok[:3]), kind, 5, command_seen=False)   # undecodable
 
 
 # --- the command line ---------------------------------------------------------------------
