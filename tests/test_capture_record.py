@@ -204,3 +204,29 @@ def test_record_refuses_bad_requests_with_a_clear_error(tmp_path):
                          ((str(tmp_path / "d.mcap"), "--duration-s", "0"), "must be > 0")]:
         r = robot_emu("record", *args, timeout=60)
         assert r.returncode == 2 and r.stderr.startswith("error: ") and needle in r.stderr, (args, r.stderr)
+
+
+def test_a_stalled_recorder_counts_what_its_socket_dropped_and_exits_1(tmp_path):
+    """udp_multicast: SIGSTOP the recorder, send more than its 64 KiB buffer holds; the
+    kernel's per-socket drop counter accounts for every frame not recorded."""
+    port = unique_port()
+    path = tmp_path / "d.mcap"
+    proc = start_recorder(path, port, "--receive-buffer-kib", "64", "--no-decode")
+    sender = Sender(port)
+    try:
+        proc.send_signal(signal.SIGSTOP)
+        sender.send(3000, spacing_s=0.0002)
+        proc.send_signal(signal.SIGCONT)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        sender.close()
+    assert proc.returncode == 1, err                    # record exits 1 when frames were dropped
+    report = json.loads(out.strip().splitlines()[-1])
+    recorded, drops = report["frames"]["robot_bus"], report["drops"]["robot_bus"]
+    assert drops > 0 and recorded + drops == 3000, (recorded, drops)
+    assert len(sync_cycles(path)) == recorded
+    meta = Capture(path).metadata[META_RECORDER]
+    assert json.loads(meta["interface_drops"]) == {"robot_bus": drops}
+    assert "dropped frames" in err and f"robot_bus {drops}" in err

@@ -267,17 +267,18 @@ def test_launch_record_on_socketcan_holds_what_candump_saw_with_the_same_kernel_
     assert not cap.truncated
     assert set(cap.channel_names()) == {"vcan0", "vcan1"}
     for channel in ("vcan0", "vcan1"):
-        dumped = [m for m in candump_frames(guest_run / f"{channel}.log")]
-        recorded = list(cap.frames(channels=[channel]))
+        # Capture.frames() is in receive-time order; candump prints in socket order, and
+        # frames from different senders need not reach the socket in timestamp order
+        dumped = sorted(((round(m.timestamp * 1e6), frame_key(m))
+                         for m in candump_frames(guest_run / f"{channel}.log")))
+        recorded = [(f.time_ns // 1000, frame_key(f)) for f in cap.frames(channels=[channel])]
+        assert recorded == sorted(recorded)
         # candump started before and stopped after the recorder: the recording is a
-        # contiguous run of candump's frames, and holds every cycle's frames
-        keys_d = [frame_key(m) for m in dumped]
-        keys_r = [frame_key(f) for f in recorded]
-        start = keys_d.index(keys_r[0])
-        assert keys_d[start:start + len(keys_r)] == keys_r, channel
-        # both read the kernel's receive timestamp of the same skb: candump in us, we in ns
-        for m, f in zip(dumped[start:start + len(recorded)], recorded):
-            assert abs(round(m.timestamp * 1e6) - f.time_ns // 1000) <= 1, (m, f)
+        # contiguous run of candump's frames, with the same kernel receive time of each
+        # (candump in us, the recorder in ns)
+        start = dumped.index(recorded[0])
+        assert dumped[start:start + len(recorded)] == recorded, channel
+        assert len(recorded) > 16 * run_config_of(guest_run).n_cycles // 2
     rec = json.loads(cap.metadata[META_RECORDER]["interface_drops"])
     assert rec == {"vcan0": 0, "vcan1": 0}
     assert cap.json_attachment("run_config.json")["bus"]["interface"] == "socketcan"

@@ -9,8 +9,8 @@ Sources:
 - ``SocketcanSource``: its own raw ``AF_CAN`` socket (not python-can) for two
   things python-can does not give: the kernel's receive time as integer ns
   (``SO_TIMESTAMPNS``; python-can turns it into a float) and the socket's
-  receive-queue drop counter (``SO_RXQ_OVFL``), which the recorder writes into
-  the capture.
+  receive-queue drop counter (``SO_RXQ_OVFL`` on each frame, ``SO_MEMINFO``
+  once a second and at the end), which the recorder writes into the capture.
 - ``UdpMulticastSource``: a python-can udp_multicast bus opened by
   ``robot_bus.transport.open_bus`` (so hop_limit=0), read straight from its
   socket: the same kernel ``SO_TIMESTAMPNS`` as integer ns and ``SO_RXQ_OVFL``
@@ -47,6 +47,8 @@ SOL_CAN_RAW = 101
 CAN_RAW_FD_FRAMES = 5
 SO_TIMESTAMPNS = 35
 SO_RXQ_OVFL = 40
+SO_MEMINFO = 55                   # u32[SK_MEMINFO_VARS]; [8] = SK_MEMINFO_DROPS
+_MEMINFO = struct.Struct("9I")
 CANFD_MTU, CAN_MTU = 72, 16
 _FRAME_HEAD = struct.Struct("=IBBBB")
 _TIMESPEC = struct.Struct("@ll")
@@ -61,6 +63,18 @@ def software_version() -> str:
         return version("robot-emu")
     except Exception:   # not installed (running from a source tree)
         return "unknown"
+
+
+def socket_drops(sock: socket.socket) -> int | None:
+    """The socket's drop counter now (SO_MEMINFO), None where the kernel has no such option.
+
+    SO_RXQ_OVFL only stamps the count on the frames queued after a drop: drops at
+    the end of a recording, with no frame after them, it never reports.
+    """
+    try:
+        return _MEMINFO.unpack(sock.getsockopt(socket.SOL_SOCKET, SO_MEMINFO, _MEMINFO.size))[8]
+    except (OSError, struct.error):
+        return None
 
 
 def _receive_time_ns(ancdata, source) -> int:
@@ -105,6 +119,11 @@ class SocketcanSource:
     @property
     def socket(self):   # for enlarge_receive_buffer
         return self._sock
+
+    def poll_drops(self) -> None:
+        now = socket_drops(self._sock)
+        if now is not None:
+            self.drops = max(self.drops, now)
 
     def fileno(self) -> int:
         return self._sock.fileno()
@@ -159,6 +178,11 @@ class UdpMulticastSource:
 
     def fileno(self) -> int:
         return self._sock.fileno()
+
+    def poll_drops(self) -> None:
+        now = socket_drops(self._sock)
+        if now is not None:
+            self.drops = max(self.drops, now)
 
     def read(self, limit: int = READ_BATCH) -> list[CapturedFrame]:
         out = []
@@ -307,6 +331,9 @@ class Recorder:
                                      drops={s.name: 0 for s in self.sources})
         self._stop_reason = ""
         self._rejected = 0        # frames the capture format cannot hold
+        for s in self.sources:
+            if hasattr(s, "poll_drops"):
+                s.poll_drops()
         self._drops_at_start = {s.name: s.drops for s in self.sources}
 
     def stop(self, reason: str = "stop") -> None:
@@ -350,6 +377,8 @@ class Recorder:
     def _write_stats(self, now_ns: int) -> None:
         self.report.rejected = self._rejected + sum(getattr(s, "malformed", 0) for s in self.sources)
         for s in self.sources:
+            if hasattr(s, "poll_drops"):
+                s.poll_drops()
             self.report.drops[s.name] = s.drops - self._drops_at_start[s.name]
             self.writer.write_message(
                 "/robot_emu/recorder_stats", ros2.RECORDER_STATS_TYPE, now_ns,
