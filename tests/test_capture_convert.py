@@ -517,3 +517,19 @@ def test_python_can_logger_writes_a_capture(tmp_path):
     got = list(c.frames())
     assert [(f.channel, f.arbitration_id, f.data, f.is_fd, f.bitrate_switch) for f in got] == \
         [("convert-logger-test", 0x180 + i % 7, bytes([i] * 16), True, True) for i in range(50)]
+
+
+def test_asc_start_in_the_first_100_ms_of_a_second_reads_back_at_the_right_time(tmp_path):
+    """python-can 4.6's ASCWriter writes 32 ms as '.32' (read back as 320 ms); ours pads."""
+    src = tmp_path / "early.mcap"
+    t0 = 1_765_000_000_032_084_992          # 32 ms into its second
+    with CaptureWriter(src) as w:
+        for i in range(3):
+            w.write_frame(CapturedFrame(t0 + i * 1_000_000, "can0", 0x123, b"\x01\x02", False))
+    asc = tmp_path / "early.asc"
+    assert cli(src, asc) == 0
+    trigger = next(l for l in asc.read_text().splitlines() if l.startswith("Begin Triggerblock"))
+    assert ".032 " in trigger, trigger
+    back = list(can.ASCReader(str(asc), relative_timestamp=False))
+    assert abs(back[0].timestamp - t0 / 1e9) < 1e-3        # the file holds its start to 1 ms
+    assert [round((m.timestamp - back[0].timestamp) * 1e6) for m in back] == [0, 1000, 2000]

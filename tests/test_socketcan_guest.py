@@ -293,10 +293,13 @@ def test_canplayer_playback_is_recorded_frame_for_frame_also_remapped(guest_run)
     assert len(logged["vcan0"]) > 300 and len(logged["vcan1"]) > 500
     cap = Capture(guest_run / "played.mcap")
     assert not cap.truncated
+    assert (guest_run / "played.exit").read_text().strip() == "0"      # no socket drops
+    # the kernel's backlog drops (no socket sees them), in case frames are missing
+    softnet = (guest_run / "softnet_stat.txt").read_text()
     got = {ch: list(cap.frames(channels=[ch])) for ch in ("vcan0", "vcan1")}
-    assert [frame_key(f) for f in got["vcan0"]] == [frame_key(m) for m in logged["vcan0"]]
+    assert [frame_key(f) for f in got["vcan0"]] == [frame_key(m) for m in logged["vcan0"]], softnet
     assert [frame_key(f) for f in got["vcan1"]] == [frame_key(m) for m in
-                                                    logged["vcan1"] + logged["vcan0"]]
+                                                    logged["vcan1"] + logged["vcan0"]], softnet
     # canplayer keeps the log's timing: gaps within 20 ms of the log's (median; TCG guest)
     gaps_log = np.diff([m.timestamp for m in logged["vcan0"]])
     gaps_rec = np.diff([f.time_ns for f in got["vcan0"]]) / 1e9

@@ -67,6 +67,19 @@ class Format:
                                 ("error", self.error_frames)) if ok]
 
 
+class ASCWriter(can.ASCWriter):
+    """python-can's ASCWriter with its header's milliseconds zero-padded.
+
+    python-can 4.6 writes the start's milliseconds unpadded: 32 ms becomes
+    ``:58.32``, which every ASC reader (python-can's own included) takes for
+    320 ms, so a file started in the first 100 ms of a second came back up to
+    ~0.1-0.9 s late (seen as a flaky round-trip test).
+    """
+
+    def _format_header_datetime(self, dt) -> str:
+        return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
+
+
 FLOAT_S = "float seconds through python-can (~0.24 us)"
 FORMATS: dict[str, Format] = {f.suffix: f for f in (
     Format(".mcap", "MCAP capture", None, None, "names",
@@ -74,7 +87,7 @@ FORMATS: dict[str, Format] = {f.suffix: f for f in (
     Format(".log", "candump -L log", can.CanutilsLogReader, can.CanutilsLogWriter, "names",
            error_keeps=frozenset(), resolution_ns=1000,
            time_note="absolute, 1 us (6 decimals)"),
-    Format(".asc", "Vector ASC", can.ASCReader, can.ASCWriter, "numbers",
+    Format(".asc", "Vector ASC", can.ASCReader, ASCWriter, "numbers",
            error_keeps=frozenset({"channel"}), resolution_ns=1000,
            time_note="1 us after a start the file holds to 1 ms: absolute times come back up "
                      "to 1 ms early, differences exact to 1 us",

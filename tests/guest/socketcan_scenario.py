@@ -73,12 +73,18 @@ def start_recorder(out: Path, *args: str) -> subprocess.Popen:
 def play_and_record() -> None:
     """canplayer onto vcan0 as logged, then remapped onto vcan1, recorded by robot-emu."""
     play_log = os.environ["GUEST_PLAY_LOG"]
+    # the log is an in-process lockstep run: hundreds of frames within a few ms. vcan
+    # echoes every frame through the per-CPU backlog (netdev_max_backlog, 1000), which the
+    # slow TCG guest can overflow; those drops reach no socket (softnet_stat counts them)
+    Path("/proc/sys/net/core/netdev_max_backlog").write_text("100000\n")
+    softnet = Path("/proc/net/softnet_stat").read_text()
     rec = start_recorder(OUT / "played.mcap")
     subprocess.run(["canplayer", "-I", play_log], check=True, timeout=600)
     subprocess.run(["canplayer", "-I", play_log, "vcan1=vcan0"], check=True, timeout=600)
     time.sleep(1.0)
     rec.send_signal(signal.SIGINT)
-    rec.wait(timeout=300)
+    (OUT / "played.exit").write_text(f"{rec.wait(timeout=300)}\n")
+    (OUT / "softnet_stat.txt").write_text(softnet + "--\n" + Path("/proc/net/softnet_stat").read_text())
 
 
 FLOOD_FRAMES = 5000
