@@ -12,9 +12,31 @@ from typing import Sequence
 
 from robot_bus.capture.recorder import (PythonCanSource, Recorder, capture_attachments,
                                         capture_metadata)
-from robot_bus.capture.writer import CaptureWriter
+from robot_bus.capture.writer import Attachment, CaptureWriter
 from robot_bus.capture import capture_channel_name
 from robot_emu.wiring import NODE_NAMES, RunConfig, prepare, run_in_process
+
+
+def setup_attachments(config: RunConfig) -> list[Attachment]:
+    """The files behind a run configuration: robot model (URDF), drive parameters, gains.
+
+    run_config.json names them (or none: the shipped lwr7); a capture carries the
+    files themselves, so it still describes its setup when they have changed or
+    it is opened on another machine.
+    """
+    from importlib import resources
+    from robot_emu.config import DEFAULT_GAINS_RESOURCE
+    files = [("robot_model.urdf", "application/xml", config.urdf,
+              resources.files("robot_model") / "data" / "lwr7.urdf"),
+             ("drives.yaml", "application/yaml", config.drives,
+              resources.files("robot_model") / "data" / "lwr7_drives.yaml"),
+             ("gains.yaml", "application/yaml", config.gains,
+              resources.files("robot_emu") / "data" / DEFAULT_GAINS_RESOURCE)]
+    out = []
+    for name, media, given, shipped in files:
+        data = Path(given).read_bytes() if given else shipped.read_bytes()
+        out.append(Attachment(name, media, data))
+    return out
 
 
 def decoder_for_sources(sources):
@@ -40,7 +62,8 @@ def record_in_process(config: RunConfig, path: str | Path, *, names: Sequence[st
         sources.append(PythonCanSource(capture_channel_name(ep.interface, ep.channel, role),
                                        role, ep, fd=bus.fd))
     writer = CaptureWriter(path, metadata=capture_metadata(bus, sources),
-                           attachments=capture_attachments(config.to_json()), **writer_options)
+                           attachments=capture_attachments(config.to_json())
+                           + setup_attachments(config), **writer_options)
     recorder = Recorder(sources, writer, decoder=decoder_for_sources(sources) if decoded else None)
     try:
         reports, nodes = run_in_process(config, names)

@@ -104,7 +104,9 @@ def test_info_reports_recorder_configuration_topics_and_attachments(recorded):
               for cid, n in summary.statistics.channel_message_counts.items()}
     assert {t: v["messages"] for t, v in info["topics"].items()} == counts
     assert counts["/robot_emu/set_points"] == cfg.n_cycles
-    assert {a["name"] for a in info["attachments"]} == {"run_config.json", "robot_bus.dbc"}
+    assert {a["name"] for a in info["attachments"]} == {"run_config.json", "robot_bus.dbc",
+                                                        "robot_model.urdf", "drives.yaml",
+                                                        "gains.yaml"}
 
 
 def test_info_text_and_json_on_the_command_line(recorded, capsys):

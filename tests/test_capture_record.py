@@ -66,6 +66,11 @@ def test_launch_record_captures_every_frame_of_every_cycle_and_describes_itself(
     # self-describing: the run configuration the nodes ran, versions, channels, counters
     assert cap.attachment("run_config.json") == (out / "logs" / "run_config.json").read_bytes()
     assert cap.attachment("robot_bus.dbc") == (ROOT / "robot_bus" / "data" / "robot_bus.dbc").read_bytes()
+    # the setup itself, not only its file names (the shipped lwr7 and its gains here)
+    for name, path in (("robot_model.urdf", "robot_model/data/lwr7.urdf"),
+                       ("drives.yaml", "robot_model/data/lwr7_drives.yaml"),
+                       ("gains.yaml", "robot_emu/data/lwr7_gains.yaml")):
+        assert cap.attachment(name) == (ROOT / path).read_bytes(), name
     meta = cap.metadata
     assert meta[META_CAPTURE]["protocol_version"] == p.PROTOCOL_VERSION
     channels = json.loads(meta[META_CAPTURE]["channels"])

@@ -113,9 +113,16 @@ def run(args) -> int:
     if not args.no_decode:
         from robot_emu.capture_run import decoder_for_sources
         decoder = decoder_for_sources(sources)
+    attachments = capture_attachments(run_config_json)
+    if run_config_json is not None:
+        from robot_emu.capture_run import setup_attachments
+        try:
+            attachments += setup_attachments(config)
+        except OSError as exc:
+            raise ConfigError(f"{args.run_config}: a file it names cannot be read ({exc})") from exc
     writer = CaptureWriter(
         out, metadata=capture_metadata(bus, sources),
-        attachments=capture_attachments(run_config_json),
+        attachments=attachments,
         chunk_size_bytes=int(args.chunk_size_kib * 1024), flush_interval_s=args.flush_interval_s,
         compression=args.compression,
         max_bytes=int(args.rotate_size_mib * 2**20) if args.rotate_size_mib else None,
