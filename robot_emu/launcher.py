@@ -34,6 +34,28 @@ def _die_with_parent() -> None:
         pass
 
 
+def file_tail(path: Path, lines: int) -> str:
+    """The last ``lines`` lines of a log file ("" if it cannot be read)."""
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return "\n".join(text[-lines:])
+
+
+def json_messages(lines) -> list[dict]:
+    """The JSON objects among a child's stdout lines (anything else is skipped)."""
+    out = []
+    for line in lines:
+        try:
+            msg = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(msg, dict):
+            out.append(msg)
+    return out
+
+
 @dataclass
 class NodeProcess:
     name: str
@@ -45,11 +67,7 @@ class NodeProcess:
     ended_at_s: float | None = None
 
     def stderr_tail(self, lines: int = 8) -> str:
-        try:
-            text = self.stderr_path.read_text(errors="replace").strip().splitlines()
-        except OSError:
-            return ""
-        return "\n".join(text[-lines:])
+        return file_tail(self.stderr_path, lines)
 
 
 @dataclass
@@ -141,11 +159,7 @@ class Launcher:
             return
         proc.buffer += chunk
         *lines, proc.buffer = proc.buffer.split(b"\n")
-        for line in lines:
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
+        for msg in json_messages(lines):
             if msg.get("type") == "report":
                 proc.report = msg
             if on_line is not None:
@@ -267,10 +281,7 @@ class RecorderProcess:
         self.report: dict | None = None
 
     def _stderr_tail(self, lines: int = 6) -> str:
-        try:
-            return "\n".join(self.stderr_path.read_text(errors="replace").splitlines()[-lines:])
-        except OSError:
-            return ""
+        return file_tail(self.stderr_path, lines)
 
     def stop(self, timeout_s: float = 60.0) -> str:
         """SIGINT, wait, and the recorder's summary line (or what went wrong)."""
@@ -282,11 +293,7 @@ class RecorderProcess:
             self.popen.kill()
             out, _ = self.popen.communicate()
             return f"the recorder did not stop within {timeout_s} s and was killed"
-        for line in out.decode(errors="replace").splitlines():
-            try:
-                msg = json.loads(line)
-            except ValueError:
-                continue
+        for msg in json_messages(out.decode(errors="replace").splitlines()):
             if msg.get("type") == "report":
                 self.report = msg
         tail = self._stderr_tail(3)
