@@ -247,13 +247,7 @@ class CycleDecoder:
         if kind == K_SERVICE:
             if not _service_ok(ident, data):
                 return self._undecodable(ch, n, bt)
-            cyc = ch.cur
-            if cyc is None:
-                ch.pre_cycle += 1
-            else:
-                cyc.frames += 1
-                cyc.payload_bytes += n
-                cyc.bus_time_s += bt
+            self._count(ch, n, bt)
             return _EMPTY
         # a cyclic frame: what the codec checks (length, enumerations, undefined bits)
         if n != length:
@@ -320,8 +314,9 @@ class CycleDecoder:
             target.late += late
         return out
 
-    def _undecodable(self, ch: _Channel, n: int, bt: float) -> tuple:
-        self.undecodable += 1
+    @staticmethod
+    def _count(ch: _Channel, n: int, bt: float):
+        """A frame in the channel's open cycle (or before the first): its cycle, or None."""
         cyc = ch.cur
         if cyc is None:
             ch.pre_cycle += 1
@@ -329,6 +324,12 @@ class CycleDecoder:
             cyc.frames += 1
             cyc.payload_bytes += n
             cyc.bus_time_s += bt
+        return cyc
+
+    def _undecodable(self, ch: _Channel, n: int, bt: float) -> tuple:
+        self.undecodable += 1
+        cyc = self._count(ch, n, bt)
+        if cyc is not None:
             cyc.undecodable += 1
         return _EMPTY
 
