@@ -33,6 +33,19 @@ from robot_bus.node import Node
 
 INVALID_INPUT_CYCLES_TO_BRAKE = 3
 
+_S = p.JointState
+# The joint's state machine: the only transitions it may take (docs/protocol.md).
+# HOLD is latched: only NMT (pre-operational, stop) or a brake leaves it.
+# STOPPED is final until NMT START, which leads to PRE_OPERATIONAL (braked) first.
+JOINT_STATE_EDGES: dict[p.JointState, frozenset[p.JointState]] = {
+    _S.BOOT: frozenset({_S.PRE_OPERATIONAL}),
+    _S.PRE_OPERATIONAL: frozenset({_S.OPERATIONAL, _S.HOLD, _S.BRAKED, _S.STOPPED}),
+    _S.OPERATIONAL: frozenset({_S.PRE_OPERATIONAL, _S.HOLD, _S.BRAKED, _S.STOPPED}),
+    _S.HOLD: frozenset({_S.PRE_OPERATIONAL, _S.BRAKED, _S.STOPPED}),
+    _S.BRAKED: frozenset({_S.PRE_OPERATIONAL, _S.STOPPED}),
+    _S.STOPPED: frozenset({_S.PRE_OPERATIONAL}),
+}
+
 
 @dataclass(frozen=True)
 class JointNodeConfig:

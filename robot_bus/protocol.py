@@ -147,8 +147,10 @@ class EmcyCode(IntEnum):
     FRAME_LENGTH = 0x8210              # cyclic frame with the wrong length (detail: COB-ID)
     FRAME_RANGE = 0x8250               # value out of range (detail: axis)
     FRAME_STALE = 0x8260               # stale / reordered cycle counter (detail: COB-ID)
+    FRAME_CONFLICT = 0x8270            # two different frames for one cycle: a second sender (detail: COB-ID)
     SETPOINT_OUT_OF_RANGE = 0x8611     # set-point outside the joint's position limits
-    TORQUE_SATURATED = 0x8311          # tau_m at its limit for many cycles
+    SETPOINT_JUMP = 0x8612             # set-point step beyond the axis's velocity limit (detail: axis)
+    TORQUE_SATURATED = 0x8311          # motor torque beyond the drive's peak, saturated (detail: axis)
 
 
 class SdoAbort(IntEnum):
@@ -163,7 +165,9 @@ class SdoAbort(IntEnum):
     VALUE_RANGE = 0x06090030
     VALUE_TOO_HIGH = 0x06090031
     VALUE_TOO_LOW = 0x06090032
+    MAX_LESS_THAN_MIN = 0x06090036
     DEVICE_STATE = 0x08000022
+    NO_DATA = 0x08000024
     GENERAL = 0x08000000
 
 

@@ -59,6 +59,7 @@ class RunConfig:
     gains: str | None = None
     derivative_filter_s: float = 5e-4
     trace_dir: str | None = None
+    fault_dir: str | None = None        # each node writes its fault record here (CSV)
     progress_interval_s: float = 0.25
     hold_forever: bool = False          # no trajectory end: run until stopped
     derived: dict | None = None         # filled by prepare(): per-node data computed once

@@ -39,6 +39,8 @@ class JointDrive:
     motor_encoder_counts_per_rad: float
     link_encoder_counts_per_rad: float
     torque_sensor_lsb_nm: float
+    # peak link velocity; bounds how far a set-point may move in one cycle
+    max_velocity_rad_per_s: float = math.radians(180.0)
 
     def __post_init__(self) -> None:
         check_drive_fields(dataclasses.asdict(self), source="JointDrive", joint=self.name)
@@ -65,9 +67,12 @@ _RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "motor_encoder_counts_per_rad": (lambda x: x > 0, "> 0"),
     "link_encoder_counts_per_rad": (lambda x: x > 0, "> 0"),
     "torque_sensor_lsb_nm": (lambda x: x > 0, "> 0"),
+    "max_velocity_rad_per_s": (lambda x: x > 0, "> 0"),
 }
 _FLOAT_FIELDS = tuple(_RULES)
 FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(JointDrive))
+OPTIONAL_FIELDS: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(JointDrive)
+                                   if f.default is not dataclasses.MISSING}
 
 
 def check_drive_fields(entry: dict[str, Any], source: str, joint: str) -> None:
@@ -76,9 +81,11 @@ def check_drive_fields(entry: dict[str, Any], source: str, joint: str) -> None:
     unknown = sorted(set(entry) - set(FIELD_NAMES))
     if unknown:
         raise RobotModelError(f"{where}: unknown field(s) {unknown}; accepted fields are {list(FIELD_NAMES)}")
-    missing = [f for f in FIELD_NAMES if f not in entry]
+    missing = [f for f in FIELD_NAMES if f not in entry and f not in OPTIONAL_FIELDS]
     if missing:
-        raise RobotModelError(f"{where}: missing field(s) {missing}; every joint needs all of {list(FIELD_NAMES)}")
+        required = [f for f in FIELD_NAMES if f not in OPTIONAL_FIELDS]
+        raise RobotModelError(f"{where}: missing field(s) {missing}; every joint needs all of {required}")
+    entry = {**OPTIONAL_FIELDS, **entry}
     if not isinstance(entry["name"], str) or not entry["name"]:
         raise RobotModelError(f"{where}: field 'name' = {entry['name']!r}; expected a non-empty string")
     for field, (ok, accepted) in _RULES.items():

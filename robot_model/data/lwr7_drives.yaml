@@ -16,6 +16,8 @@
 # counts per link rad; link encoder 18 bit absolute -> 2^18/(2 pi) = 41721.5 counts/rad;
 # torque sensor LSB 0.01 / 0.005 / 0.002 N m for the large / medium / small class.
 # Position limits: LWR4 values, +-170 deg on roll axes, +-120 deg on pitch axes.
+# Peak velocities: LWR4+ values, 110/110/128/128/204/184/184 deg/s; the joint DSP refuses a
+# set-point that moves further in one cycle than its axis's peak velocity allows.
 robot: lwr7
 joints:
   - name: a1
@@ -30,6 +32,7 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.01
+    max_velocity_rad_per_s: 1.919862   # 110 deg/s
   - name: a2
     motor_inertia_kgm2: 4.44
     stiffness_nm_per_rad: 14000.0
@@ -42,6 +45,7 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.01
+    max_velocity_rad_per_s: 1.919862   # 110 deg/s
   - name: a3
     motor_inertia_kgm2: 2.523
     stiffness_nm_per_rad: 7955.0
@@ -54,6 +58,7 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.005
+    max_velocity_rad_per_s: 2.234021   # 128 deg/s
   - name: a4
     motor_inertia_kgm2: 2.523
     stiffness_nm_per_rad: 7955.0
@@ -66,6 +71,7 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.005
+    max_velocity_rad_per_s: 2.234021   # 128 deg/s
   - name: a5
     motor_inertia_kgm2: 0.9586
     stiffness_nm_per_rad: 3023.0
@@ -78,6 +84,7 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.002
+    max_velocity_rad_per_s: 3.560472   # 204 deg/s
   - name: a6
     motor_inertia_kgm2: 0.9586
     stiffness_nm_per_rad: 3023.0
@@ -90,6 +97,7 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.002
+    max_velocity_rad_per_s: 3.211406   # 184 deg/s
   - name: a7
     motor_inertia_kgm2: 0.9586
     stiffness_nm_per_rad: 3023.0
@@ -102,3 +110,4 @@ joints:
     motor_encoder_counts_per_rad: 208608.6
     link_encoder_counts_per_rad: 41721.5
     torque_sensor_lsb_nm: 0.002
+    max_velocity_rad_per_s: 3.211406   # 184 deg/s
