@@ -8,3 +8,12 @@ class RobotModelError(ValueError):
     range, e.g. ``lwr7_drives.yaml: joint 'a2': field 'stiffness_nm_per_rad'
     = -1.0 is out of range; expected a finite number > 0``.
     """
+
+
+def value_text(value, limit: int = 60) -> str:
+    """``repr(value)`` for a message: at most ``limit`` characters, never raising."""
+    try:
+        text = repr(value)
+    except ValueError:  # holds an int of more than 4300 digits
+        text = f"<{type(value).__name__} with an integer too long to print>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."

@@ -15,6 +15,7 @@ import pytest
 import yaml
 
 from robot_model import JointDrive, RobotModel, RobotModelError
+from robot_model.yaml_loader import load_yaml
 
 N_RANDOM = 50
 
@@ -45,7 +46,7 @@ def test_default_robot_is_lwr7_with_seven_revolute_joints(model):
 def test_package_data_is_readable_through_importlib_resources():
     data = importlib.resources.files("robot_model") / "data"
     assert "<robot" in (data / "lwr7.urdf").read_text()
-    assert "joints" in yaml.safe_load((data / "lwr7_drives.yaml").read_text())
+    assert "joints" in load_yaml((data / "lwr7_drives.yaml").read_text())
 
 
 def test_axis2_drive_is_table1_exactly(model):
@@ -198,7 +199,7 @@ def test_bad_axis_index_is_refused(model, axis):
 
 # ---- from_files validation --------------------------------------------------------------
 def _write_drives(tmp_path: Path, mutate) -> Path:
-    doc = yaml.safe_load((_data_dir() / "lwr7_drives.yaml").read_text())
+    doc = load_yaml((_data_dir() / "lwr7_drives.yaml").read_text())
     mutate(doc)
     path = tmp_path / "drives.yaml"
     path.write_text(yaml.safe_dump(doc))
@@ -224,7 +225,7 @@ def test_from_files_negative_stiffness_names_field_and_range(tmp_path):
     with pytest.raises(RobotModelError) as err:
         RobotModel.from_files(_data_dir() / "lwr7.urdf", path)
     msg = str(err.value)
-    assert "'a2'" in msg and "stiffness_nm_per_rad" in msg and "-14000.0" in msg and "> 0" in msg
+    assert "'a2'" in msg and "stiffness_nm_per_rad" in msg and "-14000.0" in msg and "in [1, 1e+08] N m/rad" in msg
 
 
 def test_from_files_wrong_joint_count(tmp_path):
@@ -243,7 +244,7 @@ def test_from_files_wrong_joint_name(tmp_path):
     "field, value, accepted",
     [
         ("torque_dependent_friction", 1.5, "in [0, 1)"),
-        ("motor_inertia_kgm2", float("nan"), "> 0"),
+        ("motor_inertia_kgm2", float("nan"), "in [1e-06, 10000] kg m^2"),
         ("position_limits_rad", [1.0, -1.0], "lower < upper"),
         ("torque_sensor_lsb_nm", "fine", "not a number"),
     ],
