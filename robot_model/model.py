@@ -19,6 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import math
+import os
+import sys
+import tempfile
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -27,8 +31,9 @@ import pinocchio as pin
 import scipy.linalg
 import scipy.optimize
 
-from .drives import JointDrive, parse_drives_yaml
+from .drives import MAX_DAMPING_RATE_PER_S, MAX_JOINT_MODE_RAD_PER_S, JointDrive, parse_drives_yaml
 from .errors import RobotModelError
+from .urdf_check import check_urdf_numbers
 
 GRAVITY_M_PER_S2 = 9.81
 
@@ -38,6 +43,8 @@ GRAVITY_GRADIENT_SAFETY_FACTOR = 1.10
 _SEED = 20010101  # fixed: the bounds must be the same in every process
 _N_SAMPLES = 1500
 _N_REFINE = 6
+# a robot description is a few kB; anything this large is not one (e.g. /dev/zero)
+MAX_FILE_BYTES = 16 << 20
 
 
 def joint_vector(value, n: int, name: str, error: type[Exception] = RobotModelError) -> np.ndarray:
@@ -84,6 +91,7 @@ class RobotModel:
             raise RobotModelError(
                 f"{source}: mass matrix at q = 0 is not positive definite; every link needs mass and inertia > 0"
             ) from exc
+        _check_joint_modes(drives, np.diag(m0), source)
 
     # ---- construction -------------------------------------------------------------
     @classmethod
@@ -97,21 +105,15 @@ class RobotModel:
     @classmethod
     def from_files(cls, urdf_path: str | Path, drives_yaml_path: str | Path) -> "RobotModel":
         """Load any URDF (revolute joints only) and its drive YAML; validates both."""
-        texts = []
-        for label, path in (("URDF", urdf_path), ("drive YAML", drives_yaml_path)):
-            try:
-                texts.append(Path(path).read_text())
-            except OSError as exc:
-                raise RobotModelError(f"{path}: cannot read the {label} file: {exc.strerror or exc}") from exc
+        texts = [read_text_file(urdf_path, "URDF"), read_text_file(drives_yaml_path, "drive YAML")]
         return cls._from_texts(texts[0], texts[1], str(urdf_path), str(drives_yaml_path))
 
     @classmethod
     def _from_texts(cls, urdf_text: str, drives_text: str, urdf_source: str, drives_source: str) -> "RobotModel":
-        try:
-            pin_model = pin.buildModelFromXML(urdf_text)
-        except (RuntimeError, ValueError) as exc:
-            raise RobotModelError(f"{urdf_source}: Pinocchio cannot parse the URDF: {exc}") from exc
+        check_urdf_numbers(urdf_text, urdf_source)
+        pin_model = _build_pinocchio_model(urdf_text, urdf_source)
         names = _check_revolute_chain(pin_model, urdf_source)
+        _check_body_inertias(pin_model, urdf_source)
         drives = parse_drives_yaml(drives_text, drives_source, names)
         return cls(pin_model, drives, source=urdf_source)
 
@@ -268,6 +270,94 @@ class RobotModel:
             coupled = _extremum(omega, lo, hi, maximize=True, n_samples=300)
             self._cache[key] = max(per_joint, coupled)
         return self._cache[key]  # type: ignore[return-value]
+
+
+def read_text_file(path: str | Path, label: str) -> str:
+    """The UTF-8 text of ``path``; RobotModelError if unreadable, binary or huge."""
+    try:
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+        raise RobotModelError(f"{path}: cannot read the {label} file: "
+                              f"{getattr(exc, 'strerror', None) or exc}") from exc
+    if len(data) > MAX_FILE_BYTES:
+        raise RobotModelError(f"{path}: the {label} file is larger than {MAX_FILE_BYTES >> 20} MiB; "
+                              f"expected a text file of a few kB")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise RobotModelError(f"{path}: the {label} file is not UTF-8 text (byte {data[exc.start]:#04x} "
+                              f"at offset {exc.start}); expected a text file, not a binary one") from exc
+
+
+def _build_pinocchio_model(urdf_text: str, source: str) -> pin.Model:
+    """pin.buildModelFromXML, with urdfdom's console errors turned into RobotModelError.
+
+    urdfdom prints to file descriptor 2 and may go on after an error with the
+    element dropped; its output is captured, and an error in it refuses the file.
+    """
+    pin_model, failure = None, None
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable fd 2: parse without capturing
+        saved = None
+    try:
+        with tempfile.TemporaryFile() as capture:
+            if saved is not None:
+                os.dup2(capture.fileno(), 2)
+            try:
+                pin_model = pin.buildModelFromXML(urdf_text)
+            except (RuntimeError, ValueError) as exc:
+                failure = exc
+            finally:
+                if saved is not None:
+                    os.dup2(saved, 2)
+            capture.seek(0)
+            output = capture.read().decode("utf-8", "replace")
+    finally:
+        if saved is not None:
+            os.close(saved)
+    errors = [" ".join(line.split()[1:]) for line in output.splitlines() if line.startswith("Error:")]
+    if pin_model is None:
+        detail = errors[0] if errors else " ".join(str(failure).split())
+        raise RobotModelError(f"{source}: Pinocchio cannot parse the URDF: {detail}") from failure
+    if errors:
+        raise RobotModelError(f"{source}: the URDF parser reports: {errors[0]}")
+    if output:
+        sys.stderr.write(output)  # not an error: pass it on
+    return pin_model
+
+
+def _check_body_inertias(pin_model: pin.Model, source: str) -> None:
+    """Every body Pinocchio built has a finite mass >= 0, COM and rotational inertia."""
+    for jid in range(1, pin_model.njoints):
+        inertia = pin_model.inertias[jid]
+        values = np.concatenate([[inertia.mass], inertia.lever, np.ravel(inertia.inertia),
+                                 np.ravel(pin_model.jointPlacements[jid].homogeneous)])
+        if not np.all(np.isfinite(values)) or inertia.mass < 0:
+            raise RobotModelError(f"{source}: the body moved by joint '{pin_model.names[jid]}' has a "
+                                  "non-finite or negative mass, centre of mass, inertia or placement; "
+                                  "expected finite numbers, mass >= 0")
+
+
+def _check_joint_modes(drives: Sequence[JointDrive], link_inertia_kgm2: np.ndarray, source: str) -> None:
+    """Each drive against its link inertia m_ii(0): joint mode and damping rate in range."""
+    for d, m in zip(drives, link_inertia_kgm2):
+        k, j = d.stiffness_nm_per_rad, d.motor_inertia_kgm2
+        mode = math.sqrt(k * (1.0 / j + 1.0 / m))
+        if mode > MAX_JOINT_MODE_RAD_PER_S:
+            raise RobotModelError(
+                f"{source}: joint '{d.name}': stiffness {k:g} N m/rad between motor inertia {j:g} and "
+                f"link inertia m_ii = {m:.4g} kg m^2 (at q = 0) gives a joint mode of {mode:.4g} rad/s "
+                f"({mode / (2 * math.pi):.4g} Hz); expected at most {MAX_JOINT_MODE_RAD_PER_S:.4g} rad/s "
+                f"(500 Hz, the Nyquist frequency of the 1 ms joint loop): a softer drive or heavier link")
+        rate = d.damping_nms_per_rad * (1.0 / j + 1.0 / m) + d.viscous_friction_nms_per_rad / j
+        if rate > MAX_DAMPING_RATE_PER_S:
+            raise RobotModelError(
+                f"{source}: joint '{d.name}': damping {d.damping_nms_per_rad:g} N m s/rad on link inertia "
+                f"m_ii = {m:.4g} kg m^2 (at q = 0) is a damping rate of {rate:.4g} 1/s; expected at most "
+                f"{MAX_DAMPING_RATE_PER_S:g} 1/s (a time constant of at least one 1 ms period)")
 
 
 def _check_revolute_chain(pin_model: pin.Model, source: str) -> tuple[str, ...]:
