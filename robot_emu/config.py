@@ -16,13 +16,27 @@ import numpy as np
 import yaml
 
 from joint_dsp.errors import JointDspError
-from joint_dsp.gains import JointGains, validate_gains
+from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains,
+                             validate_gains)
 from robot_controller import Move, RobotControllerError, Trajectory, TrajectoryError
 from robot_controller.central import gains_from_dict, gains_to_dict, joint_plant_linear
+from robot_controller.trajectory import MOVE_KINDS
 from robot_model import RobotModel, RobotModelError
+from robot_model.drives import finite_number
+from robot_model.errors import value_text
+from robot_model.yaml_loader import load_yaml, yaml_error_text
 
 DEFAULT_GAINS_RESOURCE = "lwr7_gains.yaml"
 GAINS_FILE_VERSION = 1
+# The joint loop of every run (simulate and launch) and its velocity filter.
+PERIOD_S = DEFAULT_PERIOD_S
+DERIVATIVE_FILTER_S = DEFAULT_DERIVATIVE_FILTER_S
+# Longest run that ends: its trace (15 signals x 7 axes, ~0.8 kB per 1 ms cycle) is held
+# in memory, ~0.5 GB at 600 s, and writing it as CSV takes a few times that.
+MAX_DURATION_S = 600.0
+# a configuration file is a few kB; anything this large is not one (e.g. /dev/zero)
+MAX_FILE_BYTES = 16 << 20
+MAX_SEED = 2**64 - 1
 
 
 class ConfigError(ValueError):
@@ -39,15 +53,32 @@ def load_model(urdf_path: str | None = None, drives_path: str | None = None) -> 
         raise ConfigError(str(exc)) from exc
 
 
-def read_yaml(path: str | Path, what: str) -> Any:
+def read_text(path: str | Path, what: str) -> str:
+    """The UTF-8 text of a configuration file; ConfigError if unreadable, binary or huge."""
     try:
-        text = Path(path).read_text()
-    except OSError as exc:
-        raise ConfigError(f"cannot read {what} {path}: {exc.strerror}") from exc
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the path
+        raise ConfigError(f"cannot read {what} {path}: {getattr(exc, 'strerror', None) or exc}") from exc
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(f"{what} {path} is larger than {MAX_FILE_BYTES >> 20} MiB; expected a "
+                          "text file of a few kB")
     try:
-        return yaml.safe_load(text)
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{what} {path} is not UTF-8 text (byte {data[exc.start]:#04x} at offset "
+                          f"{exc.start}); expected a YAML text file, not a binary one") from exc
+
+
+def parse_yaml(text: str, what: str, path: str | Path) -> Any:
+    try:
+        return load_yaml(text)
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{what} {path} is not valid YAML: {exc}") from exc
+        raise ConfigError(f"{what} {path} is not valid YAML: {yaml_error_text(exc)}") from exc
+
+
+def read_yaml(path: str | Path, what: str) -> Any:
+    return parse_yaml(read_text(path, what), what, path)
 
 
 @dataclass(frozen=True)
@@ -70,30 +101,69 @@ class GainsFile:
         return header + yaml.safe_dump(doc, sort_keys=False)
 
 
-def parse_gains_file(doc: Any, model: RobotModel, source: str, *, validate: bool = True,
+GAINS_FILE_KEYS = ("version", "robot", "design", "period_s", "derivative_filter_s", "axes")
+GAIN_KEYS = ("kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad", "ks_nms_per_rad")
+
+
+def _same_time(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
+
+
+def parse_gains_file(doc: Any, model: RobotModel, source: str, *, period_s: float = PERIOD_S,
+                     derivative_filter_s: float = DERIVATIVE_FILTER_S, validate: bool = True,
                      strict_passivity: bool = False) -> GainsFile:
+    """Gains for ``model``, validated at the run's ``period_s`` and ``derivative_filter_s``.
+
+    Gains are stable only at the sampling they were validated for, so a file that
+    names another period or filter is refused rather than run at this one.
+    """
     if not isinstance(doc, dict) or "axes" not in doc:
         raise ConfigError(f"{source}: a gains file is a mapping with an 'axes' list "
                           "(write one with `robot-emu gains --all --write FILE`)")
-    if doc.get("version", GAINS_FILE_VERSION) != GAINS_FILE_VERSION:
-        raise ConfigError(f"{source}: version {doc.get('version')!r}, this program reads "
+    unknown = sorted(set(doc) - set(GAINS_FILE_KEYS), key=str)
+    if unknown:
+        raise ConfigError(f"{source}: unknown keys {', '.join(map(value_text, unknown))}; "
+                          f"known: {list(GAINS_FILE_KEYS)}")
+    version = doc.get("version", GAINS_FILE_VERSION)
+    if isinstance(version, bool) or not isinstance(version, int) or version != GAINS_FILE_VERSION:
+        raise ConfigError(f"{source}: version {value_text(version)}, this program reads "
                           f"version {GAINS_FILE_VERSION}")
+    for key in ("robot", "design"):
+        if key in doc and not isinstance(doc[key], str):
+            raise ConfigError(f"{source}: {key} = {value_text(doc[key])}: must be a string")
     axes = doc["axes"]
     if not isinstance(axes, list) or len(axes) != model.n_joints:
         raise ConfigError(f"{source}: 'axes' must list {model.n_joints} entries "
                           f"({', '.join(model.joint_names)}), got "
                           f"{len(axes) if isinstance(axes, list) else type(axes).__name__}")
-    period_s = _number(doc.get("period_s", 1e-3), f"{source}: period_s", positive=True)
-    filter_s = _number(doc.get("derivative_filter_s", 5e-4), f"{source}: derivative_filter_s")
+    file_period_s = _number(doc.get("period_s", period_s), f"{source}: period_s", positive=True)
+    if not _same_time(file_period_s, period_s):
+        raise ConfigError(
+            f"{source}: period_s = {file_period_s:g} s, but the joints run every {period_s:g} s; "
+            f"gains are only stable at the period they were designed and validated for: design "
+            f"gains for {period_s * 1e3:g} ms with `robot-emu gains --all --write FILE`, or set "
+            f"period_s: {period_s:g} to have these validated at {period_s * 1e3:g} ms")
+    file_filter_s = _number(doc.get("derivative_filter_s", derivative_filter_s),
+                            f"{source}: derivative_filter_s")
+    if not _same_time(file_filter_s, derivative_filter_s):
+        raise ConfigError(
+            f"{source}: derivative_filter_s = {file_filter_s:g} s, but the joints filter "
+            f"velocities with {derivative_filter_s:g} s; gains are only stable with the filter "
+            f"they were validated with: design them again with `robot-emu gains --all --write "
+            f"FILE`, or set derivative_filter_s: {derivative_filter_s:g} to have these validated "
+            f"with it")
     gains, bandwidths = [], []
     for i, (entry, name) in enumerate(zip(axes, model.joint_names)):
         where = f"{source}: axes[{i}]"
         if not isinstance(entry, dict):
             raise ConfigError(f"{where}: must be a mapping of gains")
         if entry.get("name", name) != name:
-            raise ConfigError(f"{where}: name {entry.get('name')!r} but the robot's axis {i + 1} "
-                              f"is {name!r}")
+            raise ConfigError(f"{where}: name {value_text(entry.get('name'))} but the robot's "
+                              f"axis {i + 1} is {name!r}")
         values = {k: v for k, v in entry.items() if k not in ("name", "bandwidth_hz")}
+        for key in GAIN_KEYS:
+            if key in values:
+                _number(values[key], f"{where}: {key}")
         try:
             g = gains_from_dict(values, where)
         except RobotControllerError as exc:
@@ -101,36 +171,63 @@ def parse_gains_file(doc: Any, model: RobotModel, source: str, *, validate: bool
         if validate:
             try:
                 validate_gains(joint_plant_linear(model, i), g, strict_passivity=strict_passivity,
-                               period_s=period_s, derivative_filter_s=filter_s)
+                               period_s=period_s, derivative_filter_s=derivative_filter_s)
             except JointDspError as exc:
                 raise ConfigError(f"{where} ({name}): {exc}") from exc
         gains.append(g)
-        bandwidths.append(float(entry.get("bandwidth_hz", math.nan)))
-    return GainsFile(tuple(gains), tuple(bandwidths), str(doc.get("design", "unknown")),
-                     period_s, filter_s, source)
+        bandwidths.append(_number(entry["bandwidth_hz"], f"{where}: bandwidth_hz", positive=True)
+                          if "bandwidth_hz" in entry else math.nan)
+    return GainsFile(tuple(gains), tuple(bandwidths), doc.get("design", "unknown"),
+                     period_s, derivative_filter_s, source)
 
 
-def load_gains(path: str | None, model: RobotModel, *, strict_passivity: bool = False,
+def load_gains(path: str | None, model: RobotModel, *, period_s: float = PERIOD_S,
+               derivative_filter_s: float = DERIVATIVE_FILTER_S, strict_passivity: bool = False,
                validate: bool = True) -> GainsFile:
-    """The gains file at ``path``, or the shipped default for the shipped robot."""
+    """The gains file at ``path``, or the shipped default for the shipped robot.
+
+    ``period_s`` and ``derivative_filter_s`` are the run's: the gains are
+    validated at them, and a file designed for other ones is refused.
+    """
+    timing = dict(period_s=period_s, derivative_filter_s=derivative_filter_s,
+                  strict_passivity=strict_passivity, validate=validate)
     if path is None:
         if model.name != "lwr7":
             raise ConfigError(f"no default gains for robot {model.name!r}: design them with "
                               "`robot-emu gains --all --write GAINS.yaml` and pass --gains GAINS.yaml")
         ref = resources.files("robot_emu") / "data" / DEFAULT_GAINS_RESOURCE
-        return parse_gains_file(yaml.safe_load(ref.read_text()), model,
-                                f"<default {DEFAULT_GAINS_RESOURCE}>",
-                                strict_passivity=strict_passivity, validate=validate)
-    return parse_gains_file(read_yaml(path, "gains file"), model, str(path),
-                            strict_passivity=strict_passivity, validate=validate)
+        return parse_gains_file(load_yaml(ref.read_text()), model,
+                                f"<default {DEFAULT_GAINS_RESOURCE}>", **timing)
+    return parse_gains_file(read_yaml(path, "gains file"), model, str(path), **timing)
 
 
-def _number(value: Any, where: str, *, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where} = {value!r}: must be a finite number")
-    if positive and value <= 0:
-        raise ConfigError(f"{where} = {value!r}: must be > 0")
-    return float(value)
+def _number(value: Any, where: str, *, positive: bool = False, minimum: float | None = None,
+            maximum: float | None = None) -> float:
+    x = finite_number(value)
+    if x is None:
+        raise ConfigError(f"{where} = {value_text(value)}: must be a finite number")
+    if positive and x <= 0:
+        raise ConfigError(f"{where} = {value_text(value)}: must be > 0")
+    if minimum is not None and x < minimum:
+        raise ConfigError(f"{where} = {value_text(value)}: must be >= {minimum:g}")
+    if maximum is not None and x > maximum:
+        raise ConfigError(f"{where} = {value_text(value)}: must be <= {maximum:g}")
+    return x
+
+
+def check_duration(value: Any, where: str) -> float:
+    """A run's duration: at least one period, at most MAX_DURATION_S.
+
+    ``where`` names it with its value, e.g. 's.yaml: duration_s = 5' or '--duration-s 5'.
+    """
+    x = finite_number(value)
+    if x is None or not PERIOD_S <= x <= MAX_DURATION_S:
+        raise ConfigError(
+            f"{where}: must be a number of seconds from {PERIOD_S:g} (one {PERIOD_S * 1e3:g} ms "
+            f"period) to {MAX_DURATION_S:g} ({MAX_DURATION_S / 60:g} min, a trace of about "
+            f"0.5 GB, which is held in memory); to run longer, `robot-emu launch --hold` holds "
+            f"until Ctrl-C and records nothing")
+    return x
 
 
 def _axis_list(value: Any, n: int, where: str) -> tuple[int, ...]:
@@ -140,7 +237,10 @@ def _axis_list(value: Any, n: int, where: str) -> tuple[int, ...]:
         raise ConfigError(f"{where}: axes must be a list of axis numbers 1..{n}")
     for a in value:
         if isinstance(a, bool) or not isinstance(a, int) or not 1 <= a <= n:
-            raise ConfigError(f"{where}: axis {a!r} does not exist; axes are numbered 1..{n}")
+            raise ConfigError(f"{where}: axis {value_text(a)} does not exist; axes are numbered "
+                              f"1..{n}")
+    if len(set(value)) != len(value):
+        raise ConfigError(f"{where}: axes {value} list an axis twice; list each axis once")
     return tuple(a - 1 for a in value)
 
 
@@ -157,12 +257,13 @@ class Scenario:
     sensor_noise: bool = False
     seed: int = 0
     extra: dict = field(default_factory=dict)
+    source: str = ""        # the file the set-points come from, for messages
 
     def trajectory(self, model: RobotModel) -> Trajectory:
         try:
             return Trajectory(self.initial_q2_rad, self.moves, model.position_limits_rad)
         except TrajectoryError as exc:
-            raise ConfigError(str(exc)) from exc
+            raise ConfigError(f"{self.source}: {exc}" if self.source else str(exc)) from exc
 
 
 SCENARIO_KEYS = {"initial_q2_deg", "moves", "duration_s", "variant", "friction",
@@ -172,59 +273,88 @@ GAIN_CHANGE_KEYS = {"at_s", "axis", "kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_pe
 MOVE_KEYS = {"kind", "axes", "target_deg", "start_s", "duration_s"}
 
 
+def _list(doc: dict, key: str, where: str, what: str) -> list:
+    value = doc.get(key)
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise ConfigError(f"{where}: {key} = {value_text(value)}: must be a list of {what}")
+    return value
+
+
+def _time(value: Any, where: str) -> float:
+    """A time within a run: from 0 to MAX_DURATION_S seconds."""
+    return _number(value, where, minimum=0.0, maximum=MAX_DURATION_S)
+
+
 def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
     if not isinstance(doc, dict):
         raise ConfigError(f"{source}: a scenario is a mapping with keys {sorted(SCENARIO_KEYS)}")
-    unknown = sorted(set(doc) - SCENARIO_KEYS)
+    unknown = sorted(set(doc) - SCENARIO_KEYS, key=str)
     if unknown:
-        raise ConfigError(f"{source}: unknown keys {unknown}; known: {sorted(SCENARIO_KEYS)}")
+        raise ConfigError(f"{source}: unknown keys {', '.join(map(value_text, unknown))}; "
+                          f"known: {sorted(SCENARIO_KEYS)}")
     initial = doc.get("initial_q2_deg", [0.0] * n_axes)
     if not isinstance(initial, list) or len(initial) != n_axes:
-        raise ConfigError(f"{source}: initial_q2_deg must list {n_axes} angles in degrees")
+        raise ConfigError(f"{source}: initial_q2_deg = {value_text(initial)}: must list {n_axes} "
+                          "angles in degrees")
     initial_rad = np.radians([_number(v, f"{source}: initial_q2_deg[{i}]")
                               for i, v in enumerate(initial)])
     moves = []
-    for i, m in enumerate(doc.get("moves", []) or []):
+    for i, m in enumerate(_list(doc, "moves", source, f"moves (mappings with keys {sorted(MOVE_KEYS)})")):
         where = f"{source}: moves[{i}]"
         if not isinstance(m, dict) or set(m) - MOVE_KEYS:
             raise ConfigError(f"{where}: a move is a mapping with keys {sorted(MOVE_KEYS)}")
+        kind = m.get("kind", "quintic")
+        if not isinstance(kind, str) or kind not in MOVE_KINDS:
+            raise ConfigError(f"{where}: kind = {value_text(kind)}: must be one of {MOVE_KINDS}")
         axes = _axis_list(m.get("axes"), n_axes, where)
         targets = m.get("target_deg")
         if isinstance(targets, (int, float)) and not isinstance(targets, bool):
             targets = [targets] * len(axes)
         if not isinstance(targets, list) or len(targets) != len(axes):
-            raise ConfigError(f"{where}: target_deg needs one angle per axis ({len(axes)})")
+            raise ConfigError(f"{where}: target_deg = {value_text(targets)}: needs one angle in "
+                              f"degrees per axis ({len(axes)})")
         try:
-            moves.append(Move(kind=str(m.get("kind", "quintic")), axes=axes,
-                              target_rad=tuple(math.radians(_number(t, f"{where}: target_deg"))
-                                               for t in targets),
-                              start_s=_number(m.get("start_s", 0.0), f"{where}: start_s"),
-                              duration_s=_number(m.get("duration_s", 0.0), f"{where}: duration_s")))
+            moves.append(Move(kind=kind, axes=axes,
+                              target_rad=tuple(math.radians(_number(t, f"{where}: target_deg[{j}]"))
+                                               for j, t in enumerate(targets)),
+                              start_s=_time(m.get("start_s", 0.0), f"{where}: start_s"),
+                              duration_s=_time(m.get("duration_s", 0.0), f"{where}: duration_s")))
         except TrajectoryError as exc:
             raise ConfigError(f"{where}: {exc}") from exc
     variant = doc.get("variant", "fixed")
-    if variant not in ("fixed", "float"):
-        raise ConfigError(f"{source}: variant {variant!r}: must be 'fixed' or 'float'")
+    if not isinstance(variant, str) or variant not in ("fixed", "float"):
+        raise ConfigError(f"{source}: variant {value_text(variant)}: must be 'fixed' or 'float'")
     flags = {}
     for key in ("friction", "friction_compensation", "sensor_noise"):
         if key in doc and not isinstance(doc[key], bool):
-            raise ConfigError(f"{source}: {key} = {doc[key]!r}: must be true or false")
+            raise ConfigError(f"{source}: {key} = {value_text(doc[key])}: must be true or false")
         flags[key] = doc.get(key, Scenario.__dataclass_fields__[key].default)
     changes = []
-    for i, ch in enumerate(doc.get("gain_changes", []) or []):
+    for i, ch in enumerate(_list(doc, "gain_changes", source, "gain changes")):
         where = f"{source}: gain_changes[{i}]"
         if not isinstance(ch, dict) or set(ch) != GAIN_CHANGE_KEYS:
             raise ConfigError(f"{where}: a gain change is a mapping with exactly the keys "
                               f"{sorted(GAIN_CHANGE_KEYS)} (the robot controller uploads it "
                               f"over SDO at at_s)")
         axis = _axis_list([ch["axis"]], n_axes, where)[0]
-        changes.append({"at_s": _number(ch["at_s"], f"{where}: at_s"), "axis": axis + 1,
-                        **{k: _number(ch[k], f"{where}: {k}") for k in GAIN_CHANGE_KEYS
+        changes.append({"at_s": _time(ch["at_s"], f"{where}: at_s"), "axis": axis + 1,
+                        **{k: _number(ch[k], f"{where}: {k}") for k in sorted(GAIN_CHANGE_KEYS)
                            if k.endswith("_per_rad")}})
+    duration = doc.get("duration_s", 3.0)
+    seed = doc.get("seed", 0)
     return Scenario(initial_q2_rad=initial_rad, moves=moves, extra={"gain_changes": changes},
-                    duration_s=_number(doc.get("duration_s", 3.0), f"{source}: duration_s",
-                                       positive=True),
-                    variant=variant, seed=int(doc.get("seed", 0)), **flags)
+                    duration_s=check_duration(duration, f"{source}: duration_s = {value_text(duration)}"),
+                    variant=variant, seed=check_seed(seed, f"{source}: seed = {value_text(seed)}"),
+                    source=source, **flags)
+
+
+def check_seed(value: Any, where: str) -> int:
+    """A noise seed: an integer 0 .. 2^64 - 1 (numpy's SeedSequence takes no negative one)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise ConfigError(f"{where}: must be an integer from 0 to {MAX_SEED}")
+    return value
 
 
 def default_scenario(n_axes: int) -> Scenario:

@@ -13,6 +13,7 @@ from robot_emu.closed_loop import TRACE_SIGNALS, Trace
 from robot_emu.commands.gains import DEFAULT_BANDWIDTH_HZ, design_axis
 from robot_emu.config import ConfigError, load_gains, parse_gains_file
 from robot_model import RobotModel
+from robot_model.yaml_loader import load_yaml
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +59,7 @@ def test_simulate_csv_trace_reads_back(tmp_path):
     (["simulate", "--axes", "9", "--step-deg", "1"], "axis 9 does not exist; axes are numbered 1..7"),
     (["simulate", "--step-deg", "1"], "need --axes"),
     (["simulate", "--axes", "2", "--move-deg", "500"], "axis 2 set-point .* outside its limits"),
-    (["simulate", "--duration-s", "-1"], "--duration-s -1.0: must be > 0"),
+    (["simulate", "--duration-s", "-1"], r"--duration-s -1.0: must be a number of seconds from 0.001"),
     (["simulate", "--config", "/nonexistent.yaml"], "cannot read scenario /nonexistent.yaml"),
     (["gains", "--axis", "8"], "--axis 8: axes are numbered 1..7"),
     (["simulate", "--urdf", "x.urdf"], "--urdf and --drives go together"),
@@ -83,11 +84,11 @@ def test_broken_scenario_file_names_the_entry(tmp_path, capsys):
 
 
 def test_gains_file_with_unstable_or_broken_gains_is_refused(model, tmp_path, capsys):
-    doc = yaml.safe_load(load_gains(None, model).to_yaml(model))
+    doc = load_yaml(load_gains(None, model).to_yaml(model))
     doc["axes"][1]["kt_nm_per_rad"] = -2e4                           # k + kT < 0
     with pytest.raises(ConfigError, match=r"axes\[1\] \(a2\).*\(24\)"):
         parse_gains_file(doc, model, "test")
-    doc = yaml.safe_load(load_gains(None, model).to_yaml(model))
+    doc = load_yaml(load_gains(None, model).to_yaml(model))
     doc["axes"][3]["kd_nms_per_rad"] = -3000.0                       # destabilizes
     with pytest.raises(ConfigError, match=r"axes\[3\] \(a4\).*unstable"):
         parse_gains_file(doc, model, "test")

@@ -8,6 +8,7 @@ gains, the closed-loop poles over the inertia range and the margins of (24),
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from joint_dsp.errors import GainValidationError
 from joint_dsp.gains import (design_pd, design_robust_state_feedback, design_state_feedback,
                              pole_table, validate_gains)
 from robot_controller.central import joint_plant_linear
-from robot_emu.config import ConfigError, GainsFile, floats_argument, load_model
+from robot_emu.config import PERIOD_S, ConfigError, GainsFile, floats_argument, load_model
 
 DESIGNS = ("robust", "robust-passive", "placement", "passive", "pd")
 # Default bandwidth per axis of the shipped lwr7 (docs/gains.md says why).
@@ -77,6 +78,15 @@ def run(args) -> int:
         bws = [DEFAULT_BANDWIDTH_HZ[a] for a in axes]
     else:
         raise ConfigError(f"no default bandwidths for a {n}-axis robot: give --bandwidth-hz")
+    nyquist_hz = 0.5 / PERIOD_S
+    if not all(0 < bw < nyquist_hz for bw in bws):
+        raise ConfigError(f"--bandwidth-hz {args.bandwidth_hz}: every bandwidth must be > 0 Hz "
+                          f"and below {nyquist_hz:g} Hz (the Nyquist frequency of the "
+                          f"{PERIOD_S * 1e3:g} ms loop)")
+    if args.inertia_kgm2 is not None and not (math.isfinite(args.inertia_kgm2)
+                                              and args.inertia_kgm2 > 0):
+        raise ConfigError(f"--inertia-kgm2 {args.inertia_kgm2}: must be a finite link inertia "
+                          "> 0 kg m^2")
     designed, refused = [], []
     for axis, bw in zip(axes, bws):
         plant = joint_plant_linear(model, axis)

@@ -17,7 +17,8 @@ from plant import FlexibleJointPlant, SensorModel
 from robot_controller import Move
 from robot_controller.central import joint_plant_linear
 from robot_emu.closed_loop import ClosedLoop, format_summary, summarize
-from robot_emu.config import (ConfigError, axes_argument, default_scenario, floats_argument,
+from robot_emu.config import (DERIVATIVE_FILTER_S, PERIOD_S, ConfigError, axes_argument,
+                              check_duration, check_seed, default_scenario, floats_argument,
                               load_gains, load_model, parse_scenario, read_yaml)
 
 DESIGNS = ("file", "state-feedback", "passive", "pd")
@@ -67,6 +68,8 @@ def build_scenario(args, model):
     n = model.n_joints
     scenario = (parse_scenario(read_yaml(args.config, "scenario"), n, args.config)
                 if args.config else default_scenario(n))
+    if args.initial_deg or args.step_deg or args.move_deg:
+        scenario.source = ""    # the set-points come from flags now
     if args.initial_deg:
         scenario.initial_q2_rad = np.radians(floats_argument(args.initial_deg, "--initial-deg", n))
     if args.step_deg or args.move_deg:
@@ -81,9 +84,7 @@ def build_scenario(args, model):
     elif args.axes:
         raise ConfigError("--axes goes with --step-deg or --move-deg")
     if args.duration_s is not None:
-        if not args.duration_s > 0:
-            raise ConfigError(f"--duration-s {args.duration_s}: must be > 0")
-        scenario.duration_s = args.duration_s
+        scenario.duration_s = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
     if args.variant:
         scenario.variant = args.variant
     if args.no_friction:
@@ -93,7 +94,7 @@ def build_scenario(args, model):
     if args.sensor_noise:
         scenario.sensor_noise = True
     if args.seed is not None:
-        scenario.seed = args.seed
+        scenario.seed = check_seed(args.seed, f"--seed {args.seed}")
     return scenario
 
 
@@ -101,7 +102,9 @@ def build_gains(args, model):
     if args.design == "file":
         if args.bandwidth_hz:
             raise ConfigError("--bandwidth-hz goes with --design state-feedback|passive|pd")
-        return list(load_gains(args.gains, model).gains)
+        # validated at the period and filter the loop below runs with
+        return list(load_gains(args.gains, model, period_s=PERIOD_S,
+                               derivative_filter_s=DERIVATIVE_FILTER_S).gains)
     if args.gains:
         raise ConfigError("--gains goes with --design file (the default)")
     if not args.bandwidth_hz:
@@ -109,11 +112,16 @@ def build_gains(args, model):
     bandwidths = floats_argument(args.bandwidth_hz, "--bandwidth-hz", model.n_joints)
     gains = []
     for axis, bw in enumerate(bandwidths):
+        if not bw > 0:
+            raise ConfigError(f"--bandwidth-hz {args.bandwidth_hz}: every bandwidth must be > 0 Hz")
         plant = joint_plant_linear(model, axis)
         if args.design == "pd":
-            gains.append(design_pd(plant, bw))
+            gains.append(design_pd(plant, bw, period_s=PERIOD_S,
+                                   derivative_filter_s=DERIVATIVE_FILTER_S))
         else:
-            gains.append(design_state_feedback(plant, bw, keep_passivity=args.design == "passive"))
+            gains.append(design_state_feedback(plant, bw, keep_passivity=args.design == "passive",
+                                               period_s=PERIOD_S,
+                                               derivative_filter_s=DERIVATIVE_FILTER_S))
     return gains
 
 
@@ -128,6 +136,7 @@ def run(args) -> int:
                                sensor_model=SensorModel(model, seed=scenario.seed, **noise))
     plant.reset(trajectory.sample(0.0))
     loop = ClosedLoop(model, plant, gains, trajectory, variant=scenario.variant,
+                      period_s=PERIOD_S, derivative_filter_s=DERIVATIVE_FILTER_S,
                       friction_compensation=scenario.friction_compensation)
 
     def progress(done, total):
