@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -22,13 +22,16 @@ from joint_dsp.node import JointDspNode, JointNodeConfig
 from plant import FlexibleJointPlant, SensorModel
 from plant.node import PlantNode, PlantNodeConfig
 from robot_bus import protocol as p
-from robot_bus.transport import BusConfig, BusEndpoint, bus_config, open_bus
+from robot_bus.protocol import RobotBusError
+from robot_bus.transport import INTERFACES, BusConfig, BusEndpoint, bus_config, open_bus
 from robot_controller import CentralTerms, Move
 from robot_controller.central import joint_plant_linear
 from robot_controller.node import ControllerConfig, ControllerNode, JointSetup
 from robot_emu.closed_loop import Trace
-from robot_emu.config import (ConfigError, Scenario, default_scenario, load_gains, load_model,
-                              parse_scenario)
+from robot_emu.config import (MAX_DURATION_S, PERIOD_S, ConfigError, Scenario, default_scenario,
+                              load_gains, load_model, parse_scenario)
+from robot_model.drives import finite_number
+from robot_model.errors import value_text
 
 NODE_NAMES = ("robot-controller", "plant") + tuple(f"joint-{a}" for a in p.JOINT_NODE_IDS)
 SENSOR_NOISE = dict(q1_noise_std_rad=2e-6, q2_noise_std_rad=1e-5, tau_noise_std_nm=0.05)
@@ -43,6 +46,159 @@ def scenario_to_doc(s: Scenario) -> dict:
             "duration_s": s.duration_s, "variant": s.variant, "friction": s.friction,
             "friction_compensation": s.friction_compensation, "sensor_noise": s.sensor_noise,
             "seed": s.seed, "gain_changes": list(s.extra.get("gain_changes", []))}
+
+
+# field -> (lowest, highest, lowest allowed) in seconds; a day bounds every wait (sleep and
+# select refuse timeouts beyond the platform's range)
+_RUN_TIMES = {
+    "period_s": (1e-4, 0.1, True),
+    "timeout_s": (0.0, 86400.0, False),
+    "startup_timeout_s": (0.0, 86400.0, False),
+    "hold_after_fault_s": (0.0, 86400.0, True),
+    "derivative_filter_s": (0.0, 1.0, True),
+    "progress_interval_s": (0.0, 86400.0, False),
+}
+_RUN_PATHS = ("urdf", "drives", "gains", "trace_dir", "fault_dir")
+# a run's nodes record every cycle: as many cycles as the longest run at 1 ms
+MAX_RUN_CYCLES = int(round(MAX_DURATION_S / PERIOD_S))
+
+
+def _json_type(value) -> str:
+    names = {dict: "an object", list: "an array", str: "a string", bool: "true/false",
+             type(None): "null", int: "a number", float: "a number"}
+    return names.get(type(value), type(value).__name__)
+
+
+def _check_bus_doc(bus, where: str) -> None:
+    """``bus`` is what BusConfig.to_dict writes: interfaces, channels, ports, fd."""
+    reference = bus_config("virtual").to_dict()
+    if not isinstance(bus, dict):
+        raise ConfigError(f"{where} is {_json_type(bus)}; expected an object with the keys "
+                          f"{sorted(reference)} (as a launch writes it)")
+    unknown = sorted(set(bus) - set(reference), key=str)
+    missing = [k for k in ("interface", "robot", "plant") if k not in bus]
+    if unknown or missing:
+        raise ConfigError(f"{where}: unknown keys {unknown}, missing keys {missing}; expected "
+                          f"the keys {sorted(reference)}")
+    if not isinstance(bus["interface"], str) or bus["interface"] not in INTERFACES:
+        raise ConfigError(f"{where}: interface = {value_text(bus['interface'])}; expected one of "
+                          f"{list(INTERFACES)}")
+    for role in ("robot", "plant"):
+        end = bus[role]
+        if not isinstance(end, dict) or set(end) - set(reference[role]) or "channel" not in end:
+            raise ConfigError(f"{where}: {role} = {value_text(end)}; expected an object with the "
+                              f"keys {sorted(reference[role])} ('channel' required)")
+        if "interface" in end and (not isinstance(end["interface"], str)
+                                   or end["interface"] not in INTERFACES):
+            raise ConfigError(f"{where}: {role}.interface = {value_text(end['interface'])}; "
+                              f"expected one of {list(INTERFACES)}")
+        if not isinstance(end["channel"], str) or not end["channel"] or "\0" in end["channel"]:
+            raise ConfigError(f"{where}: {role}.channel = {value_text(end['channel'])}; expected "
+                              "a channel name (vcan0; udp_multicast: a multicast group)")
+        port = end.get("port")
+        if port is not None and (isinstance(port, bool) or not isinstance(port, int)
+                                 or not 1 <= port <= 65535):
+            raise ConfigError(f"{where}: {role}.port = {value_text(port)}; expected null or a UDP "
+                              "port 1..65535")
+    for key, ref in reference.items():
+        if key not in ("interface", "robot", "plant") and key in bus \
+                and not isinstance(bus[key], type(ref)):
+            raise ConfigError(f"{where}: {key} = {value_text(bus[key])}; expected "
+                              f"{_json_type(ref)}")
+    try:
+        BusConfig.from_dict(bus)
+    except (KeyError, TypeError, ValueError, RobotBusError) as exc:
+        raise ConfigError(f"{where}: not a bus configuration ({exc})") from exc
+
+
+def _check_typed(obj, where: str) -> None:
+    """Every field of a (nested) dataclass has the type its annotation names."""
+    for f in fields(obj):
+        value, kind = getattr(obj, f.name), str(f.type)
+        ok = {"float": lambda v: finite_number(v) is not None,
+              "int": lambda v: isinstance(v, int) and not isinstance(v, bool),
+              "bool": lambda v: isinstance(v, bool),
+              "str": lambda v: isinstance(v, str),
+              "tuple[float, float]": lambda v: isinstance(v, tuple) and len(v) == 2
+              and all(finite_number(x) is not None for x in v)}.get(kind)
+        if ok is not None and not ok(value):
+            raise ConfigError(f"{where}.{f.name} = {value_text(value)}; expected {kind}")
+        if is_dataclass(value):
+            _check_typed(value, f"{where}.{f.name}")
+
+
+def _check_derived(derived, values: dict, where: str) -> None:
+    """``derived`` is None or what prepare() computes for this configuration."""
+    if derived is None:
+        return
+    if not isinstance(derived, dict) or set(derived) != {"joints", "plant_substeps"}:
+        raise ConfigError(f"{where} = {value_text(derived)}; expected null or the object with "
+                          "'joints' and 'plant_substeps' that a launch writes")
+    joints = derived["joints"]
+    if not isinstance(joints, list) or len(joints) != p.N_AXES:
+        raise ConfigError(f"{where}: joints is {_json_type(joints)}; expected {p.N_AXES} joint "
+                          "configurations")
+    for i, doc in enumerate(joints):
+        here = f"{where}: joints[{i}]"
+        if not isinstance(doc, dict):
+            raise ConfigError(f"{here} is {_json_type(doc)}; expected a joint configuration")
+        try:
+            joint = JointNodeConfig.from_dict(doc)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise ConfigError(f"{here}: not a joint configuration ({exc})") from exc
+        _check_typed(joint, here)
+        if joint.axis != i + 1:
+            raise ConfigError(f"{here}.axis = {joint.axis}; expected {i + 1}")
+        # the joints must run at the period and filter the rest of the run uses
+        for name in ("period_s", "derivative_filter_s"):
+            if name in values and getattr(joint, name) != values[name]:
+                raise ConfigError(f"{here}.{name} = {getattr(joint, name)!r} but the run's "
+                                  f"{name} is {values[name]!r}; expected them equal")
+    substeps = derived["plant_substeps"]
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 10_000:
+        raise ConfigError(f"{where}: plant_substeps = {value_text(substeps)}; expected an integer "
+                          "1..10000")
+
+
+def check_run_config(values: dict, source: str) -> None:
+    """Raise ConfigError naming ``source`` and the field unless ``values`` (RunConfig fields,
+    any subset) make a valid run configuration."""
+    def where(name):
+        return f"{source}: field '{name}'"
+    for name, (lo, hi, lo_in) in _RUN_TIMES.items():
+        if name not in values:
+            continue
+        x = finite_number(values[name])
+        if x is None or not (lo <= x if lo_in else lo < x) or x > hi:
+            raise ConfigError(f"{where(name)} = {value_text(values[name])}; expected a number of "
+                              f"seconds in {'[' if lo_in else '('}{lo:g}, {hi:g}]")
+    if "pacing" in values and (not isinstance(values["pacing"], str)
+                               or values["pacing"] not in ("lockstep", "realtime")):
+        raise ConfigError(f"{where('pacing')} = {value_text(values['pacing'])}; expected "
+                          "'lockstep' or 'realtime'")
+    for name in _RUN_PATHS:
+        v = values.get(name)
+        if v is not None and (not isinstance(v, str) or not v or "\0" in v):
+            raise ConfigError(f"{where(name)} = {value_text(v)}; expected null or a path")
+    if "hold_forever" in values and not isinstance(values["hold_forever"], bool):
+        raise ConfigError(f"{where('hold_forever')} = {value_text(values['hold_forever'])}; "
+                          "expected true or false")
+    if "bus" in values:
+        _check_bus_doc(values["bus"], where("bus"))
+    if "scenario" in values:
+        doc = values["scenario"]
+        if not isinstance(doc, dict):
+            raise ConfigError(f"{where('scenario')} is {_json_type(doc)}; expected an object "
+                              "with the keys of a scenario file (duration_s, moves, ...)")
+        scenario = parse_scenario(doc, p.N_AXES, where("scenario"))
+        period = float(values.get("period_s", RunConfig.period_s))
+        if round(scenario.duration_s / period) > MAX_RUN_CYCLES:
+            raise ConfigError(f"{where('scenario')}: duration_s = {scenario.duration_s:g} s is "
+                              f"{round(scenario.duration_s / period)} cycles of {period:g} s; "
+                              f"expected at most {MAX_RUN_CYCLES} (every node records each "
+                              "cycle); to run longer, `robot-emu launch --hold` records nothing")
+    if "derived" in values:
+        _check_derived(values["derived"], values, where("derived"))
 
 
 @dataclass
@@ -65,19 +221,39 @@ class RunConfig:
     derived: dict | None = None         # filled by prepare(): per-node data computed once
 
     def __post_init__(self):
-        if self.pacing not in ("lockstep", "realtime"):
-            raise ConfigError(f"pacing {self.pacing!r}: must be 'lockstep' or 'realtime'")
-        for name in ("period_s", "timeout_s", "startup_timeout_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"{name} = {v!r}: must be a number > 0 (seconds)")
+        check_run_config({f.name: getattr(self, f.name) for f in fields(self)},
+                         "run configuration")
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
 
     @classmethod
-    def from_json(cls, text: str) -> "RunConfig":
-        return cls(**json.loads(text))
+    def from_json(cls, text: str | bytes, source: str = "run configuration") -> "RunConfig":
+        """A configuration that to_json wrote; ConfigError naming ``source`` and the field."""
+        expected = "expected a run configuration (a launch's logs/run_config.json)"
+        if isinstance(text, (bytes, bytearray)):
+            try:
+                text = bytes(text).decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise ConfigError(f"{source}: not UTF-8 text (byte {text[exc.start]:#04x} at "
+                                  f"offset {exc.start}); {expected}") from exc
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ConfigError(f"{source}: not valid JSON: line {exc.lineno}, column {exc.colno}: "
+                              f"{exc.msg}; {expected}") from exc
+        except (ValueError, RecursionError) as exc:  # a huge int, or nesting too deep
+            raise ConfigError(f"{source}: not valid JSON: {exc}; {expected}") from exc
+        names = [f.name for f in fields(cls)]
+        if not isinstance(doc, dict):
+            raise ConfigError(f"{source}: is {_json_type(doc)}; {expected}: an object with the "
+                              f"fields {names}")
+        unknown = sorted(set(doc) - set(names))
+        if unknown:
+            raise ConfigError(f"{source}: unknown fields {', '.join(map(value_text, unknown))}; "
+                              f"a run configuration has the fields {names}")
+        check_run_config(doc, source)
+        return cls(**doc)
 
     @property
     def bus_config(self) -> BusConfig:

@@ -17,7 +17,8 @@ import numpy as np
 
 from robot_bus.bustime import BusTiming, check_budget, robot_bus_budget
 from robot_bus.transport import bus_config
-from robot_emu.config import ConfigError, default_scenario, parse_scenario, read_yaml
+from robot_emu.config import (ConfigError, check_duration, default_scenario, parse_scenario,
+                              read_text, read_yaml)
 from robot_emu.wiring import NODE_NAMES, RunConfig, scenario_to_doc
 
 EXIT_NODE_FAILED = 1
@@ -63,13 +64,19 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_config_from_args(args) -> RunConfig:
+    for flag, value, most in (("--timeout-ms", getattr(args, "timeout_ms", None), 86400e3),
+                              ("--startup-timeout-s", getattr(args, "startup_timeout_s", None), 86400)):
+        if value is not None and not (math.isfinite(value) and 0 < value <= most):
+            raise ConfigError(f"{flag} {value}: must be > 0 and at most one day ({most:g})")
+    port = getattr(args, "port", None)
+    if port is not None and not 1 <= port <= 65534:
+        raise ConfigError(f"--port {port}: must be a UDP port 1..65534 (the plant bus uses "
+                          "port + 1)")
     if getattr(args, "launch_config", None):
         # a run configuration written by an earlier launch (logs/run_config.json) or by
         # robot_emu.wiring.prepare: the same run again; bus and pacing flags still apply
-        try:
-            cfg = RunConfig.from_json(Path(args.launch_config).read_text())
-        except (OSError, ValueError, TypeError) as exc:
-            raise ConfigError(f"{args.launch_config}: not a run configuration ({exc})") from exc
+        cfg = RunConfig.from_json(read_text(args.launch_config, "run configuration"),
+                                  source=args.launch_config)
         if args.interface or args.channel or args.port:
             cfg.bus = bus_config(args.interface, args.channel, args.plant_channel,
                                  robot_port=args.port).to_dict()
@@ -80,9 +87,7 @@ def run_config_from_args(args) -> RunConfig:
     scenario = (parse_scenario(read_yaml(args.config, "scenario"), 7, args.config)
                 if args.config else default_scenario(7))
     if args.duration_s is not None:
-        if not args.duration_s > 0:
-            raise ConfigError(f"--duration-s {args.duration_s}: must be > 0")
-        scenario.duration_s = args.duration_s
+        scenario.duration_s = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
     if args.hold:
         scenario.moves = []
     if args.variant:
