@@ -24,7 +24,7 @@ from robot_controller.trajectory import MOVE_KINDS
 from robot_model import RobotModel, RobotModelError
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
-from robot_model.yaml_loader import load_yaml, yaml_error_text
+from robot_model.yaml_loader import dump_yaml, load_yaml, yaml_error_text
 
 DEFAULT_GAINS_RESOURCE = "lwr7_gains.yaml"
 GAINS_FILE_VERSION = 1
@@ -98,7 +98,7 @@ class GainsFile:
                "axes": [{"name": name, "bandwidth_hz": float(bw),
                          **{k: float(v) for k, v in gains_to_dict(g).items()}}
                         for name, g, bw in zip(model.joint_names, self.gains, self.bandwidth_hz)]}
-        return header + yaml.safe_dump(doc, sort_keys=False)
+        return header + dump_yaml(doc, sort_keys=False)
 
 
 GAINS_FILE_KEYS = ("version", "robot", "design", "period_s", "derivative_filter_s", "axes")

@@ -9,7 +9,7 @@ as a float; ints stay ints, quoted scalars stay strings.  Non-finite values do
 load: the validators refuse them with the field named.
 
 Every YAML file the project reads (scenario, drives, gains) goes through
-``load_yaml``.
+``load_yaml``; ``dump_yaml`` writes files that it reads back unchanged.
 """
 
 from __future__ import annotations
@@ -73,3 +73,15 @@ def yaml_error_text(exc: yaml.YAMLError) -> str:
         context = f" ({exc.context})" if exc.context else ""
         return " ".join(f"{where}{problem}{context}".split())
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+class Dumper(yaml.SafeDumper):
+    """SafeDumper that quotes every string ``Loader`` would read as another type ('1e3')."""
+
+
+Dumper.yaml_implicit_resolvers = Loader.yaml_implicit_resolvers
+
+
+def dump_yaml(doc: Any, **kwargs) -> str:
+    """``doc`` as YAML that ``load_yaml`` reads back unchanged."""
+    return yaml.dump(doc, Dumper=Dumper, **kwargs)
