@@ -37,6 +37,9 @@ MAX_DURATION_S = 600.0
 # a configuration file is a few kB; anything this large is not one (e.g. /dev/zero)
 MAX_FILE_BYTES = 16 << 20
 MAX_SEED = 2**64 - 1
+# |gain| in N m/rad or N m s/rad: far beyond any drive (1e5 N m saturates at 1e-7 rad), and
+# small enough that the stability conditions' products (e.g. (kS k - kT d)^2) stay finite
+MAX_GAIN = 1e12
 
 
 class ConfigError(ValueError):
@@ -163,7 +166,7 @@ def parse_gains_file(doc: Any, model: RobotModel, source: str, *, period_s: floa
         values = {k: v for k, v in entry.items() if k not in ("name", "bandwidth_hz")}
         for key in GAIN_KEYS:
             if key in values:
-                _number(values[key], f"{where}: {key}")
+                _gain(values[key], f"{where}: {key}")
         try:
             g = gains_from_dict(values, where)
         except RobotControllerError as exc:
@@ -213,6 +216,10 @@ def _number(value: Any, where: str, *, positive: bool = False, minimum: float | 
     if maximum is not None and x > maximum:
         raise ConfigError(f"{where} = {value_text(value)}: must be <= {maximum:g}")
     return x
+
+
+def _gain(value: Any, where: str) -> float:
+    return _number(value, where, minimum=-MAX_GAIN, maximum=MAX_GAIN)
 
 
 def check_duration(value: Any, where: str) -> float:
@@ -340,7 +347,7 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
                               f"over SDO at at_s)")
         axis = _axis_list([ch["axis"]], n_axes, where)[0]
         changes.append({"at_s": _time(ch["at_s"], f"{where}: at_s"), "axis": axis + 1,
-                        **{k: _number(ch[k], f"{where}: {k}") for k in sorted(GAIN_CHANGE_KEYS)
+                        **{k: _gain(ch[k], f"{where}: {k}") for k in sorted(GAIN_CHANGE_KEYS)
                            if k.endswith("_per_rad")}})
     duration = doc.get("duration_s", 3.0)
     seed = doc.get("seed", 0)
