@@ -160,9 +160,9 @@ def _check_derived(derived, values: dict, where: str) -> None:
                           "1..10000")
 
 
-def check_run_config(values: dict, source: str) -> None:
+def check_run_config(values: dict, source: str) -> Scenario | None:
     """Raise ConfigError naming ``source`` and the field unless ``values`` (RunConfig fields,
-    any subset) make a valid run configuration."""
+    any subset) make a valid run configuration; returns the parsed scenario, if given."""
     def where(name):
         return f"{source}: field '{name}'"
     for name, (lo, hi, lo_in) in _RUN_TIMES.items():
@@ -185,6 +185,7 @@ def check_run_config(values: dict, source: str) -> None:
                           "expected true or false")
     if "bus" in values:
         _check_bus_doc(values["bus"], where("bus"))
+    scenario = None
     if "scenario" in values:
         doc = values["scenario"]
         if not isinstance(doc, dict):
@@ -199,6 +200,7 @@ def check_run_config(values: dict, source: str) -> None:
                               "cycle); to run longer, `robot-emu launch --hold` records nothing")
     if "derived" in values:
         _check_derived(values["derived"], values, where("derived"))
+    return scenario
 
 
 @dataclass
@@ -221,8 +223,10 @@ class RunConfig:
     derived: dict | None = None         # filled by prepare(): per-node data computed once
 
     def __post_init__(self):
-        check_run_config({f.name: getattr(self, f.name) for f in fields(self)},
-                         "run configuration")
+        scenario = check_run_config({f.name: getattr(self, f.name) for f in fields(self)},
+                                    "run configuration")
+        # keys left out take their defaults; readers such as n_cycles need every key
+        self.scenario = {**scenario_to_doc(scenario), **self.scenario}
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
