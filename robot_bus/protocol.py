@@ -20,27 +20,46 @@ SDO request        0x600 + n    8     classic  controller -> node n
 HEARTBEAT          0x700 + n    1     classic  node n -> all
 =================  ===========  ====  =======  ====================================
 
-Wire scales (fixed point; encoders round half to even and saturate, never wrap):
+Wire scales (fixed point, the kernel's Q formats; encoders round half to even):
 
-- position: int32, LSB 2**-24 rad (the kernel's Q7.24), range +-128 rad
-- plant-bus torque: int32, LSB 2**-16 N m (the kernel's Q15.16), range +-32768 N m
-- robot-bus torque: int16, LSB 0.01 N m, range +-327.67 N m
+- position: int32, LSB 2**-24 rad (the kernel's Q7.24), values +-(2**31 - 1) LSB (+-128 rad)
+- plant-bus torque: int32, LSB 2**-16 N m (the kernel's Q15.16), values +-(2**31 - 1) LSB
+- robot-bus torque: int16, LSB 0.01 N m, values +-32767 LSB (+-327.67 N m)
 - cycle: uint32 in SYNC; the low 16 bits in every other cyclic frame, so a
   receiver detects stale, repeated and reordered frames (``cycle_delta``).
 
-Every decoder checks the length and the enumerations and raises
-``FrameLengthError`` / ``FrameValueError`` (both ``ProtocolError``) naming the
-frame, what was wrong and what is expected.  docs/protocol.md has every byte.
+Value ranges are symmetric: the type's minimum (``INVALID_INT32``,
+``INVALID_INT16``, like the kernel's ``JLQ_INVALID``) is never a value.
+
+- Commands (COMMAND q2d and gravity, MOTOR_TORQUE tau_m, SDO values, and every
+  cycle, enumeration, bit field, node id, detail and flags byte) are refused
+  when they have no exact wire value: NaN, inf, beyond the range, not a number,
+  an undefined enumeration value or bit.  Encoders raise ``FrameValueError``
+  naming the frame, field (and axis), value and what would be accepted.
+- Measurements (STATUS q2, tau, tau_m; SENSORS q1, q2, tau) are always sent:
+  NaN and inf go out as the invalid marker (the type's minimum), values beyond
+  the range saturate to +-MAX (never to the minimum, never wrapping).  The SI
+  properties of decoded frames give the marker back as NaN; the raw integers
+  are kept.  ``is_implausible_raw(raw, bits)`` tells a receiver that a raw
+  reading is the marker or a saturation value.
+
+Every decoder takes bytes, bytearray or memoryview, checks the length, the
+enumerations, the undefined bits and the invalid marker in command fields, and
+raises ``FrameLengthError`` / ``FrameValueError`` (both ``ProtocolError``)
+naming the frame, what was wrong and what is expected.  No function here
+raises anything but ``ProtocolError``.  docs/protocol.md has every byte.
 """
 from __future__ import annotations
 
 import math
+import numbers
 import struct
+import sys
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+from enum import Enum, IntEnum, IntFlag
 from typing import Sequence
 
-PROTOCOL_VERSION = "1.0"
+PROTOCOL_VERSION = "1.1"
 N_AXES = 7
 
 # --- node ids and COB-IDs -----------------------------------------------------------
@@ -63,12 +82,21 @@ HEARTBEAT_BASE = 0x700
 POSITION_LSB_RAD = 2.0 ** -24
 PLANT_TORQUE_LSB_NM = 2.0 ** -16
 BUS_TORQUE_LSB_NM = 0.01
-INT16 = (-2 ** 15, 2 ** 15 - 1)
+INT16 = (-2 ** 15, 2 ** 15 - 1)      # the wire types' ranges
 INT32 = (-2 ** 31, 2 ** 31 - 1)
-POSITION_RANGE_RAD = (INT32[0] * POSITION_LSB_RAD, INT32[1] * POSITION_LSB_RAD)
-PLANT_TORQUE_RANGE_NM = (INT32[0] * PLANT_TORQUE_LSB_NM, INT32[1] * PLANT_TORQUE_LSB_NM)
-BUS_TORQUE_RANGE_NM = (INT16[0] * BUS_TORQUE_LSB_NM, INT16[1] * BUS_TORQUE_LSB_NM)
+# The minimum of a signed field is no value: in a measurement it marks an invalid
+# reading (the kernel's JLQ_INVALID); commands never carry it.
+INVALID_INT16 = INT16[0]
+INVALID_INT32 = INT32[0]
+VALID_INT16 = (-INT16[1], INT16[1])  # raw values: symmetric, saturation goes to +-MAX
+VALID_INT32 = (-INT32[1], INT32[1])
+POSITION_RANGE_RAD = (VALID_INT32[0] * POSITION_LSB_RAD, VALID_INT32[1] * POSITION_LSB_RAD)
+PLANT_TORQUE_RANGE_NM = (VALID_INT32[0] * PLANT_TORQUE_LSB_NM, VALID_INT32[1] * PLANT_TORQUE_LSB_NM)
+BUS_TORQUE_RANGE_NM = (VALID_INT16[0] * BUS_TORQUE_LSB_NM, VALID_INT16[1] * BUS_TORQUE_LSB_NM)
+CYCLE_MAX = 0xFFFFFFFF               # SYNC's uint32; every frame's cycle k is one
 CYCLE16_MODULO = 1 << 16
+NODE_ID_MAX = 127                    # CiA 301 node ids 1..127; 0 in NMT: every node
+FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
 
 
 class RobotBusError(Exception):
@@ -171,17 +199,181 @@ class SdoAbort(IntEnum):
     GENERAL = 0x08000000
 
 
-# --- helpers ------------------------------------------------------------------------
+# --- argument checks (every encoder refuses what has no exact wire value) ------------
+
+def _shown(value) -> str:
+    """``value`` as an error message shows it (short; numpy scalars as plain numbers)."""
+    if isinstance(value, Enum):
+        return f"{type(value).__name__}.{value.name}"
+    if type(value) is float or isinstance(value, bool):
+        return repr(value)
+    if isinstance(value, numbers.Integral):
+        text = str(int(value))
+    elif isinstance(value, numbers.Real):
+        try:
+            text = repr(float(value))
+        except OverflowError:   # e.g. a huge Fraction
+            text = repr(value)
+    else:
+        text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _real(frame: str, field: str, value, accepted: str) -> float:
+    """``value`` as a float; not a number (None, str, bool, list...): FrameValueError."""
+    kind = type(value)
+    if kind is not float and kind is not int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise FrameValueError(f"{frame}: {field} = {_shown(value)} is not a number "
+                                  f"(accepted: {accepted})")
+    try:
+        return float(value)
+    except OverflowError:       # an integer beyond float: finite, so beyond every range
+        return _FLOAT_MAX if value > 0 else -_FLOAT_MAX
+
+
+_FLOAT_MAX = sys.float_info.max
+
+
+def _integer(frame: str, field: str, value, lo: int | None = None, hi: int | None = None,
+             note: str = "") -> int:
+    """``value`` as an int in lo..hi; a bool, a float or a non-number: FrameValueError."""
+    if type(value) is not int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            accepted = "an integer" + (f" {lo}..{hi}" if lo is not None else "")
+            raise FrameValueError(f"{frame}: {field} = {_shown(value)} is not an integer "
+                                  f"(accepted: {accepted}{', ' + note if note else ''})")
+        value = int(value)
+    if lo is not None and not lo <= value <= hi:
+        raise FrameValueError(f"{frame}: {field} = {_shown(value)} is outside {lo}..{hi}"
+                              f"{f' ({note})' if note else ''}")
+    return value
+
+
+def _cycle(frame: str, cycle) -> int:
+    return _integer(frame, "cycle", cycle, 0, CYCLE_MAX)
+
+
+def _member(frame: str, field: str, enum_cls, value) -> int:
+    """The value of an ``enum_cls`` member, or of an int that is one (not of another enum:
+    a JointState where an NmtState belongs is a bug, whatever its number)."""
+    if type(value) is enum_cls:
+        return int(value)
+    allowed = ", ".join(f"{int(e)} ({e.name})" for e in enum_cls)
+    if isinstance(value, Enum):
+        problem = f"of {type(value).__name__}, not of {enum_cls.__name__}"
+    elif isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        problem = f"not an integer of {enum_cls.__name__}"
+    elif int(value) not in enum_cls._value2member_map_:
+        problem = f"not a value of {enum_cls.__name__}"
+    else:
+        return int(value)
+    raise FrameValueError(f"{frame}: {field} = {_shown(value)} is {problem} "
+                          f"(accepted: {allowed})")
+
+
+def _bits(frame: str, field: str, flag_cls, value) -> int:
+    """An int (or ``flag_cls`` value) with only the bits ``flag_cls`` defines."""
+    defined = 0
+    for f in flag_cls:
+        defined |= int(f)
+    names = ", ".join(f"0x{int(f):02x} {f.name.lower().replace('_', ' ')}" for f in flag_cls)
+    if isinstance(value, bool) or (isinstance(value, Enum) and not isinstance(value, flag_cls)) \
+            or not isinstance(value, numbers.Integral):
+        raise FrameValueError(f"{frame}: {field} = {_shown(value)} is not an integer of "
+                              f"{flag_cls.__name__} bits (defined: {names})")
+    raw = int(value)
+    if not 0 <= raw <= 0xFF:
+        raise FrameValueError(f"{frame}: {field} = {_shown(value)} is outside one byte "
+                              f"(defined bits: {names})")
+    if raw & ~defined:
+        raise FrameValueError(f"{frame}: {field} = 0x{raw:02x} has undefined bits "
+                              f"(defined: {names})")
+    return raw
+
+
+def _wire_bound(lsb: float, hi: int) -> float:
+    """The magnitude beyond which a value no longer rounds to a raw value within +-hi."""
+    return (hi + 0.5) * lsb
+
+
+def _command_raw(frame: str, field: str, unit: str, value, lsb: float, hi: int) -> int:
+    """A command value as its raw wire value, rounded half to even; refused if there is none."""
+    bound = _wire_bound(lsb, hi)
+    wire_range = f"-{bound:.6g}..+{bound:.6g} {unit}"
+    x = _real(frame, field, value, f"a finite number in {wire_range}")
+    if not math.isfinite(x):
+        raise FrameValueError(f"{frame}: {field} = {_shown(value)} {unit} is not a finite "
+                              f"number (accepted: {wire_range})")
+    scaled = x / lsb
+    if -hi - 0.5 <= scaled <= hi + 0.5:
+        raw = round(scaled)
+        if -hi <= raw <= hi:    # half to even can round x.5 LSB beyond the last value
+            return raw
+    raise FrameValueError(f"{frame}: {field} = {_shown(value)} {unit} is outside the wire "
+                          f"range {wire_range}")
+
+
+def _round_saturate(scaled: float, hi: int) -> int:
+    """round(scaled) half to even, saturated to +-hi (``scaled`` is not NaN)."""
+    if scaled >= hi:
+        return hi
+    if scaled <= -hi:
+        return -hi
+    return round(scaled)
+
+
+def _measurement_raw(frame: str, field: str, value, lsb: float, hi: int) -> int:
+    """A measurement as its raw wire value: non-finite -> the invalid marker (-hi - 1),
+    beyond the range -> +-hi.  Only a non-number is refused."""
+    x = _real(frame, field, value, "a number (NaN or inf: sent as the invalid marker)")
+    if not math.isfinite(x):
+        return -hi - 1
+    return _round_saturate(x / lsb, hi)
+
+
+def _measured(raw: int, invalid: int, lsb: float) -> float:
+    """A raw measurement in SI units; the invalid marker is NaN."""
+    return math.nan if raw == invalid else raw * lsb
+
+
+def is_implausible_raw(raw: int, bits: int) -> bool:
+    """Whether a raw measurement of a signed ``bits``-bit field (16 or 32) is no plausible
+    reading: the invalid marker (``INVALID_INT16`` / ``INVALID_INT32``) or a saturation
+    value (+-32767 / +-(2**31 - 1)), which stands for anything beyond the range."""
+    if type(bits) is not int or bits not in (16, 32):
+        raise FrameValueError(f"is_implausible_raw: bits = {_shown(bits)} is not a field width "
+                              f"of this protocol (accepted: 16, 32)")
+    lo, hi = INT16 if bits == 16 else INT32
+    raw = _integer("is_implausible_raw", f"raw int{bits}", raw, lo, hi)
+    return raw == lo or raw == hi or raw == -hi
+
 
 def saturating_round(value: float, lsb: float, limits: tuple[int, int]) -> tuple[int, bool]:
     """round(value / lsb) half to even, saturated to ``limits``; (raw, saturated).
 
-    NaN saturates to 0 and counts as saturated (it has no wire value).
+    ``saturated`` if the value lay more than half an LSB beyond ``limits`` (inf
+    saturates).  NaN has no raw value and is refused (measurement encoders send
+    the invalid marker for it instead).
     """
-    if value != value:  # NaN
-        return 0, True
-    scaled = value / lsb
-    lo, hi = limits
+    x = _real("saturating_round", "value", value, "a number other than NaN")
+    step = _real("saturating_round", "lsb", lsb, "a finite number > 0")
+    if not (math.isfinite(step) and step > 0):
+        raise FrameValueError(f"saturating_round: lsb = {_shown(lsb)} is not a finite number "
+                              f"> 0")
+    if isinstance(limits, (str, bytes)) or not isinstance(limits, (tuple, list)) \
+            or len(limits) != 2:
+        raise FrameValueError(f"saturating_round: limits = {_shown(limits)} is not a pair "
+                              f"(lo, hi) of integers")
+    lo = _integer("saturating_round", "limits[0]", limits[0])
+    hi = _integer("saturating_round", "limits[1]", limits[1])
+    if lo > hi:
+        raise FrameValueError(f"saturating_round: limits = ({lo}, {hi}) has lo > hi")
+    if x != x:
+        raise FrameValueError("saturating_round: value = nan is not a number with a raw value "
+                              "(accepted: any other number; measurement encoders send NaN "
+                              "as the invalid marker)")
+    scaled = x / step
     if scaled >= hi:
         return hi, scaled > hi + 0.5
     if scaled <= lo:
@@ -195,18 +387,26 @@ def saturating_round(value: float, lsb: float, limits: tuple[int, int]) -> tuple
 
 
 def position_to_wire(q_rad: float) -> int:
-    return saturating_round(q_rad, POSITION_LSB_RAD, INT32)[0]
+    """A measured position as its raw int32 (NaN/inf: INVALID_INT32; saturates to +-MAX)."""
+    return _measurement_raw("position_to_wire", "q_rad", q_rad, POSITION_LSB_RAD, VALID_INT32[1])
 
 
 def plant_torque_to_wire(tau_nm: float) -> int:
-    return saturating_round(tau_nm, PLANT_TORQUE_LSB_NM, INT32)[0]
+    """A measured plant-bus torque as its raw int32 (NaN/inf: INVALID_INT32; saturates)."""
+    return _measurement_raw("plant_torque_to_wire", "tau_nm", tau_nm, PLANT_TORQUE_LSB_NM,
+                            VALID_INT32[1])
 
 
 def bus_torque_to_wire(tau_nm: float) -> int:
-    return saturating_round(tau_nm, BUS_TORQUE_LSB_NM, INT16)[0]
+    """A measured robot-bus torque as its raw int16 (NaN/inf: INVALID_INT16; saturates)."""
+    return _measurement_raw("bus_torque_to_wire", "tau_nm", tau_nm, BUS_TORQUE_LSB_NM,
+                            VALID_INT16[1])
 
 
 def cycle16(cycle: int) -> int:
+    """The low 16 bits of a cycle number (any integer)."""
+    if type(cycle) is not int:
+        cycle = _integer("cycle16", "cycle", cycle)
     return cycle & 0xFFFF
 
 
@@ -216,18 +416,44 @@ def cycle_delta(received16: int, expected: int) -> int:
     0: the expected cycle; < 0: stale (older); > 0: from the future (reordered or
     the receiver fell behind).  Valid while |delta| < 32768 cycles.
     """
+    if type(received16) is not int or not 0 <= received16 <= 0xFFFF:
+        received16 = _integer("cycle_delta", "received16", received16, 0, 0xFFFF)
+    if type(expected) is not int:
+        expected = _integer("cycle_delta", "expected", expected)
     d = (received16 - expected) & 0xFFFF
     return d - CYCLE16_MODULO if d >= CYCLE16_MODULO // 2 else d
 
 
 def unwrap_cycle16(received16: int, reference: int) -> int:
     """The full cycle number nearest ``reference`` whose low 16 bits are ``received16``."""
+    if type(reference) is not int:
+        reference = _integer("unwrap_cycle16", "reference", reference)
     return reference + cycle_delta(received16, reference)
 
 
-def _check_length(name: str, data: bytes | bytearray | memoryview, expected: int) -> None:
+def _bytes(name: str, data):
+    """``data`` as bytes or bytearray; not bytes-like (list, str, None...): FrameValueError."""
+    kind = type(data)
+    if kind is bytes or kind is bytearray:
+        return data
+    if isinstance(data, memoryview):
+        try:
+            return data.tobytes()       # the bytes of any item format
+        except ValueError:              # a released memoryview
+            raise FrameValueError(f"{name}: data is a released memoryview, expected bytes "
+                                  f"(bytes, bytearray or memoryview)") from None
+    if isinstance(data, (bytes, bytearray)):
+        return data
+    raise FrameValueError(f"{name}: data is {type(data).__name__} {_shown(data)}, "
+                          f"expected bytes (bytes, bytearray or memoryview)")
+
+
+def _payload(name: str, data, expected: int):
+    """``data`` as bytes or bytearray of ``expected`` length; anything else: ProtocolError."""
+    data = _bytes(name, data)
     if len(data) != expected:
         raise FrameLengthError(f"{name}: {len(data)} data bytes, expected {expected}")
+    return data
 
 
 def _enum(enum_cls, name: str, field: str, raw: int):
@@ -249,14 +475,11 @@ SYNC_LENGTH = _SYNC.size
 
 
 def encode_sync(cycle: int) -> bytes:
-    if not 0 <= cycle <= 0xFFFFFFFF:
-        raise FrameValueError(f"SYNC: cycle {cycle} is outside 0..4294967295")
-    return _SYNC.pack(cycle)
+    return _SYNC.pack(_cycle("SYNC", cycle))
 
 
 def decode_sync(data) -> int:
-    _check_length("SYNC", data, SYNC_LENGTH)
-    return _SYNC.unpack(data)[0]
+    return _SYNC.unpack(_payload("SYNC", data, SYNC_LENGTH))[0]
 
 
 # --- COMMAND ------------------------------------------------------------------------
@@ -264,6 +487,7 @@ def decode_sync(data) -> int:
 _COMMAND = struct.Struct("<HBB" + "ih" * N_AXES + "H")
 COMMAND_LENGTH = _COMMAND.size
 assert COMMAND_LENGTH == 48
+ENABLE_MASK_ALL = (1 << N_AXES) - 1
 
 
 @dataclass(frozen=True)
@@ -280,37 +504,66 @@ class Command:
 
     def enabled(self, axis: int) -> bool:
         """axis: 1-based."""
+        if type(axis) is not int or not 1 <= axis <= N_AXES:
+            axis = _integer("COMMAND", "axis", axis, 1, N_AXES)
         return bool(self.enable_mask >> (axis - 1) & 1)
 
 
+def _per_axis(field: str, values) -> list:
+    if isinstance(values, (str, bytes, bytearray)):
+        n = None
+    else:
+        try:
+            n = len(values)
+        except TypeError:           # no length: not a sequence
+            n = None
+    if n is None:
+        raise FrameValueError(f"COMMAND: {field} = {_shown(values)} is not a sequence of "
+                              f"{N_AXES} numbers (one per axis)")
+    return list(values)
+
+
 def encode_command(cycle: int, mode: CommandMode, enable_mask: int,
-                   q2d_rad: Sequence[float], gravity_nm: Sequence[float]) -> tuple[bytes, bool]:
-    """(payload, saturated): ``saturated`` if any value hit its wire range."""
-    if len(q2d_rad) != N_AXES or len(gravity_nm) != N_AXES:
+                   q2d_rad: Sequence[float], gravity_nm: Sequence[float]) -> bytes:
+    """The COMMAND payload; a set-point or gravity torque without an exact wire value
+    (NaN, inf, beyond the range, not a number) is refused, never saturated."""
+    c16 = _cycle("COMMAND", cycle) & 0xFFFF
+    mode_raw = _member("COMMAND", "mode", CommandMode, mode)
+    accepted = f"0x00..0x{ENABLE_MASK_ALL:02x}, bit a-1 for axis a"
+    mask = _integer("COMMAND", "enable mask", enable_mask, note=accepted)
+    if mask < 0:
+        raise FrameValueError(f"COMMAND: enable mask = {mask} is negative (accepted: {accepted})")
+    if mask > ENABLE_MASK_ALL:
+        raise FrameValueError(f"COMMAND: enable mask = {_shown(mask) if mask > 0xFF else hex(mask)}"
+                              f" has bits beyond axis {N_AXES} (accepted: {accepted})")
+    q2d = _per_axis("q2d_rad", q2d_rad)
+    gravity = _per_axis("gravity_nm", gravity_nm)
+    if len(q2d) != N_AXES or len(gravity) != N_AXES:
         raise FrameValueError(f"COMMAND: need {N_AXES} set-points and {N_AXES} gravity "
-                              f"torques, got {len(q2d_rad)} and {len(gravity_nm)}")
-    if not 0 <= enable_mask < 1 << N_AXES:
-        raise FrameValueError(f"COMMAND: enable mask 0x{enable_mask:x} has bits beyond "
-                              f"axis {N_AXES}")
+                              f"torques, got {len(q2d)} and {len(gravity)}")
     fields: list[int] = []
-    saturated = False
-    for q, g in zip(q2d_rad, gravity_nm):
-        qr, s1 = saturating_round(float(q), POSITION_LSB_RAD, INT32)
-        gr, s2 = saturating_round(float(g), BUS_TORQUE_LSB_NM, INT16)
-        fields += (qr, gr)
-        saturated |= s1 or s2
-    return _COMMAND.pack(cycle16(cycle), int(mode), enable_mask, *fields, 0), saturated
+    for a, (q, g) in enumerate(zip(q2d, gravity), 1):
+        fields.append(_command_raw("COMMAND", f"q2d of axis {a}", "rad", q, POSITION_LSB_RAD,
+                                   VALID_INT32[1]))
+        fields.append(_command_raw("COMMAND", f"gravity of axis {a}", "N m", g,
+                                   BUS_TORQUE_LSB_NM, VALID_INT16[1]))
+    return _COMMAND.pack(c16, mode_raw, mask, *fields, 0)
 
 
 def decode_command(data) -> Command:
-    _check_length("COMMAND", data, COMMAND_LENGTH)
-    values = _COMMAND.unpack(data)
+    values = _COMMAND.unpack(_payload("COMMAND", data, COMMAND_LENGTH))
     cyc, mode_raw, mask = values[0], values[1], values[2]
     mode = _enum(CommandMode, "COMMAND", "mode", mode_raw)
     if mask >= 1 << N_AXES:
         raise FrameValueError(f"COMMAND: enable mask 0x{mask:02x} has bits beyond axis {N_AXES}")
     q_raw = values[3:3 + 2 * N_AXES:2]
     g_raw = values[4:4 + 2 * N_AXES:2]
+    # a set-point has no "invalid" value: the marker would be JLQ_INVALID to the kernel
+    for name, raws, marker in (("q2d", q_raw, INVALID_INT32), ("gravity", g_raw, INVALID_INT16)):
+        if marker in raws:
+            raise FrameValueError(f"COMMAND: {name} of axis {raws.index(marker) + 1} is raw "
+                                  f"{marker}, the invalid marker, which no command carries "
+                                  f"(accepted: raw {marker + 1:+d}..{-marker - 1:+d})")
     return Command(cyc, mode, mask,
                    tuple(r * POSITION_LSB_RAD for r in q_raw),
                    tuple(r * BUS_TORQUE_LSB_NM for r in g_raw), q_raw, g_raw)
@@ -325,25 +578,44 @@ assert STATUS_LENGTH == 12
 
 @dataclass(frozen=True)
 class Status:
+    """A joint's report of one cycle; the raw measurements as on the wire."""
+
     cycle16: int
     state: JointState
     flags: int            # joint_law.h JL_FLAG_* of this cycle
-    q2_rad: float         # measured link position the law used
-    tau_nm: float         # measured joint torque
-    tau_m_nm: float       # motor torque command
+    q2_raw: int           # measured link position the law used (Q7.24)
+    tau_raw: int          # measured joint torque (0.01 N m)
+    tau_m_raw: int        # motor torque command (0.01 N m)
+
+    @property
+    def q2_rad(self) -> float:
+        return _measured(self.q2_raw, INVALID_INT32, POSITION_LSB_RAD)
+
+    @property
+    def tau_nm(self) -> float:
+        return _measured(self.tau_raw, INVALID_INT16, BUS_TORQUE_LSB_NM)
+
+    @property
+    def tau_m_nm(self) -> float:
+        return _measured(self.tau_m_raw, INVALID_INT16, BUS_TORQUE_LSB_NM)
 
 
 def encode_status(cycle: int, state: JointState, flags: int, q2_rad: float, tau_nm: float,
                   tau_m_nm: float) -> bytes:
-    return _STATUS.pack(cycle16(cycle), int(state), flags & 0xFF, position_to_wire(q2_rad),
-                        bus_torque_to_wire(tau_nm), bus_torque_to_wire(tau_m_nm))
+    """The STATUS payload; the three measurements are always sent (NaN: the invalid marker)."""
+    return _STATUS.pack(_cycle("STATUS", cycle) & 0xFFFF,
+                        _member("STATUS", "state", JointState, state),
+                        _integer("STATUS", "flags", flags, 0, 0xFF),
+                        _measurement_raw("STATUS", "q2", q2_rad, POSITION_LSB_RAD, VALID_INT32[1]),
+                        _measurement_raw("STATUS", "tau", tau_nm, BUS_TORQUE_LSB_NM,
+                                         VALID_INT16[1]),
+                        _measurement_raw("STATUS", "tau_m", tau_m_nm, BUS_TORQUE_LSB_NM,
+                                         VALID_INT16[1]))
 
 
 def decode_status(data) -> Status:
-    _check_length("STATUS", data, STATUS_LENGTH)
-    cyc, state, flags, q2, tau, tau_m = _STATUS.unpack(data)
-    return Status(cyc, _enum(JointState, "STATUS", "state", state), flags,
-                  q2 * POSITION_LSB_RAD, tau * BUS_TORQUE_LSB_NM, tau_m * BUS_TORQUE_LSB_NM)
+    cyc, state, flags, q2, tau, tau_m = _STATUS.unpack(_payload("STATUS", data, STATUS_LENGTH))
+    return Status(cyc, _enum(JointState, "STATUS", "state", state), flags, q2, tau, tau_m)
 
 
 # --- SENSORS (plant bus) ------------------------------------------------------------
@@ -363,25 +635,32 @@ class SensorsFrame:
 
     @property
     def q1_rad(self) -> float:
-        return self.q1_raw * POSITION_LSB_RAD
+        return _measured(self.q1_raw, INVALID_INT32, POSITION_LSB_RAD)
 
     @property
     def q2_rad(self) -> float:
-        return self.q2_raw * POSITION_LSB_RAD
+        return _measured(self.q2_raw, INVALID_INT32, POSITION_LSB_RAD)
 
     @property
     def tau_nm(self) -> float:
-        return self.tau_raw * PLANT_TORQUE_LSB_NM
+        return _measured(self.tau_raw, INVALID_INT32, PLANT_TORQUE_LSB_NM)
 
 
 def encode_sensors(cycle: int, status: int, q1_rad: float, q2_rad: float, tau_nm: float) -> bytes:
-    return _SENSORS.pack(cycle16(cycle), int(status) & 0xFF, 0, position_to_wire(q1_rad),
-                         position_to_wire(q2_rad), plant_torque_to_wire(tau_nm))
+    """The SENSORS payload; the three readings are always sent (NaN: the invalid marker)."""
+    return _SENSORS.pack(_cycle("SENSORS", cycle) & 0xFFFF,
+                         _bits("SENSORS", "status", SensorStatus, status), 0,
+                         _measurement_raw("SENSORS", "q1", q1_rad, POSITION_LSB_RAD,
+                                          VALID_INT32[1]),
+                         _measurement_raw("SENSORS", "q2", q2_rad, POSITION_LSB_RAD,
+                                          VALID_INT32[1]),
+                         _measurement_raw("SENSORS", "tau", tau_nm, PLANT_TORQUE_LSB_NM,
+                                          VALID_INT32[1]))
 
 
 def decode_sensors(data) -> SensorsFrame:
-    _check_length("SENSORS", data, SENSORS_LENGTH)
-    cyc, status, _reserved, q1, q2, tau = _SENSORS.unpack(data)
+    cyc, status, _reserved, q1, q2, tau = _SENSORS.unpack(_payload("SENSORS", data,
+                                                                   SENSORS_LENGTH))
     if status & ~int(SensorStatus.BRAKE_ENGAGED | SensorStatus.TORQUE_HELD):
         raise FrameValueError(f"SENSORS: status 0x{status:02x} has undefined bits "
                               f"(defined: 0x01 brake engaged, 0x02 torque held)")
@@ -412,16 +691,23 @@ class MotorTorque:
 
 
 def encode_motor_torque(cycle: int, flags: int, control: int, tau_m_nm: float) -> bytes:
-    return _MOTOR.pack(cycle16(cycle), flags & 0xFF, int(control) & 0xFF,
-                       plant_torque_to_wire(tau_m_nm))
+    """The MOTOR_TORQUE payload; a torque without an exact wire value is refused."""
+    return _MOTOR.pack(_cycle("MOTOR_TORQUE", cycle) & 0xFFFF,
+                       _integer("MOTOR_TORQUE", "flags", flags, 0, 0xFF),
+                       _bits("MOTOR_TORQUE", "control", MotorControl, control),
+                       _command_raw("MOTOR_TORQUE", "tau_m", "N m", tau_m_nm,
+                                    PLANT_TORQUE_LSB_NM, VALID_INT32[1]))
 
 
 def decode_motor_torque(data) -> MotorTorque:
-    _check_length("MOTOR_TORQUE", data, MOTOR_TORQUE_LENGTH)
-    cyc, flags, control, tau = _MOTOR.unpack(data)
+    cyc, flags, control, tau = _MOTOR.unpack(_payload("MOTOR_TORQUE", data, MOTOR_TORQUE_LENGTH))
     if control & ~int(MotorControl.BRAKE):
         raise FrameValueError(f"MOTOR_TORQUE: control 0x{control:02x} has undefined bits "
                               f"(defined: 0x01 brake)")
+    if tau == INVALID_INT32:   # a torque command has no "invalid" value
+        raise FrameValueError(f"MOTOR_TORQUE: tau_m is raw {tau}, the invalid marker, which no "
+                              f"command carries (accepted: raw {VALID_INT32[0]:+d}.."
+                              f"{VALID_INT32[1]:+d})")
     return MotorTorque(cyc, flags, MotorControl(control), tau)
 
 
@@ -432,22 +718,21 @@ NMT_LENGTH = _NMT.size
 
 def encode_nmt(command: NmtCommand, node_id: int = 0) -> bytes:
     """node_id 0: every node."""
-    return _NMT.pack(int(command), node_id)
+    return _NMT.pack(_member("NMT", "command", NmtCommand, command),
+                     _integer("NMT", "node id", node_id, 0, NODE_ID_MAX, "0: every node"))
 
 
 def decode_nmt(data) -> tuple[NmtCommand, int]:
-    _check_length("NMT", data, NMT_LENGTH)
-    cmd, node = _NMT.unpack(data)
+    cmd, node = _NMT.unpack(_payload("NMT", data, NMT_LENGTH))
     return _enum(NmtCommand, "NMT", "command", cmd), node
 
 
 def encode_heartbeat(state: NmtState) -> bytes:
-    return bytes((int(state),))
+    return bytes((_member("HEARTBEAT", "state", NmtState, state),))
 
 
 def decode_heartbeat(data) -> NmtState:
-    _check_length("HEARTBEAT", data, 1)
-    return _enum(NmtState, "HEARTBEAT", "state", data[0])
+    return _enum(NmtState, "HEARTBEAT", "state", _payload("HEARTBEAT", data, 1)[0])
 
 
 # error code u16, error register u8, node state u8, cycle u16, detail u16
@@ -465,14 +750,16 @@ class Emergency:
 
 
 def encode_emcy(code: EmcyCode, node_state: int, cycle: int, detail: int = 0) -> bytes:
+    code_raw = _member("EMCY", "error code", EmcyCode, code)
     # error register (CiA 301 object 0x1001): bit0 generic, bit4 communication
-    register = 0 if code == EmcyCode.NO_ERROR else 0x01 | (0x10 if code >> 12 == 8 else 0)
-    return _EMCY.pack(int(code), register, int(node_state), cycle16(cycle), detail & 0xFFFF)
+    register = 0 if code_raw == EmcyCode.NO_ERROR else 0x01 | (0x10 if code_raw >> 12 == 8 else 0)
+    return _EMCY.pack(code_raw, register, _integer("EMCY", "node state", node_state, 0, 0xFF),
+                      _cycle("EMCY", cycle) & 0xFFFF,
+                      _integer("EMCY", "detail", detail, 0, 0xFFFF))
 
 
 def decode_emcy(data) -> Emergency:
-    _check_length("EMCY", data, EMCY_LENGTH)
-    code, register, state, cyc, detail = _EMCY.unpack(data)
+    code, register, state, cyc, detail = _EMCY.unpack(_payload("EMCY", data, EMCY_LENGTH))
     return Emergency(_enum(EmcyCode, "EMCY", "error code", code), register, state, cyc, detail)
 
 
@@ -487,6 +774,10 @@ _SDO_DOWNLOAD = {4: 0x23, 2: 0x2B, 1: 0x2F}
 _SDO_UPLOAD = {4: 0x43, 2: 0x4B, 1: 0x4F}
 _SIZE_OF = {**{cmd: size for size, cmd in _SDO_DOWNLOAD.items()},
             **{cmd: size for size, cmd in _SDO_UPLOAD.items()}}
+# object types: struct code -> (name, integer limits or None for float32)
+_SDO_TYPES = {"f": ("float32", None), "B": ("u8", (0, 0xFF)), "H": ("u16", (0, 0xFFFF)),
+              "I": ("u32", (0, 0xFFFFFFFF)), "b": ("i8", (-0x80, 0x7F)),
+              "h": ("i16", INT16), "i": ("i32", INT32)}
 
 
 @dataclass(frozen=True)
@@ -500,6 +791,13 @@ class SdoObject:
     unit: str
     access: str        # 'rw', 'ro', 'wo'
     description: str
+
+    def __post_init__(self):
+        if not isinstance(self.kind, str) or self.kind not in _SDO_TYPES:
+            raise FrameValueError(f"SDO object {self.name}: kind = {_shown(self.kind)} is not an "
+                                  f"expedited type (accepted: {', '.join(_SDO_TYPES)})")
+        _integer(f"SDO object {self.name}", "index", self.index, 0, 0xFFFF)
+        _integer(f"SDO object {self.name}", "subindex", self.subindex, 0, 0xFF)
 
     @property
     def size(self) -> int:
@@ -551,55 +849,86 @@ class SdoFrame:
 
     @property
     def abort_code(self) -> int:
-        return struct.unpack("<I", self.data)[0]
+        return int.from_bytes(_payload("SDO abort code", self.data, 4), "little")
+
+
+def _sdo_object(frame: str, obj) -> SdoObject:
+    if not isinstance(obj, SdoObject):
+        raise FrameValueError(f"{frame}: object = {_shown(obj)} is not an SdoObject "
+                              f"(accepted: an entry of protocol.JOINT_OBJECTS)")
+    return obj
+
+
+def _float32_bytes(frame: str, field: str, unit: str, value) -> bytes:
+    """``value`` as float32 bits; NaN, inf and values beyond float32 are refused."""
+    unit = f" {unit}" if unit and unit != "-" else ""
+    accepted = f"a finite number in -{FLOAT32_MAX:.8g}..+{FLOAT32_MAX:.8g}{unit}"
+    x = _real(frame, field, value, accepted)
+    if not math.isfinite(x):
+        raise FrameValueError(f"{frame}: {field} = {_shown(value)}{unit} is not a finite number "
+                              f"(accepted: {accepted})")
+    try:
+        return struct.pack("<f", x)
+    except OverflowError:   # rounds beyond FLOAT32_MAX
+        raise FrameValueError(f"{frame}: {field} = {_shown(value)}{unit} is outside the float32 "
+                              f"range -{FLOAT32_MAX:.8g}..+{FLOAT32_MAX:.8g}") from None
 
 
 def _pack_value(obj: SdoObject, value) -> bytes:
-    if obj.kind == "f":
-        f = float(value)
-        if not math.isfinite(f):
-            raise FrameValueError(f"SDO {obj.name}: {value!r} is not a finite number")
-        raw = struct.pack("<f", f)
+    type_name, limits = _SDO_TYPES[obj.kind]
+    if limits is None:
+        raw = _float32_bytes("SDO", obj.name, obj.unit, value)
     else:
-        try:
-            raw = struct.pack("<" + obj.kind, int(value))
-        except struct.error:
-            raise FrameValueError(f"SDO {obj.name}: {value!r} does not fit {obj.kind}") from None
+        lo, hi = limits
+        raw = struct.pack("<" + obj.kind, _integer("SDO", obj.name, value, lo, hi,
+                                                   f"the {type_name} range"))
     return raw.ljust(4, b"\0")
 
 
 def unpack_value(obj: SdoObject, data: bytes):
+    """The value of ``obj`` in an SDO frame's data (its first ``obj.size`` of up to 4 bytes)."""
+    obj = _sdo_object("SDO", obj)
+    data = _bytes(f"SDO {obj.name}", data)
+    if not obj.size <= len(data) <= 4:
+        raise FrameLengthError(f"SDO {obj.name}: {len(data)} data bytes, expected "
+                               f"{obj.size}..4")
     return struct.unpack("<" + obj.kind, data[:obj.size])[0]
 
 
 def float32(value: float) -> float:
-    """``value`` as the float32 the parameter service carries."""
-    return struct.unpack("<f", struct.pack("<f", float(value)))[0]
+    """``value`` as the float32 the parameter service carries (which refuses NaN, inf and
+    values beyond float32)."""
+    return struct.unpack("<f", _float32_bytes("float32", "value", "", value))[0]
 
 
 def encode_sdo_download(obj: SdoObject, value) -> bytes:
+    obj = _sdo_object("SDO", obj)
     return _SDO.pack(_SDO_DOWNLOAD[obj.size], obj.index, obj.subindex, _pack_value(obj, value))
 
 
 def encode_sdo_upload_request(obj: SdoObject) -> bytes:
+    obj = _sdo_object("SDO", obj)
     return _SDO.pack(SDO_UPLOAD_REQUEST, obj.index, obj.subindex, b"\0" * 4)
 
 
 def encode_sdo_upload_response(obj: SdoObject, value) -> bytes:
+    obj = _sdo_object("SDO", obj)
     return _SDO.pack(_SDO_UPLOAD[obj.size], obj.index, obj.subindex, _pack_value(obj, value))
 
 
 def encode_sdo_download_response(index: int, subindex: int) -> bytes:
-    return _SDO.pack(SDO_DOWNLOAD_RESPONSE, index, subindex, b"\0" * 4)
+    return _SDO.pack(SDO_DOWNLOAD_RESPONSE, _integer("SDO", "index", index, 0, 0xFFFF),
+                     _integer("SDO", "subindex", subindex, 0, 0xFF), b"\0" * 4)
 
 
 def encode_sdo_abort(index: int, subindex: int, code: int) -> bytes:
-    return _SDO.pack(SDO_ABORT, index, subindex, struct.pack("<I", int(code)))
+    return _SDO.pack(SDO_ABORT, _integer("SDO", "index", index, 0, 0xFFFF),
+                     _integer("SDO", "subindex", subindex, 0, 0xFF),
+                     _integer("SDO", "abort code", code, 0, 0xFFFFFFFF).to_bytes(4, "little"))
 
 
 def decode_sdo(data) -> SdoFrame:
-    _check_length("SDO", data, SDO_LENGTH)
-    cmd, index, sub, payload = _SDO.unpack(bytes(data))
+    cmd, index, sub, payload = _SDO.unpack(bytes(_payload("SDO", data, SDO_LENGTH)))
     if cmd not in _SIZE_OF and cmd not in (SDO_UPLOAD_REQUEST, SDO_DOWNLOAD_RESPONSE, SDO_ABORT):
         raise FrameValueError(f"SDO: command specifier 0x{cmd:02x} is not an expedited "
                               f"transfer (0x23/0x2b/0x2f, 0x40, 0x43/0x4b/0x4f, 0x60, 0x80)")
@@ -607,6 +936,7 @@ def decode_sdo(data) -> SdoFrame:
 
 
 def abort_name(code: int) -> str:
+    code = _integer("abort_name", "code", code, 0, 0xFFFFFFFF)
     try:
         return SdoAbort(code).name.lower().replace("_", " ")
     except ValueError:
@@ -626,6 +956,11 @@ class FrameKind:
 def classify(arbitration_id: int) -> FrameKind:
     """What frame this COB-ID carries; ``UnknownFrameError`` if none."""
     i = arbitration_id
+    if type(i) is not int:
+        if isinstance(i, bool) or not isinstance(i, numbers.Integral):
+            raise UnknownFrameError(f"COB-ID {_shown(i)} is not an integer, so not a frame of "
+                                    f"this protocol (docs/protocol.md lists them)")
+        i = int(i)
     if not 0 <= i <= 0x7FF:   # the masks below would otherwise alias e.g. 0x981 to STATUS 1
         raise UnknownFrameError(f"COB-ID {i:#x} is not an 11-bit identifier, so not a frame "
                                 f"of this protocol (docs/protocol.md lists them)")

@@ -262,7 +262,7 @@ class ControllerNode(Node):
             mode = p.CommandMode.HOLD
         q2d = self._q2d
         g = self.central.gravity_nm(q2d)
-        data, _saturated = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d.tolist(), g.tolist())
+        data = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d.tolist(), g.tolist())
         self.send("robot", p.SYNC_ID, p.encode_sync(k), fd=True)
         self.send("robot", p.COMMAND_ID, data, fd=True)
         self._account(p.SYNC_LENGTH, True)

@@ -198,7 +198,7 @@ def _wire_inputs(k, q2d, g, sensors):
     from plant.sensors import Sensors
     from robot_bus import protocol as p
     cmd = p.decode_command(p.encode_command(k, p.CommandMode.TRACK, (1 << p.N_AXES) - 1,
-                                            q2d.tolist(), g.tolist())[0])
+                                            q2d.tolist(), g.tolist()))
     wire = [p.decode_sensors(p.encode_sensors(k, 0, float(a), float(b), float(c)))
             for a, b, c in zip(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm)]
     return (np.array(cmd.q2d_rad), np.array(cmd.gravity_nm),

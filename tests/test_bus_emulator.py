@@ -178,8 +178,8 @@ def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
     cfg = short_config(0.4)
     built = Built(cfg)
     nodes = {n: build_node(n, built, record=True) for n in NODE_NAMES}
-    far, _ = p.encode_command(60, p.CommandMode.TRACK, 0x7F, [50.0] * 7, [0.0] * 7)
-    bad_mode = bytearray(p.encode_command(61, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)[0])
+    far = p.encode_command(60, p.CommandMode.TRACK, 0x7F, [50.0] * 7, [0.0] * 7)
+    bad_mode = bytearray(p.encode_command(61, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7))
     bad_mode[2] = 9
     frames = [(p.COMMAND_ID, b"\x01\x02\x03", True),            # wrong length
               (0x123, b"\xde\xad\xbe\xef", False),              # unknown ID

@@ -183,7 +183,7 @@ def cycle_frames(k: int, t0_ns: int, *, drop=(), status_channel="robot_bus"):
 
     add("robot_bus", p.SYNC_ID, p.encode_sync(k), "SYNC")
     add("robot_bus", p.COMMAND_ID, p.encode_command(
-        k, p.CommandMode.TRACK, 0x7F, [q2_of(k, a) for a in range(N)], [a - 3.0 for a in range(N)])[0],
+        k, p.CommandMode.TRACK, 0x7F, [q2_of(k, a) for a in range(N)], [a - 3.0 for a in range(N)]),
         "COMMAND")
     for a in range(N):
         add("plant_bus", p.SENSORS_BASE + a + 1,

@@ -508,8 +508,8 @@ def test_frames_somebody_else_injected_are_left_out_with_the_complaints_about_th
 
 
 def test_a_foreign_command_is_told_from_the_controllers_by_its_cycle_stamp():
-    ok = p.encode_command(5, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)[0]
-    other = p.encode_command(1, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)[0]
+    ok = p.encode_command(5, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)
+    other = p.encode_command(1, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)
     kind = p.classify(p.COMMAND_ID)
     frame = lambda data: CapturedFrame(0, "robot_bus", p.COMMAND_ID, data, True)
     assert not regression._foreign(frame(ok), kind, 5, command_seen=False)

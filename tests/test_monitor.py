@@ -27,7 +27,7 @@ def feed_cycle(m: BusMonitor, k: int, t: float, *, plant: bool = False, err=1e-3
     """One lockstep cycle as the nodes send it, 1 ms long, starting at t."""
     m.feed(t, p.SYNC_ID, p.encode_sync(k), True)
     m.feed(t + 1e-5, p.COMMAND_ID,
-           p.encode_command(k, p.CommandMode.TRACK, 0x7F, Q2D, G)[0], True)
+           p.encode_command(k, p.CommandMode.TRACK, 0x7F, Q2D, G), True)
     for a in p.JOINT_NODE_IDS:
         q2 = Q2D[a - 1] - err * a
         if plant:
@@ -69,10 +69,10 @@ def test_error_uses_the_command_of_the_same_cycle():
     m = BusMonitor()
     m.feed(0.0, p.SYNC_ID, p.encode_sync(7), True)
     m.feed(0.0, p.COMMAND_ID, p.encode_command(7, p.CommandMode.TRACK, 0x7F, [0.0] * N,
-                                               [0.0] * N)[0], True)
+                                               [0.0] * N), True)
     m.feed(1e-3, p.SYNC_ID, p.encode_sync(8), True)
     m.feed(1e-3, p.COMMAND_ID, p.encode_command(8, p.CommandMode.TRACK, 0x7F, [1.0] * N,
-                                                [0.0] * N)[0], True)
+                                                [0.0] * N), True)
     # a late STATUS(7) after COMMAND(8): its error is against q2d(7) = 0
     m.feed(1.1e-3, p.STATUS_BASE + 2, p.encode_status(7, p.JointState.OPERATIONAL, 0, 0.25,
                                                       0, 0), True)

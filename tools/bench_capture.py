@@ -258,7 +258,7 @@ def _cycle_frames(k: int, t0_ns: int, robot: str, plant: str):
     out = [CapturedFrame(t0_ns, robot, p.SYNC_ID, p.encode_sync(k), True, False, True),
            CapturedFrame(t0_ns + 5_000, robot, p.COMMAND_ID,
                          p.encode_command(k, p.CommandMode.TRACK, 0x7F, [0.1 * k % 1] * 7,
-                                          [1.0] * 7)[0], True, False, True)]
+                                          [1.0] * 7), True, False, True)]
     for a in p.JOINT_NODE_IDS:
         out.append(CapturedFrame(t0_ns + 10_000 + a, plant, p.SENSORS_BASE + a,
                                  p.encode_sensors(k, 0, 0.01 * a, 0.01 * a + 1e-4 * k, 0.5), True,

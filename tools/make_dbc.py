@@ -80,6 +80,12 @@ class Field:
     reserved: bool = False           # sent as 0, ignored on receive: no DBC signal
     notes: str = ""                  # the document's "range / saturation" remark
     multiplexer: bool = False
+    role: str = ""                   # "command" or "measurement": a signed value field
+
+    @property
+    def invalid_raw(self) -> int | None:
+        """The raw value that marks an invalid reading (measurements only)."""
+        return -(1 << 8 * self.size - 1) if self.role == "measurement" else None
 
     @property
     def size(self) -> int:
@@ -90,49 +96,71 @@ class Field:
         return self.code.islower() and self.code != "4s"
 
     def raw_limits(self) -> tuple[int, int]:
+        """Every raw value that may be on the wire (a measurement's includes its marker)."""
         if self.choices is not None:
             values = [int(e) for e in self.choices]
             return min(values), max(values)
+        lo, hi = self.value_limits()
+        return (self.invalid_raw, hi) if self.invalid_raw is not None else (lo, hi)
+
+    def value_limits(self) -> tuple[int, int]:
+        """The raw values that are values (symmetric for command and measurement fields)."""
         bits = 8 * self.size
-        return (-(1 << bits - 1), (1 << bits - 1) - 1) if self.signed else (0, (1 << bits) - 1)
+        hi = (1 << bits - 1) - 1 if self.signed else (1 << bits) - 1
+        if self.role:
+            return -hi, hi
+        return (-hi - 1, hi) if self.signed else (0, hi)
 
 
-POSITION_NOTES = ("encoders round half to even and saturate at the range (never wrap); "
-                  "NaN is sent as 0")
-TORQUE_NOTES = POSITION_NOTES
+def _notes(code: str, role: str) -> str:
+    bits = 8 * struct.calcsize("<" + code)
+    if role == "command":
+        return (f"a command: encoders round half to even and refuse NaN, inf and values "
+                f"beyond +-(2^{bits - 1} - 1) LSB; decoders refuse raw -2^{bits - 1}")
+    return (f"a measurement: encoders round half to even and saturate at +-(2^{bits - 1} - 1) "
+            f"LSB (never wrap); NaN and inf are sent as raw -2^{bits - 1}, the invalid "
+            f"marker, which decoders give as NaN")
 
 
-def _position(name: str, doc: str) -> Field:
-    return Field(name, "i", doc, p.POSITION_LSB_RAD, "rad", notes=POSITION_NOTES)
+def _value(name: str, code: str, scale: float, doc: str, role: str) -> Field:
+    return Field(name, code, doc, scale, "rad" if scale == p.POSITION_LSB_RAD else "N m",
+                 notes=_notes(code, role), role=role)
 
 
-def _bus_torque(name: str, doc: str) -> Field:
-    return Field(name, "h", doc, p.BUS_TORQUE_LSB_NM, "N m", notes=TORQUE_NOTES)
+def _position(name: str, doc: str, role: str) -> Field:
+    return _value(name, "i", p.POSITION_LSB_RAD, doc, role)
 
 
-def _plant_torque(name: str, doc: str) -> Field:
-    return Field(name, "i", doc, p.PLANT_TORQUE_LSB_NM, "N m", notes=TORQUE_NOTES)
+def _bus_torque(name: str, doc: str, role: str) -> Field:
+    return _value(name, "h", p.BUS_TORQUE_LSB_NM, doc, role)
+
+
+def _plant_torque(name: str, doc: str, role: str) -> Field:
+    return _value(name, "i", p.PLANT_TORQUE_LSB_NM, doc, role)
 
 
 CYCLE16 = Field("cycle16", "H", "low 16 bits of the SYNC cycle k",
-                notes="wraps modulo 65536; receivers use cycle_delta / unwrap_cycle16")
+                notes="wraps modulo 65536; receivers use cycle_delta / unwrap_cycle16; "
+                      "encoders refuse a cycle k outside 0..2^32-1")
 KERNEL_FLAGS_FIELD = Field("flags", "B", f"joint_law.h flags of this cycle ({KERNEL_FLAGS_TEXT})",
-                           notes="passed through as the kernel set them")
+                           notes="passed through as the kernel set them; encoders refuse "
+                                 "values outside 0..255")
+ENUM_NOTES = "encoders and decoders refuse other values"
 
 
 def _command_fields() -> tuple[Field, ...]:
     fields = [
         CYCLE16,
-        Field("mode", "B", "command mode", choices=p.CommandMode,
-              notes="decoders refuse other values"),
+        Field("mode", "B", "command mode", choices=p.CommandMode, notes=ENUM_NOTES),
         Field("enable_mask", "B", "bit a-1: axis a enabled (brake released, law active)",
               bits=tuple(Bit(a - 1, f"enable_{a}", f"axis {a} enabled")
                          for a in p.JOINT_NODE_IDS),
-              notes=f"bit {p.N_AXES} must be 0 (decoders refuse it)"),
+              notes=f"bit {p.N_AXES} must be 0 (encoders and decoders refuse it)"),
     ]
     for a in p.JOINT_NODE_IDS:
-        fields.append(_position(f"q2d_{a}", f"axis {a}: desired link position q2d"))
-        fields.append(_bus_torque(f"gravity_{a}", f"axis {a}: gravity feed-forward g(q2d)"))
+        fields.append(_position(f"q2d_{a}", f"axis {a}: desired link position q2d", "command"))
+        fields.append(_bus_torque(f"gravity_{a}", f"axis {a}: gravity feed-forward g(q2d)",
+                                  "command"))
     fields.append(Field("reserved", "H", "reserved", reserved=True, notes="sent as 0, ignored"))
     return tuple(fields)
 
@@ -164,7 +192,9 @@ SDO_FIELDS = (
     Field("index", "H", "object index"),
     Field("subindex", "B", "object subindex"),
     Field("data", "4s", "value, little-endian, zero-padded (float32 objects: IEEE 754 "
-          "bits); abort code for ABORT", notes="decoded by the object's type"),
+          "bits); abort code for ABORT",
+          notes="decoded by the object's type; encoders refuse values the type cannot hold "
+                "(float32: NaN, inf, beyond +-3.4e38; integers: non-integers, beyond the type)"),
 )
 
 
@@ -178,29 +208,30 @@ class Layout:
 
 LAYOUTS = {
     "NMT": Layout("NMT", p.NMT_LENGTH, (
-        Field("command", "B", "NMT command", choices=p.NmtCommand,
-              notes="decoders refuse other values"),
-        Field("node_id", "B", "addressed node, 0: every node"),
+        Field("command", "B", "NMT command", choices=p.NmtCommand, notes=ENUM_NOTES),
+        Field("node_id", "B", "addressed node, 0: every node",
+              notes=f"encoders refuse values above {p.NODE_ID_MAX}"),
     ), p._NMT.format),
     "SYNC": Layout("SYNC", p.SYNC_LENGTH, (
         Field("cycle", "I", "cycle counter k", notes="encoders refuse values outside 0..2^32-1"),
     ), p._SYNC.format),
     "EMCY": Layout("EMCY", p.EMCY_LENGTH, (
-        Field("error_code", "H", "EMCY error code", choices=p.EmcyCode,
-              notes="decoders refuse other values"),
-        Field("error_register", "B", "CiA 301 object 0x1001: bit 0 generic, bit 4 communication"),
-        Field("node_state", "B", "the sender's state (joints: JointState)"),
+        Field("error_code", "H", "EMCY error code", choices=p.EmcyCode, notes=ENUM_NOTES),
+        Field("error_register", "B", "CiA 301 object 0x1001: bit 0 generic, bit 4 communication",
+              notes="set by the encoder from the code"),
+        Field("node_state", "B", "the sender's state (joints: JointState)",
+              notes="encoders refuse values outside 0..255"),
         CYCLE16,
-        Field("detail", "H", "code-specific detail (node id, COB-ID, axis, condition)"),
+        Field("detail", "H", "code-specific detail (node id, COB-ID, axis, condition)",
+              notes="encoders refuse values outside 0..65535"),
     ), p._EMCY.format),
     "STATUS": Layout("STATUS", p.STATUS_LENGTH, (
         CYCLE16,
-        Field("state", "B", "joint state", choices=p.JointState,
-              notes="decoders refuse other values"),
+        Field("state", "B", "joint state", choices=p.JointState, notes=ENUM_NOTES),
         KERNEL_FLAGS_FIELD,
-        _position("q2", "measured link position the law used"),
-        _bus_torque("tau", "measured joint torque"),
-        _bus_torque("tau_m", "motor torque command"),
+        _position("q2", "measured link position the law used", "measurement"),
+        _bus_torque("tau", "measured joint torque", "measurement"),
+        _bus_torque("tau_m", "motor torque command, as reported", "measurement"),
     ), p._STATUS.format),
     "COMMAND": Layout("COMMAND", p.COMMAND_LENGTH, _command_fields(), p._COMMAND.format),
     "SENSORS": Layout("SENSORS", p.SENSORS_LENGTH, (
@@ -209,25 +240,24 @@ LAYOUTS = {
               bits=(Bit(0, "brake_engaged", "the axis brake is engaged"),
                     Bit(1, "torque_held", "the last cycle integrated a held (late or missing) "
                                           "motor torque")),
-              notes="bits 2..7 must be 0 (decoders refuse them)"),
+              notes="bits 2..7 must be 0 (encoders and decoders refuse them)"),
         Field("reserved", "B", "reserved", reserved=True, notes="sent as 0, ignored"),
-        _position("q1", "motor position seen at the link"),
-        _position("q2", "link position"),
-        _plant_torque("tau", "joint torque sensor"),
+        _position("q1", "motor position seen at the link", "measurement"),
+        _position("q2", "link position", "measurement"),
+        _plant_torque("tau", "joint torque sensor", "measurement"),
     ), p._SENSORS.format),
     "MOTOR_TORQUE": Layout("MOTOR_TORQUE", p.MOTOR_TORQUE_LENGTH, (
         CYCLE16,
         KERNEL_FLAGS_FIELD,
         Field("control", "B", "control bits",
               bits=(Bit(0, "brake", "engage the axis brake; the plant ignores tau_m"),),
-              notes="bits 1..7 must be 0 (decoders refuse them)"),
-        _plant_torque("tau_m", "motor torque"),
+              notes="bits 1..7 must be 0 (encoders and decoders refuse them)"),
+        _plant_torque("tau_m", "motor torque", "command"),
     ), p._MOTOR.format),
     "SDO_REQUEST": Layout("SDO_REQUEST", p.SDO_LENGTH, SDO_FIELDS, p._SDO.format),
     "SDO_RESPONSE": Layout("SDO_RESPONSE", p.SDO_LENGTH, SDO_FIELDS, p._SDO.format),
     "HEARTBEAT": Layout("HEARTBEAT", 1, (
-        Field("state", "B", "NMT state (CiA 301)", choices=p.NmtState,
-              notes="decoders refuse other values"),
+        Field("state", "B", "NMT state (CiA 301)", choices=p.NmtState, notes=ENUM_NOTES),
     ), "<B"),
 }
 
@@ -358,6 +388,11 @@ def _signals(m: Message) -> list[Signal]:
         doc = f.doc
         if f.name == "node_state" and choices is None:
             doc = "the sender's own state byte"
+        if f.invalid_raw is not None:
+            doc += (f"; raw {f.invalid_raw} ({_num(f.invalid_raw * f.scale)} {f.unit}): invalid "
+                    f"reading; raw +-{hi}: saturated, beyond the range")
+        elif f.role == "command":
+            doc += f"; a command: raw {lo}..{hi}"
         out.append(Signal(f.name, start, 8 * f.size, f.signed, f.scale, lo * f.scale,
                           hi * f.scale, f.unit, doc, choices, "M" if f.multiplexer else ""))
     return out
@@ -476,7 +511,7 @@ def _range_text(f: Field) -> str:
         return ", ".join(f"bit {b.bit}: {b.name}" for b in f.bits)
     if f.choices is not None:
         return f"{f.choices.__name__} (below)"
-    lo, hi = f.raw_limits()
+    lo, hi = f.value_limits()
     unit = f" {f.unit}" if f.unit else ""
     return f"{_fmt_phys(lo * f.scale)} .. {_fmt_phys(hi * f.scale)}{unit}"
 
