@@ -24,10 +24,14 @@ configuration (``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/.canrc``, ``/etc/can.conf`
 """
 from __future__ import annotations
 
+import errno
 import os
+import select
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Mapping
+from collections import Counter
+from typing import Iterable, Mapping, Sequence
 
 import can
 
@@ -42,6 +46,20 @@ SOCKETCAN_DEFAULT_CHANNELS = {"robot": "vcan0", "plant": "vcan1"}
 
 class TransportError(RobotBusError):
     """A bus that cannot be opened or is configured wrongly."""
+
+    os_error: OSError | None = None     # the operating system's refusal, when there was one
+    endpoint: "BusEndpoint | None" = None
+
+
+def os_error_of(exc: BaseException) -> OSError | None:
+    """The OSError in an exception's cause chain (python-can wraps it), or None."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, OSError):
+            return exc
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return None
 
 
 @dataclass(frozen=True)
@@ -181,16 +199,38 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
     try:
         bus = can.Bus(interface=endpoint.interface, channel=endpoint.channel, **kwargs)
     except (can.CanError, OSError, ValueError, ImportError) as exc:
+        _quiet_half_built_bus(exc)
         hint = ""
+        os_error = os_error_of(exc)
         if endpoint.interface == "socketcan":
             hint = (f" (does {endpoint.channel} exist and is it up? "
                     f"`ip link add dev {endpoint.channel} type vcan && ip link set {endpoint.channel} "
                     f"mtu 72 up`; this host's kernel may have no SocketCAN at all: use "
                     f"--interface udp_multicast or tools/vcan_guest.py)")
-        raise TransportError(f"cannot open {endpoint.describe()}: {exc}{hint}") from exc
+        elif endpoint.interface == "udp_multicast" and os_error is not None and \
+                os_error.errno == errno.EADDRINUSE:
+            port = kwargs["port"]
+            hint = (f" (another program holds UDP port {port} without SO_REUSEADDR and "
+                    f"SO_REUSEPORT; `ss -uanp 'sport = :{port}'` names it)")
+        # python-can says only "could not create or configure socket"; the OS error is its cause
+        why = f"{exc}: {os_error}" if os_error is not None and os_error is not exc else str(exc)
+        err = TransportError(f"cannot open {endpoint.describe()}: {why}{hint}")
+        err.os_error, err.endpoint = os_error, endpoint
+        raise err from exc
     if endpoint.interface == "udp_multicast":
         enlarge_receive_buffer(bus)
     return bus
+
+
+def _quiet_half_built_bus(exc: BaseException) -> None:
+    """python-can's bus constructor fails after BusABC.__init__; the half-built bus would
+    log "... was not properly shut down" when collected, after our one error line."""
+    tb = exc.__traceback__
+    while tb is not None:
+        obj = tb.tb_frame.f_locals.get("self")
+        if isinstance(obj, can.BusABC):
+            obj._is_shutdown = True
+        tb = tb.tb_next
 
 
 UDP_RECEIVE_BUFFER_BYTES = 8 << 20
@@ -222,3 +262,94 @@ def with_ports(config: BusConfig, robot_port: int) -> BusConfig:
     """The same config on other UDP ports (tests run side by side without sharing a bus)."""
     return replace(config, robot=replace(config.robot, port=robot_port),
                    plant=replace(config.plant, port=robot_port + 1))
+
+
+# --- checks before a run: is the bus ours, and can it carry CAN FD? ------------------
+
+SYSFS_NET = Path("/sys/class/net")
+IFF_UP = 0x1
+ARPHRD_CAN = 280
+CANFD_MTU, CAN_MTU = 72, 16
+
+
+def socketcan_kernel_problem() -> str | None:
+    """Why this kernel cannot give a SocketCAN socket, or None."""
+    import socket
+    try:
+        s = socket.socket(socket.PF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except (OSError, AttributeError) as exc:
+        return (f"this kernel has no SocketCAN (socket(AF_CAN): {exc}); use --interface "
+                f"udp_multicast, or tools/vcan_guest.py for a guest that has it")
+    s.close()
+    return None
+
+
+def socketcan_interface_problem(channel: str, *, fd: bool = True,
+                                sysfs: str | Path = SYSFS_NET) -> str | None:
+    """What keeps ``channel`` from carrying the robot's frames, or None.
+
+    From sysfs: it exists, is a CAN interface, is up, and has the CAN FD MTU
+    72 (an interface with the classic MTU 16 refuses every FD frame).
+    """
+    d = Path(sysfs) / channel
+    create = f"`ip link add dev {channel} type vcan && ip link set {channel} mtu 72 up`"
+    if not d.exists():
+        return f"{channel} does not exist; create it: {create}"
+    try:
+        mtu = int((d / "mtu").read_text().strip())
+        flags = int((d / "flags").read_text().strip(), 16)
+        kind = int((d / "type").read_text().strip())
+    except (OSError, ValueError) as exc:
+        return f"{channel}: its state cannot be read from {d} ({exc})"
+    if kind != ARPHRD_CAN:
+        return f"{channel} is not a CAN interface (link type {kind}, not {ARPHRD_CAN})"
+    problems = []
+    if not flags & IFF_UP:
+        problems.append("is down")
+    if fd and mtu != CANFD_MTU:
+        problems.append(f"has MTU {mtu}, not {CANFD_MTU} (CAN FD frames need it)")
+    elif not fd and mtu < CAN_MTU:
+        problems.append(f"has MTU {mtu}, below {CAN_MTU}")
+    if problems:
+        mtu_needed = CANFD_MTU if fd else CAN_MTU
+        return f"{channel} {' and '.join(problems)}; fix: `ip link set {channel} mtu {mtu_needed} up`"
+    try:
+        operstate = (d / "operstate").read_text().strip()
+    except OSError:
+        operstate = "unknown"
+    if operstate == "down":     # up, but no carrier: a real controller bus-off or not started
+        return (f"{channel} is up but its link is down (operstate down): "
+                f"`ip -details link show {channel}` shows the controller's state")
+    return None
+
+
+def listen(endpoints: Sequence[BusEndpoint], duration_s: float, *,
+           fd: bool = True) -> dict[BusEndpoint, Counter]:
+    """COB-ID -> count of the frames heard on each endpoint within ``duration_s``.
+
+    Sends nothing.  Opens each bus with ``open_bus`` (udp_multicast stays
+    host-local); a bus that cannot be opened raises its TransportError.
+    socketcan and udp_multicast only (they have a file descriptor to wait on).
+    """
+    buses: dict[BusEndpoint, can.BusABC] = {}
+    heard: dict[BusEndpoint, Counter] = {}
+    try:
+        for ep in endpoints:
+            if ep not in buses:
+                buses[ep] = open_bus(ep, fd=fd)
+                heard[ep] = Counter()
+        by_fd = {b.fileno(): (ep, b) for ep, b in buses.items()}
+        deadline = time.monotonic() + duration_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                ready, _, _ = select.select(list(by_fd), [], [], remaining)
+            except InterruptedError:
+                continue
+            for fd_ in ready:
+                ep, b = by_fd[fd_]
+                while (msg := b.recv(0.0)) is not None:
+                    heard[ep][msg.arbitration_id] += 1
+    finally:
+        for b in buses.values():
+            b.shutdown()
+    return heard
