@@ -6,10 +6,16 @@ writes JSON lines on stdout (``progress`` from the robot controller, one
 Children get PR_SET_PDEATHSIG, so they die with the launcher even if it is
 SIGKILLed; on Ctrl-C or SIGTERM they are asked to stop (SIGTERM: safe state,
 report), and what is left after ``grace_s`` is killed.  No orphans.
+
+``preflight`` checks the buses before any node starts: another run on the same
+udp port or SocketCAN interface, a port held by a foreign socket, or an
+interface that is missing, down or not CAN FD is refused with one message
+instead of nine nodes failing later for reasons that point elsewhere.
 """
 from __future__ import annotations
 
 import ctypes
+import errno
 import json
 import os
 import selectors
@@ -18,13 +24,19 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+from robot_bus import protocol as p
+from robot_bus.transport import (SYSFS_NET, BusConfig, BusEndpoint, TransportError, listen,
+                                 socketcan_interface_problem, socketcan_kernel_problem)
+from robot_emu.config import ConfigError
 from robot_emu.wiring import NODE_NAMES, RunConfig
 
 PR_SET_PDEATHSIG = 1
+PREFLIGHT_LISTEN_S = 0.3     # every node sends a heartbeat each 100 ms
 
 
 def _die_with_parent() -> None:
@@ -54,6 +66,148 @@ def json_messages(lines) -> list[dict]:
         if isinstance(msg, dict):
             out.append(msg)
     return out
+
+
+def node_name(node_id: int) -> str:
+    if node_id in p.JOINT_NODE_IDS:
+        return f"joint-{node_id}"
+    return {p.CONTROLLER_NODE_ID: "robot-controller",
+            p.PLANT_NODE_ID: "plant"}.get(node_id, f"node 0x{node_id:02x}")
+
+
+def frame_kind(cob_id: int) -> str | None:
+    """The protocol's name of a COB-ID's frame (SYNC, STATUS, ...), None if it has none."""
+    try:
+        return p.classify(cob_id).name
+    except p.RobotBusError:
+        return None
+
+
+def sender_of(cob_id: int) -> str | None:
+    """The node that sends this COB-ID in the emulator (None: not a frame of the protocol)."""
+    try:
+        kind = p.classify(cob_id)
+    except p.RobotBusError:
+        return None
+    if kind.name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
+        return "robot-controller"
+    if kind.name == "SENSORS":
+        return "plant"
+    return node_name(kind.node_id)
+
+
+def node_list(names) -> str:
+    """'robot-controller, plant, joint-1..7': the nodes in NODE_NAMES order, joint runs joined."""
+    names = list(dict.fromkeys(names))
+    order = {n: i for i, n in enumerate(NODE_NAMES)}
+    names.sort(key=lambda n: order.get(n, len(order)))
+    out, run = [], []
+
+    def close_run():
+        if len(run) > 2:
+            out.append(f"joint-{run[0]}..{run[-1]}")
+        else:
+            out.extend(f"joint-{a}" for a in run)
+        run.clear()
+    for n in names:
+        if n.startswith("joint-") and n[6:].isdigit():
+            a = int(n[6:])
+            if run and a != run[-1] + 1:
+                close_run()
+            run.append(a)
+        else:
+            close_run()
+            out.append(n)
+    close_run()
+    return ", ".join(out)
+
+
+def describe_heard(counts: Counter) -> str:
+    """'42 frames: SYNC of robot-controller (10), HEARTBEAT of plant, joint-1..7 (8), ...'."""
+    kinds: dict[str, list] = {}
+    for cob_id, n in counts.items():
+        kind, sender = frame_kind(cob_id), sender_of(cob_id)
+        if kind is None:
+            kind, sender = f"COB-ID 0x{cob_id:03x} (not of this protocol)", None
+        entry = kinds.setdefault(kind, [0, []])
+        entry[0] += n
+        if sender is not None:
+            entry[1].append(sender)
+    parts = [f"{kind}{' of ' + node_list(senders) if senders else ''} ({n})"
+             for kind, (n, senders) in sorted(kinds.items(), key=lambda kv: -kv[1][0])]
+    total = sum(counts.values())
+    return f"{total} frame{'s' if total != 1 else ''}: {', '.join(parts)}"
+
+
+def _where(ep: BusEndpoint, roles: str, bus: BusConfig) -> str:
+    if ep.interface == "udp_multicast":
+        plus = (" = --port + 1" if roles == "plant bus" and bus.robot.interface == "udp_multicast"
+                and ep.port == (bus.robot.port or 0) + 1 else "")
+        return f"udp port {ep.port} ({roles}{plus}, group {ep.channel})"
+    return f"{ep.channel} ({roles})"
+
+
+def preflight(bus: BusConfig, names: Sequence[str] = NODE_NAMES, *,
+              listen_s: float = PREFLIGHT_LISTEN_S, sysfs: str | Path = SYSFS_NET,
+              socketcan_kernel=socketcan_kernel_problem) -> list[str]:
+    """Check the buses of a launch before any node starts; returns notes to print.
+
+    Raises ConfigError if a SocketCAN interface is missing, down or not CAN FD,
+    if a bus cannot be opened (a udp port held by a foreign socket), or if
+    frames are heard on it: another run is there.  When only some nodes are
+    launched (--only / --without) the user's own nodes are expected on the
+    bus, so what is heard becomes a note.
+    """
+    roles: dict[BusEndpoint, list[str]] = {}
+    for role in ("robot", "plant"):
+        roles.setdefault(bus.endpoint(role), []).append(role)
+    if any(ep.interface not in ("socketcan", "udp_multicast") for ep in roles):
+        return []            # virtual: in one process, nobody else can be on it
+    where = {ep: _where(ep, " and ".join(r) + " bus", bus) for ep, r in roles.items()}
+    if any(ep.interface == "socketcan" for ep in roles):
+        problem = socketcan_kernel()
+        if problem:
+            raise ConfigError(problem)
+        for ep in roles:
+            if ep.interface == "socketcan":
+                problem = socketcan_interface_problem(ep.channel, fd=bus.fd, sysfs=sysfs)
+                if problem:
+                    raise ConfigError(f"{' and '.join(roles[ep])} bus: {problem}")
+    try:
+        heard = listen(list(roles), listen_s, fd=bus.fd)
+    except TransportError as exc:
+        ep = exc.endpoint
+        if ep is None or ep.interface != "udp_multicast":
+            raise ConfigError(str(exc)) from exc
+        why = exc.os_error if exc.os_error is not None else exc
+        held = ""
+        if exc.os_error is not None and exc.os_error.errno == errno.EADDRINUSE:
+            held = (f"; another program holds the port without SO_REUSEADDR/SO_REUSEPORT "
+                    f"(`ss -uanp 'sport = :{ep.port}'` names it)")
+        raise ConfigError(f"{where[ep]} cannot be opened: {why}{held}; pick another --port") \
+            from exc
+    partial = set(names) != set(NODE_NAMES)
+    notes = []
+    for ep, counts in heard.items():
+        if not counts:
+            continue
+        what = describe_heard(counts)
+        if partial:
+            notes.append(f"heard on {where[ep]} within {listen_s:g} s: {what} "
+                         f"(your own nodes, expected beside a partial launch)")
+            continue
+        if ep.interface == "udp_multicast":
+            todo = "another robot-emu run is using it; pick another --port"
+            if roles[ep] == ["plant"]:
+                todo += " (the plant bus is on --port + 1)"
+        else:
+            todo = ("another robot-emu run or another program is sending on it; stop it, or "
+                    "choose other interfaces with --channel / --plant-channel")
+        raise ConfigError(f"{where[ep]} is in use: within {listen_s:g} s it carried {what}; {todo}")
+    if partial and not notes:
+        notes.append(f"nothing heard on the buses within {listen_s:g} s: your own nodes are not "
+                     f"sending yet")
+    return notes
 
 
 @dataclass
@@ -97,12 +251,10 @@ def select_nodes(only: str | None, without: str | None) -> list[str]:
             elif item in NODE_NAMES:
                 names.append(item)
             else:
-                from robot_emu.config import ConfigError
                 raise ConfigError(f"node {item!r} does not exist; nodes are "
                                   f"{', '.join(NODE_NAMES)} (or 'joints')")
         return names
     if only and without:
-        from robot_emu.config import ConfigError
         raise ConfigError("--only and --without exclude each other")
     if only:
         chosen = set(parse(only))

@@ -161,7 +161,7 @@ def node_table(reports: dict) -> str:
 
 
 def run(args) -> int:
-    from robot_emu.launcher import Launcher, select_nodes
+    from robot_emu.launcher import Launcher, preflight, select_nodes
     config = run_config_from_args(args)
     names = select_nodes(args.only, args.without)
     out = Path(args.out)
@@ -176,13 +176,16 @@ def run(args) -> int:
     if "robot-controller" not in names:
         print("  no robot controller started: waiting for yours on the robot bus "
               "(Ctrl-C to stop)", file=sys.stderr)
+    if args.record and bus.robot.interface == "virtual":
+        raise ConfigError("--record: the virtual interface lives inside one process; "
+                          "use socketcan or udp_multicast")
+    # before any process starts: another run on these buses, or a bus that cannot work
+    for note in preflight(bus, names):
+        print(f"  {note}", file=sys.stderr)
     recorder = None
     if args.record:
         from robot_emu.launcher import RecorderProcess
         from robot_emu.wiring import prepare
-        if bus.robot.interface == "virtual":
-            raise ConfigError("--record: the virtual interface lives inside one process; "
-                              "use socketcan or udp_multicast")
         reason = getattr(config, "_reason", "")
         config = prepare(config)   # once: the recorder attaches what the nodes run
         config._reason = reason
