@@ -210,6 +210,53 @@ def preflight(bus: BusConfig, names: Sequence[str] = NODE_NAMES, *,
     return notes
 
 
+class StopSignals:
+    """SIGINT (Ctrl-C) and SIGTERM for a launch; both ask for the same stop.
+
+    Until ``defer()`` they raise KeyboardInterrupt (no node runs yet).  After it
+    they only note the first signal: the launcher then stops every node and
+    collects its report, and a second signal cannot cut that short.  The exit
+    status is 128 + the signal number (130 for Ctrl-C, 143 for SIGTERM).
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._deferred = False
+        self._previous: dict = {}
+
+    def __enter__(self) -> "StopSignals":
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def defer(self) -> None:
+        self._deferred = True
+
+    def _handle(self, signum, _frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+        if not self._deferred:
+            raise KeyboardInterrupt
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str:
+        return signal.Signals(self.signum).name if self.signum else ""
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + self.signum if self.signum else 0
+
+
 @dataclass
 class NodeProcess:
     name: str
@@ -232,6 +279,7 @@ class LaunchResult:
     interrupted: bool = False
     wall_s: float = 0.0
     run_dir: Path | None = None
+    stop_signal: int | None = None      # the signal that interrupted the run, if one did
 
     @property
     def ok(self) -> bool:
@@ -268,7 +316,8 @@ def select_nodes(only: str | None, without: str | None) -> list[str]:
 class Launcher:
     def __init__(self, config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
                  run_dir: str | Path | None = None, python: str = sys.executable,
-                 env: dict | None = None, grace_s: float = 3.0):
+                 env: dict | None = None, grace_s: float = 3.0,
+                 stop: StopSignals | None = None):
         self.config = config
         self.names = list(names)
         self.run_dir = Path(run_dir) if run_dir else Path(tempfile.mkdtemp(prefix="robot-emu-"))
@@ -276,6 +325,7 @@ class Launcher:
         self.python = python
         self.env = env
         self.grace_s = grace_s
+        self.stop = stop
         self.procs: dict[str, NodeProcess] = {}
 
     def start(self) -> None:
@@ -293,6 +343,8 @@ class Launcher:
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")
         for name in order:
+            if self.stop is not None and self.stop.requested:
+                break        # wait() stops the ones already started
             err = self.run_dir / f"{name}.stderr.log"
             popen = subprocess.Popen(
                 [self.python, "-m", "robot_emu", "node", name, "--run-config", str(config_path),
@@ -319,40 +371,51 @@ class Launcher:
 
     def wait(self, on_line: Callable[[str, dict], None] | None = None,
              max_wall_s: float | None = None) -> LaunchResult:
-        """Until every node exited; a node that dies early makes the others stop."""
+        """Until every node exited; a node that dies early makes the others stop.
+
+        A stop (``self.stop``, or Ctrl-C raising KeyboardInterrupt here) sends
+        SIGTERM to every node and keeps reading their reports; what still runs
+        after ``grace_s`` is killed.
+        """
         t0 = time.monotonic()
         sel = selectors.DefaultSelector()
         for proc in self.procs.values():
             sel.register(proc.popen.stdout, selectors.EVENT_READ, proc)
         failures: list[str] = []
         interrupted = False
-        stop_at: float | None = None
+        stop_at: float | None = None     # the stragglers get SIGTERM
+        kill_at: float | None = None     # what still runs gets SIGKILL
         try:
             while any(p.exit_code is None for p in self.procs.values()):
-                for key, _ in sel.select(timeout=0.05):
-                    self._read(key.data, on_line)
-                now = time.monotonic()
-                for proc in self.procs.values():
-                    if proc.exit_code is None and proc.popen.poll() is not None:
-                        self._read(proc, on_line)
-                        proc.exit_code = proc.popen.returncode
-                        proc.ended_at_s = now - t0
-                        if proc.exit_code != 0 or proc.report is None:
-                            failures.append(self._describe_death(proc))
-                        if stop_at is None:
-                            # first one out (normally the controller after NMT STOP):
-                            # the rest must follow within the timeout + grace
-                            stop_at = now + self.config.timeout_s * 4 + self.grace_s
-                if stop_at is not None and now > stop_at:
-                    self.terminate()
-                    stop_at = now + self.grace_s * 10
-                if max_wall_s is not None and now - t0 > max_wall_s:
-                    failures.append(f"run did not finish within {max_wall_s} s")
-                    self.terminate()
-                    max_wall_s = None
-        except KeyboardInterrupt:
-            interrupted = True
-            self.terminate()
+                try:
+                    for key, _ in sel.select(timeout=0.05):
+                        self._read(key.data, on_line)
+                    now = time.monotonic()
+                    for proc in self.procs.values():
+                        if proc.exit_code is None and proc.popen.poll() is not None:
+                            self._read(proc, on_line)
+                            proc.exit_code = proc.popen.returncode
+                            proc.ended_at_s = now - t0
+                            if proc.exit_code != 0 or proc.report is None:
+                                failures.append(self._describe_death(proc))
+                            if stop_at is None:
+                                # first one out (normally the controller after NMT STOP):
+                                # the rest must follow within the timeout + grace
+                                stop_at = now + self.config.timeout_s * 4 + self.grace_s
+                    if self.stop is not None and self.stop.requested and not interrupted:
+                        interrupted = True
+                        kill_at = self._ask_to_stop(now, kill_at)
+                    if stop_at is not None and now > stop_at:
+                        kill_at = self._ask_to_stop(now, kill_at)
+                    if max_wall_s is not None and now - t0 > max_wall_s:
+                        failures.append(f"run did not finish within {max_wall_s} s")
+                        kill_at = self._ask_to_stop(now, kill_at)
+                        max_wall_s = None
+                    if kill_at is not None and now > kill_at:
+                        self._kill_live()
+                except KeyboardInterrupt:
+                    interrupted = True
+                    kill_at = self._ask_to_stop(time.monotonic(), kill_at)
         finally:
             for proc in self.procs.values():
                 self._read(proc, on_line)
@@ -363,7 +426,25 @@ class Launcher:
                 failures.append(f"{name}: {rep['failure']}")
         return LaunchResult(reports, {n: p.exit_code for n, p in self.procs.items()},
                             list(dict.fromkeys(failures)), interrupted,
-                            time.monotonic() - t0, self.run_dir)
+                            time.monotonic() - t0, self.run_dir,
+                            self.stop.signum if self.stop is not None else None)
+
+    def _live(self) -> list[NodeProcess]:
+        return [p for p in self.procs.values() if p.exit_code is None and p.popen.poll() is None]
+
+    def _ask_to_stop(self, now: float, kill_at: float | None) -> float:
+        """SIGTERM to every live node (safe state, report); returns when to SIGKILL them."""
+        if kill_at is None:
+            for proc in self._live():
+                try:
+                    proc.popen.send_signal(signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+        return kill_at if kill_at is not None else now + self.grace_s
+
+    def _kill_live(self) -> None:
+        for proc in self._live():
+            proc.popen.kill()
 
     def _describe_death(self, proc: NodeProcess) -> str:
         code = proc.exit_code
@@ -405,7 +486,7 @@ class RecorderProcess:
 
     def __init__(self, config: RunConfig, out: str | Path, run_dir: str | Path, *,
                  python: str = sys.executable, extra_args: Sequence[str] = (),
-                 ready_timeout_s: float | None = None):
+                 ready_timeout_s: float | None = None, stop: StopSignals | None = None):
         self.out = Path(out)
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -422,14 +503,21 @@ class RecorderProcess:
         # a slow target (the QEMU guest) takes tens of seconds to import Python packages
         ready_timeout_s = ready_timeout_s or max(120.0, config.startup_timeout_s)
         deadline = time.monotonic() + ready_timeout_s
-        while not ready.exists():
-            if self.popen.poll() is not None:
-                raise RuntimeError(f"the recorder exited with status {self.popen.returncode} "
-                                   f"before it was ready: {self._stderr_tail()}")
-            if time.monotonic() > deadline:
+        try:
+            while not ready.exists():
+                if stop is not None and stop.requested:
+                    raise RuntimeError(f"{stop.name} while the recorder started")
+                if self.popen.poll() is not None:
+                    raise RuntimeError(f"the recorder exited with status {self.popen.returncode} "
+                                       f"before it was ready: {self._stderr_tail()}")
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"the recorder was not ready within {ready_timeout_s} s")
+                time.sleep(0.02)
+        except BaseException:       # not ready, or Ctrl-C / SIGTERM while waiting
+            if self.popen.poll() is None:
                 self.popen.kill()
-                raise RuntimeError(f"the recorder was not ready within {ready_timeout_s} s")
-            time.sleep(0.02)
+            self.popen.wait()
+            raise
         self.report: dict | None = None
 
     def _stderr_tail(self, lines: int = 6) -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 from pathlib import Path
 
@@ -161,6 +162,18 @@ def node_table(reports: dict) -> str:
 
 
 def run(args) -> int:
+    from robot_emu.launcher import StopSignals
+    with StopSignals() as stop:
+        try:
+            return _launch(args, stop)
+        except KeyboardInterrupt:
+            # before any node started: nothing to stop, nothing to report
+            print(f"interrupted ({stop.name or 'SIGINT'}) before any node started",
+                  file=sys.stderr)
+            return stop.exit_status or 130
+
+
+def _launch(args, stop) -> int:
     from robot_emu.launcher import Launcher, preflight, select_nodes
     config = run_config_from_args(args)
     names = select_nodes(args.only, args.without)
@@ -189,14 +202,19 @@ def run(args) -> int:
         reason = getattr(config, "_reason", "")
         config = prepare(config)   # once: the recorder attaches what the nodes run
         config._reason = reason
+        stop.defer()
         try:
-            recorder = RecorderProcess(config, args.record, out / "logs")
+            recorder = RecorderProcess(config, args.record, out / "logs", stop=stop)
         except RuntimeError as exc:
+            if stop.requested:
+                print(f"interrupted ({stop.name}) before any node started", file=sys.stderr)
+                return stop.exit_status
             raise ConfigError(f"--record {args.record}: {exc}") from exc
         print(f"  recording both buses to {args.record}", file=sys.stderr)
-    launcher = Launcher(config, names, run_dir=out / "logs")
+    # from here on Ctrl-C and SIGTERM are requests: every node stops and reports
+    stop.defer()
+    launcher = Launcher(config, names, run_dir=out / "logs", stop=stop)
     tty = sys.stderr.isatty()
-    last = {"t": 0.0}
 
     def on_line(name: str, msg: dict) -> None:
         if args.quiet:
@@ -222,7 +240,8 @@ def run(args) -> int:
         print(file=sys.stderr)
     import json
     (out / "reports.json").write_text(json.dumps(result.reports, indent=1, default=str))
-    print(node_table(result.reports))
+    table = node_table(result.reports)
+    print(table)
     controller = result.reports.get("robot-controller")
     if controller and controller.get("bus_load") is not None:
         print(f"robot bus load {controller['bus_load'] * 100:.1f} % of the {config.period_s * 1e3:g} ms "
@@ -240,10 +259,20 @@ def run(args) -> int:
             print(f"trace: {out / 'trace.npz'}")
         except (OSError, KeyError, ValueError) as exc:
             print(f"(no merged trace: {exc})", file=sys.stderr)
-    (out / "summary.txt").write_text(node_table(result.reports) + "\n" + summary_text + "\n")
+    (out / "summary.txt").write_text(table + "\n" + summary_text + "\n")
     if result.interrupted:
-        print("interrupted: every node stopped", file=sys.stderr)
-        return 130
+        for name in names:
+            if name not in result.exit_codes:
+                print(f"warning: {name} was not started", file=sys.stderr)
+            elif name not in result.reports:
+                print(f"warning: {name} sent no report (exit status "
+                      f"{result.exit_codes[name]}); its log: "
+                      f"{out / 'logs' / f'{name}.stderr.log'}", file=sys.stderr)
+        if stop.signum in (None, signal.SIGINT):
+            print("interrupted: every node stopped", file=sys.stderr)
+        else:
+            print(f"stopped by {stop.name}: every node stopped", file=sys.stderr)
+        return stop.exit_status or 130
     if recorder is not None and recorder.report is None:
         result.failures.append(f"recorder: {record_summary}")
     if result.failures:

@@ -1,0 +1,112 @@
+"""How runs end when somebody stops them: SIGTERM is a Ctrl-C for `launch`:
+every node reports, and it exits 143."""
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+from robot_emu.wiring import NODE_NAMES
+
+ROOT = Path(__file__).resolve().parents[1]
+JOINTS = [n for n in NODE_NAMES if n.startswith("joint-")]
+
+
+def free_port() -> int:
+    return random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
+
+
+def processes_mentioning(text: str) -> list[int]:
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids
+
+
+class Background:
+    """A robot-emu command in the background; stdout and stderr read as they come."""
+
+    def __init__(self, *args, **popen):
+        self.proc = subprocess.Popen([sys.executable, "-m", "robot_emu", *map(str, args)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     cwd=ROOT, **popen)
+        self.out: list[str] = []
+        self.err: list[str] = []
+        self._threads = [threading.Thread(target=self._pump, args=(s, lines), daemon=True)
+                         for s, lines in ((self.proc.stdout, self.out), (self.proc.stderr, self.err))]
+        for t in self._threads:
+            t.start()
+
+    @staticmethod
+    def _pump(stream, lines):
+        for line in stream:
+            lines.append(line)
+
+    @property
+    def stderr(self) -> str:
+        return "".join(self.err)
+
+    @property
+    def stdout(self) -> str:
+        return "".join(self.out)
+
+    def wait_for(self, predicate, what: str, timeout_s: float = 180):
+        deadline = time.monotonic() + timeout_s
+        while not predicate():
+            assert self.proc.poll() is None, f"exited {self.proc.returncode}:\n{self.stderr}"
+            assert time.monotonic() < deadline, f"no {what}:\n{self.stderr}"
+            time.sleep(0.05)
+
+    def wait_for_cycles(self, at_least: int = 50, timeout_s: float = 180):
+        def cycles():
+            seen = [int(line.split()[1].split("/")[0]) for line in self.err
+                    if line.startswith("cycle ")]
+            return seen and seen[-1] >= at_least
+        self.wait_for(cycles, f"progress to cycle {at_least}", timeout_s)
+
+    def finish(self, timeout_s: float = 60) -> int:
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            raise
+        for t in self._threads:
+            t.join(timeout=10)
+        return self.proc.returncode
+
+
+def launch_hold(out: Path, *extra, **popen) -> Background:
+    return Background("launch", "--interface", "udp_multicast", "--port", free_port(), "--hold",
+                      "--out", out, *extra, **popen)
+
+
+def test_sigterm_stops_a_launch_like_ctrl_c_every_node_reports_and_it_exits_143(tmp_path):
+    out = tmp_path / "run"
+    run = launch_hold(out)
+    try:
+        run.wait_for_cycles()
+        run.proc.send_signal(signal.SIGTERM)       # the launcher only, as a service manager does
+        code = run.finish()
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+    assert code == 143, run.stderr
+    assert "stopped by SIGTERM: every node stopped" in run.stderr
+    assert run.stdout.startswith("node ") and all(n in run.stdout for n in NODE_NAMES), run.stdout
+    reports = json.loads((out / "reports.json").read_text())
+    assert set(reports) == set(NODE_NAMES), run.stderr
+    assert all(r["cycles"] > 0 for r in reports.values())
+    summary = (out / "summary.txt").read_text()
+    assert all(n in summary for n in NODE_NAMES)
+    assert processes_mentioning(str(out)) == []
