@@ -1,5 +1,6 @@
-"""How runs end when somebody stops them: SIGTERM is a Ctrl-C for `launch`:
-every node reports, and it exits 143."""
+"""How runs end when somebody stops them: SIGTERM is a Ctrl-C for `launch`
+(every node reports, exit 143), and a lone `robot-emu node` says what it waits
+for and stops cleanly."""
 import json
 import os
 import random
@@ -10,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
 
 from robot_emu.wiring import NODE_NAMES
 
@@ -110,3 +112,30 @@ def test_sigterm_stops_a_launch_like_ctrl_c_every_node_reports_and_it_exits_143(
     summary = (out / "summary.txt").read_text()
     assert all(n in summary for n in NODE_NAMES)
     assert processes_mentioning(str(out)) == []
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_lone_node_says_what_it_waits_for_and_a_signal_stops_it_with_a_report(sig):
+    port = free_port()
+    node = Background("node", "joint-3", "--interface", "udp_multicast", "--port", port)
+    try:
+        node.wait_for(lambda: any("Ctrl-C stops it" in line for line in node.err),
+                      "line saying what it waits for", timeout_s=120)
+        time.sleep(0.3)                       # in its loop by now
+        node.proc.send_signal(sig)
+        code = node.finish()
+    finally:
+        if node.proc.poll() is None:
+            node.proc.kill()
+    said = [line for line in node.err if "Ctrl-C stops it" in line]
+    assert len(said) == 1, node.stderr
+    line = said[0]
+    assert line.startswith("robot-emu node joint-3 on "), line
+    assert f"robot bus (udp_multicast group 239.74.163.2 port {port})" in line, line
+    assert f"plant bus (udp_multicast group 239.74.163.3 port {port + 1})" in line, line
+    assert "NMT, COMMAND, SDO_REQUEST from robot-controller (robot bus)" in line, line
+    assert "SENSORS from plant (plant bus)" in line, line
+    assert code == 0, node.stderr
+    report = json.loads(node.stdout)
+    assert report["node"] == "joint-3" and report["type"] == "report", report
+    assert report["exit_code"] == 0 and report["cycles"] == 0, report

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
-import time
 
 from robot_emu.commands.launch import add_run_arguments, run_config_from_args
+from robot_bus.transport import BusConfig
 from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, open_node_buses, \
     save_node_trace
 
@@ -31,29 +32,89 @@ def add_parser(subparsers) -> None:
     p.set_defaults(run=run)
 
 
+def waiting_line(name: str, subscriptions, bus: BusConfig) -> str:
+    """What a node started by itself waits for: its buses, the frames and who sends them."""
+    from robot_emu.launcher import frame_kind, node_list, sender_of
+    roles = [r for r in ("robot", "plant") if r in subscriptions]
+    shared = bus.robot.same_bus(bus.plant)
+    if shared:
+        where = f"robot and plant bus {_endpoint(bus.robot)}"
+    else:
+        where = ", ".join(f"{r} bus {_endpoint(bus.endpoint(r))}" for r in roles)
+    waits = []
+    for role in roles:
+        ids = subscriptions[role]
+        if ids is None:
+            waits.append(f"every frame on the {role} bus (first the heartbeats of joint-1..7 "
+                         f"and the plant, then their SDO answers and STATUS)")
+            continue
+        by_sender: dict[str, list[str]] = {}
+        for cob_id in ids:
+            kinds = by_sender.setdefault(sender_of(cob_id) or "anyone", [])
+            kind = frame_kind(cob_id) or f"0x{cob_id:03x}"
+            if kind not in kinds:
+                kinds.append(kind)
+        senders_of: dict[tuple, list[str]] = {}     # the seven joints send alike: one entry
+        for sender, kinds in by_sender.items():
+            senders_of.setdefault(tuple(kinds), []).append(sender)
+        for kinds, senders in senders_of.items():
+            waits.append(f"{', '.join(kinds)} from {node_list(senders)} ({role} bus)")
+    return f"robot-emu node {name} on {where}: waits for {'; '.join(waits)}; Ctrl-C stops it"
+
+
+def _endpoint(ep) -> str:
+    if ep.interface == "udp_multicast":
+        return f"(udp_multicast group {ep.channel} port {ep.port})"
+    return f"({ep.interface} {ep.channel})"
+
+
 def run(args) -> int:
     from robot_bus.node import run_node
-    if args.run_config:
-        with open(args.run_config) as f:
-            config = RunConfig.from_json(f.read())
-    else:
-        config = run_config_from_args(args)
+    # a stop asked for while the node is still being built: it reports, without running
+    stopped: list[str] = []
+    built_node: list = []
 
-    def emit(msg: dict) -> None:
-        if args.json:
-            sys.stdout.write(json.dumps(msg) + "\n")
-            sys.stdout.flush()
-        elif msg.get("type") == "progress":
-            print(f"cycle {msg['cycle']}  t {msg['t_s']:.3f} s  bus {msg['bus_load'] * 100:.1f} %",
-                  file=sys.stderr)
-        else:
-            print(json.dumps(msg), file=sys.stderr)
-
-    built = Built(config)
-    node = build_node(args.name, built, record=config.trace_dir is not None, progress=emit)
-    buses = open_node_buses(node, config.bus_config)
+    def early_stop(signum, _frame):
+        reason = f"signal {signal.Signals(signum).name}"
+        if built_node:
+            built_node[0].stop(reason)
+        elif not stopped:
+            stopped.append(reason)
+    previous = {sig: signal.signal(sig, early_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        code = run_node(node, buses)
+        if args.run_config:
+            with open(args.run_config) as f:
+                config = RunConfig.from_json(f.read())
+        else:
+            config = run_config_from_args(args)
+
+        def emit(msg: dict) -> None:
+            if args.json:
+                sys.stdout.write(json.dumps(msg) + "\n")
+                sys.stdout.flush()
+            elif msg.get("type") == "progress":
+                print(f"cycle {msg['cycle']}  t {msg['t_s']:.3f} s  "
+                      f"bus {msg['bus_load'] * 100:.1f} %", file=sys.stderr)
+            else:
+                print(json.dumps(msg), file=sys.stderr)
+
+        built = Built(config)
+        node = build_node(args.name, built, record=config.trace_dir is not None, progress=emit)
+        buses = open_node_buses(node, config.bus_config)
+        built_node.append(node)
+    except BaseException:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        raise
+    try:
+        print(waiting_line(args.name, node.subscriptions(), config.bus_config), file=sys.stderr,
+              flush=True)
+        if stopped:
+            node.stop(stopped[0])
+            node.failure = node.failure or f"stopped by {stopped[0]} before it ran"
+            code = node.exit_code
+        else:
+            code = run_node(node, buses)
     finally:
         for bus in set(buses.values()):
             bus.shutdown()
