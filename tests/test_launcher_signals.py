@@ -1,6 +1,6 @@
 """How runs end when somebody stops them: SIGTERM is a Ctrl-C for `launch`
-(every node reports, exit 143), and a lone `robot-emu node` says what it waits
-for and stops cleanly."""
+(every node reports, exit 143), a lone `robot-emu node` says what it waits for
+and stops cleanly, and the recorder attaches the nodes' fault records."""
 import json
 import os
 import random
@@ -11,8 +11,11 @@ import threading
 import time
 from pathlib import Path
 
+import can
 import pytest
 
+from robot_bus.capture.recorder import directory_attachments
+from robot_bus.transport import bus_config, open_bus
 from robot_emu.wiring import NODE_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -139,3 +142,48 @@ def test_a_lone_node_says_what_it_waits_for_and_a_signal_stops_it_with_a_report(
     report = json.loads(node.stdout)
     assert report["node"] == "joint-3" and report["type"] == "report", report
     assert report["exit_code"] == 0 and report["cycles"] == 0, report
+
+
+# --- fault records --------------------------------------------------------------------
+
+def test_the_recorder_attaches_the_fault_records_of_its_attach_dir_when_it_stops(tmp_path):
+    from mcap.reader import make_reader
+    port = free_port()
+    faults = tmp_path / "faults"
+    faults.mkdir()
+    capture = tmp_path / "r.mcap"
+    ready = tmp_path / "r.ready"
+    rec = Background("record", capture, "--interface", "udp_multicast", "--port", port,
+                     "--buses", "robot", "--ready-file", ready, "--json",
+                     "--attach-dir", faults)
+    bus = None
+    try:
+        rec.wait_for(ready.exists, "ready file", timeout_s=120)
+        bus = open_bus(bus_config("udp_multicast", robot_port=port, environ={}).robot)
+        for k in range(20):
+            bus.send(can.Message(arbitration_id=0x080, data=k.to_bytes(4, "little"),
+                                 is_extended_id=False, is_fd=True, bitrate_switch=True))
+        # a node faults while the recording runs and writes its record
+        record = b"# joint-3 fault: sensors (plant) fell silent\nt_ns,cycle\n1,2\n3,4\n"
+        (faults / "joint-3.csv").write_bytes(record)
+        (faults / "joint-3.txt").write_text("not a record")
+        os.utime(faults / "joint-3.csv", ns=(1_700_000_000_123_456_789,) * 2)
+        time.sleep(0.5)
+        rec.proc.send_signal(signal.SIGINT)
+        code = rec.finish()
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        if rec.proc.poll() is None:
+            rec.proc.kill()
+    assert code == 0, rec.stderr
+    report = json.loads(rec.out[-1])
+    assert report["attached"] == ["fault_record/joint-3.csv"], report
+    assert report["frames"] == {"robot_bus": 20}, report
+    with capture.open("rb") as f:
+        attachments = {a.name: a for a in make_reader(f).iter_attachments()}
+    a = attachments["fault_record/joint-3.csv"]
+    assert (a.media_type, a.data, a.log_time) == ("text/csv", record, 1_700_000_000_123_456_789)
+    assert not any(n.endswith(".txt") for n in attachments), list(attachments)
+    assert "attached fault_record/joint-3.csv" in rec.stderr
+    assert directory_attachments(tmp_path / "missing") == []

@@ -289,6 +289,29 @@ def capture_attachments(run_config_json: str | None = None) -> list[Attachment]:
     return out
 
 
+FAULT_RECORD_PREFIX = "fault_record/"
+
+
+def directory_attachments(directory: str | os.PathLike, *, pattern: str = "*.csv",
+                          prefix: str = FAULT_RECORD_PREFIX,
+                          media_type: str = "text/csv") -> list[Attachment]:
+    """Every file matching ``pattern`` in ``directory`` as ``<prefix><file name>``, logged at
+    its modification time (the nodes' fault records, written when each node faulted)."""
+    from pathlib import Path
+    out = []
+    d = Path(directory)
+    if not d.is_dir():
+        return out
+    for path in sorted(d.glob(pattern)):
+        try:
+            data = path.read_bytes()
+            mtime_ns = path.stat().st_mtime_ns
+        except OSError:
+            continue     # removed while we looked: not ours to attach
+        out.append(Attachment(prefix + path.name, media_type, data, log_time_ns=mtime_ns))
+    return out
+
+
 @dataclass
 class RecorderReport:
     frames: dict[str, int] = field(default_factory=dict)      # per capture channel
@@ -297,6 +320,7 @@ class RecorderReport:
     duration_s: float = 0.0
     files: list = field(default_factory=list)
     stopped_by: str = ""
+    attached: list = field(default_factory=list)              # attachments added at the end
 
     @property
     def total_frames(self) -> int:
@@ -313,17 +337,20 @@ class RecorderReport:
         drops = ", ".join(f"{n} {c}" for n, c in self.drops.items())
         rate = self.total_frames / self.duration_s if self.duration_s > 0 else 0.0
         files = ", ".join(str(f) for f in self.files)
+        attached = f"; attached {', '.join(self.attached)}" if self.attached else ""
         return (f"recorded {self.total_frames} frames in {self.duration_s:.2f} s "
                 f"({rate:.0f} frames/s; {per}); interface drops: {drops or 'none'}; "
-                f"rejected {self.rejected}; {files}")
+                f"rejected {self.rejected}; {files}{attached}")
 
 
 class Recorder:
     """Drain sources into a CaptureWriter until stopped (signal, time, frame count)."""
 
     def __init__(self, sources: Sequence, writer: CaptureWriter, *, decoder=None,
-                 stats_interval_s: float = STATS_INTERVAL_S):
+                 stats_interval_s: float = STATS_INTERVAL_S,
+                 final_attachments: Callable[[], Sequence[Attachment]] | None = None):
         self.sources = list(sources)
+        self.final_attachments = final_attachments   # read at the end, into the last file
         self.writer = writer
         self.decoder = decoder
         self.stats_interval_s = stats_interval_s
@@ -430,6 +457,10 @@ class Recorder:
             for topic, type_name, t_ns, msg in self.decoder.finish():
                 self.writer.write_message(topic, type_name, t_ns, msg)
         self._write_stats(time.time_ns())
+        if self.final_attachments is not None:
+            for a in self.final_attachments():
+                self.writer.add_attachment(a)
+                self.report.attached.append(a.name)
         self.report.files = self.writer.close({META_RECORDER: self.report.to_metadata()})
         for s in self.sources:
             s.close()

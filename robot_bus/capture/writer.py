@@ -46,6 +46,7 @@ class Attachment:
     name: str
     media_type: str
     data: bytes
+    log_time_ns: int | None = None     # None: when it is written
 
 
 @dataclass
@@ -224,9 +225,22 @@ class CaptureWriter:
         for name, values in self.metadata.items():
             w.add_metadata(name, values)
         for a in self.attachments:
-            w.add_attachment(create_time=now_ns, log_time=now_ns, name=a.name,
-                             media_type=a.media_type, data=a.data)
+            self._write_attachment(a, now_ns)
         self._header_bytes = self._stream.tell()   # rotation size counts what comes after
+
+    def _write_attachment(self, a: Attachment, now_ns: int) -> None:
+        log_ns = a.log_time_ns if a.log_time_ns is not None else now_ns
+        self._writer.add_attachment(create_time=now_ns, log_time=log_ns, name=a.name,
+                                    media_type=a.media_type, data=a.data)
+
+    def add_attachment(self, attachment: Attachment, *, every_file: bool = False) -> None:
+        """An attachment into the current file (and, ``every_file``, into later rotated ones);
+        for what is known only at the end, such as the nodes' fault records."""
+        if self._closed:
+            raise CaptureError(f"{self.path}: closed; nothing can be attached any more")
+        if every_file:
+            self.attachments.append(attachment)
+        self._write_attachment(attachment, time.time_ns())
 
     def _schema(self, type_name: str, text: str) -> int:
         sid = self._schemas.get(type_name)

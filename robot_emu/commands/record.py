@@ -15,7 +15,7 @@ from pathlib import Path
 
 from robot_bus.capture import CaptureError
 from robot_bus.capture.recorder import (Recorder, capture_attachments, capture_metadata,
-                                        open_sources)
+                                        directory_attachments, open_sources)
 from robot_bus.capture.writer import (DEFAULT_CHUNK_SIZE_BYTES, DEFAULT_FLUSH_INTERVAL_S,
                                       COMPRESSIONS, CaptureWriter)
 from robot_bus.transport import bus_config
@@ -64,6 +64,11 @@ def add_parser(subparsers) -> None:
     f.add_argument("--no-decode", action="store_true",
                    help="raw frames only (no joint states, set-points, bus statistics)")
     f.add_argument("--force", action="store_true", help="overwrite OUT.mcap if it exists")
+    f.add_argument("--attach-dir", metavar="DIR",
+                   help="when the recording ends, attach every *.csv in DIR as "
+                        "fault_record/<name>.csv (text/csv, logged at the file's modification "
+                        "time): the fault records the nodes write when they fault; "
+                        "`launch --record` passes its OUT/faults")
     o = p.add_argument_group("output")
     o.add_argument("--ready-file", metavar="PATH",
                    help="create PATH once the buses are open (the launcher waits for it)")
@@ -87,6 +92,8 @@ def run(args) -> int:
     for name in ("duration_s", "max_frames", "chunk_size_kib", "flush_interval_s",
                  "rotate_size_mib", "rotate_time_s", "receive_buffer_kib"):
         _positive("--" + name.replace("_", "-"), getattr(args, name), "")
+    if args.attach_dir and Path(args.attach_dir).exists() and not Path(args.attach_dir).is_dir():
+        raise ConfigError(f"--attach-dir {args.attach_dir}: not a directory")
     roles = [r.strip() for r in args.buses.split(",") if r.strip()]
     if not roles or any(r not in ("robot", "plant") for r in roles):
         raise ConfigError(f"--buses {args.buses!r}: use robot, plant or robot,plant")
@@ -127,7 +134,8 @@ def run(args) -> int:
         compression=args.compression,
         max_bytes=int(args.rotate_size_mib * 2**20) if args.rotate_size_mib else None,
         max_duration_s=args.rotate_time_s)
-    recorder = Recorder(sources, writer, decoder=decoder)
+    final = (lambda: directory_attachments(args.attach_dir)) if args.attach_dir else None
+    recorder = Recorder(sources, writer, decoder=decoder, final_attachments=final)
     recorder.install_signal_handlers()
     names = ", ".join(f"{s.name} ({s.role}: {bus.endpoint(s.role).describe()})" for s in sources)
     print(f"robot-emu record: {names} -> {out}"
@@ -156,7 +164,8 @@ def run(args) -> int:
         print(json.dumps({"type": "report", "frames": report.frames, "drops": report.drops,
                           "rejected": report.rejected, "duration_s": report.duration_s,
                           "files": [str(f) for f in report.files],
-                          "stopped_by": report.stopped_by}), flush=True)
+                          "stopped_by": report.stopped_by, "attached": report.attached}),
+              flush=True)
     if any(report.drops.values()):
         print("warning: the interface dropped frames (socket receive queue overflow); "
               "the capture is incomplete where the counts say", file=sys.stderr)
