@@ -486,7 +486,8 @@ class RecorderProcess:
 
     def __init__(self, config: RunConfig, out: str | Path, run_dir: str | Path, *,
                  python: str = sys.executable, extra_args: Sequence[str] = (),
-                 ready_timeout_s: float | None = None, stop: StopSignals | None = None):
+                 ready_timeout_s: float | None = None, attach_dir: str | Path | None = None,
+                 stop: StopSignals | None = None):
         self.out = Path(out)
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -495,9 +496,11 @@ class RecorderProcess:
         ready = self.run_dir / "recorder.ready"
         ready.unlink(missing_ok=True)
         self.stderr_path = self.run_dir / "recorder.stderr.log"
+        # the nodes' fault records go into the capture at its end
+        attach = ["--attach-dir", str(attach_dir)] if attach_dir is not None else []
         self.popen = subprocess.Popen(
             [python, "-m", "robot_emu", "record", str(self.out), "--run-config", str(config_path),
-             "--ready-file", str(ready), "--json", "--quiet", "--force", *extra_args],
+             "--ready-file", str(ready), "--json", "--quiet", "--force", *attach, *extra_args],
             stdout=subprocess.PIPE, stderr=self.stderr_path.open("wb"), stdin=subprocess.DEVNULL,
             preexec_fn=_die_with_parent)
         # a slow target (the QEMU guest) takes tens of seconds to import Python packages

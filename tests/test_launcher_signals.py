@@ -1,6 +1,7 @@
 """How runs end when somebody stops them: SIGTERM is a Ctrl-C for `launch`
 (every node reports, exit 143), a lone `robot-emu node` says what it waits for
-and stops cleanly, and the recorder attaches the nodes' fault records."""
+and stops cleanly, and the nodes' fault records reach the summary and the
+capture."""
 import json
 import os
 import random
@@ -16,6 +17,7 @@ import pytest
 
 from robot_bus.capture.recorder import directory_attachments
 from robot_bus.transport import bus_config, open_bus
+from robot_emu.commands.launch import _clear_fault_dir, fault_record_lines
 from robot_emu.wiring import NODE_NAMES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -145,6 +147,24 @@ def test_a_lone_node_says_what_it_waits_for_and_a_signal_stops_it_with_a_report(
 
 
 # --- fault records --------------------------------------------------------------------
+
+def test_launch_lists_each_fault_record_and_clears_those_of_an_earlier_run(tmp_path):
+    out = tmp_path / "launch"
+    faults = out / "faults"
+    faults.mkdir(parents=True)
+    (faults / "joint-2.csv").write_text("old\n")
+    (faults / "notes.txt").write_text("kept\n")
+    _clear_fault_dir(faults)
+    assert sorted(p.name for p in faults.iterdir()) == ["notes.txt"]
+    (faults / "joint-3.csv").write_text("t_ns\n1\n")
+    reports = {"joint-3": {"fault_record": str((faults / "joint-3.csv").resolve()),
+                           "failure": "sensors (plant) fell silent"},
+               "joint-4": {"fault_record": None, "failure": None},
+               "plant": {"fault_record": "/elsewhere/plant.csv", "failure": None}}
+    assert fault_record_lines(reports, out) == [       # in NODE_NAMES order
+        "fault record: /elsewhere/plant.csv (plant: no failure named)",
+        f"fault record: {faults / 'joint-3.csv'} (joint-3: sensors (plant) fell silent)"]
+
 
 def test_the_recorder_attaches_the_fault_records_of_its_attach_dir_when_it_stops(tmp_path):
     from mcap.reader import make_reader

@@ -68,7 +68,7 @@ def run_config_from_args(args) -> RunConfig:
     for flag, value, most in (("--timeout-ms", getattr(args, "timeout_ms", None), 86400e3),
                               ("--startup-timeout-s", getattr(args, "startup_timeout_s", None), 86400)):
         if value is not None and not (math.isfinite(value) and 0 < value <= most):
-            raise ConfigError(f"{flag} {value}: must be > 0 and at most one day ({most:g})")
+            raise ConfigError(f"{flag} {value}: must be > 0 and at most one day ({most:.0f})")
     port = getattr(args, "port", None)
     if port is not None and not 1 <= port <= 65534:
         raise ConfigError(f"--port {port}: must be a UDP port 1..65534 (the plant bus uses "
@@ -161,6 +161,29 @@ def node_table(reports: dict) -> str:
     return "\n".join(lines)
 
 
+def fault_record_lines(reports: dict, out: Path) -> list[str]:
+    """One line per node that wrote a fault record: where it is and what the fault was."""
+    lines = []
+    for name in NODE_NAMES:
+        r = reports.get(name) or {}
+        record = r.get("fault_record")
+        if not record:
+            continue
+        shown = out / "faults" / Path(record).name
+        if not (shown.exists() and shown.resolve() == Path(record).resolve()):
+            shown = Path(record)
+        why = r.get("failure") or r.get("fault") or "no failure named"
+        lines.append(f"fault record: {shown} ({name}: {why})")
+    return lines
+
+
+def _clear_fault_dir(fault_dir: Path) -> None:
+    """An earlier run's records must not pass for this run's."""
+    fault_dir.mkdir(parents=True, exist_ok=True)
+    for old in fault_dir.glob("*.csv"):
+        old.unlink()
+
+
 def run(args) -> int:
     from robot_emu.launcher import StopSignals
     with StopSignals() as stop:
@@ -180,6 +203,8 @@ def _launch(args, stop) -> int:
     out = Path(args.out)
     # a --hold run has no end: its nodes do not record (their records would grow for ever)
     config.trace_dir = None if config.hold_forever else str(out.resolve() / "nodes")
+    fault_dir = out.resolve() / "faults"
+    config.fault_dir = str(fault_dir)
     bus = config.bus_config
     print(f"robot-emu launch: {len(names)} nodes ({', '.join(names)})\n"
           f"  {bus.describe()} ({getattr(config, '_reason', '')})\n"
@@ -195,6 +220,7 @@ def _launch(args, stop) -> int:
     # before any process starts: another run on these buses, or a bus that cannot work
     for note in preflight(bus, names):
         print(f"  {note}", file=sys.stderr)
+    _clear_fault_dir(fault_dir)
     recorder = None
     if args.record:
         from robot_emu.launcher import RecorderProcess
@@ -204,7 +230,8 @@ def _launch(args, stop) -> int:
         config._reason = reason
         stop.defer()
         try:
-            recorder = RecorderProcess(config, args.record, out / "logs", stop=stop)
+            recorder = RecorderProcess(config, args.record, out / "logs", attach_dir=fault_dir,
+                                       stop=stop)
         except RuntimeError as exc:
             if stop.requested:
                 print(f"interrupted ({stop.name}) before any node started", file=sys.stderr)
@@ -241,7 +268,10 @@ def _launch(args, stop) -> int:
     import json
     (out / "reports.json").write_text(json.dumps(result.reports, indent=1, default=str))
     table = node_table(result.reports)
+    faults = fault_record_lines(result.reports, out)
     print(table)
+    for line in faults:
+        print(line)
     controller = result.reports.get("robot-controller")
     if controller and controller.get("bus_load") is not None:
         print(f"robot bus load {controller['bus_load'] * 100:.1f} % of the {config.period_s * 1e3:g} ms "
@@ -259,7 +289,7 @@ def _launch(args, stop) -> int:
             print(f"trace: {out / 'trace.npz'}")
         except (OSError, KeyError, ValueError) as exc:
             print(f"(no merged trace: {exc})", file=sys.stderr)
-    (out / "summary.txt").write_text(table + "\n" + summary_text + "\n")
+    (out / "summary.txt").write_text("\n".join([table, *faults, summary_text]) + "\n")
     if result.interrupted:
         for name in names:
             if name not in result.exit_codes:
