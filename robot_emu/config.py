@@ -70,7 +70,7 @@ def read_text(path: str | Path, what: str) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{what} {path} is not UTF-8 text (byte {data[exc.start]:#04x} at offset "
-                          f"{exc.start}); expected a YAML text file, not a binary one") from exc
+                          f"{exc.start}); expected a text file, not a binary one") from exc
 
 
 def parse_yaml(text: str, what: str, path: str | Path) -> Any:
