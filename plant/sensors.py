@@ -76,6 +76,9 @@ class SensorModel:
             )
         )
         self._noisy = any(bool(np.any(s > 0)) for s in self._std)
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+            # numpy would raise a bare ValueError/TypeError
+            raise PlantError(f"seed must be None or an integer >= 0, got {seed!r}")
         self.rng = np.random.default_rng(seed)
 
     def read(self, state: "PlantState") -> Sensors:
