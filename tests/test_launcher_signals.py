@@ -119,6 +119,38 @@ def test_sigterm_stops_a_launch_like_ctrl_c_every_node_reports_and_it_exits_143(
     assert processes_mentioning(str(out)) == []
 
 
+def test_json_lines_into_a_pipe_nobody_reads_go_nowhere_instead_of_raising():
+    from robot_emu.commands.node import json_lines
+    r, w = os.pipe()
+    os.close(r)                                  # the launcher is gone
+    with os.fdopen(w, "w") as stream:
+        write = json_lines(stream)
+        write({"type": "progress", "cycle": 1})  # EPIPE, swallowed
+        write({"type": "report"})
+        stream.write("x" * 100_000)              # the descriptor now leads to /dev/null
+        stream.flush()
+
+
+def test_when_the_launcher_is_killed_every_node_still_stops(tmp_path):
+    """SIGKILL leaves no report, but PR_SET_PDEATHSIG stops the nodes: even the controller,
+    whose last progress line goes into a pipe nobody reads any more."""
+    out = tmp_path / "run"
+    run = launch_hold(out)
+    try:
+        run.wait_for_cycles()
+        assert len(processes_mentioning(str(out))) == 10     # the launcher and nine nodes
+        run.proc.kill()
+        run.finish()
+        deadline = time.monotonic() + 30
+        while processes_mentioning(str(out)) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = processes_mentioning(str(out))
+        assert left == [], [Path(f"/proc/{pid}/cmdline").read_bytes() for pid in left]
+    finally:
+        for pid in processes_mentioning(str(out)):
+            os.kill(pid, signal.SIGKILL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_lone_node_says_what_it_waits_for_and_a_signal_stops_it_with_a_report(sig):
     port = free_port()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 
@@ -68,6 +69,33 @@ def _endpoint(ep) -> str:
     return f"({ep.interface} {ep.channel})"
 
 
+def json_lines(stream):
+    """A writer of JSON lines to ``stream`` (the launcher's pipe).
+
+    When nobody reads any more (the launcher was killed), the lines go nowhere
+    instead of raising: the controller writes progress while it stops, from a
+    signal handler, and an exception there would cost the node its stop.
+    """
+    dead = False
+
+    def write(msg: dict) -> None:
+        nonlocal dead
+        if dead:
+            return
+        try:
+            stream.write(json.dumps(msg, default=str) + "\n")
+            stream.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            dead = True
+            try:    # what is still buffered must not fail again at exit (Python's SIGPIPE note)
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, stream.fileno())
+                os.close(devnull)
+            except (OSError, ValueError):
+                pass
+    return write
+
+
 def run(args) -> int:
     from robot_bus.node import run_node
     # a stop asked for while the node is still being built: it reports, without running
@@ -88,10 +116,11 @@ def run(args) -> int:
         else:
             config = run_config_from_args(args)
 
+        write_line = json_lines(sys.stdout)
+
         def emit(msg: dict) -> None:
             if args.json:
-                sys.stdout.write(json.dumps(msg) + "\n")
-                sys.stdout.flush()
+                write_line(msg)
             elif msg.get("type") == "progress":
                 print(f"cycle {msg['cycle']}  t {msg['t_s']:.3f} s  "
                       f"bus {msg['bus_load'] * 100:.1f} %", file=sys.stderr)
