@@ -1,6 +1,6 @@
 """The joint DSP node: one axis, the C law (eq. 6) between the bus and the plant.
 
-Per cycle k (DESIGN.md section 3): on SENSORS(k) from the plant and COMMAND(k)
+Per cycle k: on SENSORS(k) from the plant and COMMAND(k)
 from the robot controller, whichever comes last, run the law once and send
 MOTOR_TORQUE(k) (plant bus) then STATUS(k) (robot bus).  Lockstep waits for
 both; real time waits at most ``command_grace_s`` after SENSORS(k) and then
@@ -10,10 +10,18 @@ Safe states (docs/protocol.md "Safe states and faults"):
 
 - HOLD: the law keeps running on fresh sensors with the set-point frozen at
   the last valid COMMAND (and its gravity feed-forward).  Entered on
-  COMMAND mode HOLD, a COMMAND timeout, or a set-point outside the limits.
+  COMMAND mode HOLD or when the robot controller falls silent.
 - BRAKED: no torque, MOTOR_TORQUE carries the brake request.  Entered when the
-  sensors fall silent, on repeated invalid sensor input, before gains are
-  committed, or with the axis disabled in COMMAND.
+  sensors fall silent while the controller is alive, or on repeated invalid
+  or implausible sensor input.  PRE_OPERATIONAL (before gains, axis disabled)
+  and STOPPED (NMT STOP, Ctrl-C) brake too; STOPPED stays until NMT START.
+
+Nothing from the bus is taken on trust: a COMMAND for a cycle far ahead, a
+second, different COMMAND for one cycle, a set-point outside the limits or
+further from the last one than the axis's peak velocity allows, a SENSORS
+frame whose cycle leaps ahead of the clock, or a reading outside the joint's
+range is counted, reported (rate-limited EMCY) and not used; the cycle runs
+on the last valid set-point.
 
 Gains arrive through the SDO object dictionary (``protocol.JOINT_OBJECTS``):
 staged in 0x2000, applied only by a commit (0x2001) that passes
@@ -25,13 +33,27 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from joint_dsp.errors import JointDspError
 from joint_dsp.gains import JointGains, JointPlantLinear, validate_gains
 from joint_dsp.kernel import (FLAG_INVALID_INPUT, FrictionCompensation, JointLaw, LawConfig)
 from robot_bus import protocol as p
-from robot_bus.node import Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, Node
 
 INVALID_INPUT_CYCLES_TO_BRAKE = 3
+# COMMAND(k) normally arrives one cycle ahead of SENSORS(k); more lead is a foreign sender
+MAX_COMMAND_LEAD_CYCLES = 2
+MAX_PENDING_COMMANDS = 4
+# how far the first set-point after a start may lie from the measured link position,
+# beyond one cycle's travel at peak velocity (a master starting from a stale readout)
+FIRST_SETPOINT_ALLOWANCE_RAD = 5e-3
+# a reading beyond the position limits by more than this is no reading (the hard stops)
+SENSOR_POSITION_MARGIN_RAD = 0.1
+MIN_HEARTBEAT_PERIOD_MS = 10
+# objects that change what the axis does: written only while it is not driven
+SAFETY_OBJECTS = frozenset({"motor_torque_limit_nm", "position_min_rad", "position_max_rad",
+                            "control_mode"})
 
 _S = p.JointState
 # The joint's state machine: the only transitions it may take (docs/protocol.md).
@@ -55,6 +77,7 @@ class JointNodeConfig:
     stiffness_nm_per_rad: float
     motor_torque_rating_nm: float          # the drive's limit; SDO may only lower it
     position_limits_rad: tuple[float, float]
+    max_velocity_rad_per_s: float = math.radians(180.0)   # bounds a set-point's step per cycle
     plant_linear: JointPlantLinear | None = None   # for gain validation; None: kernel checks only
     variant: str = "fixed"
     period_s: float = 1e-3
@@ -64,7 +87,7 @@ class JointNodeConfig:
     pacing: str = "lockstep"
     timeout_s: float = 0.25                # silence of COMMAND / SENSORS that is a fault
     command_grace_s: float = 4e-4          # real time: wait this long for COMMAND(k)
-    heartbeat_period_s: float = 0.1
+    heartbeat_period_s: float = DEFAULT_HEARTBEAT_PERIOD_S
     exit_on_stop: bool = True
 
     def to_dict(self) -> dict:
@@ -84,7 +107,14 @@ class JointNodeConfig:
         return cls(**d)
 
 
+_REFUSED = object()   # a pending cycle whose COMMAND was refused: run it on the held set-point
+
+
 class JointDspNode(Node):
+    fault_record_columns = ("cycle", "t_ns", "state", "flags", "q1_rad", "q2_rad", "tau_nm",
+                            "q2d_rad", "gravity_nm", "tau_m_nm", "q1_dot_rad_per_s",
+                            "tau_dot_nm_per_s", "on_time")
+
     def __init__(self, config: JointNodeConfig, record: bool = False):
         super().__init__(heartbeat_period_s=config.heartbeat_period_s)
         if not 1 <= config.axis <= p.N_AXES:
@@ -94,20 +124,20 @@ class JointDspNode(Node):
         self.node_id = config.axis
         self.name = f"joint-{config.axis}"
         self.state = p.JointState.PRE_OPERATIONAL
-        self._staged = {"kp_nm_per_rad": math.nan, "kd_nms_per_rad": math.nan,
-                        "kt_nm_per_rad": math.nan, "ks_nms_per_rad": math.nan}
-        self.gains: JointGains | None = None
         self.control_mode = p.CONTROL_MODE_STATE_FEEDBACK
-        self.torque_limit_nm = config.motor_torque_rating_nm
-        self.position_min_rad, self.position_max_rad = config.position_limits_rad
-        self.law: JointLaw | None = None
-        self._pending_config: LawConfig | None = None
+        self._reset_parameters()
+        self._period_ns = int(round(config.period_s * 1e9))
+        self._max_step_rad = config.max_velocity_rad_per_s * config.period_s
+        lo, hi = config.position_limits_rad
+        self._sensor_range_rad = (lo - SENSOR_POSITION_MARGIN_RAD, hi + SENSOR_POSITION_MARGIN_RAD)
         self._started = False                  # NMT START seen
-        self._commands: dict[int, p.Command] = {}   # cycle16 -> command not yet used
+        self._commands: dict = {}              # cycle16 -> (Command, payload) or _REFUSED
         self._sensors: p.SensorsFrame | None = None  # waiting for its COMMAND
         self._sensors_at_ns = 0
         self._last_sensor_cycle: int | None = None   # cycle16 of the last SENSORS used
+        self._last_sensors_data: bytes | None = None
         self._held: tuple[float, float] | None = None   # (q2d, g) of the last valid command
+        self._held_cycle = 0
         self._last_command_ns: int | None = None
         self._last_sensors_ns: int | None = None
         self._invalid_inputs = 0
@@ -117,6 +147,17 @@ class JointDspNode(Node):
             "cycle", "q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm",
             "tau_m_nm", "q1d_rad", "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s", "flags",
             "state")}
+
+    def _reset_parameters(self) -> None:
+        """The object dictionary's application part as at power-on (NMT reset node)."""
+        self._staged = {"kp_nm_per_rad": math.nan, "kd_nms_per_rad": math.nan,
+                        "kt_nm_per_rad": math.nan, "ks_nms_per_rad": math.nan}
+        self.gains: JointGains | None = None
+        self.law: JointLaw | None = None
+        self._pending_config: LawConfig | None = None
+        self.control_mode = p.CONTROL_MODE_STATE_FEEDBACK
+        self.torque_limit_nm = self.config.motor_torque_rating_nm
+        self.position_min_rad, self.position_max_rad = self.config.position_limits_rad
 
     # --- bus wiring ------------------------------------------------------------------
     def subscriptions(self):
@@ -129,7 +170,6 @@ class JointDspNode(Node):
             wait = (self.config.command_grace_s if self.config.pacing == "realtime"
                     else self.config.timeout_s)
             deadlines.append(self._sensors_at_ns + int(wait * 1e9))
-        timeout_ns = int(self.config.timeout_s * 1e9)
         if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD):
             if self._last_command_ns is not None and self.state == p.JointState.OPERATIONAL:
                 deadlines.append(self._last_command_ns + self._command_timeout_ns())
@@ -146,7 +186,6 @@ class JointDspNode(Node):
 
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
-        timeout_ns = int(self.config.timeout_s * 1e9)
         if self._sensors is not None:
             wait = (self.config.command_grace_s if self.config.pacing == "realtime"
                     else self.config.timeout_s)
@@ -155,83 +194,122 @@ class JointDspNode(Node):
                 self.counters.late_frames += 1
                 sensors, self._sensors = self._sensors, None
                 self._run(sensors, None, now_ns, on_time=False)
-        if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD):
-            if (self._last_sensors_ns is not None
-                    and now_ns - self._last_sensors_ns > self._command_timeout_ns()):
-                self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT,
-                            p.PLANT_NODE_ID, now_ns)
-                self.failure = "sensors (plant) fell silent"
-                self.send_brake(now_ns)
-            elif (self.state == p.JointState.OPERATIONAL and self._last_command_ns is not None
-                  and now_ns - self._last_command_ns > self._command_timeout_ns()):
-                self._enter(p.JointState.HOLD, p.EmcyCode.COMMUNICATION_TIMEOUT,
-                            p.CONTROLLER_NODE_ID, now_ns)
-                self.failure = "COMMAND (robot controller) fell silent"
+        if self.state not in (p.JointState.OPERATIONAL, p.JointState.HOLD):
+            return
+        timeout_ns = self._command_timeout_ns()
+        commands_silent = (self._last_command_ns is not None
+                           and now_ns - self._last_command_ns > timeout_ns)
+        sensors_silent = (self._last_sensors_ns is not None
+                          and now_ns - self._last_sensors_ns > timeout_ns)
+        if sensors_silent and not commands_silent:
+            # the master is alive and the plant is not: no sensors, no law
+            self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT, p.PLANT_NODE_ID,
+                        now_ns, "sensors (plant) fell silent")
+            self.send_brake(now_ns)
+        elif commands_silent and self.state == p.JointState.OPERATIONAL:
+            # no COMMAND (and with it, no SYNC, so no SENSORS either): the master is gone
+            self._enter(p.JointState.HOLD, p.EmcyCode.COMMUNICATION_TIMEOUT,
+                        p.CONTROLLER_NODE_ID, now_ns, "COMMAND (robot controller) fell silent")
 
     def stop(self, reason: str) -> None:
-        self.state = p.JointState.STOPPED
-        self.send_brake(0)
+        self._enter_stopped(0)
         self.done = True
 
-    def send_brake(self, now_ns: int) -> None:
+    def send_brake(self, now_ns: int, cycle: int | None = None) -> None:
         self.send("plant", p.MOTOR_TORQUE_BASE + self.axis,
-                  p.encode_motor_torque(self._cycle_full, 0, p.MotorControl.BRAKE, 0.0), fd=True)
+                  p.encode_motor_torque(self._cycle_full if cycle is None else cycle, 0,
+                                        p.MotorControl.BRAKE, 0.0), fd=True)
 
-    def _enter(self, state: p.JointState, code: p.EmcyCode, detail: int, now_ns: int) -> None:
-        if state != self.state:
-            self.state = state
+    def _set_state(self, state: p.JointState) -> bool:
+        """Take a documented transition (JOINT_STATE_EDGES); False if it is not one."""
+        if state == self.state:
+            return True
+        if state not in JOINT_STATE_EDGES[self.state]:
+            return False
+        if state not in (p.JointState.OPERATIONAL, p.JointState.HOLD):
+            self._held = None        # the next start checks its set-point against the arm
+        self.state = state
+        return True
+
+    def _enter(self, state: p.JointState, code: p.EmcyCode, detail: int, now_ns: int,
+               why: str) -> None:
+        """A safe state because something failed: EMCY and the fault record."""
+        if state != self.state and self._set_state(state):
             self.emcy(code, state, self._cycle_full, detail, now_ns)
+            self.fault(why, now_ns)
+
+    def _enter_stopped(self, now_ns: int) -> None:
+        self._set_state(p.JointState.STOPPED)
+        self.nmt_state = p.NmtState.STOPPED
+        self._started = False
+        self._commands.clear()
+        self._sensors = None
+        self._last_sensor_cycle = None     # the cycle count is re-learnt after a restart
+        self.send_brake(now_ns)
+        self.send("robot", p.HEARTBEAT_BASE + self.node_id, p.encode_heartbeat(p.NmtState.STOPPED))
 
     # --- frames ----------------------------------------------------------------------
     def on_frame(self, role: str, arbitration_id: int, data: bytes, now_ns: int) -> None:
         if role == "plant" and arbitration_id == p.SENSORS_BASE + self.axis:
             self._on_sensors(data, now_ns)
-        elif arbitration_id == p.COMMAND_ID:
+        elif role == "robot" and arbitration_id == p.COMMAND_ID:
             self._on_command(data, now_ns)
-        elif arbitration_id == p.SDO_REQUEST_BASE + self.node_id:
+        elif role == "robot" and arbitration_id == p.SDO_REQUEST_BASE + self.node_id:
             self._on_sdo(data, now_ns)
-        elif arbitration_id == p.NMT_ID:
+        elif role == "robot" and arbitration_id == p.NMT_ID:
             self._on_nmt(data, now_ns)
         else:
             self.counters.reject("unexpected COB-ID")
 
     def _on_command(self, data: bytes, now_ns: int) -> None:
-        if self._pending_config is not None:    # committed gains take effect from here
-            self.law.set_config(self._pending_config)
-            self._pending_config = None
+        if self.state == p.JointState.STOPPED:
+            return                         # CiA 301 stopped: no process data
         try:
             command = p.decode_command(data)
         except p.FrameLengthError:
             self.counters.reject("COMMAND length")
             self.emcy(p.EmcyCode.FRAME_LENGTH, self.state, self._cycle_full, p.COMMAND_ID, now_ns)
             return
-        except p.FrameValueError:
+        except p.ProtocolError:
             self.counters.reject("COMMAND value")
             self.emcy(p.EmcyCode.FRAME_RANGE, self.state, self._cycle_full, self.axis, now_ns)
             return
-        a = self.axis - 1
-        q2d = command.q2d_rad[a]
-        if command.enabled(self.axis) and not self.position_min_rad <= q2d <= self.position_max_rad:
-            self.counters.reject("set-point out of range")
-            self.emcy(p.EmcyCode.SETPOINT_OUT_OF_RANGE, self.state, self._cycle_full, self.axis,
+        c16 = command.cycle16
+        if self._last_sensor_cycle is not None:
+            d = p.cycle_delta(c16, self._cycle_full)
+            if d < 0 or (d == 0 and self._sensors is None):
+                # for a cycle whose law already ran (or older): stale or duplicate
+                self.counters.reject("COMMAND stale")
+                return
+            if d > MAX_COMMAND_LEAD_CYCLES:
+                self.counters.reject("COMMAND from the future")
+                self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full, p.COMMAND_ID,
+                          now_ns)
+                return
+        pending = self._commands.get(c16)
+        if pending is _REFUSED:
+            self.counters.reject("COMMAND conflict")
+            return
+        if pending is not None:
+            if pending[1] == data:
+                self.counters.reject("COMMAND duplicate")
+                return
+            # two different set-points for one cycle: a second sender; trust neither
+            self._commands[c16] = _REFUSED
+            self.counters.reject("COMMAND conflict")
+            self.emcy(p.EmcyCode.FRAME_CONFLICT, self.state, self._cycle_full, p.COMMAND_ID,
                       now_ns)
-            return
-        if self._last_sensor_cycle is not None and \
-                p.cycle_delta(command.cycle16, self._cycle_full) <= 0 and self._sensors is None:
-            # for a cycle whose law already ran (or older): stale or duplicate
-            self.counters.reject("COMMAND stale")
-            return
-        if command.cycle16 in self._commands:
-            self.counters.reject("COMMAND duplicate")
-            return
-        self._commands[command.cycle16] = command
-        self._last_command_ns = now_ns
-        if len(self._commands) > 4:   # keep only the newest few (no unbounded growth)
-            for key in sorted(self._commands, key=lambda c: p.cycle_delta(c, command.cycle16))[:-4]:
-                del self._commands[key]
-        if self._sensors is not None and self._sensors.cycle16 == command.cycle16:
+        else:
+            if self._pending_config is not None:    # committed gains take effect from here
+                self.law.set_config(self._pending_config)
+                self._pending_config = None
+            self._commands[c16] = (command, bytes(data))
+            self._last_command_ns = now_ns
+            while len(self._commands) > MAX_PENDING_COMMANDS:   # bounded: drop the oldest
+                del self._commands[next(iter(self._commands))]
+        if self._sensors is not None and self._sensors.cycle16 == c16:
             sensors, self._sensors = self._sensors, None
-            self._run(sensors, self._commands.pop(command.cycle16), now_ns, on_time=True)
+            self._run(sensors, self._commands.pop(c16, None), now_ns, on_time=True)
 
     def _on_sensors(self, data: bytes, now_ns: int) -> None:
         try:
@@ -239,10 +317,27 @@ class JointDspNode(Node):
         except p.ProtocolError as exc:
             self.reject_malformed("SENSORS", exc)
             return
+        if self.state == p.JointState.STOPPED:
+            # stopped: keep the brake engaged, no law, no STATUS
+            self.send_brake(now_ns, sensors.cycle16)
+            return
         if self._last_sensor_cycle is not None:
             d = p.cycle_delta(sensors.cycle16, self._cycle_full)
             if d <= 0:
+                if d == 0 and data != self._last_sensors_data:
+                    self.counters.reject("SENSORS conflict")
+                    self.emcy(p.EmcyCode.FRAME_CONFLICT, self.state, self._cycle_full,
+                              p.SENSORS_BASE + self.axis, now_ns)
+                    return
                 self.counters.reject("SENSORS stale")
+                self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full,
+                          p.SENSORS_BASE + self.axis, now_ns)
+                return
+            silent_ns = now_ns - self._last_sensors_ns
+            # the plant's cycle cannot run ahead of the clock (one cycle of slack for
+            # jitter); after a long silence (a hung or restarted plant) it is re-learnt
+            if silent_ns <= self._command_timeout_ns() and d > 2 + silent_ns // self._period_ns:
+                self.counters.reject("SENSORS from the future")
                 self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full,
                           p.SENSORS_BASE + self.axis, now_ns)
                 return
@@ -256,11 +351,15 @@ class JointDspNode(Node):
         else:
             self._cycle_full = sensors.cycle16
         self._last_sensor_cycle = sensors.cycle16
+        self._last_sensors_data = bytes(data)
         self._last_sensors_ns = now_ns
-        command = self._commands.pop(sensors.cycle16, None)
-        if command is not None:
-            self._run(sensors, command, now_ns, on_time=True)
-        elif self.law is not None and self.state != p.JointState.STOPPED:
+        # commands for cycles already passed can never be used
+        for key in [c for c in self._commands if p.cycle_delta(c, self._cycle_full) < 0]:
+            del self._commands[key]
+        entry = self._commands.pop(sensors.cycle16, None)
+        if entry is not None:
+            self._run(sensors, entry, now_ns, on_time=True)
+        elif self.law is not None:
             # configured: the law runs when COMMAND(k) is in (it may come after SENSORS(k),
             # and NMT START travels before COMMAND on the robot bus, never after)
             self._sensors = sensors
@@ -268,25 +367,71 @@ class JointDspNode(Node):
         else:
             self._run(sensors, None, now_ns, on_time=True)
 
+    def _measured(self, sensors: p.SensorsFrame, now_ns: int) -> tuple[float, float, float]:
+        """(q1, q2, tau) as the law may use them: NaN for a reading that cannot be one
+        (the wire's invalid or saturation value, a position beyond the hard stops); the
+        kernel answers NaN with zero torque and its invalid-input flag."""
+        lo, hi = self._sensor_range_rad
+        q1, q2, tau = sensors.q1_rad, sensors.q2_rad, sensors.tau_nm
+        implausible = False
+        if not lo <= q1 <= hi or p.is_implausible_raw(sensors.q1_raw, 32):
+            q1, implausible = math.nan, True
+        if not lo <= q2 <= hi or p.is_implausible_raw(sensors.q2_raw, 32):
+            q2, implausible = math.nan, True
+        if not math.isfinite(tau) or p.is_implausible_raw(sensors.tau_raw, 32):
+            tau, implausible = math.nan, True
+        if implausible:
+            self.counters.reject("SENSORS implausible")
+            self.emcy(p.EmcyCode.FRAME_RANGE, self.state, self._cycle_full,
+                      p.SENSORS_BASE + self.axis, now_ns)
+        return q1, q2, tau
+
     # --- the cycle -------------------------------------------------------------------
-    def _run(self, sensors: p.SensorsFrame, command: p.Command | None, now_ns: int,
-             on_time: bool) -> None:
+    def _accept_setpoint(self, q2d: float, q2_meas: float, now_ns: int) -> bool:
+        """Within the limits and reachable in one cycle at the axis's peak velocity."""
+        if not self.position_min_rad <= q2d <= self.position_max_rad:
+            self.counters.reject("set-point out of range")
+            self.emcy(p.EmcyCode.SETPOINT_OUT_OF_RANGE, self.state, self._cycle_full, self.axis,
+                      now_ns)
+            return False
+        if self._held is not None:
+            cycles = max(1, self._cycle_full - self._held_cycle)
+            reachable = abs(q2d - self._held[0]) <= cycles * self._max_step_rad + 1e-9
+        else:   # the first set-point after a start: from where the arm is
+            reachable = abs(q2d - q2_meas) <= self._max_step_rad + FIRST_SETPOINT_ALLOWANCE_RAD
+        if not reachable:
+            self.counters.reject("set-point jump")
+            self.emcy(p.EmcyCode.SETPOINT_JUMP, self.state, self._cycle_full, self.axis, now_ns)
+        return reachable
+
+    def _follow(self, command: p.Command, q2_meas: float, now_ns: int) -> None:
+        """The state and set-point this cycle's COMMAND asks for, where they are allowed."""
         a = self.axis - 1
+        if not command.enabled(self.axis):
+            self._set_state(p.JointState.PRE_OPERATIONAL)
+            return
+        target = (command.q2d_rad[a], command.gravity_nm[a])
+        if command.mode == p.CommandMode.TRACK and self.state in (p.JointState.PRE_OPERATIONAL,
+                                                                  p.JointState.OPERATIONAL):
+            if self._accept_setpoint(target[0], q2_meas, now_ns):
+                if self.state == p.JointState.PRE_OPERATIONAL:
+                    self.law.reset()      # fresh filters: no derivative from before the brake
+                self._set_state(p.JointState.OPERATIONAL)
+                self._held, self._held_cycle = target, self._cycle_full
+        elif command.mode == p.CommandMode.HOLD:
+            if self._held is None and self._accept_setpoint(target[0], q2_meas, now_ns):
+                self._held, self._held_cycle = target, self._cycle_full
+            if self._held is not None:
+                self._set_state(p.JointState.HOLD)
+
+    def _run(self, sensors: p.SensorsFrame, entry, now_ns: int, on_time: bool) -> None:
         cycle = self._cycle_full
-        # drop commands older than this cycle
-        for key in [c for c in self._commands if p.cycle_delta(c, cycle) <= 0]:
-            del self._commands[key]
-        if command is not None and self._started and self.state != p.JointState.BRAKED \
-                and self.law is not None:
-            if not command.enabled(self.axis):
-                self.state = p.JointState.PRE_OPERATIONAL
-            elif command.mode == p.CommandMode.TRACK and self.state != p.JointState.HOLD:
-                self.state = p.JointState.OPERATIONAL
-                self._held = (command.q2d_rad[a], command.gravity_nm[a])
-            elif command.mode == p.CommandMode.HOLD:
-                if self._held is None:
-                    self._held = (command.q2d_rad[a], command.gravity_nm[a])
-                self.state = p.JointState.HOLD
+        q1, q2, tau = self._measured(sensors, now_ns)
+        if (entry is not None and entry is not _REFUSED and self._started
+                and self.law is not None
+                and self.state in (p.JointState.PRE_OPERATIONAL, p.JointState.OPERATIONAL,
+                                   p.JointState.HOLD)):
+            self._follow(entry[0], q2, now_ns)
         setpoint = self._held
         running = (self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD)
                    and setpoint is not None and self.law is not None)
@@ -296,25 +441,29 @@ class JointDspNode(Node):
             self.send("plant", p.MOTOR_TORQUE_BASE + self.axis,
                       p.encode_motor_torque(cycle, 0, p.MotorControl.BRAKE, 0.0), fd=True)
             self.send("robot", p.STATUS_BASE + self.axis,
-                      p.encode_status(cycle, self.state, 0, sensors.q2_rad, sensors.tau_nm, 0.0),
-                      fd=True)
+                      p.encode_status(cycle, self.state, 0, q2, tau, 0.0), fd=True)
+            self.record_cycle((cycle, now_ns, int(self.state), 0, q1, q2, tau, math.nan,
+                               math.nan, 0.0, math.nan, math.nan, int(on_time)))
             self._record(cycle, math.nan, math.nan, sensors, None)
             return
         q2d, g = setpoint
-        out = self.law.step(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm, q2d, g)
+        out = self.law.step(q1, q2, tau, q2d, g)
         if out.flags & FLAG_INVALID_INPUT:
             self._invalid_inputs += 1
             if self._invalid_inputs >= INVALID_INPUT_CYCLES_TO_BRAKE:
-                self._enter(p.JointState.BRAKED, p.EmcyCode.INVALID_SENSOR_INPUT, self.axis, now_ns)
-                self.failure = "invalid sensor input"
+                self._enter(p.JointState.BRAKED, p.EmcyCode.INVALID_SENSOR_INPUT, self.axis,
+                            now_ns, f"invalid sensor input for {self._invalid_inputs} cycles")
         else:
             self._invalid_inputs = 0
-        control = p.MotorControl.BRAKE if self.state == p.JointState.BRAKED else 0
+        braked = self.state == p.JointState.BRAKED
+        tau_m = 0.0 if braked else out.tau_m_nm
+        control = p.MotorControl.BRAKE if braked else 0
         self.send("plant", p.MOTOR_TORQUE_BASE + self.axis,
-                  p.encode_motor_torque(cycle, out.flags, control, out.tau_m_nm), fd=True)
+                  p.encode_motor_torque(cycle, out.flags, control, tau_m), fd=True)
         self.send("robot", p.STATUS_BASE + self.axis,
-                  p.encode_status(cycle, self.state, out.flags, sensors.q2_rad, sensors.tau_nm,
-                                  out.tau_m_nm), fd=True)
+                  p.encode_status(cycle, self.state, out.flags, q2, tau, tau_m), fd=True)
+        self.record_cycle((cycle, now_ns, int(self.state), out.flags, q1, q2, tau, q2d, g, tau_m,
+                           out.q1_dot_rad_per_s, out.tau_dot_nm_per_s, int(on_time)))
         self._record(cycle, q2d, g, sensors, out)
 
     def _record(self, cycle, q2d, g, sensors, out) -> None:
@@ -348,32 +497,37 @@ class JointDspNode(Node):
                 self.emcy(p.EmcyCode.PARAMETER_REFUSED, self.state, self._cycle_full, 0xFFFF,
                           now_ns)
                 return
+            if self.state == p.JointState.STOPPED:
+                self._set_state(p.JointState.PRE_OPERATIONAL)   # braked until a TRACK COMMAND
             self._started = True
             self.nmt_state = p.NmtState.OPERATIONAL
         elif command == p.NmtCommand.STOP:
-            self.state = p.JointState.STOPPED
-            self.nmt_state = p.NmtState.STOPPED
-            self._started = False
-            self.send_brake(now_ns)
-            self.send("robot", p.HEARTBEAT_BASE + self.node_id,
-                      p.encode_heartbeat(p.NmtState.STOPPED))
+            self._enter_stopped(now_ns)
             if self.config.exit_on_stop:
                 self.done = True
-        elif command == p.NmtCommand.PRE_OPERATIONAL:
+        elif command in (p.NmtCommand.PRE_OPERATIONAL, p.NmtCommand.RESET_NODE):
             self._started = False
-            self.state = p.JointState.PRE_OPERATIONAL
+            self._set_state(p.JointState.PRE_OPERATIONAL)
             self.nmt_state = p.NmtState.PRE_OPERATIONAL
+            if command == p.NmtCommand.RESET_NODE:   # back to the power-on parameters
+                self._reset_parameters()
+                self._commands.clear()
+                self._sensors = None
+                self.send("robot", p.HEARTBEAT_BASE + self.node_id,
+                          p.encode_heartbeat(p.NmtState.BOOT_UP))
 
     def _sdo_reply(self, data: bytes) -> None:
         self.send("robot", p.SDO_RESPONSE_BASE + self.node_id, data)
 
     def _on_sdo(self, data: bytes, now_ns: int) -> None:
+        if self.state == p.JointState.STOPPED:
+            return                         # CiA 301 stopped: only NMT is served
         try:
             req = p.decode_sdo(data)
         except p.FrameLengthError:
             self.counters.reject("SDO length")
             return
-        except p.FrameValueError:
+        except p.ProtocolError:
             self._sdo_reply(p.encode_sdo_abort(int.from_bytes(data[1:3], "little"), data[3],
                                                p.SdoAbort.COMMAND_INVALID))
             return
@@ -388,7 +542,12 @@ class JointDspNode(Node):
             if obj.access == "wo":
                 self._sdo_reply(p.encode_sdo_abort(obj.index, obj.subindex, p.SdoAbort.WRITE_ONLY))
                 return
-            self._sdo_reply(p.encode_sdo_upload_response(obj, self._read(obj.name)))
+            value = self._read(obj.name)
+            try:
+                reply = p.encode_sdo_upload_response(obj, value)
+            except p.ProtocolError:          # nothing written yet (a staged gain)
+                reply = p.encode_sdo_abort(obj.index, obj.subindex, p.SdoAbort.NO_DATA)
+            self._sdo_reply(reply)
             return
         if req.size is None or req.command not in (0x23, 0x2B, 0x2F):
             self._sdo_reply(p.encode_sdo_abort(obj.index, obj.subindex, p.SdoAbort.COMMAND_INVALID))
@@ -407,23 +566,29 @@ class JointDspNode(Node):
 
     def _read(self, name: str):
         c = self.counters
+        u32 = 0xFFFFFFFF
         values = {
             "heartbeat_period_ms": self.heartbeat_period_ns // 1_000_000,
             "control_mode": self.control_mode,
             "motor_torque_limit_nm": self.torque_limit_nm,
             "position_min_rad": self.position_min_rad,
             "position_max_rad": self.position_max_rad,
-            "cycles_run": c.cycles, "late_frames": c.late_frames,
-            "missed_cycles": c.missed_cycles, "rejected_frames": c.rejected_frames,
+            "cycles_run": min(c.cycles, u32), "late_frames": min(c.late_frames, u32),
+            "missed_cycles": min(c.missed_cycles, u32),
+            "rejected_frames": min(c.rejected_frames, u32),
             "success_rate_percent": round(self.window.success_rate * 100),
         }
         if name in self._staged:
-            # the active gains once committed, else what is staged so far
+            # the active gains once committed, else what is staged so far (NaN: nothing)
             return getattr(self.gains, name) if self.gains is not None else self._staged[name]
         return values[name]
 
     def _write(self, name: str, value, now_ns: int) -> int | None:
-        """Apply one SDO write; None or an abort code."""
+        """Apply one SDO write; None or an abort code (CiA 301)."""
+        if name in SAFETY_OBJECTS and self.nmt_state == p.NmtState.OPERATIONAL:
+            # limits and mode change only while the axis is not driven; gains have the
+            # staged commit, which checks the whole set
+            return p.SdoAbort.DEVICE_STATE
         if name in self._staged:
             if not math.isfinite(value):
                 return p.SdoAbort.VALUE_RANGE
@@ -439,12 +604,18 @@ class JointDspNode(Node):
             self.control_mode = int(value)
             return None
         if name == "heartbeat_period_ms":
+            if 0 < value < MIN_HEARTBEAT_PERIOD_MS:      # 0 switches it off (CiA 301)
+                return p.SdoAbort.VALUE_TOO_LOW
             self.heartbeat_period_ns = int(value) * 1_000_000
             return None
         if name == "motor_torque_limit_nm":
-            if not 0 < value <= self.config.motor_torque_rating_nm:
-                return (p.SdoAbort.VALUE_TOO_HIGH if value > self.config.motor_torque_rating_nm
-                        else p.SdoAbort.VALUE_TOO_LOW)
+            rating = self.config.motor_torque_rating_nm
+            if not math.isfinite(value):
+                return p.SdoAbort.VALUE_RANGE
+            if value > rating:
+                return p.SdoAbort.VALUE_TOO_HIGH
+            if value <= 0:
+                return p.SdoAbort.VALUE_TOO_LOW
             self.torque_limit_nm = float(value)
             return self._apply_law() if self.gains is not None else None
         if name in ("position_min_rad", "position_max_rad"):
@@ -452,8 +623,12 @@ class JointDspNode(Node):
             if not lo - 1e-6 <= value <= hi + 1e-6:
                 return p.SdoAbort.VALUE_RANGE
             if name == "position_min_rad":
+                if value >= self.position_max_rad:
+                    return p.SdoAbort.MAX_LESS_THAN_MIN
                 self.position_min_rad = float(value)
             else:
+                if value <= self.position_min_rad:
+                    return p.SdoAbort.MAX_LESS_THAN_MIN
                 self.position_max_rad = float(value)
             return None
         return p.SdoAbort.NO_OBJECT
@@ -472,7 +647,8 @@ class JointDspNode(Node):
                                strict_passivity=self.config.strict_passivity,
                                period_s=self.config.period_s,
                                derivative_filter_s=self.config.derivative_filter_s)
-            except JointDspError as exc:
+            except (JointDspError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+                # absurd values (float32 allows 3e38) break the analysis: refused the same
                 condition = getattr(exc, "condition", "")
                 detail = {"(24)": 24, "(27)": 27, "(36)": 36}.get(condition, 1)
                 self.emcy(p.EmcyCode.PARAMETER_REFUSED, self.state, self._cycle_full, detail,
@@ -496,7 +672,7 @@ class JointDspNode(Node):
             else:
                 JointLaw(cfg, self.config.variant)      # validates; raises on refusal
                 self._pending_config = cfg
-        except JointDspError as exc:
+        except (JointDspError, ArithmeticError, ValueError) as exc:
             self.failure = f"gains refused by the kernel: {exc}"
             return p.SdoAbort.VALUE_RANGE
         return None

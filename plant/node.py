@@ -1,6 +1,6 @@
 """The plant node: answers SYNC(k) with SENSORS(k), integrates on MOTOR_TORQUE(k).
 
-Cycle k (DESIGN.md section 3): on SYNC(k) the plant samples every joint's
+Cycle k: on SYNC(k) the plant samples every joint's
 sensors at t_k and sends SENSORS(k) on the plant bus; when MOTOR_TORQUE(k) of
 every live axis has arrived it integrates [t_k, t_k + T] (zero-order hold).
 A SYNC(k+1) that comes before cycle k is integrated waits (lockstep) or
@@ -10,7 +10,15 @@ Safe state: an axis whose joint asks for it (MOTOR_TORQUE control BRAKE) or
 falls silent (lockstep: ``timeout_s``; real time: ``missing_cycles_to_brake``
 cycles in a row) gets its brake engaged: motor locked, tau_m ignored.  If SYNC
 falls silent every brake engages and plant time stops (it only advances with
-SYNC).  The plant never imports a controller.
+SYNC).  NMT STOP (or a stop from outside) engages every brake until NMT START.
+
+Physical limits: a motor cannot deliver more than its drive's peak torque,
+so a larger tau_m is saturated there (counted, EMCY 0x8311 with the axis).
+Plant time cannot leap: a SYNC is accepted only one cycle ahead in lockstep,
+and in real time at most as many cycles ahead as the wall clock has advanced
+(the gap is integrated with the torques held); after SYNC was lost the next
+one restarts the count without integrating the gap.  The plant never imports
+a controller.
 """
 from __future__ import annotations
 
@@ -21,7 +29,12 @@ import numpy as np
 
 from plant.dynamics import FlexibleJointPlant
 from robot_bus import protocol as p
-from robot_bus.node import Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, Node
+
+
+# real time: SYNC(k) may run ahead of the last accepted one by the cycles the clock
+# has advanced, plus this slack for jitter
+SYNC_SLACK_CYCLES = 1
 
 
 @dataclass(frozen=True)
@@ -29,8 +42,8 @@ class PlantNodeConfig:
     period_s: float = 1e-3
     pacing: str = "lockstep"
     timeout_s: float = 0.25
-    missing_cycles_to_brake: int = 10
-    heartbeat_period_s: float = 0.1
+    missing_cycles_to_brake: int = 3
+    heartbeat_period_s: float = DEFAULT_HEARTBEAT_PERIOD_S
     exit_on_stop: bool = True
 
     def to_dict(self) -> dict:
@@ -40,6 +53,10 @@ class PlantNodeConfig:
 class PlantNode(Node):
     name = "plant"
     node_id = p.PLANT_NODE_ID
+    fault_record_columns = ("cycle", "t_ns", "brakes_mask", "missing_mask",
+                            *(f"tau_m_{a}_nm" for a in p.JOINT_NODE_IDS),
+                            *(f"q1_{a}_rad" for a in p.JOINT_NODE_IDS),
+                            *(f"q2_{a}_rad" for a in p.JOINT_NODE_IDS))
 
     def __init__(self, plant: FlexibleJointPlant, config: PlantNodeConfig = PlantNodeConfig(),
                  record: bool = False):
@@ -62,6 +79,12 @@ class PlantNode(Node):
         self._last_sync_ns: int | None = None
         self._tau_buffer = np.zeros(n)
         self.sync_lost = False
+        self.stopped = False                   # NMT STOP: every brake until NMT START
+        self._stop_pending = False             # NMT STOP once the open cycle is integrated
+        self.peak_torque_nm = np.array([d.motor_torque_limit_nm for d in plant.model.drives])
+        self.last_tau_applied_nm = np.zeros(n)
+        self.saturated_cycles = np.zeros(n, dtype=int)
+        self._period_ns = int(round(config.period_s * 1e9))
         self.record = record
         self.trace: dict[str, list] = {k: [] for k in (
             "cycle", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm", "brakes",
@@ -96,58 +119,103 @@ class PlantNode(Node):
             self.sync_lost = True
             self.brakes[:] = True
             self.plant.set_brakes(self.brakes)
-            self.failure = "SYNC (robot controller) fell silent; all brakes engaged"
             self.emcy(p.EmcyCode.COMMUNICATION_TIMEOUT, 0, self.cycle or 0,
                       p.CONTROLLER_NODE_ID, now_ns)
+            self.fault("SYNC (robot controller) fell silent; all brakes engaged", now_ns)
 
     def _axis_dead(self, a: int, now_ns: int) -> None:
         self.dead[a] = True
         self.brakes[a] = True
-        self.failure = f"joint {a + 1} fell silent; its brake is engaged"
         self.emcy(p.EmcyCode.COMMUNICATION_TIMEOUT, 0, self.cycle or 0, a + 1, now_ns)
+        self.fault(f"joint-{a + 1} fell silent; its brake is engaged", now_ns)
 
-    def stop(self, reason: str) -> None:
+    def _stop_now(self) -> None:
+        self._stop_pending = False
+        self._brake_all()
+        if self.config.exit_on_stop:
+            self.stop("NMT stop")
+
+    def _brake_all(self) -> None:
+        self.stopped = True
         self.brakes[:] = True
         self.plant.set_brakes(self.brakes)
+
+    def stop(self, reason: str) -> None:
+        self._brake_all()
         self.done = True
 
     # --- frames ----------------------------------------------------------------------
     def on_frame(self, role: str, arbitration_id: int, data: bytes, now_ns: int) -> None:
-        if arbitration_id == p.SYNC_ID:
+        if role == "robot" and arbitration_id == p.SYNC_ID:
             try:
                 k = p.decode_sync(data)
             except p.ProtocolError:
                 self.counters.reject("SYNC length")
                 return
             self._on_sync(k, now_ns)
-        elif role == "plant" and (arbitration_id & 0x780) == p.MOTOR_TORQUE_BASE:
+        elif role == "plant" and p.MOTOR_TORQUE_BASE < arbitration_id <= \
+                p.MOTOR_TORQUE_BASE + p.N_AXES:
             self._on_torque(arbitration_id - p.MOTOR_TORQUE_BASE - 1, data, now_ns)
-        elif arbitration_id == p.NMT_ID:
-            try:
-                command, node = p.decode_nmt(data)
-            except p.ProtocolError:
-                self.counters.reject("NMT")
-                return
-            if node in (0, self.node_id):
-                if command == p.NmtCommand.STOP:
-                    self.nmt_state = p.NmtState.STOPPED
-                    if self.config.exit_on_stop:
-                        self.stop("NMT stop")
-                elif command == p.NmtCommand.START:
-                    self.nmt_state = p.NmtState.OPERATIONAL
+        elif role == "robot" and arbitration_id == p.NMT_ID:
+            self._on_nmt(data)
         else:
             self.counters.reject("unexpected COB-ID")
 
+    def _on_nmt(self, data: bytes) -> None:
+        try:
+            command, node = p.decode_nmt(data)
+        except p.ProtocolError:
+            self.counters.reject("NMT")
+            return
+        if node not in (0, self.node_id):
+            return
+        if command == p.NmtCommand.STOP:
+            self.nmt_state = p.NmtState.STOPPED
+            if self.integrated or self.cycle is None:
+                self._stop_now()
+            else:     # the torques of the open cycle were sent before the STOP: apply them
+                self._stop_pending = True
+        elif command == p.NmtCommand.START:
+            self.nmt_state = p.NmtState.OPERATIONAL
+            self._stop_pending = False
+            if self.stopped:       # the joints decide about their brakes again
+                self.stopped = False
+                self.brakes[:] = self.dead
+
+    def _sync_gap_allowed(self, now_ns: int) -> int:
+        """How many cycles ahead of the last one SYNC may be (plant time cannot leap)."""
+        if self.config.pacing == "lockstep":
+            return 1
+        elapsed_ns = now_ns - self._last_sync_ns if self._last_sync_ns is not None else 0
+        return 1 + SYNC_SLACK_CYCLES + max(0, elapsed_ns) // self._period_ns
+
     def _on_sync(self, k: int, now_ns: int) -> None:
-        self._last_sync_ns = now_ns
-        if self.sync_lost:      # the master is back: joints decide about their brakes again
-            self.sync_lost = False
-            self.brakes[:] = self.dead
-        if self.cycle is not None:
-            d = k - self.cycle
+        last = self._pending_sync if self._pending_sync is not None else self.cycle
+        if last is not None and not self.sync_lost:
+            d = k - last
             if d <= 0:
                 self.counters.reject("SYNC stale")
                 return
+            if d > self._sync_gap_allowed(now_ns):
+                self.counters.reject("SYNC jump")
+                self.emcy(p.EmcyCode.FRAME_STALE, 0, last, p.SYNC_ID, now_ns)
+                return
+        # lockstep, a master past its timeout: a newer SYNC replaces the waiting one and
+        # the cycles between are integrated with the torques held
+        self._start_cycle(k, now_ns)
+
+    def _start_cycle(self, k: int, now_ns: int) -> None:
+        restart = self.sync_lost
+        self._last_sync_ns = now_ns
+        if restart:      # the master is back: joints decide about their brakes again
+            self.sync_lost = False
+            if not self.stopped:
+                self.brakes[:] = self.dead
+            if not self.integrated:          # the cycle cut off by the loss is closed
+                self.integrated = True
+                self._pending_sync = None
+        elif self.cycle is not None:
+            d = k - self.cycle
             if not self.integrated:
                 if self.config.pacing == "lockstep":
                     self._pending_sync = k
@@ -155,9 +223,9 @@ class PlantNode(Node):
                 self.counters.late_frames += sum(1 for a in range(p.N_AXES)
                                                  if self._torque[a] is None and not self.dead[a])
                 self._integrate(now_ns)
-            for _ in range(d - 1):   # real time: SYNCs lost; keep physics going, torque held
+            for _ in range(d - 1):   # SYNCs lost or skipped: keep physics going, torque held
                 self.counters.missed_cycles += 1
-                self.plant.step(np.where(self.brakes, 0.0, self.tau_m_held), self.config.period_s)
+                self.plant.step(self._applied(self.tau_m_held), self.config.period_s)
         self._sample_and_send(k, now_ns)
 
     def _sample_and_send(self, k: int, now_ns: int) -> None:
@@ -186,7 +254,7 @@ class PlantNode(Node):
                 row["tau_meas_nm"].append(wire.tau_nm)
         self._row = row
         self._sensors_sent_ns = now_ns
-        if self.dead.all():
+        if self.dead.all() or self.stopped:    # no torque to wait for: the brakes hold
             self._integrate(now_ns)
 
     def _on_torque(self, a: int, data: bytes, now_ns: int) -> None:
@@ -195,6 +263,8 @@ class PlantNode(Node):
         except p.ProtocolError as exc:
             self.reject_malformed("MOTOR_TORQUE", exc)
             return
+        if self.stopped:
+            return                 # every brake stays engaged until NMT START
         if torque.brake and (self.integrated or self.cycle is None):
             self.brakes[a] = True      # a stopping joint asks for its brake between cycles
             self.plant.set_brakes(self.brakes)
@@ -208,7 +278,12 @@ class PlantNode(Node):
                 self.brakes[a] = True
                 self.plant.set_brakes(self.brakes)
                 return
-            self.counters.reject("MOTOR_TORQUE duplicate")
+            if torque == self._torque[a]:
+                self.counters.reject("MOTOR_TORQUE duplicate")
+            else:                      # a second sender: the first one is already in
+                self.counters.reject("MOTOR_TORQUE conflict")
+                self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.MOTOR_TORQUE_BASE + a + 1,
+                          now_ns)
             return
         self._torque[a] = torque
         if self.dead[a]:       # it is back
@@ -233,10 +308,10 @@ class PlantNode(Node):
                 self.brakes[a] = t.brake
                 tau[a] = 0.0 if t.brake else t.tau_m_nm
                 self.tau_m_held[a] = tau[a]
-        if self.sync_lost:
+        if self.sync_lost or self.stopped:
             self.brakes[:] = True
         self.plant.set_brakes(self.brakes)
-        tau_applied = np.where(self.brakes, 0.0, tau)
+        tau_applied = self._applied(tau, now_ns)
         self.plant.step(tau_applied, self.config.period_s)
         self.integrated = True
         self.counters.cycles += 1
@@ -244,6 +319,11 @@ class PlantNode(Node):
         self.window.record(on_time)
         if not on_time:
             self.counters.missed_cycles += 1
+        state = self.plant.state
+        missing = sum(1 << a for a in range(p.N_AXES) if self._torque[a] is None)
+        brakes = sum(1 << a for a in range(p.N_AXES) if self.brakes[a])
+        self.record_cycle((self.cycle, now_ns, brakes, missing, *tau_applied.tolist(),
+                           *state.q1_rad.tolist(), *state.q2_rad.tolist()))
         if self._row is not None:
             row = self._row
             row["tau_m_nm"] = tau_applied.tolist()
@@ -251,12 +331,29 @@ class PlantNode(Node):
             for key in self.trace:
                 self.trace[key].append(row[key])
             self._row = None
+        if self._stop_pending:
+            self._stop_now()
+            return
         if self._pending_sync is not None:
             k, self._pending_sync = self._pending_sync, None
-            self._on_sync(k, now_ns)
+            self._start_cycle(k, now_ns)
+
+    def _applied(self, tau_nm: np.ndarray, now_ns: int | None = None) -> np.ndarray:
+        """The torque the motors deliver: none on a braked axis, at most the drive's peak."""
+        tau = np.where(self.brakes, 0.0, tau_nm)
+        over = np.abs(tau) > self.peak_torque_nm
+        if over.any():
+            tau = np.clip(tau, -self.peak_torque_nm, self.peak_torque_nm)
+            self.saturated_cycles += over
+            if now_ns is not None:
+                self.emcy(p.EmcyCode.TORQUE_SATURATED, 0, self.cycle or 0,
+                          int(np.argmax(over)) + 1, now_ns)
+        self.last_tau_applied_nm = tau
+        return tau
 
     def report(self) -> dict:
         r = super().report()
         r.update(time_s=self.plant.time_s, brakes=self.brakes.astype(int).tolist(),
-                 dead_axes=[int(a) + 1 for a in np.nonzero(self.dead)[0]])
+                 dead_axes=[int(a) + 1 for a in np.nonzero(self.dead)[0]],
+                 torque_saturated_cycles=self.saturated_cycles.tolist())
         return r

@@ -13,12 +13,15 @@ never touches a bus.  Two runners move frames:
 from __future__ import annotations
 
 import collections
+import csv
 import os
 import select
 import sys
 import signal
 import time
+import traceback
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
 import can
@@ -26,6 +29,12 @@ import can
 from . import protocol as p
 
 PACINGS = ("lockstep", "realtime")
+# every node's heartbeat producer time (CiA 301 object 0x1017)
+DEFAULT_HEARTBEAT_PERIOD_S = 0.1
+# cycles a node keeps for its fault record (libfranka keeps the last 50 states too)
+FAULT_RECORD_CYCLES = 50
+# a node whose deadline cannot be computed polls at this interval instead of dying
+_FALLBACK_POLL_NS = 10_000_000
 
 
 @dataclass
@@ -79,12 +88,20 @@ class NodeCounters:
 
 
 class Node:
-    """Base of the joint DSP, plant and robot-controller nodes."""
+    """Base of the joint DSP, plant and robot-controller nodes.
+
+    Runners call ``handle_frame`` / ``handle_timer`` / ``deadline_ns``: whatever a
+    frame does to a node's code, the node counts it and goes on.  A node keeps
+    its last ``FAULT_RECORD_CYCLES`` cycles (``record_cycle``); ``fault()``
+    freezes them as the fault record.
+    """
 
     name = "node"
     node_id = 0
+    fault_record_columns: tuple[str, ...] = ()   # one name per value of record_cycle()
 
-    def __init__(self, *, heartbeat_period_s: float = 0.1, emcy_min_interval_s: float = 0.1):
+    def __init__(self, *, heartbeat_period_s: float = DEFAULT_HEARTBEAT_PERIOD_S,
+                 emcy_min_interval_s: float = 0.1):
         self.outbox: list[Outgoing] = []
         self.counters = NodeCounters()
         self.window = CycleWindow()
@@ -97,6 +114,14 @@ class Node:
         self._last_emcy_ns: dict[int, int] = {}
         self.emcy_sent: list[tuple[int, int]] = []   # (code, detail)
         self.nmt_state = p.NmtState.BOOT_UP
+        self.history: collections.deque[tuple] = collections.deque(maxlen=FAULT_RECORD_CYCLES)
+        self.fault_record: list[tuple] | None = None   # history when the first fault came
+        self.fault_reason: str | None = None
+        self.fault_at_ns: int | None = None
+        self.fault_record_path: str | None = None
+        self.on_fault: Callable[["Node"], None] | None = None   # e.g. write the record at once
+        self.internal_errors = 0
+        self.internal_error_text: str | None = None
 
     # --- to override -----------------------------------------------------------------
     def subscriptions(self) -> Mapping[str, Iterable[int] | None]:
@@ -129,7 +154,56 @@ class Node:
         return {"node": self.name, "exit_code": self.exit_code, "failure": self.failure,
                 "cpu_s": cpu,
                 "success_rate": self.window.success_rate, **self.counters.to_dict(),
-                "emcy_sent": [f"0x{c:04x}/{d}" for c, d in self.emcy_sent]}
+                "emcy_sent": [f"0x{c:04x}/{d}" for c, d in self.emcy_sent],
+                "fault": self.fault_reason, "fault_record": self.fault_record_path,
+                "internal_errors": self.internal_errors,
+                "internal_error": self.internal_error_text}
+
+    # --- what the runners call -----------------------------------------------------
+    def handle_frame(self, role: str, arbitration_id: int, data: bytes, now_ns: int) -> None:
+        """``on_frame``, with a backstop: no frame may take the node down."""
+        try:
+            self.on_frame(role, arbitration_id, data, now_ns)
+        except Exception as exc:    # a bug; the fuzz tests keep this at zero
+            self._internal_error(exc, f"frame 0x{arbitration_id:03x}", now_ns)
+
+    def handle_timer(self, now_ns: int) -> None:
+        try:
+            self.on_timer(now_ns)
+        except Exception as exc:
+            self._internal_error(exc, "timer", now_ns)
+
+    def deadline_ns(self, now_ns: int) -> int | None:
+        try:
+            return self.next_deadline_ns()
+        except Exception as exc:
+            self._internal_error(exc, "deadline", now_ns)
+            return now_ns + _FALLBACK_POLL_NS
+
+    def _internal_error(self, exc: Exception, where: str, now_ns: int) -> None:
+        self.internal_errors += 1
+        self.counters.reject(f"internal error ({type(exc).__name__})")
+        if self.internal_error_text is None:
+            self.internal_error_text = f"{where}: {type(exc).__name__}: {exc}"
+            traceback.print_exc(file=sys.stderr)
+        self.emcy(p.EmcyCode.SOFTWARE_INTERNAL, 0, 0, 0, now_ns)
+
+    # --- fault record ----------------------------------------------------------------
+    def record_cycle(self, row: tuple) -> None:
+        """One cycle's inputs, outputs, state and flags (``fault_record_columns``)."""
+        self.history.append(row)
+
+    def fault(self, message: str, now_ns: int) -> None:
+        """The node took a safe state because something failed: keep what led to it."""
+        if self.failure is None:
+            self.failure = message
+        if self.fault_record is not None:
+            return
+        self.fault_record = list(self.history)
+        self.fault_reason = message
+        self.fault_at_ns = now_ns
+        if self.on_fault is not None:
+            self.on_fault(self)
 
     # --- helpers ---------------------------------------------------------------------
     def reject_malformed(self, frame: str, exc: p.ProtocolError) -> None:
@@ -150,6 +224,22 @@ class Node:
         self.send("robot", p.EMCY_BASE + self.node_id, p.encode_emcy(code, state, cycle, detail))
 
 
+def write_fault_record(node: Node, directory: str | Path) -> Path | None:
+    """``<directory>/<node>.csv``: the node's last cycles before its first fault."""
+    if node.fault_record is None:
+        return None
+    path = Path(directory) / f"{node.name}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        f.write(f"# {node.name} fault: {node.fault_reason}\n"
+                f"# the last {len(node.fault_record)} cycles before it (monotonic ns in t_ns)\n")
+        writer = csv.writer(f)
+        writer.writerow(node.fault_record_columns)
+        writer.writerows(node.fault_record)
+    node.fault_record_path = str(path)
+    return path
+
+
 def _message(out: Outgoing) -> can.Message:
     return can.Message(arbitration_id=out.arbitration_id, data=out.data, is_extended_id=False,
                        is_fd=out.fd, bitrate_switch=out.fd)
@@ -165,6 +255,7 @@ def _flush(node: Node, buses: Mapping[str, can.BusABC]) -> None:
 
 
 _FRAME_LOG = os.environ.get("ROBOT_EMU_FRAME_LOG") == "1"
+_UNDECODABLE = can.Message()   # marker: something was read, but it was not a frame
 
 
 def _deliver(node: Node, role: str, msg: can.Message, now_ns: int) -> None:
@@ -175,7 +266,16 @@ def _deliver(node: Node, role: str, msg: can.Message, now_ns: int) -> None:
         node.counters.reject("not a standard data frame")
         return
     node.counters.frames_received += 1
-    node.on_frame(role, msg.arbitration_id, bytes(msg.data), now_ns)
+    node.handle_frame(role, msg.arbitration_id, bytes(msg.data), now_ns)
+
+
+def _receive(node: Node, bus: can.BusABC) -> can.Message | None:
+    """``bus.recv(0)``; a datagram python-can cannot unpack is counted, not raised."""
+    try:
+        return bus.recv(0.0)
+    except can.CanOperationError:
+        node.counters.reject("undecodable datagram")
+        return _UNDECODABLE
 
 
 def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-4,
@@ -203,8 +303,8 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
     node.start(clock())
     _flush(node, buses)
     while not node.done:
-        deadline = node.next_deadline_ns()
         now = clock()
+        deadline = node.deadline_ns(now)
         if deadline is None:
             timeout = 0.1
         else:
@@ -219,18 +319,20 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         for fd in ready:
             role, bus = by_fd[fd]
             for _ in range(max_frames_per_wake):
-                msg = bus.recv(0.0)
+                msg = _receive(node, bus)
                 if msg is None:
                     # python-can's recv(0) also returns None for a frame its software
                     # filter dropped: only an empty socket ends the drain
                     if select.select([fd], [], [], 0.0)[0]:
                         continue
                     break
+                if msg is _UNDECODABLE:
+                    continue
                 _deliver(node, _role_of(role, msg, buses), msg, clock())
                 _flush(node, buses)
         now = clock()
         if deadline is not None and now >= deadline:
-            node.on_timer(now)
+            node.handle_timer(now)
             _flush(node, buses)
     _flush(node, buses)
     return node.exit_code
@@ -269,18 +371,20 @@ def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, ca
                 seen.add(id(bus))
                 queue = getattr(bus, "queue", None)   # python-can virtual bus
                 while True:
-                    msg = bus.recv(0.0)
+                    msg = _receive(node, bus)
                     if msg is None:
                         if queue is not None and not queue.empty():
                             continue     # a frame the software filter dropped
                         break
                     progressed = True
+                    if msg is _UNDECODABLE:
+                        continue
                     _deliver(node, _role_of(role, msg, buses), msg, clock())
                     _flush(node, buses)
-            deadline = node.next_deadline_ns()
             now = clock()
+            deadline = node.deadline_ns(now)
             if deadline is not None and now >= deadline:
-                node.on_timer(now)
+                node.handle_timer(now)
                 _flush(node, buses)
         live = [n for n in live if not n.done]
         if not progressed:

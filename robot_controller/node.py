@@ -11,10 +11,14 @@ g(q2d) (eq. 6 feed-forward), then collect STATUS(k) of every joint.
   cycle's deadline is late, one that never comes is missed.
 
 Faults: a joint that stops answering (lockstep: ``timeout_s``; real time:
-``missing_cycles_to_fault`` cycles in a row), a joint that leaves OPERATIONAL,
-or an EMCY reporting a timeout or invalid input.  Then every joint is
-commanded to HOLD for ``hold_after_fault_s``, NMT STOP follows and the node
-exits with ``EXIT_FAULT`` naming the failed node.  Never imports the plant.
+``missing_cycles_to_fault`` cycles in a row), or a joint whose STATUS shows
+it left OPERATIONAL on two cycles in a row.  Then every joint is commanded
+to HOLD for ``hold_after_fault_s``, NMT STOP follows and the node exits with
+``EXIT_FAULT`` naming the failed node: the joint, or the plant when no joint
+answers at all (their sensors come from it), and the cause a joint's EMCY
+gives.  An EMCY alone is a report, never a fault: anyone on the bus can send
+one, and what it reports shows in the sender's STATUS.  Never imports the
+plant.
 """
 from __future__ import annotations
 
@@ -28,19 +32,17 @@ import numpy as np
 
 from joint_dsp.gains import JointGains
 from robot_bus import protocol as p
-from robot_bus.node import Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, Node
 from robot_controller.central import CentralTerms
 from robot_controller.trajectory import Trajectory
 
 EXIT_OK = 0
 EXIT_FAULT = 3
 EXIT_CONFIG = 4
-# EMCY codes that are only reports about rejected frames: counted, not a fault.
-# PARAMETER_REFUSED: the SDO abort that follows it says what happens (start-up: an error;
-# while running: the joint keeps its gains).
-INFORMATIONAL_EMCY = {p.EmcyCode.FRAME_LENGTH, p.EmcyCode.FRAME_RANGE, p.EmcyCode.FRAME_STALE,
-                      p.EmcyCode.SETPOINT_OUT_OF_RANGE, p.EmcyCode.TORQUE_SATURATED,
-                      p.EmcyCode.NO_ERROR, p.EmcyCode.PARAMETER_REFUSED}
+# a STATUS must show a joint out of OPERATIONAL this often in a row before it is a
+# fault: one forged STATUS must not stop the robot
+LEFT_OPERATIONAL_CYCLES = 2
+EMCY_LOG_LENGTH = 1000          # EMCYs kept for the report (a flood must not grow memory)
 
 
 def node_name(node_id: int) -> str:
@@ -83,7 +85,7 @@ class ControllerConfig:
     pacing: str = "lockstep"
     n_cycles: int | None = 3000          # None: run until stopped
     timeout_s: float = 0.25              # lockstep: silence that is a fault
-    missing_cycles_to_fault: int = 10    # real time
+    missing_cycles_to_fault: int = 3     # real time
     startup_timeout_s: float = 30.0      # heartbeats and SDO answers
     hold_after_fault_s: float = 0.1
     progress_interval_s: float = 0.25
@@ -93,6 +95,10 @@ class ControllerConfig:
 class ControllerNode(Node):
     name = "robot-controller"
     node_id = p.CONTROLLER_NODE_ID
+    fault_record_columns = ("cycle", "t_ns", "phase", "missing_mask",
+                            *(f"q2d_{a}_rad" for a in p.JOINT_NODE_IDS),
+                            *(f"q2_{a}_rad" for a in p.JOINT_NODE_IDS),
+                            *(f"state_{a}" for a in p.JOINT_NODE_IDS))
 
     def __init__(self, central: CentralTerms, trajectory: Trajectory,
                  setups: Sequence[JointSetup], config: ControllerConfig = ControllerConfig(),
@@ -139,8 +145,13 @@ class ControllerNode(Node):
         # SYNC send times of the last 100 s at 1 kHz (bounded: --hold runs for ever)
         self._cycle_wall_ns: collections.deque[int] = collections.deque(maxlen=100_000)
         self.foreign_master_frames = 0
+        self.emcy_dropped = 0
         # udp_multicast loops every frame back to its sender; socketcan does not
         self.own_frames_echo = False
+        self._sent_recent: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=64)
+        self._left_operational = np.zeros(p.N_AXES, dtype=int)
+        self._heard_at_ns: dict[int, int] = {}
+        self._last_good_command: tuple[list, list] | None = None
 
     # --- wiring ----------------------------------------------------------------------
     def subscriptions(self):
@@ -188,11 +199,16 @@ class ControllerNode(Node):
             elif now_ns - self._cycle_sent_ns > c.timeout_s * 1e9:
                 missing = sorted(self._expected - set(self.status))
                 self._expected -= set(missing)
-                self._fault(f"{', '.join(node_name(a) for a in missing)} stopped answering "
+                self._fault(f"{self._who_is_silent(missing, now_ns)} "
                             f"(no STATUS({self.cycle}) within {c.timeout_s} s)", now_ns, missing)
                 self._close_cycle(now_ns)
                 if not self.done:
                     self._send_cycle(now_ns)
+
+    def send(self, role: str, arbitration_id: int, data: bytes, fd: bool = False) -> None:
+        super().send(role, arbitration_id, data, fd)
+        if self.own_frames_echo:
+            self._sent_recent.append((arbitration_id, bytes(data)))
 
     def _missing_nodes(self) -> list[str]:
         need = set(p.JOINT_NODE_IDS) | ({p.PLANT_NODE_ID} if self.config.expect_plant else set())
@@ -260,9 +276,20 @@ class ControllerNode(Node):
             self._q2d = self.trajectory.sample(k * c.period_s)
         else:
             mode = p.CommandMode.HOLD
-        q2d = self._q2d
-        g = self.central.gravity_nm(q2d)
-        data = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d.tolist(), g.tolist())
+        q2d = self._q2d.tolist()
+        g = self.central.gravity_nm(self._q2d).tolist()
+        try:
+            data = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d, g)
+            self._last_good_command = (q2d, g)
+        except p.ProtocolError as exc:
+            # never send what cannot be sent right: hold the last set-point that could
+            self._fault(f"cycle {k}: the set-point cannot be sent ({exc})", now_ns, [])
+            if self._last_good_command is None:
+                self._config_error(f"cycle {k}: the first set-point cannot be sent ({exc})")
+                return
+            q2d, g = self._last_good_command
+            self._q2d[:] = q2d
+            data = p.encode_command(k, p.CommandMode.HOLD, (1 << p.N_AXES) - 1, q2d, g)
         self.send("robot", p.SYNC_ID, p.encode_sync(k), fd=True)
         self.send("robot", p.COMMAND_ID, data, fd=True)
         self._account(p.SYNC_LENGTH, True)
@@ -288,6 +315,13 @@ class ControllerNode(Node):
             self.counters.missed_cycles += 1
         for a in p.JOINT_NODE_IDS:
             self._missing_in_a_row[a - 1] = self._missing_in_a_row[a - 1] + 1 if a in missing else 0
+        nan = math.nan
+        self.record_cycle((self.cycle, now_ns, self.phase, sum(1 << (a - 1) for a in missing),
+                           *self._q2d_wire.tolist(),
+                           *(self.status[a].q2_rad if a in self.status else nan
+                             for a in p.JOINT_NODE_IDS),
+                           *(int(self.status[a].state) if a in self.status else -1
+                             for a in p.JOINT_NODE_IDS)))
         if self._row is not None:
             nan = math.nan
             row = self._row
@@ -308,21 +342,44 @@ class ControllerNode(Node):
                       if self._missing_in_a_row[a - 1] >= self.config.missing_cycles_to_fault]
             if silent:
                 self._expected -= set(silent)
-                self._fault(f"{', '.join(node_name(a) for a in silent)} stopped answering "
+                self._fault(f"{self._who_is_silent(silent, now_ns)} "
                             f"({self.config.missing_cycles_to_fault} cycles without STATUS)",
                             now_ns, silent)
             else:
                 for a, s in self.status.items():
                     if s.state == p.JointState.OPERATIONAL:
                         self._seen_operational.add(a)
-                # a joint that has not tracked yet (real time: COMMAND(0) came after its
-                # grace) is still starting; only one that was OPERATIONAL can leave it
-                left = [(a, s.state) for a, s in sorted(self.status.items())
-                        if s.state != p.JointState.OPERATIONAL and (
-                            a in self._seen_operational or self.cycle >= 100)]
+                        self._left_operational[a - 1] = 0
+                    elif a in self._seen_operational or self.cycle >= 100:
+                        # a joint that has not tracked yet (real time: COMMAND(0) came after
+                        # its grace) is still starting; only one that was OPERATIONAL leaves
+                        self._left_operational[a - 1] += 1
+                left = [(a, self.status[a].state) for a in sorted(self.status)
+                        if self._left_operational[a - 1] >= LEFT_OPERATIONAL_CYCLES]
                 if left:
-                    self._fault(f"{node_name(left[0][0])} left OPERATIONAL: {left[0][1].name}",
-                                now_ns, [])
+                    a, state = left[0]
+                    self._fault(f"{node_name(a)} left OPERATIONAL: {state.name}"
+                                f"{self._cause_from_emcy(a)}", now_ns, [])
+
+    def _who_is_silent(self, silent: Sequence[int], now_ns: int) -> str:
+        """Blame the node that failed: when no joint answers, their common source of
+        sensors is the first suspect (the plant); its heartbeat tells."""
+        joints = ", ".join(node_name(a) for a in silent)
+        if set(silent) != set(p.JOINT_NODE_IDS) or not self.config.expect_plant:
+            return f"{joints} stopped answering"
+        heard = self._heard_at_ns.get(p.PLANT_NODE_ID)
+        quiet_s = (now_ns - heard) / 1e9 if heard is not None else math.inf
+        if quiet_s > 3 * DEFAULT_HEARTBEAT_PERIOD_S:   # CiA 301 consumer: 3 periods
+            return (f"plant stopped: no joint answered and its heartbeat is silent for "
+                    f"{quiet_s:.2f} s")
+        return (f"no joint answered: the plant bus or the plant's SENSORS are gone "
+                f"(its heartbeat was heard {quiet_s:.2f} s ago)")
+
+    def _cause_from_emcy(self, axis: int) -> str:
+        for e in reversed(self.emcy_received):
+            if e["node"] == node_name(axis):
+                return f" ({e['text']})"
+        return ""
 
     @property
     def bus_load(self) -> float:
@@ -343,6 +400,7 @@ class ControllerNode(Node):
         """Everybody HOLDs for hold_after_fault_s, then NMT STOP; exit EXIT_FAULT."""
         if self.phase != "run":
             return
+        self.fault(message, now_ns)
         self.failure = message
         self.exit_code = EXIT_FAULT
         self.phase = "hold"
@@ -375,10 +433,16 @@ class ControllerNode(Node):
             self.counters.reject("unknown COB-ID")
             return
         name = kind.name
+        own_echo = False
+        if self.own_frames_echo and name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
+            try:   # udp_multicast delivers our own frames back: the same bytes
+                self._sent_recent.remove((arbitration_id, bytes(data)))
+                own_echo = True
+            except ValueError:
+                pass
         # bus load per cycle: what the cycle carries; heartbeats come per wall-clock time
         # (10 Hz, ~0.5 % of the bus in real time) and would inflate a slow lockstep run
-        if name != "HEARTBEAT" and not (self.own_frames_echo and
-                                        name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST")):
+        if name != "HEARTBEAT" and not own_echo:
             self._account(len(data), kind.fd)
         try:
             if name == "STATUS":
@@ -386,6 +450,7 @@ class ControllerNode(Node):
             elif name == "HEARTBEAT":
                 p.decode_heartbeat(data)
                 self.heard.add(kind.node_id)
+                self._heard_at_ns[kind.node_id] = now_ns
                 if self.phase == "boot" and not self._missing_nodes():
                     self._begin_configure(now_ns)
             elif name == "SDO_RESPONSE":
@@ -393,10 +458,12 @@ class ControllerNode(Node):
             elif name == "EMCY":
                 self._on_emcy(kind.node_id, p.decode_emcy(data), now_ns)
             elif name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
-                if self.own_frames_echo:
-                    return   # udp_multicast delivers our own frames back: not another master
+                if own_echo:
+                    return
                 self.foreign_master_frames += 1
                 self.counters.reject(f"{name} from another master")
+                self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, max(self.cycle, 0), arbitration_id,
+                          now_ns)
             else:
                 self.counters.reject(f"{name} on the robot bus")
         except p.ProtocolError as exc:
@@ -411,7 +478,11 @@ class ControllerNode(Node):
             self.counters.reject("STATUS stale" if d < 0 else "STATUS from the future")
             return
         if axis in self.status:
-            self.counters.reject("STATUS duplicate")
+            if status == self.status[axis]:
+                self.counters.reject("STATUS duplicate")
+            else:
+                self.counters.reject("STATUS conflict")
+                self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.STATUS_BASE + axis, now_ns)
             return
         self.status[axis] = status
         e = abs(self._q2d_wire[axis - 1] - status.q2_rad)
@@ -486,19 +557,19 @@ class ControllerNode(Node):
             text = "gains make the sampled loop unstable"
         elif e.code == p.EmcyCode.COMMUNICATION_TIMEOUT:
             text = f"{node_name(e.detail)} fell silent"
+        if len(self.emcy_received) >= EMCY_LOG_LENGTH:
+            self.emcy_dropped += 1
+            return
         self.emcy_received.append({"node": node_name(node), "code": f"0x{int(e.code):04x}",
                                    "text": text, "cycle": self.cycle})
-        blames_us = (e.code == p.EmcyCode.COMMUNICATION_TIMEOUT
-                     and e.detail == p.CONTROLLER_NODE_ID)   # a stalled cycle, not a dead master
-        if e.code not in INFORMATIONAL_EMCY and self.phase == "run" and not blames_us:
-            self._fault(f"{node_name(node)} reported {text}", now_ns, [])
 
     def report(self) -> dict:
         r = super().report()
         walls = np.diff(np.array(self._cycle_wall_ns, dtype=np.int64)) / 1e3
         r.update(cycles_sent=self.cycle + 1 if self.cycle >= 0 else 0, phase=self.phase,
                  gain_requests=self.gain_requests,
-                 emcy_received=self.emcy_received, foreign_master_frames=self.foreign_master_frames,
+                 emcy_received=self.emcy_received, emcy_dropped=self.emcy_dropped,
+                 foreign_master_frames=self.foreign_master_frames,
                  bus_load=self.bus_load,
                  cycle_wall_us_median=float(np.median(walls)) if walls.size else None)
         return r

@@ -14,6 +14,8 @@ from typing import Sequence
 import numpy as np
 
 MOVE_KINDS = ("step", "ramp", "quintic")
+# peak of ds/du: a ramp moves at its mean speed, the quintic at 15/8 of it (u = 1/2)
+_PEAK_RATE = {"ramp": 1.0, "quintic": 15.0 / 8.0}
 
 
 class TrajectoryError(ValueError):
@@ -92,6 +94,27 @@ class Trajectory:
     @property
     def end_s(self) -> float:
         return max((m.start_s + m.duration_s for m in self.moves), default=0.0)
+
+    def peak_steps_rad(self, period_s: float) -> list[tuple[Move | None, np.ndarray]]:
+        """Per move, the largest change of each axis's set-point from one sampling
+        instant (k * period_s) to the next; a step moves in one cycle.  The moves'
+        start and end instants are sampled too, where one move cuts into another."""
+        out = []
+        for move, start in zip(self.moves, self._starts):
+            steps = np.zeros(self.initial_rad.size)
+            delta = np.abs(np.asarray(move.target_rad) - start)
+            if move.kind == "step":
+                steps[list(move.axes)] = delta
+            else:
+                steps[list(move.axes)] = delta * _PEAK_RATE[move.kind] * period_s / move.duration_s
+            for t in (move.start_s, move.start_s + move.duration_s):
+                k = math.floor(t / period_s)
+                for k0 in (k - 1, k, k + 1):
+                    if k0 >= 0:
+                        jump = np.abs(self.sample((k0 + 1) * period_s) - self.sample(k0 * period_s))
+                        steps = np.maximum(steps, jump)
+            out.append((move, steps))
+        return out
 
     def sample(self, t_s: float) -> np.ndarray:
         q = self.initial_rad.copy()

@@ -22,6 +22,7 @@ from joint_dsp.node import JointDspNode, JointNodeConfig
 from plant import FlexibleJointPlant, SensorModel
 from plant.node import PlantNode, PlantNodeConfig
 from robot_bus import protocol as p
+from robot_bus.node import write_fault_record
 from robot_bus.protocol import RobotBusError
 from robot_bus.transport import INTERFACES, BusConfig, BusEndpoint, bus_config, open_bus
 from robot_controller import CentralTerms, Move
@@ -294,7 +295,9 @@ class Built:
     @property
     def trajectory(self):
         if self._trajectory is None:
-            self._trajectory = self.scenario.trajectory(self.model)
+            trajectory = self.scenario.trajectory(self.model)
+            check_setpoint_speed(trajectory, self.model, self.config.period_s)
+            self._trajectory = trajectory
         return self._trajectory
 
     @property
@@ -322,6 +325,7 @@ class Built:
             axis=axis, stiffness_nm_per_rad=d.stiffness_nm_per_rad,
             motor_torque_rating_nm=d.motor_torque_limit_nm,
             position_limits_rad=tuple(float(v) for v in d.position_limits_rad),
+            max_velocity_rad_per_s=d.max_velocity_rad_per_s,
             plant_linear=joint_plant_linear(self.model, a), variant=self.scenario.variant,
             period_s=c.period_s, derivative_filter_s=c.derivative_filter_s,
             friction_compensation=self.friction_compensation(a), pacing=c.pacing,
@@ -345,6 +349,26 @@ class Built:
         return out
 
 
+def check_setpoint_speed(trajectory, model, period_s: float) -> None:
+    """Over the bus a joint refuses a set-point further from the last one than its peak
+    velocity allows in one cycle: refuse such a trajectory before anything starts."""
+    v_max = np.array([d.max_velocity_rad_per_s for d in model.drives])
+    limit = v_max * period_s
+    for i, (move, steps) in enumerate(trajectory.peak_steps_rad(period_s)):
+        over = np.nonzero(steps > limit)[0]
+        if over.size:
+            a = int(over[0])
+            delta = abs(move.target_rad[move.axes.index(a)] - trajectory.start_of(move)[
+                move.axes.index(a)]) if a in move.axes else steps[a]
+            raise ConfigError(
+                f"moves[{i}] ({move.kind}, axis {a + 1}): the set-point moves "
+                f"{steps[a] * 1e3:.3g} mrad in one {period_s * 1e3:g} ms cycle, "
+                f"{steps[a] / period_s:.3g} rad/s; axis {a + 1} allows at most "
+                f"{v_max[a]:.3g} rad/s ({math.degrees(v_max[a]):.0f} deg/s, its drive's "
+                f"max_velocity_rad_per_s), so its joint DSP would refuse it; over the bus "
+                f"move it by a quintic of at least {15 / 8 * delta / v_max[a]:.3g} s")
+
+
 def prepare(config: RunConfig) -> RunConfig:
     """Validate everything once and store what every node would recompute.
 
@@ -362,20 +386,34 @@ def prepare(config: RunConfig) -> RunConfig:
 
 
 def bus_time_function():
-    """(data_len, fd) -> seconds on the default CAN FD robot bus, from robot_bus.bustime."""
-    from robot_bus.bustime import BusTiming, frame_time_s
+    """(data_len, fd) -> seconds on the default CAN FD robot bus, from robot_bus.bustime.
+
+    Any frame a node receives is timed, however odd: a frame longer than 8 bytes is a
+    CAN FD frame, and a length no DLC encodes counts as the next one that does (the
+    kernel pads such frames the same way), at most 64 bytes."""
+    from robot_bus.bustime import FD_DATA_LENGTHS, BusTiming, frame_time_s
     timing = BusTiming()
     cache: dict = {}
 
     def bus_time(length: int, is_fd: bool) -> float:
         key = (length, is_fd)
         if key not in cache:
-            cache[key] = frame_time_s(length, timing, fd=is_fd)
+            fd = bool(is_fd) or length > 8
+            padded = next((n for n in FD_DATA_LENGTHS if n >= length), FD_DATA_LENGTHS[-1])
+            cache[key] = frame_time_s(padded, timing, fd=fd)
         return cache[key]
     return bus_time
 
 
 def build_node(name: str, built: Built, record: bool = False, progress=None):
+    node = _build_node(name, built, record, progress)
+    if built.config.fault_dir is not None:     # the record is on disk the moment it exists
+        fault_dir = built.config.fault_dir
+        node.on_fault = lambda n: write_fault_record(n, fault_dir)
+    return node
+
+
+def _build_node(name: str, built: Built, record: bool, progress):
     c = built.config
     if name == "robot-controller":
         cfg = ControllerConfig(period_s=c.period_s, pacing=c.pacing,

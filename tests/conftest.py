@@ -53,3 +53,27 @@ def load_vcan_guest_tool():
     sys.modules[spec.name] = mod  # dataclasses looks the module up
     spec.loader.exec_module(mod)
     return mod
+
+
+def limit_move_speed(cfg, fraction: float = 0.8):
+    """Shrink the scenario's moves so no set-point is faster than ``fraction`` of its
+    axis's peak velocity: the joint DSPs refuse faster ones over the bus.  Short test
+    moves keep their timing and move less.  Returns ``cfg``."""
+    import math
+    from robot_model import RobotModel
+    v_max = [d.max_velocity_rad_per_s for d in RobotModel.default().drives]
+    current = list(cfg.scenario["initial_q2_deg"])
+    for move in sorted(cfg.scenario["moves"], key=lambda m: m["start_s"]):
+        rate = 15 / 8 if move["kind"] == "quintic" else 1.0
+        targets = move["target_deg"]
+        if not isinstance(targets, list):
+            targets = [targets] * len(move["axes"])
+        shrunk = []
+        for axis, target in zip(move["axes"], targets):
+            start = current[axis - 1]
+            most_deg = math.degrees(fraction * v_max[axis - 1] * move["duration_s"] / rate)
+            step = max(-most_deg, min(most_deg, target - start))
+            shrunk.append(start + step)
+            current[axis - 1] = start + step
+        move["target_deg"] = shrunk
+    return cfg

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import assert_traces_identical
+from conftest import assert_traces_identical, limit_move_speed
 
 from joint_dsp.gains import JointGains
 from robot_bus import protocol as p
@@ -31,7 +31,7 @@ def short_config(duration_s=0.4, bus=None, **kw) -> RunConfig:
     cfg.scenario["duration_s"] = duration_s
     cfg.scenario["moves"][0]["start_s"] = 0.05
     cfg.scenario["moves"][0]["duration_s"] = 0.3
-    return cfg
+    return limit_move_speed(cfg)
 
 
 def udp_config(duration_s=0.4, **kw) -> RunConfig:

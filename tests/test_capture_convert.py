@@ -15,6 +15,8 @@ from pathlib import Path
 import can
 import pytest
 
+from conftest import limit_move_speed
+
 from robot_bus import protocol as p
 from robot_bus.capture import META_CAPTURE, CaptureError
 from robot_bus.capture.frames import CapturedFrame
@@ -153,6 +155,7 @@ def run_capture(tmp_path_factory):
     cfg.scenario["duration_s"] = 0.1
     cfg.scenario["moves"][0]["start_s"] = 0.02
     cfg.scenario["moves"][0]["duration_s"] = 0.05
+    limit_move_speed(cfg)
     path, _reports, _nodes = record_in_process(cfg, tmp_path_factory.mktemp("run") / "run.mcap")
     return path
 

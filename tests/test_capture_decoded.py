@@ -10,6 +10,8 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+
+from conftest import limit_move_speed
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -31,7 +33,7 @@ def short_config(duration_s: float = 0.25) -> RunConfig:
     cfg.scenario["duration_s"] = duration_s
     cfg.scenario["moves"][0]["start_s"] = 0.05
     cfg.scenario["moves"][0]["duration_s"] = 0.15
-    return cfg
+    return limit_move_speed(cfg)
 
 
 @pytest.fixture(scope="module")

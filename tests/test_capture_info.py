@@ -8,6 +8,8 @@ from collections import Counter, defaultdict
 
 import numpy as np
 import pytest
+
+from conftest import limit_move_speed
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
@@ -30,7 +32,7 @@ def short_config(duration_s: float = 0.15) -> RunConfig:
     cfg.scenario["duration_s"] = duration_s
     cfg.scenario["moves"][0]["start_s"] = 0.03
     cfg.scenario["moves"][0]["duration_s"] = 0.1
-    return cfg
+    return limit_move_speed(cfg)
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import limit_move_speed
+
 from robot_bus import protocol as p
 from robot_bus.capture import CaptureError
 from robot_bus.capture.frames import CapturedFrame
@@ -37,7 +39,7 @@ def short_config(duration_s=0.1) -> RunConfig:
     cfg.scenario["duration_s"] = duration_s
     cfg.scenario["moves"][0]["start_s"] = 0.02
     cfg.scenario["moves"][0]["duration_s"] = 0.05
-    return cfg
+    return limit_move_speed(cfg)
 
 
 @pytest.fixture(scope="module")

@@ -69,7 +69,7 @@ def test_one_late_status_is_counted_and_forgiven():
     assert window.consecutive_misses == 0                 # recovered
 
 
-def test_a_joint_that_falls_silent_is_detected_within_ten_cycles():
+def test_a_joint_that_falls_silent_is_detected_within_three_cycles():
     calls = {"n": 0}
 
     def cost(name):            # joint 5 hangs from its ~100th frame on
@@ -85,7 +85,7 @@ def test_a_joint_that_falls_silent_is_detected_within_ten_cycles():
     status = np.array(trace["status_state"])
     last_seen = np.max(np.nonzero(~np.isnan(status[:, 4]))[0])
     fault_cycle = len(trace["cycle"]) - 1 - round(0.1 / 1e-3)     # then 0.1 s of HOLD
-    assert 10 <= fault_cycle - last_seen <= 12
+    assert fault_cycle - last_seen == 3
     held = status[-20:, [0, 1, 2, 3, 5, 6]]
     assert np.all(held == int(p.JointState.HOLD))          # the others hold
     assert reports["plant"]["brakes"][4] == 1              # joint 5's brake is engaged

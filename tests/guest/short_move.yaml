@@ -1,5 +1,5 @@
 # The socketcan guest scenario: every axis makes a small quintic move, then holds.
-# Short, because the QEMU guest is ~100x slower than the host (DESIGN.md section 5).
+# Short, because the QEMU guest is ~100x slower than the host (README: the QEMU guest).
 initial_q2_deg: [0.0, 30.0, 0.0, -60.0, 0.0, 45.0, 0.0]
 moves:
   - kind: quintic
