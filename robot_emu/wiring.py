@@ -304,7 +304,9 @@ class Built:
     def gains(self):
         if self._gains is None:
             validate = self.config.derived is None   # prepare() validated them already
-            self._gains = list(load_gains(self.config.gains, self.model, validate=validate).gains)
+            self._gains = list(load_gains(self.config.gains, self.model, validate=validate,
+                                          period_s=self.config.period_s,
+                                          derivative_filter_s=self.config.derivative_filter_s).gains)
         return self._gains
 
     def friction_compensation(self, axis0: int) -> FrictionCompensation:
