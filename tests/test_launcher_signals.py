@@ -239,3 +239,63 @@ def test_the_recorder_attaches_the_fault_records_of_its_attach_dir_when_it_stops
     assert not any(n.endswith(".txt") for n in attachments), list(attachments)
     assert "attached fault_record/joint-3.csv" in rec.stderr
     assert directory_attachments(tmp_path / "missing") == []
+
+
+# --- end to end; these depend on the nodes' side -------------------------------------
+
+def test_ctrl_c_to_the_process_group_stops_every_joint_for_good(tmp_path):
+    """What a terminal's Ctrl-C does: SIGINT to the launcher and all nine at once."""
+    out = tmp_path / "run"
+    run = launch_hold(out, start_new_session=True)
+    try:
+        run.wait_for_cycles(100)
+        os.killpg(run.proc.pid, signal.SIGINT)
+        code = run.finish()
+    finally:
+        if run.proc.poll() is None:
+            os.killpg(run.proc.pid, signal.SIGKILL)
+    assert code == 130, run.stderr
+    reports = json.loads((out / "reports.json").read_text())
+    assert set(reports) == set(NODE_NAMES), run.stderr
+    states = {j: reports[j].get("state") for j in JOINTS}
+    assert all(s in ("STOPPED", "BRAKED") for s in states.values()), states
+    assert reports["plant"]["brakes"] == [1] * 7, reports["plant"]
+    assert processes_mentioning(str(out)) == []
+
+
+def test_a_launch_whose_plant_dies_lists_the_fault_records_and_puts_them_in_the_capture(
+        tmp_path):
+    from mcap.reader import make_reader
+    out = tmp_path / "run"
+    capture = tmp_path / "run.mcap"
+    run = Background("launch", "--interface", "udp_multicast", "--port", free_port(),
+                     "--duration-s", "60", "--timeout-ms", "300", "--out", out,
+                     "--record", capture)
+    try:
+        run.wait_for_cycles(100)
+        plant = [pid for pid in processes_mentioning(str(out / "logs" / "run_config.json"))
+                 if b"\0plant\0" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert len(plant) == 1, plant
+        os.kill(plant[0], signal.SIGKILL)
+        code = run.finish(timeout_s=120)
+    finally:
+        if run.proc.poll() is None:
+            run.proc.kill()
+    assert code == 1, run.stderr
+    reports = json.loads((out / "reports.json").read_text())
+    recorded = {n: r["fault_record"] for n, r in reports.items() if r.get("fault_record")}
+    assert set(JOINTS) <= set(recorded), (recorded, run.stderr)
+    lines = [line for line in run.out if line.startswith("fault record: ")]
+    assert len(lines) == len(recorded), run.stdout
+    for name, path in recorded.items():
+        assert Path(path) == (out / "faults" / f"{name}.csv").resolve()
+        want = f"fault record: {out / 'faults' / f'{name}.csv'} ({name}: {reports[name]['failure']})"
+        assert want + "\n" in lines, (want, lines)
+    summary = (out / "summary.txt").read_text()
+    assert all(line in summary for line in lines)
+    with capture.open("rb") as f:
+        attachments = {a.name: a for a in make_reader(f).iter_attachments()}
+    for name, path in recorded.items():
+        a = attachments[f"fault_record/{name}.csv"]
+        assert a.media_type == "text/csv" and a.data == Path(path).read_bytes()
+        assert a.log_time == Path(path).stat().st_mtime_ns
