@@ -187,7 +187,10 @@ def decode_frame(payload: bytes, *, is_fd: bool, is_rx: bool = True,
                                f"little-endian CDR 00010000")
         _, sec, nsec = _TIME.unpack_from(payload, 0)
         (n,) = struct.unpack_from("<I", payload, 12)
-        frame_id = payload[16:16 + n - 1].decode()
+        try:
+            frame_id = payload[16:16 + n - 1].decode()
+        except UnicodeDecodeError as exc:
+            raise CaptureError(f"header.frame_id is not UTF-8 ({exc})") from exc
         offset = 16 + n
         offset += (-(offset - 4)) % 4
         channel, brs, esi = parse_frame_id(frame_id)
@@ -386,6 +389,43 @@ class FlatEncoder:
 def decoder_for(type_name: str, schema_text: str):
     from mcap_ros2._dynamic import generate_dynamic
     return generate_dynamic(type_name, schema_text)[type_name]
+
+
+def _schema_errors() -> tuple:
+    # what mcap_ros2's schema parser (its vendored rosidl_adapter.parser) raises for
+    # text that is no message definition, seen by mutating this module's schemas
+    from mcap_ros2._vendor.rosidl_adapter.parser import InvalidSpecification, InvalidValue
+    return (InvalidSpecification, InvalidValue, ValueError, TypeError, NameError, IndexError,
+            NotImplementedError)
+
+
+def schema_decoder(type_name: str, schema_data: bytes, where: str):
+    """mcap_ros2's decoder for a ros2msg schema from a file; CaptureError if it does
+    not parse.  The parser prints its complaints to stderr: they go into the error."""
+    import contextlib
+    import io
+    printed = io.StringIO()
+    try:
+        text = schema_data.decode()
+        with contextlib.redirect_stderr(printed):
+            return decoder_for(type_name, text)
+    except UnicodeDecodeError as exc:
+        raise CaptureError(f"{where}: the schema text is not UTF-8 ({exc})") from exc
+    except _schema_errors() as exc:
+        said = " ".join(printed.getvalue().split())
+        raise CaptureError(f"{where}: not a ROS 2 message definition ({type(exc).__name__}: "
+                           f"{exc}{'; ' + said if said else ''})") from exc
+
+
+def decode_message(decode, payload: bytes, where: str):
+    """``decode(payload)`` with mcap_ros2's CDR reader's errors (a short buffer, a
+    seek outside it, a string that is not UTF-8, no definition for a field's type)
+    as one CaptureError."""
+    try:
+        return decode(payload)
+    except (struct.error, ValueError, RuntimeError) as exc:
+        raise CaptureError(f"{where}: not CDR of its schema ({type(exc).__name__}: "
+                           f"{exc})") from exc
 
 
 def header(time_ns: int, frame_id: str = "") -> dict:
