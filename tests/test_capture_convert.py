@@ -402,7 +402,7 @@ def test_bad_input_and_output_are_refused_by_name(tmp_path, synthetic, capsys):
     text = tmp_path / "garbage.log"
     text.write_text("this is no candump line\n")
     cases.append(((text, tmp_path / "t.mcap"), "not readable as candump -L log"))
-    cases.append(((tmp_path / "x.mcap", tmp_path / "e.log"), "no raw CAN frames"))
+    cases.append(((tmp_path / "x.mcap", tmp_path / "e.log"), "is not an MCAP file (it is empty"))
     for args, message in cases:
         assert cli(*args) == 2, args
         err = capsys.readouterr().err

@@ -121,12 +121,17 @@ def test_a_file_cut_anywhere_reads_back_up_to_its_last_whole_chunk(tmp_path):
         for f in frames:
             w.write_frame(f)
     data = path.read_bytes()
+    data_end = data.rindex(b"\x0f\x04" + bytes(7))        # DataEnd: opcode, length 4
     previous = 0
     for cut in range(len(data) // 10, len(data) - 1, len(data) // 7):
         cut_path = tmp_path / f"cut{cut}.mcap"
         cut_path.write_bytes(data[:cut])
         cap = Capture(cut_path)
-        assert cap.truncated
+        if cut > data_end:      # cut in the summary: every frame is there, and it says so
+            assert not cap.truncated and list(cap.frames()) == frames
+            assert "ends inside its summary" in cap.warnings()[0]
+            continue
+        assert cap.truncated and not cap.warnings()
         got = list(cap.frames())
         assert got == frames[:len(got)]            # a prefix, nothing garbled
         assert len(got) >= previous
