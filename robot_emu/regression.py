@@ -411,11 +411,13 @@ def _bus_frames(capture: Capture, roles: dict[str, str] | None
     """(position, frame, kind) of the protocol's frames, from the buses they belong on.
 
     Without channel metadata (a converted candump log) every channel counts and the
-    COB-ID says which bus a frame is of (robot_bus.protocol.classify).
+    COB-ID says which bus a frame is of (robot_bus.protocol.classify).  A capture with
+    a damaged chunk ends where that chunk begins: everything before it is whole.
     """
     channels = None if roles is None else [n for n, r in roles.items()
                                             if r in ("robot", "plant", "robot+plant")]
-    for position, frame in enumerate(capture.frames(channels=channels)):
+    frames = capture.frames(channels=channels, end_ns=capture.intact_until_ns)
+    for position, frame in enumerate(frames):
         if frame.is_error or frame.is_remote or frame.is_extended:
             continue
         try:
@@ -462,11 +464,15 @@ def prescan(capture: Capture, roles, plan: Plan) -> Prescan:
             sensors_seen[kind.node_id] = True
         if scan.first_sync is not None and (all(sensors_seen.values()) or cycles_after_sync > 3):
             break
+    # with a damaged chunk only what precedes it is read: say so
+    first_loss = capture.first_loss
+    damaged = ("" if first_loss is None else
+               f" before its first damaged chunk ({first_loss.what})")
     if scan.first_sync is None:
         raise CaptureError(f"{capture.path}: no robot controller frames (no SYNC, COB-ID 0x080) "
-                           f"on its robot bus: nothing to replay into live nodes")
+                           f"on its robot bus{damaged}: nothing to replay into live nodes")
     if not scan.nmt_start:
-        raise CaptureError(f"{capture.path}: no NMT START before the first SYNC (cycle "
+        raise CaptureError(f"{capture.path}: no NMT START{damaged} before the first SYNC (cycle "
                            f"{scan.first_sync}): the capture starts in the middle of a run, so "
                            f"live nodes would never get their configuration; record from "
                            f"before the nodes start")
@@ -685,11 +691,13 @@ def _config_for(capture: Capture, run_config: RunConfig | None) -> tuple[RunConf
     if run_config is not None:
         source = "--run-config"
     else:
-        try:
-            text = capture.attachment(ATTACHMENT_RUN_CONFIG)
-        except Exception as exc:   # an attachment record the mcap library cannot read
-            raise CaptureError(f"{capture.path}: cannot read its {ATTACHMENT_RUN_CONFIG} "
-                               f"attachment: {exc}") from exc
+        text = capture.attachment(ATTACHMENT_RUN_CONFIG)
+        damaged = [d for d in capture.damage   # by name, or unnamed (its record unreadable)
+                   if d.lost in (f"attachment {ATTACHMENT_RUN_CONFIG}", "an attachment")]
+        if text is None and damaged:
+            raise CaptureError(f"{damaged[0].path}: its {ATTACHMENT_RUN_CONFIG} attachment is "
+                               f"damaged ({damaged[0].what}): give the run configuration with "
+                               f"--run-config RUN.json (launch writes it to its log directory)")
         if text is None:
             raise CaptureError(f"{capture.path} has no {ATTACHMENT_RUN_CONFIG} attachment (a "
                                f"capture converted from a candump log has none): give the live "
@@ -929,6 +937,13 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
     if capture.truncated:
         report.notes.append("the capture is truncated (its recorder was killed): compared up "
                             "to its last whole chunk; live answers after its end are not counted")
+    report.notes += capture.warnings()
+    cut_short = capture.truncated or capture.intact_until_ns is not None
+    if capture.intact_until_ns is not None:
+        start = capture.start_ns if capture.start_ns is not None else capture.intact_until_ns
+        report.notes.append(f"the capture is damaged: compared up to its first damaged chunk "
+                            f"({max(0, capture.intact_until_ns - start) / 1e9:.3f} s after its "
+                            f"first frame); live answers after that are not counted")
     check = _Check(plan, live, report, answer_timeout_s, max_listed)
     nodes_end = False
     try:
@@ -975,7 +990,7 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER,),
                     and check.sent_cycle % 1000 == 0 and check.sent_cycle:
                 progress(f"check: cycle {check.sent_cycle}, "
                          f"{report.total_differences} differences so far")
-        if capture.truncated:
+        if cut_short:
             check.wait()
             check.unmatched_live.clear()
         else:

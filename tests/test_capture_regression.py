@@ -315,6 +315,30 @@ def test_a_truncated_capture_is_checked_up_to_its_end(recorded, tmp_path, capsys
     assert "the capture is truncated" in out
 
 
+def test_a_damaged_chunk_ends_the_check_where_it_begins(recorded, tmp_path, capsys):
+    """Everything before a damaged chunk is whole: compared up to it, like a truncation."""
+    small = rewrite(recorded, tmp_path / "chunks.mcap", chunk_size_bytes=4096, compression="none")
+    data = bytearray(small.read_bytes())
+    chunks, pos = [], 8
+    while data[pos] != 0x0F:                       # top-level records up to DataEnd
+        opcode, length = struct.unpack_from("<BQ", data, pos)
+        if opcode == 0x06:
+            chunks.append(pos)
+        pos += 9 + length
+    damaged = chunks[len(chunks) // 2]
+    data[damaged + 200] ^= 0xFF                    # inside its (uncompressed) records
+    bad = tmp_path / "damaged.mcap"
+    bad.write_bytes(bytes(data))
+    cap = Capture(bad)
+    assert cap.intact_until_ns is not None and cap.frames_lost > 0
+    syncs = sum(f.arbitration_id == p.SYNC_ID for f in cap.frames(end_ns=cap.intact_until_ns))
+    assert 50 < syncs < round(CYCLES_S / 1e-3)
+    code, out, rep = check(capsys, bad, "--joint", "3")
+    assert code == 0, out
+    assert rep["cycles"] == syncs
+    assert "compared up to its first damaged chunk" in out and f"chunk at byte {damaged}" in out
+
+
 def test_a_capture_without_metadata_like_a_converted_candump_log(recorded, base_config, tmp_path,
                                                                   capsys):
     """No robot_emu.capture metadata, no attachments, SocketCAN channel names: the COB-IDs

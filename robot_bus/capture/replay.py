@@ -203,7 +203,7 @@ def select_frames(frames: Iterable[CapturedFrame], selection: Selection,
                 skipped[SKIP_NODE] += 1
         else:
             out.append(f)
-    # a truncated file reads in file order: send in receive-time order (stable)
+    # Capture.frames() comes in receive-time order; other iterables may not (stable sort)
     if any(out[i].time_ns > out[i + 1].time_ns for i in range(len(out) - 1)):
         out.sort(key=lambda f: f.time_ns)
     return Selected(out, first_ns, last_ns, total, skipped)

@@ -30,10 +30,9 @@ from robot_bus.capture.decoded import (BUS_STATS_TOPIC, DEFAULT_PERIOD_S, JOINT_
                                        JOINT_STATUS_TOPIC, MOTOR_STATES_TOPIC, ROLES,
                                        SET_POINTS_TOPIC, CycleDecoder)
 from robot_bus.capture.frames import FD_LENGTHS
-from robot_bus.capture.reader import Capture, capture_files
+from robot_bus.capture.reader import Capture
 from robot_emu.config import ConfigError, axes_argument
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
 NOT_CLEAN = "unknown: recording did not end cleanly"
 _SENDER = {"NMT": "robot controller", "SYNC": "robot controller", "COMMAND": "robot controller",
            "SDO_REQUEST": "robot controller", "SENSORS": "plant"}
@@ -82,20 +81,18 @@ def add_parser(subparsers) -> None:
 # --- opening -------------------------------------------------------------------------
 
 def open_capture(path: str | Path) -> Capture:
-    """A Capture, with a clear error for a missing file or a file that is not MCAP."""
+    """A Capture; a missing file, a file that is not MCAP and damage the reader cannot
+    step over are CaptureErrors that name the file (robot_bus.capture.reader)."""
     path = Path(path)
     if path.is_dir():
         raise CaptureError(f"{path} is a directory, not a capture (give an .mcap file)")
-    files = capture_files(path)        # CaptureError names a missing file or set
-    for f in files:
-        with open(f, "rb") as fh:
-            head = fh.read(len(MCAP_MAGIC))
-        if head != MCAP_MAGIC:
-            what = "it is empty" if not head else f"it starts with {head!r}"
-            raise CaptureError(f"{f} is not an MCAP file ({what}; an MCAP file starts with "
-                               f"{MCAP_MAGIC!r}); convert a candump/ASC/BLF log with "
-                               f"`robot-emu convert`")
     return Capture(path)
+
+
+def print_warnings(cap: Capture) -> None:
+    """What the reader stepped over, one ``warning:`` line each on stderr."""
+    for line in cap.warnings():
+        print(f"warning: {line}", file=sys.stderr)
 
 
 def capture_roles(cap: Capture) -> dict[str, str]:
@@ -256,10 +253,15 @@ def capture_info(path: str | Path, *, bitrate_bps: int = BusTiming.nominal_bitra
         data = cap.attachment(name) or b""
         attachments.append({"name": name, "bytes": len(data)})
     topics = {t: {"schema": s, "messages": n} for t, (s, n) in cap.topic_counts().items()}
+    origin = first if first is not None else cap.start_ns
+    damage = cap.damage
     return {
         "path": str(path), "files": files, "truncated": cap.truncated,
         "recovered": ({"frames": total, "messages": sum(v["messages"] for v in topics.values()),
                        "until_s": duration_s} if cap.truncated else None),
+        "damaged": ({"frames_lost": cap.frames_lost,
+                     "parts": [d.to_json(origin) for d in damage],
+                     "warnings": cap.warnings()} if damage or cap.warnings() else None),
         "start_ns": first, "end_ns": last, "duration_s": duration_s, "frames": total,
         "frames_per_s": rate(total),
         "timing": {"nominal_bitrate_bps": bitrate_bps, "data_bitrate_bps": data_bitrate_bps},
@@ -290,6 +292,11 @@ def format_info(info: dict) -> str:
     files = info["files"]
     size = sum(f["bytes"] for f in files)
     state = "TRUNCATED (recording did not end cleanly)" if info["truncated"] else "complete"
+    damaged = info.get("damaged")
+    if damaged:
+        lost = damaged["frames_lost"]
+        state += (", DAMAGED (" + ("an unknown number of" if lost is None else str(lost))
+                  + " frames lost)")
     lines.append(f"capture {info['path']}: {len(files)} file{'s' if len(files) != 1 else ''}, "
                  f"{_size(size)}, {state}")
     if len(files) > 1 or info["truncated"]:
@@ -300,6 +307,8 @@ def format_info(info: dict) -> str:
         r = info["recovered"]
         lines.append(f"  recovered: {r['frames']} frames, {r['messages']} messages in all, "
                      f"up to {r['until_s']:.3f} s after the first frame")
+    for line in (damaged or {}).get("warnings", []):
+        lines.append(f"  damaged: {line}")
     lines.append(f"duration {info['duration_s']:.3f} s: {info['frames']} frames, "
                  f"{_num(info['frames_per_s'])} frames/s")
     t = info["timing"]
@@ -362,6 +371,8 @@ def format_info(info: dict) -> str:
 def run_info(args) -> int:
     info = capture_info(args.capture, bitrate_bps=args.bitrate,
                         data_bitrate_bps=args.data_bitrate)
+    for line in (info["damaged"] or {}).get("warnings", []):
+        print(f"warning: {line}", file=sys.stderr)
     if args.json:
         json.dump(info, sys.stdout, indent=1)
         print()
@@ -467,6 +478,7 @@ def plot_capture(path: str | Path, out: str | Path | None = None, axes=None, *,
     import matplotlib.pyplot as plt
 
     cap = open_capture(path)
+    print_warnings(cap)
     sig = joint_signals(cap, decode=decode)
     if "q2" not in sig and "q2d" not in sig:
         raise CaptureError(f"{path}: no joint signals to plot (no decoded joint topics, and no "

@@ -432,6 +432,7 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
         if capture.truncated:
             report.notes.append(f"{src} is truncated (its recorder was killed?): converted what "
                                 f"reads back")
+        report.notes += capture.warnings()      # damage the reader stepped over
         total = sum(n for t, (_, n) in capture.topic_counts().items() if t in capture.raw_topics())
         start_ns = first.time_ns + round(start_s * 1e9) if start_s is not None else None
         end_ns = first.time_ns + round(end_s * 1e9) if end_s is not None else None
@@ -551,6 +552,8 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
                                     "remap": json.dumps(remap),
                                     "start_s": str(start_s), "end_s": str(end_s),
                                     "ids": str(ids)}}
+            if capture is not None and capture.warnings():
+                final[META_CONVERT]["source_damage"] = json.dumps(capture.warnings())
             if capture is None or META_CAPTURE not in capture.metadata:
                 final[META_CAPTURE] = _inferred_capture_metadata(ids_seen, any_fd, src, sfmt)
             writer.close(final)

@@ -123,6 +123,8 @@ def prepare_plan(args) -> tuple[rp.Plan, rp.Selected, object]:
     selection = selection_from_args(args)
     selection.check()
     capture = Capture(args.capture)
+    for line in capture.warnings():     # damage the reader stepped over
+        print(f"warning: {line}", file=sys.stderr)
     selected = rp.select_from_capture(capture, selection)
     if not selected.frames:
         raise CaptureError(f"{args.capture}: nothing to replay: {rp.explain_empty(selected, selection)}")
