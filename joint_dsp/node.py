@@ -39,10 +39,11 @@ from joint_dsp.errors import JointDspError
 from joint_dsp.gains import JointGains, JointPlantLinear, validate_gains
 from joint_dsp.kernel import (FLAG_INVALID_INPUT, FrictionCompensation, JointLaw, LawConfig)
 from robot_bus import protocol as p
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node
 
 INVALID_INPUT_CYCLES_TO_BRAKE = 3
-# COMMAND(k) normally arrives one cycle ahead of SENSORS(k); more lead is a foreign sender
+# COMMAND(k) normally arrives one cycle ahead of SENSORS(k); more lead than that (plus the
+# cycles the clock ran since the last SENSORS) is a foreign sender
 MAX_COMMAND_LEAD_CYCLES = 2
 MAX_PENDING_COMMANDS = 4
 # how far the first set-point after a start may lie from the measured link position,
@@ -138,9 +139,12 @@ class JointDspNode(Node):
         self._last_sensors_data: bytes | None = None
         self._held: tuple[float, float] | None = None   # (q2d, g) of the last valid command
         self._held_cycle = 0
+        self._held_before: tuple | None = None          # (held, cycle) before the last one
         self._last_command_ns: int | None = None
         self._last_sensors_ns: int | None = None
         self._invalid_inputs = 0
+        self._commands_since_sensors = 0
+        self._last_command_data: bytes | None = None   # the COMMAND the law last ran on
         self._cycle_full = 0
         self.record = record
         self.trace: dict[str, list] = {k: [] for k in (
@@ -178,6 +182,9 @@ class JointDspNode(Node):
         deadlines = [d for d in deadlines if d is not None]
         return min(deadlines) if deadlines else None
 
+    def current_cycle(self) -> int | None:
+        return None if self._last_sensor_cycle is None else self._cycle_full
+
     def _command_timeout_ns(self) -> int:
         # lockstep: a stalled cycle silences everybody; the master diagnoses first
         # (after timeout_s), the joints only when the master itself is gone
@@ -197,11 +204,14 @@ class JointDspNode(Node):
         if self.state not in (p.JointState.OPERATIONAL, p.JointState.HOLD):
             return
         timeout_ns = self._command_timeout_ns()
-        commands_silent = (self._last_command_ns is not None
-                           and now_ns - self._last_command_ns > timeout_ns)
+        command_age_ns = None if self._last_command_ns is None else now_ns - self._last_command_ns
+        commands_silent = command_age_ns is not None and command_age_ns > timeout_ns
         sensors_silent = (self._last_sensors_ns is not None
                           and now_ns - self._last_sensors_ns > timeout_ns)
-        if sensors_silent and not commands_silent:
+        # COMMAND(k) lands a little after SENSORS(k): a master that died with the plant's
+        # last answer went quiet at about the same time, a live one spoke well within
+        master_alive = command_age_ns is not None and command_age_ns < timeout_ns * 3 // 4
+        if sensors_silent and master_alive:
             # the master is alive and the plant is not: no sensors, no law
             self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT, p.PLANT_NODE_ID,
                         now_ns, "sensors (plant) fell silent")
@@ -277,11 +287,24 @@ class JointDspNode(Node):
         c16 = command.cycle16
         if self._last_sensor_cycle is not None:
             d = p.cycle_delta(c16, self._cycle_full)
-            if d < 0 or (d == 0 and self._sensors is None):
-                # for a cycle whose law already ran (or older): stale or duplicate
-                self.counters.reject("COMMAND stale")
+            if d == 0 and self._sensors is None and self._last_command_data is not None \
+                    and data != self._last_command_data:
+                # another COMMAND for the cycle that just ran on the first: a second
+                # sender; trust neither from here on
+                self.counters.reject("COMMAND conflict")
+                self.emcy(p.EmcyCode.FRAME_CONFLICT, self.state, self._cycle_full, p.COMMAND_ID,
+                          now_ns)
+                if self._held_before is not None and self.state == p.JointState.OPERATIONAL:
+                    self._held, self._held_cycle = self._held_before
                 return
-            if d > MAX_COMMAND_LEAD_CYCLES:
+            if d < 0 or (d == 0 and self._sensors is None):
+                # for a cycle whose law already ran (or older)
+                self.counters.reject("COMMAND duplicate" if data == self._last_command_data
+                                     else "COMMAND stale")
+                return
+            # the master's cycle runs on while the plant's SENSORS are missing
+            silent_cycles = max(0, now_ns - (self._last_sensors_ns or now_ns)) // self._period_ns
+            if d > MAX_COMMAND_LEAD_CYCLES + silent_cycles:
                 self.counters.reject("COMMAND from the future")
                 self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full, p.COMMAND_ID,
                           now_ns)
@@ -305,6 +328,15 @@ class JointDspNode(Node):
                 self._pending_config = None
             self._commands[c16] = (command, bytes(data))
             self._last_command_ns = now_ns
+            self._commands_since_sensors += 1
+            if (self.config.pacing == "realtime"
+                    and self._commands_since_sensors > MISSING_CYCLES_TO_FAULT
+                    and self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD)):
+                # the master's cycles go on, the plant's SENSORS do not come
+                self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT,
+                            p.PLANT_NODE_ID, now_ns,
+                            f"sensors (plant) missing for {MISSING_CYCLES_TO_FAULT} cycles")
+                self.send_brake(now_ns)
             while len(self._commands) > MAX_PENDING_COMMANDS:   # bounded: drop the oldest
                 del self._commands[next(iter(self._commands))]
         if self._sensors is not None and self._sensors.cycle16 == c16:
@@ -353,6 +385,7 @@ class JointDspNode(Node):
         self._last_sensor_cycle = sensors.cycle16
         self._last_sensors_data = bytes(data)
         self._last_sensors_ns = now_ns
+        self._commands_since_sensors = 0
         # commands for cycles already passed can never be used
         for key in [c for c in self._commands if p.cycle_delta(c, self._cycle_full) < 0]:
             del self._commands[key]
@@ -417,6 +450,7 @@ class JointDspNode(Node):
                 if self.state == p.JointState.PRE_OPERATIONAL:
                     self.law.reset()      # fresh filters: no derivative from before the brake
                 self._set_state(p.JointState.OPERATIONAL)
+                self._held_before = None if self._held is None else (self._held, self._held_cycle)
                 self._held, self._held_cycle = target, self._cycle_full
         elif command.mode == p.CommandMode.HOLD:
             if self._held is None and self._accept_setpoint(target[0], q2_meas, now_ns):
@@ -432,6 +466,8 @@ class JointDspNode(Node):
                 and self.state in (p.JointState.PRE_OPERATIONAL, p.JointState.OPERATIONAL,
                                    p.JointState.HOLD)):
             self._follow(entry[0], q2, now_ns)
+        if entry is not None and entry is not _REFUSED:
+            self._last_command_data = entry[1]
         setpoint = self._held
         running = (self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD)
                    and setpoint is not None and self.law is not None)

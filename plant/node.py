@@ -23,13 +23,13 @@ a controller.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from plant.dynamics import FlexibleJointPlant
 from robot_bus import protocol as p
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node
 
 
 # real time: SYNC(k) may run ahead of the last accepted one by the cycles the clock
@@ -42,7 +42,7 @@ class PlantNodeConfig:
     period_s: float = 1e-3
     pacing: str = "lockstep"
     timeout_s: float = 0.25
-    missing_cycles_to_brake: int = 3
+    missing_cycles_to_brake: int = MISSING_CYCLES_TO_FAULT
     heartbeat_period_s: float = DEFAULT_HEARTBEAT_PERIOD_S
     exit_on_stop: bool = True
 
@@ -104,6 +104,9 @@ class PlantNode(Node):
         if self._last_sync_ns is not None and not self.sync_lost:
             deadlines.append(self._last_sync_ns + timeout_ns)
         return min(d for d in deadlines if d is not None)
+
+    def current_cycle(self) -> int | None:
+        return self.cycle
 
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
@@ -280,10 +283,12 @@ class PlantNode(Node):
                 return
             if torque == self._torque[a]:
                 self.counters.reject("MOTOR_TORQUE duplicate")
-            else:                      # a second sender: the first one is already in
+            else:   # a second sender: trust neither, the motor keeps last cycle's torque
                 self.counters.reject("MOTOR_TORQUE conflict")
                 self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.MOTOR_TORQUE_BASE + a + 1,
                           now_ns)
+                self._torque[a] = replace(self._torque[a], tau_m_raw=p.plant_torque_to_wire(
+                    float(self.tau_m_held[a])))
             return
         self._torque[a] = torque
         if self.dead[a]:       # it is back

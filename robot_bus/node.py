@@ -31,8 +31,15 @@ from . import protocol as p
 PACINGS = ("lockstep", "realtime")
 # every node's heartbeat producer time (CiA 301 object 0x1017)
 DEFAULT_HEARTBEAT_PERIOD_S = 0.1
+# real time: a peer whose cyclic frames are missing this many cycles in a row has failed
+MISSING_CYCLES_TO_FAULT = 3
 # cycles a node keeps for its fault record (libfranka keeps the last 50 states too)
 FAULT_RECORD_CYCLES = 50
+# EMCYs wait for their node's slot (protocol.EMCY_SLOTS) while cycles run; with no cycle
+# for this long (no master: an idle bus) they go at once
+EMCY_IDLE_NS = 5_000_000
+EMCY_QUEUE_LENGTH = 8
+EMCY_LOG_LENGTH = 1000        # EMCYs kept for the report
 # a node whose deadline cannot be computed polls at this interval instead of dying
 _FALLBACK_POLL_NS = 10_000_000
 
@@ -112,7 +119,13 @@ class Node:
         self._next_heartbeat_ns = 0
         self._emcy_min_interval_ns = int(emcy_min_interval_s * 1e9)
         self._last_emcy_ns: dict[int, int] = {}
-        self.emcy_sent: list[tuple[int, int]] = []   # (code, detail)
+        self.emcy_sent: collections.deque[tuple[int, int]] = collections.deque(
+            maxlen=EMCY_LOG_LENGTH)                      # (code, detail), as reported
+        self._emcy_queue: collections.deque[tuple[bytes, int]] = collections.deque(
+            maxlen=EMCY_QUEUE_LENGTH)
+        self._emcy_cycle_seen: int | None = None
+        self._emcy_cycle_changed_ns = 0
+        self._emcy_sent_in_cycle: int | None = None
         self.nmt_state = p.NmtState.BOOT_UP
         self.history: collections.deque[tuple] = collections.deque(maxlen=FAULT_RECORD_CYCLES)
         self.fault_record: list[tuple] | None = None   # history when the first fault came
@@ -144,6 +157,10 @@ class Node:
     def next_deadline_ns(self) -> int | None:
         return self._next_heartbeat_ns if self.heartbeat_period_ns else None
 
+    def current_cycle(self) -> int | None:
+        """The bus cycle this node is in (None: none runs); times its EMCY slot."""
+        return None
+
     def stop(self, reason: str) -> None:
         """Asked to stop from outside (signal): go to the safe state and finish."""
         self.done = True
@@ -155,6 +172,7 @@ class Node:
                 "cpu_s": cpu,
                 "success_rate": self.window.success_rate, **self.counters.to_dict(),
                 "emcy_sent": [f"0x{c:04x}/{d}" for c, d in self.emcy_sent],
+                "emcy_unsent": len(self._emcy_queue),
                 "fault": self.fault_reason, "fault_record": self.fault_record_path,
                 "internal_errors": self.internal_errors,
                 "internal_error": self.internal_error_text}
@@ -166,19 +184,25 @@ class Node:
             self.on_frame(role, arbitration_id, data, now_ns)
         except Exception as exc:    # a bug; the fuzz tests keep this at zero
             self._internal_error(exc, f"frame 0x{arbitration_id:03x}", now_ns)
+        self._send_emcy(now_ns)
 
     def handle_timer(self, now_ns: int) -> None:
         try:
             self.on_timer(now_ns)
         except Exception as exc:
             self._internal_error(exc, "timer", now_ns)
+        self._send_emcy(now_ns)
 
     def deadline_ns(self, now_ns: int) -> int | None:
         try:
-            return self.next_deadline_ns()
+            deadline = self.next_deadline_ns()
         except Exception as exc:
             self._internal_error(exc, "deadline", now_ns)
             return now_ns + _FALLBACK_POLL_NS
+        if self._emcy_queue:
+            idle_at = self._emcy_cycle_changed_ns + EMCY_IDLE_NS
+            deadline = idle_at if deadline is None else min(deadline, idle_at)
+        return deadline
 
     def _internal_error(self, exc: Exception, where: str, now_ns: int) -> None:
         self.internal_errors += 1
@@ -215,13 +239,28 @@ class Node:
         self.outbox.append(Outgoing(role, arbitration_id, data, fd))
 
     def emcy(self, code: p.EmcyCode, state: int, cycle: int, detail: int, now_ns: int) -> None:
-        """Send an EMCY, at most one per code per ``emcy_min_interval_s`` (no bus floods)."""
+        """Report an EMCY: at most one per code per ``emcy_min_interval_s``, sent in this
+        node's cycle slot (``protocol.emcy_slot``) so that reports never flood the bus."""
         last = self._last_emcy_ns.get(int(code))
         if last is not None and now_ns - last < self._emcy_min_interval_ns:
             return
         self._last_emcy_ns[int(code)] = now_ns
         self.emcy_sent.append((int(code), detail))
-        self.send("robot", p.EMCY_BASE + self.node_id, p.encode_emcy(code, state, cycle, detail))
+        self._emcy_queue.append(p.encode_emcy(code, state, cycle, detail))
+
+    def _send_emcy(self, now_ns: int) -> None:
+        if not self._emcy_queue:
+            return
+        cycle = self.current_cycle()
+        if cycle != self._emcy_cycle_seen:
+            self._emcy_cycle_seen, self._emcy_cycle_changed_ns = cycle, now_ns
+        if cycle is None or now_ns - self._emcy_cycle_changed_ns >= EMCY_IDLE_NS:
+            while self._emcy_queue:          # no cycle runs: the bus has room
+                self.send("robot", p.EMCY_BASE + self.node_id, self._emcy_queue.popleft())
+        elif (cycle % p.EMCY_SLOTS == p.emcy_slot(self.node_id)
+              and self._emcy_sent_in_cycle != cycle):
+            self._emcy_sent_in_cycle = cycle
+            self.send("robot", p.EMCY_BASE + self.node_id, self._emcy_queue.popleft())
 
 
 def write_fault_record(node: Node, directory: str | Path) -> Path | None:

@@ -78,6 +78,21 @@ SDO_RESPONSE_BASE = 0x580
 SDO_REQUEST_BASE = 0x600
 HEARTBEAT_BASE = 0x700
 
+# EMCY slots: node n sends an EMCY only in cycles k with k % EMCY_SLOTS == emcy_slot(n),
+# at most one per cycle, so a frame that makes every node complain at once (a malformed
+# broadcast) never crowds the cycle's own frames off a 1 ms bus (one classic EMCY is
+# 135 us; the cycle leaves 362 us free)
+EMCY_SLOTS = 9
+
+
+def emcy_slot(node_id: int) -> int:
+    """The cycle slot of ``node_id``'s EMCYs: controller 0, joints 1..7, plant 8."""
+    if node_id == CONTROLLER_NODE_ID:
+        return 0
+    if node_id == PLANT_NODE_ID:
+        return EMCY_SLOTS - 1
+    return node_id % EMCY_SLOTS
+
 # --- wire scales --------------------------------------------------------------------
 POSITION_LSB_RAD = 2.0 ** -24
 PLANT_TORQUE_LSB_NM = 2.0 ** -16

@@ -32,7 +32,8 @@ import numpy as np
 
 from joint_dsp.gains import JointGains
 from robot_bus import protocol as p
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, Node
+from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, EMCY_LOG_LENGTH,
+                            MISSING_CYCLES_TO_FAULT, Node)
 from robot_controller.central import CentralTerms
 from robot_controller.trajectory import Trajectory
 
@@ -42,7 +43,6 @@ EXIT_CONFIG = 4
 # a STATUS must show a joint out of OPERATIONAL this often in a row before it is a
 # fault: one forged STATUS must not stop the robot
 LEFT_OPERATIONAL_CYCLES = 2
-EMCY_LOG_LENGTH = 1000          # EMCYs kept for the report (a flood must not grow memory)
 
 
 def node_name(node_id: int) -> str:
@@ -85,7 +85,7 @@ class ControllerConfig:
     pacing: str = "lockstep"
     n_cycles: int | None = 3000          # None: run until stopped
     timeout_s: float = 0.25              # lockstep: silence that is a fault
-    missing_cycles_to_fault: int = 3     # real time
+    missing_cycles_to_fault: int = MISSING_CYCLES_TO_FAULT   # real time
     startup_timeout_s: float = 30.0      # heartbeats and SDO answers
     hold_after_fault_s: float = 0.1
     progress_interval_s: float = 0.25
@@ -172,6 +172,9 @@ class ControllerNode(Node):
             else:
                 deadlines.append(self._cycle_sent_ns + int(c.timeout_s * 1e9))
         return min(d for d in deadlines if d is not None)
+
+    def current_cycle(self) -> int | None:
+        return self.cycle if self.phase in ("run", "hold") else None
 
     # --- phases ----------------------------------------------------------------------
     def on_timer(self, now_ns: int) -> None:
@@ -372,8 +375,8 @@ class ControllerNode(Node):
         if quiet_s > 3 * DEFAULT_HEARTBEAT_PERIOD_S:   # CiA 301 consumer: 3 periods
             return (f"plant stopped: no joint answered and its heartbeat is silent for "
                     f"{quiet_s:.2f} s")
-        return (f"no joint answered: the plant bus or the plant's SENSORS are gone "
-                f"(its heartbeat was heard {quiet_s:.2f} s ago)")
+        return (f"no joint answered: the plant, the plant bus or its SENSORS are gone "
+                f"(the plant's heartbeat was last heard {quiet_s:.2f} s ago)")
 
     def _cause_from_emcy(self, axis: int) -> str:
         for e in reversed(self.emcy_received):

@@ -150,11 +150,11 @@ def _check_derived(derived, values: dict, where: str) -> None:
         _check_typed(joint, here)
         if joint.axis != i + 1:
             raise ConfigError(f"{here}.axis = {joint.axis}; expected {i + 1}")
-        # the joints must run at the period and filter the rest of the run uses
-        for name in ("period_s", "derivative_filter_s"):
-            if name in values and getattr(joint, name) != values[name]:
-                raise ConfigError(f"{here}.{name} = {getattr(joint, name)!r} but the run's "
-                                  f"{name} is {values[name]!r}; expected them equal")
+        # the joints run at the period the rest of the run uses (each may have its own
+        # derivative filter: a joint DSP's own setting)
+        if "period_s" in values and joint.period_s != values["period_s"]:
+            raise ConfigError(f"{here}.period_s = {joint.period_s!r} but the run's period_s "
+                              f"is {values['period_s']!r}; expected them equal")
     substeps = derived["plant_substeps"]
     if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 10_000:
         raise ConfigError(f"{where}: plant_substeps = {value_text(substeps)}; expected an integer "

@@ -649,6 +649,10 @@ _SECTION = re.compile(r"(<!-- BEGIN generated: ([\w-]+) -->\n)(.*?)(<!-- END gen
                       re.S)
 
 
+# generated sections of the same document that another tool writes
+OTHER_GENERATORS = {"fault-table": "tools/fault_table.py"}
+
+
 def render_doc(text: str) -> str:
     """``text`` with every generated section replaced by its current content."""
     sections = doc_sections()
@@ -656,6 +660,8 @@ def render_doc(text: str) -> str:
 
     def replace(mo: re.Match) -> str:
         name = mo.group(2)
+        if name in OTHER_GENERATORS:
+            return mo.group(0)
         if name not in sections:
             raise SystemExit(f"make_dbc: {DOC_PATH.name} has an unknown generated section {name!r}")
         found.add(name)
