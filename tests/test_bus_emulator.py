@@ -130,6 +130,38 @@ def test_a_joint_that_dies_is_named_the_others_hold_and_nothing_is_left_behind(t
     assert no_process_mentions(str(tmp_path)) == []
 
 
+def test_a_joint_that_hangs_is_named_and_the_others_hold_and_stop(tmp_path):
+    """SIGSTOP: the process lives but answers nothing; lockstep notices after the timeout."""
+    cfg = udp_config(30.0, timeout_s=1.0)
+    cfg.fault_dir = str(tmp_path / "faults")
+    launcher = Launcher(cfg, run_dir=tmp_path / "logs")
+    launcher.start()
+    stopped = {}
+
+    def on_line(name, msg):
+        if msg.get("type") == "progress" and msg["cycle"] > 100 and not stopped:
+            launcher.kill("joint-5", signal.SIGSTOP)
+            stopped["at"] = time.monotonic()
+        if msg.get("type") == "fault":
+            stopped["fault"] = time.monotonic()
+    try:
+        result = launcher.wait(on_line, max_wall_s=240)
+    finally:
+        for pr in launcher.procs.values():      # a stopped process ignores SIGTERM
+            if pr.popen.poll() is None:
+                pr.popen.send_signal(signal.SIGCONT)
+    rc = result.reports["robot-controller"]
+    assert rc["exit_code"] == 3, rc
+    assert rc["failure"].startswith("joint-5 stopped answering"), rc["failure"]
+    detected_s = stopped["fault"] - stopped["at"]
+    assert cfg.timeout_s * 0.9 <= detected_s <= cfg.timeout_s + 10.0, detected_s
+    for a in (1, 2, 3, 4, 6, 7):                           # the others held, then stopped
+        assert result.reports[f"joint-{a}"]["state"] == "STOPPED", result.reports[f"joint-{a}"]
+    assert result.reports["plant"]["brakes"][4] == 1
+    assert Path(rc["fault_record"]).read_text().startswith("# robot-controller fault: joint-5")
+    assert no_process_mentions(str(tmp_path)) == []
+
+
 def test_gains_that_break_the_stability_conditions_are_refused_by_the_joint():
     cfg = short_config(0.1)
     built = Built(cfg)
