@@ -218,10 +218,6 @@ class FieldDifference:
                 f"live raw {self.live_raw} ({self.live})")
 
 
-def _scaled(value: float, lsb: float, unit: str) -> tuple[int, str]:
-    return round(value / lsb), f"{value:.9g} {unit}"
-
-
 def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, str]]:
     """Every field of a frame: name -> (raw wire value, value in units).
 
@@ -229,12 +225,12 @@ def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, st
     """
     kind, v = p.decode(arbitration_id, data)
     n = kind.name
-    pos, bus_t = p.POSITION_LSB_RAD, p.BUS_TORQUE_LSB_NM
     if n == "STATUS":
         return {"cycle16": (v.cycle16, str(v.cycle16)), "state": (int(v.state), v.state.name),
                 "flags": (v.flags, f"0x{v.flags:02x}"),
-                "q2_rad": _scaled(v.q2_rad, pos, "rad"), "tau_nm": _scaled(v.tau_nm, bus_t, "N m"),
-                "tau_m_nm": _scaled(v.tau_m_nm, bus_t, "N m")}
+                "q2_rad": (v.q2_raw, f"{v.q2_rad:.9g} rad"),
+                "tau_nm": (v.tau_raw, f"{v.tau_nm:.9g} N m"),
+                "tau_m_nm": (v.tau_m_raw, f"{v.tau_m_nm:.9g} N m")}
     if n == "SENSORS":
         return {"cycle16": (v.cycle16, str(v.cycle16)),
                 "status": (int(v.status), f"0x{int(v.status):02x}"),
@@ -531,9 +527,10 @@ class InProcessLive:
                     progressed = True
                     deliver(node, role_of(role, msg, buses), msg, clock())
                     flush(node, buses)
-            deadline = node.next_deadline_ns()
-            if deadline is not None and clock() >= deadline:
-                node.on_timer(clock())
+            now = clock()
+            deadline = node.deadline_ns(now)
+            if deadline is not None and now >= deadline:
+                node.handle_timer(now)
                 flush(node, buses)
         return progressed
 
@@ -874,11 +871,15 @@ class _Check:
 FOREIGN_INPUT = ("frames on the robot controller's COB-IDs that it did not send (the codec "
                  "refuses them, or a second COMMAND of a cycle or one of another cycle: "
                  "cansend, a fault injector); not replayed")
-FOREIGN_REACTION = ("EMCYs complaining about a frame within 2 cycles after such a foreign one "
-                    "(their cycle stamp depends on when it arrived against the other bus)")
-FOREIGN_REACTION_CYCLES = 2
+# a complaint goes out in its node's EMCY slot, up to EMCY_SLOTS cycles later, and its
+# cycle stamp can be one off (when the frame arrived against the other bus)
+FOREIGN_REACTION_CYCLES = p.EMCY_SLOTS + 2
+FOREIGN_REACTION = (f"EMCYs complaining about a frame within {FOREIGN_REACTION_CYCLES} cycles "
+                    f"after such a foreign one (sent in each node's EMCY slot; their cycle stamp "
+                    f"depends on when it arrived against the other bus)")
 COMPLAINTS = (p.EmcyCode.FRAME_LENGTH, p.EmcyCode.FRAME_RANGE, p.EmcyCode.FRAME_STALE,
-              p.EmcyCode.SETPOINT_OUT_OF_RANGE)
+              p.EmcyCode.FRAME_CONFLICT, p.EmcyCode.SETPOINT_OUT_OF_RANGE,
+              p.EmcyCode.SETPOINT_JUMP)
 
 
 def _foreign(frame: CapturedFrame, kind: p.FrameKind, cycle: int | None,

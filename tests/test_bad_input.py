@@ -522,6 +522,10 @@ E2E = [
         t, "a.urdf", URDF.read_text().replace(LINK1_MASS, '<mass value="nan"/>', 1))], "mass"),
     ("run config scenario 5", lambda t: ["launch", "--run-config", _write(t, "r.json", '{"scenario": 5}')],
      "scenario"),
+    ("node, binary run config", lambda t: ["node", "joint-3", "--run-config",
+                                           _write(t, "r.json", b"\xc0\x00\xff" * 50)], "not UTF-8"),
+    ("node, run config scenario 5", lambda t: ["node", "plant", "--run-config",
+                                               _write(t, "r.json", '{"scenario": 5}')], "scenario"),
 ]
 
 

@@ -28,6 +28,17 @@ CLEAR = "\x1b[H\x1b[2J"
 UNTIL_STOP_LINGER_S = 0.3   # after NMT STOP: the joints' last brake frames still come
 
 
+def _json_safe(value):
+    """NaN (a reading the wire marked invalid) as null: JSON has no NaN."""
+    if isinstance(value, float) and value != value:
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
         "monitor", help="watch the robot bus (and the plant bus) decoded, live",
@@ -195,7 +206,7 @@ def run(args) -> int:
           f"{monitor.undecodable} undecodable"
           + (f" (stopped by {stop.reason})" if stop.reason else ""), file=sys.stderr)
     if args.json is not None:
-        text = json.dumps(monitor.stats(), indent=1)
+        text = json.dumps(_json_safe(monitor.stats()), indent=1, allow_nan=False)
         if args.json == "-":
             out.write(text + "\n")
             out.flush()

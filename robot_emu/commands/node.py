@@ -13,6 +13,7 @@ import signal
 import sys
 
 from robot_emu.commands.launch import add_run_arguments, run_config_from_args
+from robot_emu.config import read_text
 from robot_bus.transport import BusConfig
 from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, open_node_buses, \
     save_node_trace
@@ -111,8 +112,8 @@ def run(args) -> int:
     previous = {sig: signal.signal(sig, early_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         if args.run_config:
-            with open(args.run_config) as f:
-                config = RunConfig.from_json(f.read())
+            config = RunConfig.from_json(read_text(args.run_config, "run configuration"),
+                                         source=args.run_config)
         else:
             config = run_config_from_args(args)
 
