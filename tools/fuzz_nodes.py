@@ -481,6 +481,7 @@ class Checker:
         self.own_ids = _own_ids(kind, axis)
         self.counters = self._counters()
         self.stop_asked = False          # stop() or NMT STOP for this node: done is allowed
+        self._done_reported = False
         self.stop_latched = False        # joint: must stay STOPPED until NMT START
         self.liveness_excused = ""       # controller: a genuine frame lost or a stall
         self.freeze_excused_until = -1   # plant: a lost MOTOR_TORQUE stalls lockstep up to a timeout
@@ -610,10 +611,12 @@ class Checker:
                 if self.stop_latched and new != p.JointState.STOPPED:
                     add("left STOPPED without NMT START", f"{_name(old)} -> {_name(new)}", where)
             if attr == "done" and new and not self.stop_asked and not self.liveness_excused:
+                self._done_reported = True
                 add("done without being asked to stop",
                     f"failure={getattr(node, 'failure', None)!r}", where)
         if node.done and not self.stop_asked and not self.liveness_excused and \
-                not any(a == "done" for a, *_ in node._fz_log):
+                not self._done_reported:     # done without a traced assignment
+            self._done_reported = True
             add("done without being asked to stop", f"failure={getattr(node, 'failure', None)!r}")
         if self.kind == "joint":
             self._after_joint(what, add)
@@ -1778,6 +1781,11 @@ def run_episode(ep: Episode, session: dict, max_frames: int | None = None, scrip
     after_done = 0
 
     def feed(items) -> None:
+        if gen.lossy:       # before the frames: the timeouts they set off are legitimate
+            gen.lossy = False
+            driver.log.append(("x", driver.now))
+            checker.excuse_loss(driver.now, "a genuine frame was lost or time jumped past "
+                                            "a timeout")
         for item in items:
             if driver.fatal:
                 return
@@ -1787,11 +1795,6 @@ def run_episode(ep: Episode, session: dict, max_frames: int | None = None, scrip
                 ctx.seen(item)
                 counts[item.src] += 1
                 driver.frame(item.role, item.cob, item.data, item.t, item.src)
-            if gen.lossy:
-                gen.lossy = False
-                driver.log.append(("x", driver.now))
-                checker.excuse_loss(driver.now, "a genuine frame was lost or time jumped "
-                                                "past a timeout")
 
     while not driver.fatal and driver.frames < budget:
         if node.done or stopped:
