@@ -39,7 +39,7 @@ from joint_dsp.errors import JointDspError
 from joint_dsp.gains import JointGains, JointPlantLinear, validate_gains
 from joint_dsp.kernel import (FLAG_INVALID_INPUT, FrictionCompensation, JointLaw, LawConfig)
 from robot_bus import protocol as p
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node, Outgoing
 
 INVALID_INPUT_CYCLES_TO_BRAKE = 3
 # COMMAND(k) normally arrives one cycle ahead of SENSORS(k); more lead than that (plus the
@@ -49,9 +49,13 @@ MAX_PENDING_COMMANDS = 4
 # how far the first set-point after a start may lie from the measured link position,
 # beyond one cycle's travel at peak velocity (a master starting from a stale readout)
 FIRST_SETPOINT_ALLOWANCE_RAD = 5e-3
+# the wire's quantization of a set-point, as slack on one cycle's travel
+SETPOINT_SLACK_RAD = 4 * p.POSITION_LSB_RAD
 # a reading beyond the position limits by more than this is no reading (the hard stops)
 SENSOR_POSITION_MARGIN_RAD = 0.1
 MIN_HEARTBEAT_PERIOD_MS = 10
+# refused SENSORS that keep coming one cycle apart this often: the joint re-learns the cycle
+RESYNC_SENSORS_FRAMES = 3
 # objects that change what the axis does: written only while it is not driven
 SAFETY_OBJECTS = frozenset({"motor_torque_limit_nm", "position_min_rad", "position_max_rad",
                             "control_mode"})
@@ -59,7 +63,8 @@ SAFETY_OBJECTS = frozenset({"motor_torque_limit_nm", "position_min_rad", "positi
 _S = p.JointState
 # The joint's state machine: the only transitions it may take (docs/protocol.md).
 # HOLD is latched: only NMT (pre-operational, stop) or a brake leaves it.
-# STOPPED is final until NMT START, which leads to PRE_OPERATIONAL (braked) first.
+# STOPPED is final until NMT START (or reset node), which lead to PRE_OPERATIONAL
+# (braked) first.
 JOINT_STATE_EDGES: dict[p.JointState, frozenset[p.JointState]] = {
     _S.BOOT: frozenset({_S.PRE_OPERATIONAL}),
     _S.PRE_OPERATIONAL: frozenset({_S.OPERATIONAL, _S.HOLD, _S.BRAKED, _S.STOPPED}),
@@ -133,17 +138,23 @@ class JointDspNode(Node):
         self._sensor_range_rad = (lo - SENSOR_POSITION_MARGIN_RAD, hi + SENSOR_POSITION_MARGIN_RAD)
         self._started = False                  # NMT START seen
         self._commands: dict = {}              # cycle16 -> (Command, payload) or _REFUSED
-        self._sensors: p.SensorsFrame | None = None  # waiting for its COMMAND
-        self._sensors_at_ns = 0
+        # SENSORS waiting for their COMMAND, by cycle16: (frame, payload, arrival ns).  A
+        # cycle runs when both halves are in (or late, on the held set-point), so a forged
+        # frame for a cycle the master never commands just waits here and is dropped
+        self._pending: dict[int, tuple[p.SensorsFrame, bytes, int]] = {}
         self._last_sensor_cycle: int | None = None   # cycle16 of the last SENSORS used
         self._last_sensors_data: bytes | None = None
-        self._held: tuple[float, float] | None = None   # (q2d, g) of the last valid command
-        self._held_cycle = 0
-        self._held_before: tuple | None = None          # (held, cycle) before the last one
+        self._held: tuple[float, float] | None = None   # (q2d, g) the law runs on
+        self._target: tuple[float, float] | None = None   # the last accepted set-point
+        self._target_cycle = 0
+        self._before_track: tuple | None = None   # (target, cycle) before the last one
         self._last_command_ns: int | None = None
         self._last_sensors_ns: int | None = None
         self._invalid_inputs = 0
         self._commands_since_sensors = 0
+        self._refused_run: tuple[int, int] | None = None   # (cycle16, count) of refused SENSORS
+        self._last_answers: tuple = ()                      # MOTOR_TORQUE, STATUS last sent
+        self._answered_cycle: int | None = None             # the cycle they answered
         self._last_command_data: bytes | None = None   # the COMMAND the law last ran on
         self._cycle_full = 0
         self.record = record
@@ -170,20 +181,36 @@ class JointDspNode(Node):
 
     def next_deadline_ns(self):
         deadlines = [super().next_deadline_ns()]
-        if self._sensors is not None:
-            wait = (self.config.command_grace_s if self.config.pacing == "realtime"
-                    else self.config.timeout_s)
-            deadlines.append(self._sensors_at_ns + int(wait * 1e9))
-        if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD):
-            if self._last_command_ns is not None and self.state == p.JointState.OPERATIONAL:
-                deadlines.append(self._last_command_ns + self._command_timeout_ns())
-            if self._last_sensors_ns is not None:
-                deadlines.append(self._last_sensors_ns + self._command_timeout_ns())
+        if self._pending:
+            deadlines.append(min(at for _s, _d, at in self._pending.values())
+                             + self._command_wait_ns())
+        if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD) \
+                and self._last_command_ns is not None:
+            timeout_ns = self._command_timeout_ns()
+            if self.state == p.JointState.OPERATIONAL:        # -> HOLD, the master is gone
+                deadlines.append(self._last_command_ns + timeout_ns)
+            if self._last_sensors_ns is not None:             # -> BRAKED, the plant is gone,
+                sensors_due = self._last_sensors_ns + timeout_ns   # if the master still is
+                if sensors_due - self._last_command_ns < self._master_alive_ns():
+                    deadlines.append(sensors_due)
         deadlines = [d for d in deadlines if d is not None]
         return min(deadlines) if deadlines else None
 
+    def _master_alive_ns(self) -> int:
+        # COMMAND(k) lands a little after SENSORS(k): a master that died with the plant's
+        # last answer went quiet at about the same time, a live one spoke well within
+        return self._command_timeout_ns() * 3 // 4
+
     def current_cycle(self) -> int | None:
         return None if self._last_sensor_cycle is None else self._cycle_full
+
+    def _command_wait_ns(self) -> int:
+        """How long SENSORS(k) waits for COMMAND(k) before the cycle runs late: in real
+        time the grace; in lockstep half the timeout, so a late answer reaches the plant
+        before it gives the axis up (after the timeout)."""
+        if self.config.pacing == "realtime":
+            return int(self.config.command_grace_s * 1e9)
+        return int(self.config.timeout_s * 1e9) // 2
 
     def _command_timeout_ns(self) -> int:
         # lockstep: a stalled cycle silences everybody; the master diagnoses first
@@ -193,24 +220,20 @@ class JointDspNode(Node):
 
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
-        if self._sensors is not None:
-            wait = (self.config.command_grace_s if self.config.pacing == "realtime"
-                    else self.config.timeout_s)
-            if now_ns >= self._sensors_at_ns + int(wait * 1e9):
-                # COMMAND(k) did not come in time: run on the last valid set-point
-                self.counters.late_frames += 1
-                sensors, self._sensors = self._sensors, None
-                self._run(sensors, None, now_ns, on_time=False)
+        due = [c for c, (_s, _d, at) in self._pending.items()
+               if now_ns >= at + self._command_wait_ns()]
+        if due:
+            # COMMAND(k) did not come in time: run on the last valid set-point
+            self.counters.late_frames += 1
+            self._answer(min(due, key=self._pending_order), None, now_ns, on_time=False)
         if self.state not in (p.JointState.OPERATIONAL, p.JointState.HOLD):
             return
         timeout_ns = self._command_timeout_ns()
         command_age_ns = None if self._last_command_ns is None else now_ns - self._last_command_ns
-        commands_silent = command_age_ns is not None and command_age_ns > timeout_ns
+        commands_silent = command_age_ns is not None and command_age_ns >= timeout_ns
         sensors_silent = (self._last_sensors_ns is not None
-                          and now_ns - self._last_sensors_ns > timeout_ns)
-        # COMMAND(k) lands a little after SENSORS(k): a master that died with the plant's
-        # last answer went quiet at about the same time, a live one spoke well within
-        master_alive = command_age_ns is not None and command_age_ns < timeout_ns * 3 // 4
+                          and now_ns - self._last_sensors_ns >= timeout_ns)
+        master_alive = command_age_ns is not None and command_age_ns < self._master_alive_ns()
         if sensors_silent and master_alive:
             # the master is alive and the plant is not: no sensors, no law
             self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT, p.PLANT_NODE_ID,
@@ -237,7 +260,8 @@ class JointDspNode(Node):
         if state not in JOINT_STATE_EDGES[self.state]:
             return False
         if state not in (p.JointState.OPERATIONAL, p.JointState.HOLD):
-            self._held = None        # the next start checks its set-point against the arm
+            # the next start checks its set-point against the arm
+            self._held = self._target = self._before_track = None
         self.state = state
         return True
 
@@ -253,8 +277,9 @@ class JointDspNode(Node):
         self.nmt_state = p.NmtState.STOPPED
         self._started = False
         self._commands.clear()
-        self._sensors = None
+        self._pending.clear()
         self._last_sensor_cycle = None     # the cycle count is re-learnt after a restart
+        self._answered_cycle = None
         self.send_brake(now_ns)
         self.send("robot", p.HEARTBEAT_BASE + self.node_id, p.encode_heartbeat(p.NmtState.STOPPED))
 
@@ -287,17 +312,19 @@ class JointDspNode(Node):
         c16 = command.cycle16
         if self._last_sensor_cycle is not None:
             d = p.cycle_delta(c16, self._cycle_full)
-            if d == 0 and self._sensors is None and self._last_command_data is not None \
+            if d == 0 and c16 not in self._pending and self._last_command_data is not None \
                     and data != self._last_command_data:
                 # another COMMAND for the cycle that just ran on the first: a second
                 # sender; trust neither from here on
                 self.counters.reject("COMMAND conflict")
                 self.emcy(p.EmcyCode.FRAME_CONFLICT, self.state, self._cycle_full, p.COMMAND_ID,
                           now_ns)
-                if self._held_before is not None and self.state == p.JointState.OPERATIONAL:
-                    self._held, self._held_cycle = self._held_before
+                if self._before_track is not None and self.state == p.JointState.OPERATIONAL:
+                    # what the law runs on moves on at most one step a cycle toward it
+                    self._target, self._target_cycle = self._before_track
+                    self._before_track = None
                 return
-            if d < 0 or (d == 0 and self._sensors is None):
+            if d < 0 or (d == 0 and c16 not in self._pending):
                 # for a cycle whose law already ran (or older)
                 self.counters.reject("COMMAND duplicate" if data == self._last_command_data
                                      else "COMMAND stale")
@@ -339,9 +366,8 @@ class JointDspNode(Node):
                 self.send_brake(now_ns)
             while len(self._commands) > MAX_PENDING_COMMANDS:   # bounded: drop the oldest
                 del self._commands[next(iter(self._commands))]
-        if self._sensors is not None and self._sensors.cycle16 == c16:
-            sensors, self._sensors = self._sensors, None
-            self._run(sensors, self._commands.pop(c16, None), now_ns, on_time=True)
+        if c16 in self._pending:
+            self._answer(c16, self._commands.pop(c16, None), now_ns, on_time=True)
 
     def _on_sensors(self, data: bytes, now_ns: int) -> None:
         try:
@@ -353,52 +379,109 @@ class JointDspNode(Node):
             # stopped: keep the brake engaged, no law, no STATUS
             self.send_brake(now_ns, sensors.cycle16)
             return
+        c16 = sensors.cycle16
         if self._last_sensor_cycle is not None:
-            d = p.cycle_delta(sensors.cycle16, self._cycle_full)
-            if d <= 0:
-                if d == 0 and data != self._last_sensors_data:
-                    self.counters.reject("SENSORS conflict")
-                    self.emcy(p.EmcyCode.FRAME_CONFLICT, self.state, self._cycle_full,
-                              p.SENSORS_BASE + self.axis, now_ns)
-                    return
-                self.counters.reject("SENSORS stale")
-                self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full,
-                          p.SENSORS_BASE + self.axis, now_ns)
+            d = p.cycle_delta(c16, self._cycle_full)
+            refusal = self._sensors_refusal(d, data, now_ns)
+            if refusal is not None and not self._resync(c16, refusal):
+                self._refuse_sensors(refusal, c16, now_ns)
                 return
-            silent_ns = now_ns - self._last_sensors_ns
-            # the plant's cycle cannot run ahead of the clock (one cycle of slack for
-            # jitter); after a long silence (a hung or restarted plant) it is re-learnt
-            if silent_ns <= self._command_timeout_ns() and d > 2 + silent_ns // self._period_ns:
-                self.counters.reject("SENSORS from the future")
-                self.emcy(p.EmcyCode.FRAME_STALE, self.state, self._cycle_full,
-                          p.SENSORS_BASE + self.axis, now_ns)
-                return
-            if self._sensors is not None:   # the previous cycle never got its COMMAND:
-                self.counters.late_frames += 1   # run it now, still as that cycle
-                old, self._sensors = self._sensors, None
-                self._run(old, None, now_ns, on_time=False)
+        waiting = self._pending.get(c16)
+        if waiting is not None:            # a second reading for a cycle not yet run
+            self._refuse_sensors("SENSORS duplicate" if waiting[1] == data
+                                 else "SENSORS conflict", c16, now_ns)
+            return
+        self._refused_run = None
+        self._last_sensors_ns = now_ns
+        self._commands_since_sensors = 0
+        self._pending[c16] = (sensors, bytes(data), now_ns)
+        while len(self._pending) > MAX_PENDING_COMMANDS:          # bounded: drop the oldest
+            del self._pending[next(iter(self._pending))]
+        if c16 in self._commands or self.law is None:
+            # before gains there is no law to wait for: answer (braked) at once
+            self._answer(c16, self._commands.pop(c16, None), now_ns, on_time=True)
+        # else: COMMAND(k) may come after SENSORS(k); NMT START travels before COMMAND on
+        # the robot bus, never after
+
+    def _pending_order(self, c16: int) -> int:
+        """Which waiting SENSORS runs first: the next cycle; before any, the oldest."""
+        if self._last_sensor_cycle is None:
+            return self._pending[c16][2]
+        return p.cycle_delta(c16, self._cycle_full)
+
+    def _answer(self, c16: int, entry, now_ns: int, on_time: bool) -> None:
+        """Run cycle ``c16`` with its SENSORS (waiting) and COMMAND (``entry``; None: on
+        the held set-point), after any older cycle still waiting (late, on the held one)."""
+        sensors, data, _at = self._pending.pop(c16)
+        if self._last_sensor_cycle is not None:
+            for older in sorted((c for c in self._pending
+                                 if 0 < p.cycle_delta(c, self._cycle_full)
+                                 < p.cycle_delta(c16, self._cycle_full)),
+                                key=self._pending_order):
+                if older in self._pending:
+                    self.counters.late_frames += 1
+                    self._answer(older, None, now_ns, on_time=False)
+            d = p.cycle_delta(c16, self._cycle_full)
             if d > 1:
                 self.counters.missed_cycles += d - 1
             self._cycle_full += d
         else:
-            self._cycle_full = sensors.cycle16
-        self._last_sensor_cycle = sensors.cycle16
-        self._last_sensors_data = bytes(data)
-        self._last_sensors_ns = now_ns
-        self._commands_since_sensors = 0
-        # commands for cycles already passed can never be used
+            self._cycle_full = c16
+        self._last_sensor_cycle = c16
+        self._last_sensors_data = data
+        # what is for cycles already passed can never be used
         for key in [c for c in self._commands if p.cycle_delta(c, self._cycle_full) < 0]:
             del self._commands[key]
-        entry = self._commands.pop(sensors.cycle16, None)
-        if entry is not None:
-            self._run(sensors, entry, now_ns, on_time=True)
-        elif self.law is not None:
-            # configured: the law runs when COMMAND(k) is in (it may come after SENSORS(k),
-            # and NMT START travels before COMMAND on the robot bus, never after)
-            self._sensors = sensors
-            self._sensors_at_ns = now_ns
-        else:
-            self._run(sensors, None, now_ns, on_time=True)
+        for key in [c for c in self._pending if p.cycle_delta(c, self._cycle_full) <= 0
+                    or (self.config.pacing == "lockstep"
+                        and p.cycle_delta(c, self._cycle_full) > 1)]:
+            del self._pending[key]
+        self._run(sensors, entry, now_ns, on_time)
+
+    def _sensors_refusal(self, d: int, data: bytes, now_ns: int) -> str | None:
+        """Why SENSORS, ``d`` cycles after the last one, cannot be the plant's next."""
+        if d == 0:
+            return "SENSORS duplicate" if data == self._last_sensors_data else "SENSORS conflict"
+        if d < 0:
+            return "SENSORS stale"
+        if self.config.pacing == "lockstep":
+            # the plant samples k+1 only once every joint answered k: never a cycle skipped
+            return "SENSORS from the future" if d > 1 else None
+        # real time: no further ahead than the clock has run (half a cycle of jitter)
+        silent_ns = now_ns - self._last_sensors_ns
+        if d > 1 + (silent_ns + self._period_ns // 2) // self._period_ns:
+            return "SENSORS from the future"
+        return None
+
+    def _resync(self, cycle16: int, refusal: str) -> bool:
+        """Re-learn the plant's cycle from SENSORS that keep coming, one cycle apart, and
+        keep being refused: this joint's count is what is wrong (a forged first frame,
+        frames lost in lockstep), not theirs."""
+        if refusal in ("SENSORS duplicate", "SENSORS conflict"):
+            return False
+        run = self._refused_run
+        count = run[1] + 1 if run is not None and (run[0] + 1) & 0xFFFF == cycle16 else 1
+        self._refused_run = (cycle16, count)
+        if count < RESYNC_SENSORS_FRAMES:
+            return False
+        self.counters.cycle_relearnt += 1
+        self._pending.clear()
+        self._last_sensor_cycle = None        # this frame starts the count again
+        self._refused_run = None
+        return True
+
+    def _refuse_sensors(self, refusal: str, c16: int, now_ns: int) -> None:
+        self.counters.reject(refusal)
+        if refusal == "SENSORS duplicate":
+            return                     # a repetition of what was answered: harmless
+        code = p.EmcyCode.FRAME_CONFLICT if refusal == "SENSORS conflict" else \
+            p.EmcyCode.FRAME_STALE
+        self.emcy(code, self.state, self._cycle_full, p.SENSORS_BASE + self.axis, now_ns)
+        if refusal == "SENSORS conflict" and self._answered_cycle == self._cycle_full \
+                and self._last_sensor_cycle == c16:
+            # two readings for the cycle just answered, one from a second sender: answer
+            # it again, in case the first answer went out before its peers expected it
+            self.outbox.extend(self._last_answers)
 
     def _measured(self, sensors: p.SensorsFrame, now_ns: int) -> tuple[float, float, float]:
         """(q1, q2, tau) as the law may use them: NaN for a reading that cannot be one
@@ -421,21 +504,33 @@ class JointDspNode(Node):
 
     # --- the cycle -------------------------------------------------------------------
     def _accept_setpoint(self, q2d: float, q2_meas: float, now_ns: int) -> bool:
-        """Within the limits and reachable in one cycle at the axis's peak velocity."""
+        """Within the limits and reachable at the axis's peak velocity since the last
+        accepted one (the first after a start: from where the arm is)."""
         if not self.position_min_rad <= q2d <= self.position_max_rad:
             self.counters.reject("set-point out of range")
             self.emcy(p.EmcyCode.SETPOINT_OUT_OF_RANGE, self.state, self._cycle_full, self.axis,
                       now_ns)
             return False
-        if self._held is not None:
-            cycles = max(1, self._cycle_full - self._held_cycle)
-            reachable = abs(q2d - self._held[0]) <= cycles * self._max_step_rad + 1e-9
-        else:   # the first set-point after a start: from where the arm is
+        if self._target is not None:
+            cycles = max(1, self._cycle_full - self._target_cycle)
+            reachable = abs(q2d - self._target[0]) <= cycles * self._max_step_rad + SETPOINT_SLACK_RAD
+        else:
             reachable = abs(q2d - q2_meas) <= self._max_step_rad + FIRST_SETPOINT_ALLOWANCE_RAD
         if not reachable:
             self.counters.reject("set-point jump")
             self.emcy(p.EmcyCode.SETPOINT_JUMP, self.state, self._cycle_full, self.axis, now_ns)
         return reachable
+
+    def _track(self, target: tuple[float, float]) -> None:
+        """Take an accepted set-point.  The law's own set-point follows it at most one
+        cycle's travel per cycle: after cycles held (refused frames, lost ones) it catches
+        up at peak velocity instead of jumping."""
+        self._before_track = (self._target, self._target_cycle) if self._target else None
+        self._target, self._target_cycle = target, self._cycle_full
+        if self._held is None:
+            self._held = target
+        else:
+            self._track_from(self._held, target)
 
     def _follow(self, command: p.Command, q2_meas: float, now_ns: int) -> None:
         """The state and set-point this cycle's COMMAND asks for, where they are allowed."""
@@ -450,13 +545,26 @@ class JointDspNode(Node):
                 if self.state == p.JointState.PRE_OPERATIONAL:
                     self.law.reset()      # fresh filters: no derivative from before the brake
                 self._set_state(p.JointState.OPERATIONAL)
-                self._held_before = None if self._held is None else (self._held, self._held_cycle)
-                self._held, self._held_cycle = target, self._cycle_full
+                self._track(target)
+            elif self.state == p.JointState.OPERATIONAL and self._held != self._target:
+                self._catch_up()      # the refused one is not followed; the last one is
         elif command.mode == p.CommandMode.HOLD:
             if self._held is None and self._accept_setpoint(target[0], q2_meas, now_ns):
-                self._held, self._held_cycle = target, self._cycle_full
+                self._track(target)
             if self._held is not None:
                 self._set_state(p.JointState.HOLD)
+
+    def _catch_up(self) -> None:
+        """A cycle without a new set-point: keep closing in on the last accepted one."""
+        if self._held is not None and self._target is not None:
+            self._track_from(self._held, self._target)
+
+    def _track_from(self, held, target) -> None:
+        if abs(target[0] - held[0]) <= self._max_step_rad:
+            self._held = target
+        else:
+            self._held = (held[0] + math.copysign(self._max_step_rad, target[0] - held[0]),
+                          target[1])
 
     def _run(self, sensors: p.SensorsFrame, entry, now_ns: int, on_time: bool) -> None:
         cycle = self._cycle_full
@@ -466,6 +574,8 @@ class JointDspNode(Node):
                 and self.state in (p.JointState.PRE_OPERATIONAL, p.JointState.OPERATIONAL,
                                    p.JointState.HOLD)):
             self._follow(entry[0], q2, now_ns)
+        elif self.state == p.JointState.OPERATIONAL and self._held != self._target:
+            self._catch_up()          # no new set-point this cycle (late, refused)
         if entry is not None and entry is not _REFUSED:
             self._last_command_data = entry[1]
         setpoint = self._held
@@ -474,10 +584,8 @@ class JointDspNode(Node):
         self.counters.cycles += 1
         self.window.record(on_time and running)
         if not running:
-            self.send("plant", p.MOTOR_TORQUE_BASE + self.axis,
-                      p.encode_motor_torque(cycle, 0, p.MotorControl.BRAKE, 0.0), fd=True)
-            self.send("robot", p.STATUS_BASE + self.axis,
-                      p.encode_status(cycle, self.state, 0, q2, tau, 0.0), fd=True)
+            self._send_answers(p.encode_motor_torque(cycle, 0, p.MotorControl.BRAKE, 0.0),
+                               p.encode_status(cycle, self.state, 0, q2, tau, 0.0))
             self.record_cycle((cycle, now_ns, int(self.state), 0, q1, q2, tau, math.nan,
                                math.nan, 0.0, math.nan, math.nan, int(on_time)))
             self._record(cycle, math.nan, math.nan, sensors, None)
@@ -494,13 +602,19 @@ class JointDspNode(Node):
         braked = self.state == p.JointState.BRAKED
         tau_m = 0.0 if braked else out.tau_m_nm
         control = p.MotorControl.BRAKE if braked else 0
-        self.send("plant", p.MOTOR_TORQUE_BASE + self.axis,
-                  p.encode_motor_torque(cycle, out.flags, control, tau_m), fd=True)
-        self.send("robot", p.STATUS_BASE + self.axis,
-                  p.encode_status(cycle, self.state, out.flags, q2, tau, tau_m), fd=True)
+        self._send_answers(p.encode_motor_torque(cycle, out.flags, control, tau_m),
+                           p.encode_status(cycle, self.state, out.flags, q2, tau, tau_m))
         self.record_cycle((cycle, now_ns, int(self.state), out.flags, q1, q2, tau, q2d, g, tau_m,
                            out.q1_dot_rad_per_s, out.tau_dot_nm_per_s, int(on_time)))
         self._record(cycle, q2d, g, sensors, out)
+
+    def _send_answers(self, motor_torque: bytes, status: bytes) -> None:
+        """MOTOR_TORQUE(k) to the plant, then STATUS(k) to the controller."""
+        self._answered_cycle = self._cycle_full
+        self._last_answers = (Outgoing("plant", p.MOTOR_TORQUE_BASE + self.axis, motor_torque,
+                                       True),
+                              Outgoing("robot", p.STATUS_BASE + self.axis, status, True))
+        self.outbox.extend(self._last_answers)
 
     def _record(self, cycle, q2d, g, sensors, out) -> None:
         if not self.record:
@@ -535,6 +649,9 @@ class JointDspNode(Node):
                 return
             if self.state == p.JointState.STOPPED:
                 self._set_state(p.JointState.PRE_OPERATIONAL)   # braked until a TRACK COMMAND
+            if not self._started:     # the master starts its cycles: learn them afresh
+                self._last_sensor_cycle = None
+                self._pending.clear()
             self._started = True
             self.nmt_state = p.NmtState.OPERATIONAL
         elif command == p.NmtCommand.STOP:
@@ -542,13 +659,15 @@ class JointDspNode(Node):
             if self.config.exit_on_stop:
                 self.done = True
         elif command in (p.NmtCommand.PRE_OPERATIONAL, p.NmtCommand.RESET_NODE):
+            if command == p.NmtCommand.PRE_OPERATIONAL and self.state == p.JointState.STOPPED:
+                return        # a stop is final: only NMT START (or a reset) ends it
             self._started = False
             self._set_state(p.JointState.PRE_OPERATIONAL)
             self.nmt_state = p.NmtState.PRE_OPERATIONAL
             if command == p.NmtCommand.RESET_NODE:   # back to the power-on parameters
                 self._reset_parameters()
                 self._commands.clear()
-                self._sensors = None
+                self._pending.clear()
                 self.send("robot", p.HEARTBEAT_BASE + self.node_id,
                           p.encode_heartbeat(p.NmtState.BOOT_UP))
 

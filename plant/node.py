@@ -32,9 +32,11 @@ from robot_bus import protocol as p
 from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node
 
 
-# real time: SYNC(k) may run ahead of the last accepted one by the cycles the clock
-# has advanced, plus this slack for jitter
-SYNC_SLACK_CYCLES = 1
+# real time: a SYNC may lead the cycle the clock started at by the clock's run, plus this
+# much relative drift between the master's clock and the plant's
+SYNC_CLOCK_DRIFT = 1e-4
+# refused SYNCs that keep coming one cycle apart this often: the plant re-learns the cycle
+RESYNC_SYNC_FRAMES = 3
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class PlantNode(Node):
         self.sync_lost = False
         self.stopped = False                   # NMT STOP: every brake until NMT START
         self._stop_pending = False             # NMT STOP once the open cycle is integrated
+        self._sync_anchor = (0, 0)             # (cycle, time): where real-time SYNC started
+        self._refused_syncs: tuple[int, int] | None = None   # (cycle, count) refused in a row
+        self._sync_restart = False             # NMT START: the next SYNC starts the count
         self.peak_torque_nm = np.array([d.motor_torque_limit_nm for d in plant.model.drives])
         self.last_tau_applied_nm = np.zeros(n)
         self.saturated_cycles = np.zeros(n, dtype=int)
@@ -98,27 +103,35 @@ class PlantNode(Node):
     # --- timers ----------------------------------------------------------------------
     def next_deadline_ns(self):
         deadlines = [super().next_deadline_ns()]
-        timeout_ns = int(self.config.timeout_s * 1e9)
         if not self.integrated and self.config.pacing == "lockstep":
-            deadlines.append(self._sensors_sent_ns + timeout_ns)
+            deadlines.append(self._sensors_sent_ns + self._torque_timeout_ns())
         if self._last_sync_ns is not None and not self.sync_lost:
-            deadlines.append(self._last_sync_ns + timeout_ns)
+            deadlines.append(self._last_sync_ns + self._sync_timeout_ns())
         return min(d for d in deadlines if d is not None)
 
     def current_cycle(self) -> int | None:
         return self.cycle
 
+    def _torque_timeout_ns(self) -> int:
+        # lockstep: a joint waits half the timeout for a COMMAND that may never come,
+        # then answers late; a joint that does not answer within it is gone
+        return int(self.config.timeout_s * 1e9)
+
+    def _sync_timeout_ns(self) -> int:
+        # lockstep: the master, diagnosing first, may take a whole timeout per cycle
+        factor = 2 if self.config.pacing == "lockstep" else 1
+        return factor * int(self.config.timeout_s * 1e9)
+
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
-        timeout_ns = int(self.config.timeout_s * 1e9)
         if (not self.integrated and self.config.pacing == "lockstep"
-                and now_ns >= self._sensors_sent_ns + timeout_ns):
+                and now_ns >= self._sensors_sent_ns + self._torque_timeout_ns()):
             for a in range(p.N_AXES):
                 if self._torque[a] is None and not self.dead[a]:
                     self._axis_dead(a, now_ns)
             self._integrate(now_ns)
         if (self._last_sync_ns is not None and not self.sync_lost
-                and now_ns - self._last_sync_ns > timeout_ns):
+                and now_ns - self._last_sync_ns > self._sync_timeout_ns()):
             self.sync_lost = True
             self.brakes[:] = True
             self.plant.set_brakes(self.brakes)
@@ -134,6 +147,7 @@ class PlantNode(Node):
 
     def _stop_now(self) -> None:
         self._stop_pending = False
+        self._pending_sync = None              # nothing that came before the STOP runs after it
         self._brake_all()
         if self.config.exit_on_stop:
             self.stop("NMT stop")
@@ -181,28 +195,48 @@ class PlantNode(Node):
         elif command == p.NmtCommand.START:
             self.nmt_state = p.NmtState.OPERATIONAL
             self._stop_pending = False
+            self._sync_restart = True     # the master starts its cycles: take its next SYNC
             if self.stopped:       # the joints decide about their brakes again
                 self.stopped = False
                 self.brakes[:] = self.dead
 
-    def _sync_gap_allowed(self, now_ns: int) -> int:
-        """How many cycles ahead of the last one SYNC may be (plant time cannot leap)."""
+    def _sync_refusal(self, k: int, last: int, now_ns: int) -> str | None:
+        """Why SYNC(k) cannot be the master's next (plant time cannot leap)."""
+        if k <= last:
+            return "SYNC stale"
         if self.config.pacing == "lockstep":
-            return 1
-        elapsed_ns = now_ns - self._last_sync_ns if self._last_sync_ns is not None else 0
-        return 1 + SYNC_SLACK_CYCLES + max(0, elapsed_ns) // self._period_ns
+            return None if k == last + 1 else "SYNC jump"
+        # real time: no further from the cycle the clock started at than the clock has
+        # run, with half a cycle of jitter and the drift two crystals may have
+        k0, t0 = self._sync_anchor
+        elapsed_ns = max(0, now_ns - t0) * (1.0 + SYNC_CLOCK_DRIFT)
+        if k - k0 > (elapsed_ns + self._period_ns // 2) // self._period_ns:
+            return "SYNC jump"
+        return None
 
     def _on_sync(self, k: int, now_ns: int) -> None:
         last = self._pending_sync if self._pending_sync is not None else self.cycle
-        if last is not None and not self.sync_lost:
-            d = k - last
-            if d <= 0:
-                self.counters.reject("SYNC stale")
-                return
-            if d > self._sync_gap_allowed(now_ns):
-                self.counters.reject("SYNC jump")
-                self.emcy(p.EmcyCode.FRAME_STALE, 0, last, p.SYNC_ID, now_ns)
-                return
+        restart = last is None or self.sync_lost or self._sync_restart
+        self._sync_restart = False
+        if not restart:
+            refusal = self._sync_refusal(k, last, now_ns)
+            if refusal is not None:
+                run = self._refused_syncs
+                count = run[1] + 1 if run is not None and run[0] + 1 == k else 1
+                self._refused_syncs = (k, count)
+                if count < RESYNC_SYNC_FRAMES:
+                    self.counters.reject(refusal)
+                    self.emcy(p.EmcyCode.FRAME_STALE, 0, last, p.SYNC_ID, now_ns)
+                    return
+                # SYNCs keep coming one cycle apart and keep being refused: the count
+                # (a forged first SYNC) is what is wrong; re-learn it, time does not leap
+                self.counters.cycle_relearnt += 1
+                restart = True
+        self._refused_syncs = None
+        if restart:
+            self._sync_anchor = (k, now_ns)
+            if self.cycle is not None and not self.sync_lost:
+                self.sync_lost = True      # the cycles before are not integrated again
         # lockstep, a master past its timeout: a newer SYNC replaces the waiting one and
         # the cycles between are integrated with the torques held
         self._start_cycle(k, now_ns)

@@ -38,6 +38,9 @@ FAULT_RECORD_CYCLES = 50
 # EMCYs wait for their node's slot (protocol.EMCY_SLOTS) while cycles run; with no cycle
 # for this long (no master: an idle bus) they go at once
 EMCY_IDLE_NS = 5_000_000
+# the answer to one node's own SDO request cannot flood the bus, and must come before
+# the SDO abort it explains
+EMCY_AT_ONCE = frozenset({p.EmcyCode.PARAMETER_REFUSED})
 EMCY_QUEUE_LENGTH = 8
 EMCY_LOG_LENGTH = 1000        # EMCYs kept for the report
 # a node whose deadline cannot be computed polls at this interval instead of dying
@@ -82,6 +85,7 @@ class NodeCounters:
     missed_cycles: int = 0
     rejected_frames: int = 0
     rejected_by_reason: dict = field(default_factory=dict)
+    cycle_relearnt: int = 0      # the cycle count taken afresh from frames that kept coming
 
     def reject(self, reason: str) -> None:
         self.rejected_frames += 1
@@ -91,7 +95,8 @@ class NodeCounters:
         return dict(frames_received=self.frames_received, frames_sent=self.frames_sent,
                     cycles=self.cycles, late_frames=self.late_frames,
                     missed_cycles=self.missed_cycles, rejected_frames=self.rejected_frames,
-                    rejected_by_reason=dict(self.rejected_by_reason))
+                    rejected_by_reason=dict(self.rejected_by_reason),
+                    cycle_relearnt=self.cycle_relearnt)
 
 
 class Node:
@@ -246,7 +251,12 @@ class Node:
             return
         self._last_emcy_ns[int(code)] = now_ns
         self.emcy_sent.append((int(code), detail))
-        self._emcy_queue.append(p.encode_emcy(code, state, cycle, detail))
+        frame = p.encode_emcy(code, state, cycle, detail)
+        if code in EMCY_AT_ONCE:
+            self.send("robot", p.EMCY_BASE + self.node_id, frame)
+        else:
+            self._emcy_queue.append(frame)
+            self._send_emcy(now_ns)
 
     def _send_emcy(self, now_ns: int) -> None:
         if not self._emcy_queue:

@@ -110,6 +110,7 @@ class ControllerNode(Node):
         self._gain_changes = sorted(gain_changes, key=lambda c: c[0])
         self.gain_requests: list[dict] = []
         self._sdo_ready: set[int] = set()
+        self._sdo_retried: dict[int, tuple[int, int]] = {}   # node -> object asked again
         if len(setups) != p.N_AXES:
             raise p.RobotBusError(f"need a JointSetup for each of {p.N_AXES} axes, got {len(setups)}")
         self.central = central
@@ -127,6 +128,8 @@ class ControllerNode(Node):
         self._next_sync_ns = 0
         self._t0_ns = 0
         self.status: dict[int, p.Status] = {}      # axis -> STATUS of the current cycle
+        self._previous_status: dict[int, p.Status] = {}
+        self._untrusted: set[int] = set()          # axes whose STATUS came twice, differing
         self._missing_in_a_row = np.zeros(p.N_AXES, dtype=int)
         self._q2d = np.zeros(p.N_AXES)
         self._q2d_wire = np.zeros(p.N_AXES)
@@ -265,7 +268,8 @@ class ControllerNode(Node):
             self._finish(now_ns)
             return
         self.cycle = k
-        self.status = {}
+        self._previous_status, self.status = self.status, {}
+        self._untrusted = set()
         while (self.phase == "run" and self._gain_changes
                and self._gain_changes[0][0] <= k * c.period_s + 1e-12):
             _, axis, gains = self._gain_changes.pop(0)
@@ -350,6 +354,8 @@ class ControllerNode(Node):
                             now_ns, silent)
             else:
                 for a, s in self.status.items():
+                    if a in self._untrusted:
+                        continue           # two STATUS disagreed: this cycle says nothing
                     if s.state == p.JointState.OPERATIONAL:
                         self._seen_operational.add(a)
                         self._left_operational[a - 1] = 0
@@ -477,6 +483,13 @@ class ControllerNode(Node):
             return
         if status.cycle16 != p.cycle16(self.cycle):
             d = p.cycle_delta(status.cycle16, self.cycle)
+            previous = self._previous_status.get(axis)
+            if d == -1 and previous is not None and status != previous:
+                # a second, different STATUS of the cycle just closed (in lockstep the
+                # first may have closed it): a second sender; what it said does not count
+                self._status_conflict(axis, now_ns)
+                self._left_operational[axis - 1] = 0
+                return
             self.counters.late_frames += 1
             self.counters.reject("STATUS stale" if d < 0 else "STATUS from the future")
             return
@@ -484,8 +497,8 @@ class ControllerNode(Node):
             if status == self.status[axis]:
                 self.counters.reject("STATUS duplicate")
             else:
-                self.counters.reject("STATUS conflict")
-                self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.STATUS_BASE + axis, now_ns)
+                self._status_conflict(axis, now_ns)
+                self._untrusted.add(axis)
             return
         self.status[axis] = status
         e = abs(self._q2d_wire[axis - 1] - status.q2_rad)
@@ -495,6 +508,10 @@ class ControllerNode(Node):
             self._close_cycle(now_ns)
             if not self.done:
                 self._send_cycle(now_ns)
+
+    def _status_conflict(self, axis: int, now_ns: int) -> None:
+        self.counters.reject("STATUS conflict")
+        self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.STATUS_BASE + axis, now_ns)
 
     def request_gains(self, axis: int, gains: JointGains, now_ns: int) -> None:
         """Upload new gains to joint ``axis`` while running (on request).
@@ -531,6 +548,16 @@ class ControllerNode(Node):
         if (frame.index, frame.subindex) != (obj.index, obj.subindex):
             self.counters.reject("SDO response for another object")
             return
+        if frame.is_abort and self._sdo_retried.get(node) != (obj.index, obj.subindex):
+            # anyone can send an abort on this COB-ID: ask once more before believing it
+            self._sdo_retried[node] = (obj.index, obj.subindex)
+            self.counters.reject("SDO abort, asked again")
+            if self.phase in ("run", "hold"):
+                self._sdo_ready.add(node)
+            else:
+                self.send("robot", p.SDO_REQUEST_BASE + node, p.encode_sdo_download(obj, value))
+            return
+        self._sdo_retried.pop(node, None)
         if frame.is_abort:
             why = [e for e in self.emcy_received if e["node"] == node_name(node)]
             extra = f"; its EMCY: {why[-1]['text']}" if why else ""

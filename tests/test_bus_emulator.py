@@ -215,7 +215,7 @@ def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
     bad_mode[2] = 9
     frames = [(p.COMMAND_ID, b"\x01\x02\x03", True),            # wrong length
               (0x123, b"\xde\xad\xbe\xef", False),              # unknown ID
-              (p.COMMAND_ID, far, True),                        # set-points beyond the limits
+              (p.COMMAND_ID, far, True),                        # 10 cycles ahead, beyond limits
               (p.COMMAND_ID, bytes(bad_mode), True),            # undefined mode
               (p.STATUS_BASE + 2, b"\x00" * 3, True),           # STATUS too short
               (p.SDO_REQUEST_BASE + 5, b"\x99" + b"\x00" * 7, False)]  # bad SDO specifier
@@ -231,7 +231,8 @@ def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
     for a in range(1, 8):
         j = nodes[f"joint-{a}"].counters.rejected_by_reason
         assert j.get("COMMAND length") == 1 and j.get("COMMAND value") == 1, j
-        assert j.get("set-point out of range") == 1, j
+        assert j.get("COMMAND from the future") == 1, j     # (a set-point out of range for
+        # the live cycle is refused too, but then that cycle holds: tests/test_hostile_frames.py)
     # the SDO server answered the bad specifier with an abort instead of dying
     assert nodes["joint-5"].state == p.JointState.STOPPED
     # tracking went on as if nothing happened: same trace as without the injector
@@ -279,7 +280,7 @@ def test_launch_cli_runs_and_reports_then_ctrl_c_stops_everything(tmp_path):
     assert no_process_mentions(str(tmp_path / "hold")) == []
 
 
-def test_when_the_controller_dies_the_joints_hold_then_brake_and_the_plant_brakes(tmp_path):
+def test_when_the_controller_dies_the_joints_blame_it_and_hold_and_the_plant_brakes(tmp_path):
     cfg = udp_config(30.0, timeout_s=0.5)
     launcher = Launcher(cfg, run_dir=tmp_path / "logs")
     launcher.start()
@@ -295,9 +296,9 @@ def test_when_the_controller_dies_the_joints_hold_then_brake_and_the_plant_brake
     assert "SYNC" in plant["failure"] and plant["brakes"] == [1] * 7, plant
     for a in range(1, 8):
         r = result.reports[f"joint-{a}"]
-        assert r["failure"] in ("COMMAND (robot controller) fell silent",
-                                "sensors (plant) fell silent"), r
-        assert any(e.startswith("0x8130") for e in r["emcy_sent"]), r
+        # SENSORS stop with COMMAND (no SYNC, no sensors): the master is gone, not the plant
+        assert r["failure"] == "COMMAND (robot controller) fell silent", r
+        assert f"0x8130/{p.CONTROLLER_NODE_ID}" in r["emcy_sent"], r
     assert no_process_mentions(str(tmp_path)) == []
 
 
