@@ -34,7 +34,8 @@ Invariants, after every on_frame / on_timer / next_deadline_ns / stop call:
 - counters never go backwards; a node is done only after stop() or an NMT
   STOP (on the robot bus) addressed to it;
 - joint: state changes only along JOINT_STATE_EDGES (every assignment is
-  traced); after stop() / NMT STOP it stays STOPPED until NMT START; its
+  traced); after stop() / NMT STOP it stays STOPPED until NMT START or
+  reset node; its
   MOTOR_TORQUE has |tau_m| <= the drive's rating, and BRAKE with tau_m == 0
   in any state but OPERATIONAL/HOLD; the set-point the law runs on never
   moves faster than the axis's peak velocity between two law cycles; it
@@ -482,7 +483,7 @@ class Checker:
         self.counters = self._counters()
         self.stop_asked = False          # stop() or NMT STOP for this node: done is allowed
         self._done_reported = False
-        self.stop_latched = False        # joint: must stay STOPPED until NMT START
+        self.stop_latched = False        # joint: stays STOPPED until NMT START or reset
         self.liveness_excused = ""       # controller: a genuine frame lost or a stall
         self.freeze_excused_until = -1   # plant: a lost MOTOR_TORQUE stalls lockstep up to a timeout
         self.timeout_ns = int(session["config"]["timeout_s"] * 1e9)
@@ -570,8 +571,8 @@ class Checker:
                 if cmd == p.NmtCommand.STOP:
                     self.stop_asked = True
                     self.stop_latched = True
-                elif cmd == p.NmtCommand.START:
-                    self.stop_latched = False
+                elif cmd in (p.NmtCommand.START, p.NmtCommand.RESET_NODE):
+                    self.stop_latched = False      # the two NMT commands that end a stop
         if what == "stop":
             self.stop_asked = True
             self.stop_latched = True
