@@ -1,7 +1,7 @@
 """Bus-time model: worst-case time on the wire of every frame of a cycle.
 
 vcan has no bit timing, so the emulator accounts for bus time itself and
-refuses a configuration whose cycle cannot fit its period (DESIGN.md section 4).
+refuses a configuration whose cycle cannot fit its period.
 
 Frame length
 ------------

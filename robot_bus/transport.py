@@ -4,7 +4,7 @@ Two buses, by role:
 
 - ``robot``: SYNC, COMMAND, STATUS and the services; the robot's fieldbus.
 - ``plant``: SENSORS and MOTOR_TORQUE; the wiring inside each joint, kept off
-  the robot bus and out of its load (DESIGN.md section 4).  It may be the same
+  the robot bus and out of its load (docs/protocol.md, bus time).  It may be the same
   bus as ``robot`` (the ID ranges do not overlap).
 
 Interfaces:

@@ -1,8 +1,8 @@
 """Single-process closed loop: plant sensors -> n joint kernels -> plant.
 
 This is the wiring code (like the launcher): the only place, besides tests,
-where the plant and the controllers meet.  Cycle k of period T (DESIGN.md
-section 3, without the bus):
+where the plant and the controllers meet.  Cycle k of period T (the bus
+cycle of docs/protocol.md, without the bus):
 
 1. robot controller: q2d(t_k) from the trajectory, g(q2d) from its own model,
    scheduled gains from m_ii(q2d) when a schedule is set;

@@ -1,4 +1,5 @@
-"""Bus-time model against the Linux kernel's frame-length macros and DESIGN.md's claims."""
+"""Bus-time model against the Linux kernel's frame-length macros and the classic-CAN estimates
+docs/protocol.md quotes."""
 import math
 import re
 
@@ -43,7 +44,7 @@ def test_classic_8_byte_standard_frame_is_135_bits_7400_frames_per_s():
     assert frame_bits(8, fd=False) == (135, 0)
     t = frame_time_s(8, BusTiming.classic(1_000_000))
     assert t == pytest.approx(135e-6)
-    assert 7_400 <= 1 / t < 7_410           # DESIGN.md: ~7,400 frames/s
+    assert 7_400 <= 1 / t < 7_410           # ~7,400 worst-case 8-byte frames/s
 
 
 @pytest.mark.parametrize("extended", [False, True])
@@ -82,7 +83,7 @@ def test_frame_time_uses_each_phase_bit_rate():
         57e-6 + (kernel_can_frame_bits(True, True, True, True, 8) - 57) / 5e6)
 
 
-# --- DESIGN.md section 4 ------------------------------------------------------------
+# --- why CAN FD: the classic-CAN estimates -----------------------------------------
 
 def test_design_classic_estimate_1_6_to_1_9_ms():
     # seven 8-byte command frames plus seven 8-byte status frames, classic 1 Mbit/s

@@ -6,7 +6,7 @@ errno 97), so this boots a Debian kernel under QEMU software emulation (TCG),
 brings up ``vcan0`` and ``vcan1`` (CAN FD capable, mtu 72) and runs ONE
 command there, with the host's root file system as the guest's root.
 
-How the guest is put together (DESIGN.md section 5):
+How the guest is put together:
 
 - kernel: the image package that ``apt-cache depends linux-image-amd64``
   names, fetched with ``apt-get download`` and unpacked with ``dpkg -x`` into
