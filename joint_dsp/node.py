@@ -31,7 +31,7 @@ imports the plant or the robot controller.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -635,13 +635,7 @@ class JointDspNode(Node):
 
     # --- NMT and SDO -----------------------------------------------------------------
     def _on_nmt(self, data: bytes, now_ns: int) -> None:
-        try:
-            command, node = p.decode_nmt(data)
-        except p.ProtocolError:
-            self.counters.reject("NMT")
-            return
-        if node not in (0, self.node_id):
-            return
+        command = self.nmt_for_me(data)
         if command == p.NmtCommand.START:
             if self.law is None:
                 self.emcy(p.EmcyCode.PARAMETER_REFUSED, self.state, self._cycle_full, 0xFFFF,

@@ -22,7 +22,6 @@ a controller.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -179,13 +178,7 @@ class PlantNode(Node):
             self.counters.reject("unexpected COB-ID")
 
     def _on_nmt(self, data: bytes) -> None:
-        try:
-            command, node = p.decode_nmt(data)
-        except p.ProtocolError:
-            self.counters.reject("NMT")
-            return
-        if node not in (0, self.node_id):
-            return
+        command = self.nmt_for_me(data)
         if command == p.NmtCommand.STOP:
             self.nmt_state = p.NmtState.STOPPED
             if self.integrated or self.cycle is None:

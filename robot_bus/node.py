@@ -235,6 +235,15 @@ class Node:
             self.on_fault(self)
 
     # --- helpers ---------------------------------------------------------------------
+    def nmt_for_me(self, data: bytes) -> p.NmtCommand | None:
+        """The NMT command in ``data`` if it is addressed to this node (or to all)."""
+        try:
+            command, node = p.decode_nmt(data)
+        except p.ProtocolError:
+            self.counters.reject("NMT")
+            return None
+        return command if node in (0, self.node_id) else None
+
     def reject_malformed(self, frame: str, exc: p.ProtocolError) -> None:
         """Count a frame the codec refused, as '<FRAME> length' or '<FRAME> value'."""
         what = "length" if isinstance(exc, p.FrameLengthError) else "value"

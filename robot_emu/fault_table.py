@@ -19,7 +19,6 @@ machine.  Measured per fault, from the moment it happens:
 """
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Iterable
 
@@ -27,7 +26,7 @@ import numpy as np
 
 from robot_bus import protocol as p
 from robot_bus.node import Outgoing
-from robot_bus.simulation import FOREIGN, SimulatedBus
+from robot_bus.simulation import SimulatedBus
 from robot_bus.simulation import Tamper
 from robot_controller import CentralTerms
 from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, bus_time_function

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -24,8 +24,8 @@ from plant.node import PlantNode, PlantNodeConfig
 from robot_bus import protocol as p
 from robot_bus.node import write_fault_record
 from robot_bus.protocol import RobotBusError
-from robot_bus.transport import INTERFACES, BusConfig, BusEndpoint, bus_config, open_bus
-from robot_controller import CentralTerms, Move
+from robot_bus.transport import INTERFACES, BusConfig, bus_config, open_bus
+from robot_controller import CentralTerms
 from robot_controller.central import joint_plant_linear
 from robot_controller.node import ControllerConfig, ControllerNode, JointSetup
 from robot_emu.closed_loop import Trace

@@ -77,3 +77,24 @@ def limit_move_speed(cfg, fraction: float = 0.8):
             current[axis - 1] = start + step
         move["target_deg"] = shrunk
     return cfg
+
+
+def random_udp_port() -> int:
+    """An even UDP port for a test's robot bus (the plant bus takes the next one)."""
+    import random
+    import time
+    return random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """PIDs whose command line contains ``text`` (a test's tmp path: its children)."""
+    from pathlib import Path
+    pids = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if text.encode() in (d / "cmdline").read_bytes():
+                    pids.append(int(d.name))
+            except OSError:
+                pass
+    return pids

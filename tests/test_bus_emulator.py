@@ -4,8 +4,6 @@ the single-process loop, fault handling, bad frames, and the launcher CLI.
 
 The same scenarios on real SocketCAN run in tests/test_socketcan_guest.py.
 """
-import os
-import random
 import signal
 import subprocess
 import sys
@@ -15,12 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import assert_traces_identical, limit_move_speed
+from conftest import (assert_traces_identical, limit_move_speed, processes_mentioning,
+                      random_udp_port)
 
 from joint_dsp.gains import JointGains
 from robot_bus import protocol as p
 from robot_bus.node import Node
-from robot_bus.transport import bus_config, open_bus
+from robot_bus.transport import bus_config
 from robot_emu.closed_loop import ClosedLoop
 from robot_emu.launcher import Launcher
 from robot_emu.wiring import (NODE_NAMES, Built, RunConfig, build_node, load_node_traces,
@@ -35,7 +34,7 @@ def short_config(duration_s=0.4, bus=None, **kw) -> RunConfig:
 
 
 def udp_config(duration_s=0.4, **kw) -> RunConfig:
-    port = random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
+    port = random_udp_port()
     kw.setdefault("timeout_s", 2.0)     # lockstep on a shared, loaded host: be patient
     return short_config(duration_s, bus_config("udp_multicast", robot_port=port), **kw)
 
@@ -49,16 +48,6 @@ def reference_trace(cfg: RunConfig):
     return loop.run(cfg.scenario["duration_s"])
 
 
-def no_process_mentions(text: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if text.encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 @pytest.mark.parametrize("variant", ["fixed", "float"])
@@ -96,7 +85,7 @@ def test_nine_processes_over_udp_multicast_match_the_single_process_loop(tmp_pat
     trace = merge_traces(*load_node_traces(cfg.trace_dir), cfg.period_s)
     assert_traces_identical(trace, reference_trace(cfg))
     assert all(pr.popen.poll() is not None for pr in launcher.procs.values())
-    assert no_process_mentions(str(tmp_path)) == []
+    assert processes_mentioning(str(tmp_path)) == []
 
 
 def test_a_joint_that_dies_is_named_the_others_hold_and_nothing_is_left_behind(tmp_path):
@@ -127,7 +116,7 @@ def test_a_joint_that_dies_is_named_the_others_hold_and_nothing_is_left_behind(t
     states = ctrl["status_state"]
     assert (states[-5:, [0, 1, 2, 4, 5, 6]] == int(p.JointState.HOLD)).all()
     assert all(pr.popen.poll() is not None for pr in launcher.procs.values())
-    assert no_process_mentions(str(tmp_path)) == []
+    assert processes_mentioning(str(tmp_path)) == []
 
 
 def test_a_joint_that_hangs_is_named_and_the_others_hold_and_stop(tmp_path):
@@ -159,7 +148,7 @@ def test_a_joint_that_hangs_is_named_and_the_others_hold_and_stop(tmp_path):
         assert result.reports[f"joint-{a}"]["state"] == "STOPPED", result.reports[f"joint-{a}"]
     assert result.reports["plant"]["brakes"][4] == 1
     assert Path(rc["fault_record"]).read_text().startswith("# robot-controller fault: joint-5")
-    assert no_process_mentions(str(tmp_path)) == []
+    assert processes_mentioning(str(tmp_path)) == []
 
 
 def test_gains_that_break_the_stability_conditions_are_refused_by_the_joint():
@@ -252,7 +241,7 @@ def test_classic_can_at_1_mbit_is_refused_with_the_bus_time_it_needs():
 
 
 def test_launch_cli_runs_and_reports_then_ctrl_c_stops_everything(tmp_path):
-    port = random.Random(time.time_ns()).randrange(40000, 60000, 2)
+    port = random_udp_port()
     out = tmp_path / "run"
     r = robot_emu("launch", "--interface", "udp_multicast", "--port", str(port),
                   "--duration-s", "0.3", "--out", str(out))
@@ -268,7 +257,7 @@ def test_launch_cli_runs_and_reports_then_ctrl_c_stops_everything(tmp_path):
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if (tmp_path / "hold" / "logs" / "run_config.json").exists() and \
-                len(no_process_mentions(str(tmp_path / "hold"))) >= 9:
+                len(processes_mentioning(str(tmp_path / "hold"))) >= 9:
             break
         time.sleep(0.2)
     time.sleep(3.0)
@@ -277,7 +266,7 @@ def test_launch_cli_runs_and_reports_then_ctrl_c_stops_everything(tmp_path):
     assert proc.returncode == 130, err_text
     assert "interrupted" in err_text
     time.sleep(0.5)
-    assert no_process_mentions(str(tmp_path / "hold")) == []
+    assert processes_mentioning(str(tmp_path / "hold")) == []
 
 
 def test_when_the_controller_dies_the_joints_blame_it_and_hold_and_the_plant_brakes(tmp_path):
@@ -299,7 +288,7 @@ def test_when_the_controller_dies_the_joints_blame_it_and_hold_and_the_plant_bra
         # SENSORS stop with COMMAND (no SYNC, no sensors): the master is gone, not the plant
         assert r["failure"] == "COMMAND (robot controller) fell silent", r
         assert f"0x8130/{p.CONTROLLER_NODE_ID}" in r["emcy_sent"], r
-    assert no_process_mentions(str(tmp_path)) == []
+    assert processes_mentioning(str(tmp_path)) == []
 
 
 def test_a_node_started_by_hand_takes_the_place_of_one_left_out(tmp_path):

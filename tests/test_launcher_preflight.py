@@ -2,8 +2,6 @@
 another run on the same udp port, a port held by a foreign socket, a SocketCAN
 interface that is missing, down or not CAN FD.  Each is refused with one
 `error:` line (exit 2) that names the bus and what to do."""
-import os
-import random
 import signal
 import socket
 import subprocess
@@ -15,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import processes_mentioning, random_udp_port
+
 from robot_bus.transport import (TransportError, bus_config, open_bus,
                                  socketcan_interface_problem)
 from robot_emu.config import ConfigError
@@ -23,20 +23,8 @@ from robot_emu.launcher import NODE_NAMES, preflight
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    return random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
 
 
-def processes_mentioning(text: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if text.encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 def robot_emu(*args, timeout=120):
@@ -86,7 +74,7 @@ class Running:
 
 
 def test_a_second_launch_on_the_port_of_a_running_one_is_refused_at_once(tmp_path):
-    port = free_port()
+    port = random_udp_port()
     first = Running(port, tmp_path / "first")
     try:
         first.wait_for_cycles()
@@ -117,7 +105,7 @@ def test_a_second_launch_on_the_port_of_a_running_one_is_refused_at_once(tmp_pat
 
 
 def test_a_port_held_by_a_foreign_socket_is_refused_with_the_os_error(tmp_path):
-    port = free_port()
+    port = random_udp_port()
     with held_port(port):
         # what python-can does: CanInitializationError("could not create or configure
         # socket"), the EADDRINUSE only as its __cause__; open_bus names the cause
@@ -141,7 +129,7 @@ def test_a_port_held_by_a_foreign_socket_is_refused_with_the_os_error(tmp_path):
 
 
 def test_the_plant_port_is_checked_too_and_a_free_bus_costs_about_the_listen_time():
-    port = free_port()
+    port = random_udp_port()
     bus = bus_config("udp_multicast", robot_port=port, environ={})
     t0 = time.monotonic()
     assert preflight(bus) == []

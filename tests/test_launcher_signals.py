@@ -4,7 +4,6 @@ and stops cleanly, and the nodes' fault records reach the summary and the
 capture."""
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -15,6 +14,8 @@ from pathlib import Path
 import can
 import pytest
 
+from conftest import processes_mentioning, random_udp_port
+
 from robot_bus.capture.recorder import directory_attachments
 from robot_bus.transport import bus_config, open_bus
 from robot_emu.commands.launch import _clear_fault_dir, fault_record_lines
@@ -24,20 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 JOINTS = [n for n in NODE_NAMES if n.startswith("joint-")]
 
 
-def free_port() -> int:
-    return random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
 
 
-def processes_mentioning(text: str) -> list[int]:
-    pids = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if text.encode() in (d / "cmdline").read_bytes():
-                    pids.append(int(d.name))
-            except OSError:
-                pass
-    return pids
 
 
 class Background:
@@ -94,7 +83,7 @@ class Background:
 
 
 def launch_hold(out: Path, *extra, **popen) -> Background:
-    return Background("launch", "--interface", "udp_multicast", "--port", free_port(), "--hold",
+    return Background("launch", "--interface", "udp_multicast", "--port", random_udp_port(), "--hold",
                       "--out", out, *extra, **popen)
 
 
@@ -153,7 +142,7 @@ def test_when_the_launcher_is_killed_every_node_still_stops(tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_lone_node_says_what_it_waits_for_and_a_signal_stops_it_with_a_report(sig):
-    port = free_port()
+    port = random_udp_port()
     node = Background("node", "joint-3", "--interface", "udp_multicast", "--port", port)
     try:
         node.wait_for(lambda: any("Ctrl-C stops it" in line for line in node.err),
@@ -200,7 +189,7 @@ def test_launch_lists_each_fault_record_and_clears_those_of_an_earlier_run(tmp_p
 
 def test_the_recorder_attaches_the_fault_records_of_its_attach_dir_when_it_stops(tmp_path):
     from mcap.reader import make_reader
-    port = free_port()
+    port = random_udp_port()
     faults = tmp_path / "faults"
     faults.mkdir()
     capture = tmp_path / "r.mcap"
@@ -268,7 +257,7 @@ def test_a_launch_whose_plant_dies_lists_the_fault_records_and_puts_them_in_the_
     from mcap.reader import make_reader
     out = tmp_path / "run"
     capture = tmp_path / "run.mcap"
-    run = Background("launch", "--interface", "udp_multicast", "--port", free_port(),
+    run = Background("launch", "--interface", "udp_multicast", "--port", random_udp_port(),
                      "--duration-s", "60", "--timeout-ms", "300", "--out", out,
                      "--record", capture)
     try:
