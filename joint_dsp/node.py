@@ -53,6 +53,10 @@ FIRST_SETPOINT_ALLOWANCE_RAD = 5e-3
 SETPOINT_SLACK_RAD = 4 * p.POSITION_LSB_RAD
 # a reading beyond the position limits by more than this is no reading (the hard stops)
 SENSOR_POSITION_MARGIN_RAD = 0.1
+# ...or one further from the last reading than this many times the axis's peak velocity
+# allows in the cycles since (the motor side swings on its spring), plus encoder noise
+SENSOR_SPEED_FACTOR = 2.0
+SENSOR_NOISE_ALLOWANCE_RAD = 1e-4
 MIN_HEARTBEAT_PERIOD_MS = 10
 # refused SENSORS that keep coming one cycle apart this often: the joint re-learns the cycle
 RESYNC_SENSORS_FRAMES = 3
@@ -151,10 +155,11 @@ class JointDspNode(Node):
         self._last_command_ns: int | None = None
         self._last_sensors_ns: int | None = None
         self._invalid_inputs = 0
+        self._last_reading: tuple[float, float, int] | None = None   # q1, q2, cycle
         self._commands_since_sensors = 0
         self._refused_run: tuple[int, int] | None = None   # (cycle16, count) of refused SENSORS
         self._last_answers: tuple = ()                      # MOTOR_TORQUE, STATUS last sent
-        self._answered_cycle: int | None = None             # the cycle they answered
+        self._answered: tuple | None = None        # (cycle, state) they answered in
         self._last_command_data: bytes | None = None   # the COMMAND the law last ran on
         self._cycle_full = 0
         self.record = record
@@ -278,8 +283,8 @@ class JointDspNode(Node):
         self._started = False
         self._commands.clear()
         self._pending.clear()
-        self._last_sensor_cycle = None     # the cycle count is re-learnt after a restart
-        self._answered_cycle = None
+        self._last_sensor_cycle = self._last_reading = None     # the cycle count is re-learnt after a restart
+        self._answered = None
         self.send_brake(now_ns)
         self.send("robot", p.HEARTBEAT_BASE + self.node_id, p.encode_heartbeat(p.NmtState.STOPPED))
 
@@ -466,7 +471,7 @@ class JointDspNode(Node):
             return False
         self.counters.cycle_relearnt += 1
         self._pending.clear()
-        self._last_sensor_cycle = None        # this frame starts the count again
+        self._last_sensor_cycle = self._last_reading = None        # this frame starts the count again
         self._refused_run = None
         return True
 
@@ -477,7 +482,7 @@ class JointDspNode(Node):
         code = p.EmcyCode.FRAME_CONFLICT if refusal == "SENSORS conflict" else \
             p.EmcyCode.FRAME_STALE
         self.emcy(code, self.state, self._cycle_full, p.SENSORS_BASE + self.axis, now_ns)
-        if refusal == "SENSORS conflict" and self._answered_cycle == self._cycle_full \
+        if refusal == "SENSORS conflict" and self._answered == (self._cycle_full, self.state) \
                 and self._last_sensor_cycle == c16:
             # two readings for the cycle just answered, one from a second sender: answer
             # it again, in case the first answer went out before its peers expected it
@@ -485,15 +490,24 @@ class JointDspNode(Node):
 
     def _measured(self, sensors: p.SensorsFrame, now_ns: int) -> tuple[float, float, float]:
         """(q1, q2, tau) as the law may use them: NaN for a reading that cannot be one
-        (the wire's invalid or saturation value, a position beyond the hard stops); the
-        kernel answers NaN with zero torque and its invalid-input flag."""
+        (the wire's invalid or saturation value, a position beyond the hard stops or
+        further from the last reading than the axis can move since); the kernel answers
+        NaN with zero torque and its invalid-input flag."""
         lo, hi = self._sensor_range_rad
         q1, q2, tau = sensors.q1_rad, sensors.q2_rad, sensors.tau_nm
+        reach = None
+        if self._last_reading is not None:
+            cycles = max(1, self._cycle_full - self._last_reading[2])
+            reach = cycles * SENSOR_SPEED_FACTOR * self._max_step_rad + SENSOR_NOISE_ALLOWANCE_RAD
         implausible = False
-        if not lo <= q1 <= hi or p.is_implausible_raw(sensors.q1_raw, 32):
+        if not lo <= q1 <= hi or p.is_implausible_raw(sensors.q1_raw, 32) or (
+                reach is not None and abs(q1 - self._last_reading[0]) > reach):
             q1, implausible = math.nan, True
-        if not lo <= q2 <= hi or p.is_implausible_raw(sensors.q2_raw, 32):
+        if not lo <= q2 <= hi or p.is_implausible_raw(sensors.q2_raw, 32) or (
+                reach is not None and abs(q2 - self._last_reading[1]) > reach):
             q2, implausible = math.nan, True
+        if not (implausible or math.isnan(q1) or math.isnan(q2)):
+            self._last_reading = (q1, q2, self._cycle_full)
         if not math.isfinite(tau) or p.is_implausible_raw(sensors.tau_raw, 32):
             tau, implausible = math.nan, True
         if implausible:
@@ -610,7 +624,7 @@ class JointDspNode(Node):
 
     def _send_answers(self, motor_torque: bytes, status: bytes) -> None:
         """MOTOR_TORQUE(k) to the plant, then STATUS(k) to the controller."""
-        self._answered_cycle = self._cycle_full
+        self._answered = (self._cycle_full, self.state)
         self._last_answers = (Outgoing("plant", p.MOTOR_TORQUE_BASE + self.axis, motor_torque,
                                        True),
                               Outgoing("robot", p.STATUS_BASE + self.axis, status, True))
@@ -644,7 +658,7 @@ class JointDspNode(Node):
             if self.state == p.JointState.STOPPED:
                 self._set_state(p.JointState.PRE_OPERATIONAL)   # braked until a TRACK COMMAND
             if not self._started:     # the master starts its cycles: learn them afresh
-                self._last_sensor_cycle = None
+                self._last_sensor_cycle = self._last_reading = None
                 self._pending.clear()
             self._started = True
             self.nmt_state = p.NmtState.OPERATIONAL

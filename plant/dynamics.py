@@ -177,6 +177,17 @@ class FlexibleJointPlant:
         q1, q2, v1, v2, _ = self._xv
         return PlantState(q1.copy(), v1.copy(), q2.copy(), v2.copy())
 
+    def snapshot(self) -> tuple:
+        """Everything ``step`` changes, for ``restore``: state, time and brakes."""
+        return self._x.copy(), self._time_s, self._brakes.copy()
+
+    def restore(self, snapshot: tuple) -> None:
+        """Back to a ``snapshot()``: a period integrated on a wrong input, undone."""
+        x, time_s, brakes = snapshot
+        self._x[:] = x
+        self._time_s = time_s
+        self._brakes[:] = brakes
+
     @property
     def brakes(self) -> np.ndarray:
         """Which axes have their brake engaged (copy)."""

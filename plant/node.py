@@ -71,6 +71,9 @@ class PlantNode(Node):
         self.cycle: int | None = None          # cycle of the last SENSORS sent
         self.integrated = True                 # cycle `cycle` integrated
         self._torque = [None] * n              # MotorTorque of this cycle per axis
+        self._early = [None] * n               # MotorTorque of the next cycle, come early
+        self._before_step: tuple | None = None  # (plant snapshot, tau, torques) of the step
+        self._held_before_step = np.zeros(n)   # each motor's torque of the cycle before
         self.tau_m_held = np.zeros(n)
         self.dead = np.zeros(n, dtype=bool)    # axes that fell silent
         self.brakes = np.zeros(n, dtype=bool)
@@ -199,11 +202,16 @@ class PlantNode(Node):
             return "SYNC stale"
         if self.config.pacing == "lockstep":
             return None if k == last + 1 else "SYNC jump"
-        # real time: no further from the cycle the clock started at than the clock has
-        # run, with half a cycle of jitter and the drift two crystals may have
+        # real time: no further ahead than the clock has run, both since the last SYNC
+        # and since the cycle SYNC started at (so forged SYNCs cannot add up), with half
+        # a cycle of jitter and the drift two crystals may have
+        half = self._period_ns // 2
+        since_last_ns = max(0, now_ns - self._last_sync_ns)
+        if k - last > 1 + (since_last_ns + half) // self._period_ns:
+            return "SYNC jump"
         k0, t0 = self._sync_anchor
         elapsed_ns = max(0, now_ns - t0) * (1.0 + SYNC_CLOCK_DRIFT)
-        if k - k0 > (elapsed_ns + self._period_ns // 2) // self._period_ns:
+        if k - k0 > (elapsed_ns + half) // self._period_ns:
             return "SYNC jump"
         return None
 
@@ -262,6 +270,11 @@ class PlantNode(Node):
         self.cycle = k
         self.integrated = False
         self._torque = [None] * p.N_AXES
+        self._before_step = None
+        for a, early in enumerate(self._early):
+            if early is not None and early.cycle16 == p.cycle16(k):
+                self._torque[a] = early
+        self._early = [None] * p.N_AXES
         sensors = self.plant.read_sensors()
         status = p.SensorStatus.BRAKE_ENGAGED
         held = p.SensorStatus.TORQUE_HELD if np.any(self._missing_in_a_row) else 0
@@ -295,9 +308,21 @@ class PlantNode(Node):
             return
         if self.stopped:
             return                 # every brake stays engaged until NMT START
-        if torque.brake and (self.integrated or self.cycle is None):
-            self.brakes[a] = True      # a stopping joint asks for its brake between cycles
+        if torque.brake and (self.cycle is None or (
+                self.integrated and torque.cycle16 == p.cycle16(self.cycle))):
+            # a stopping joint asks for its brake between cycles, stamped with the cycle
+            # it last answered: braking is the safe state, obeyed whoever asks
+            self.brakes[a] = True
             self.plant.set_brakes(self.brakes)
+            return
+        if self.cycle is not None and torque.cycle16 == p.cycle16(self.cycle + 1):
+            # ahead of its SYNC (a joint that got its SENSORS from elsewhere first): kept
+            # for the next cycle, where it then counts like one that came in time
+            self._early[a] = torque
+            return
+        if (self.integrated and self._before_step is not None and self.cycle is not None
+                and torque.cycle16 == p.cycle16(self.cycle)):
+            self._torque_after_step(a, torque, now_ns)
             return
         if self.cycle is None or torque.cycle16 != p.cycle16(self.cycle) or self.integrated:
             self.counters.late_frames += 1
@@ -325,6 +350,7 @@ class PlantNode(Node):
 
     def _integrate(self, now_ns: int) -> None:
         tau = self._tau_buffer
+        self._held_before_step[:] = self.tau_m_held
         for a in range(p.N_AXES):
             t = self._torque[a]
             if t is None:
@@ -344,6 +370,9 @@ class PlantNode(Node):
             self.brakes[:] = True
         self.plant.set_brakes(self.brakes)
         tau_applied = self._applied(tau, now_ns)
+        # a different torque for this cycle may still come (a second sender): keep what
+        # integrating it again without the first one needs
+        self._before_step = (self.plant.snapshot(), tau.copy(), list(self._torque))
         self.plant.step(tau_applied, self.config.period_s)
         self.integrated = True
         self.counters.cycles += 1
@@ -369,6 +398,37 @@ class PlantNode(Node):
         if self._pending_sync is not None:
             k, self._pending_sync = self._pending_sync, None
             self._start_cycle(k, now_ns)
+
+    def _torque_after_step(self, a: int, torque: p.MotorTorque, now_ns: int) -> None:
+        """MOTOR_TORQUE of axis a for the cycle just integrated: a repetition, or a
+        second sender's; then neither is trusted and the period is integrated again
+        with that motor on last cycle's torque."""
+        snapshot, tau, used = self._before_step
+        first = used[a]
+        if first is None or first == torque:
+            self.counters.reject("MOTOR_TORQUE duplicate" if first == torque
+                                 else "MOTOR_TORQUE stale")
+            return
+        self.counters.reject("MOTOR_TORQUE conflict")
+        self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.MOTOR_TORQUE_BASE + a + 1, now_ns)
+        if first.brake or torque.brake:
+            return                   # a brake request stands whoever else speaks
+        held = self._held_before_step[a]
+        self.plant.restore(snapshot)
+        tau = tau.copy()
+        tau[a] = held
+        self.tau_m_held[a] = held
+        tau_applied = self._applied(tau, now_ns)
+        self.plant.step(tau_applied, self.config.period_s)
+        used[a] = replace(first, tau_m_raw=p.plant_torque_to_wire(float(held)))
+        self._before_step = None          # once: a third frame changes nothing more
+        if self.history:                  # the record says what was integrated in the end
+            cycle, t_ns, brakes, missing = self.history.pop()[:4]
+            state = self.plant.state
+            self.record_cycle((cycle, t_ns, brakes, missing, *tau_applied.tolist(),
+                               *state.q1_rad.tolist(), *state.q2_rad.tolist()))
+        if self.record and self.trace["tau_m_nm"]:
+            self.trace["tau_m_nm"][-1] = tau_applied.tolist()
 
     def _applied(self, tau_nm: np.ndarray, now_ns: int | None = None) -> np.ndarray:
         """The torque the motors deliver: none on a braked axis, at most the drive's peak."""

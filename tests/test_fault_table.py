@@ -20,8 +20,9 @@ FRAME_FAULTS = ("command-lost", "sensors-lost", "status-lost", "command-late", "
                 "sync-second-sender", "torque-second-sender", "wrong-length", "setpoint-jump",
                 "sensors-implausible")
 # how far a link may move off the undisturbed run when one frame of one cycle is bad:
-# one cycle on a held set-point, or one cycle of a forged torque saturated at the peak
-FRAME_FAULT_DEVIATION_URAD = 100.0
+# the law's set-point held for a cycle, then catching up at peak velocity, or one
+# motor on last cycle's torque (33 µrad measured at most)
+FRAME_FAULT_DEVIATION_URAD = 50.0
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +80,7 @@ def test_one_bad_frame_is_counted_and_neither_stops_nor_moves_the_robot(results,
     ("sensors-reordered", "joint-4", "SENSORS stale"),
     ("command-second-sender", "joint-4", "COMMAND conflict"),
     ("sync-second-sender", "plant", "SYNC jump"),
-    ("torque-second-sender", "plant", "MOTOR_TORQUE stale"),
+    ("torque-second-sender", "plant", "MOTOR_TORQUE conflict"),
     ("wrong-length", "joint-1", "COMMAND length"),
     ("wrong-length", "robot-controller", "EMCY length"),
     ("setpoint-jump", "joint-4", "set-point jump"),

@@ -193,20 +193,41 @@ def _closed_loop_summary(nodes, hostile) -> str:
     return "\n".join(lines)
 
 
-def test_a_hostile_sender_on_both_buses_changes_nothing(sessions):
-    from robot_emu.wiring import trace_from_nodes
+@pytest.fixture(scope="module")
+def undisturbed():
     cfg = fz.session_config(0.4, "lockstep")
-    ref_nodes, _ = fz.closed_loop_run(cfg)
-    assert all(n.exit_code == 0 for n in ref_nodes.values())
-    nodes, hostile = fz.closed_loop_run(cfg, sessions[0], rate_hz=400.0, seed=7)
+    nodes, _ = fz.closed_loop_run(cfg)
+    assert all(n.exit_code == 0 for n in nodes.values())
+    from robot_emu.wiring import trace_from_nodes
+    return cfg, _tracking_error(trace_from_nodes(nodes, cfg.period_s))
+
+
+def _hostile_run(cfg, sessions, roles):
+    from robot_emu.wiring import trace_from_nodes
+    nodes, hostile = fz.closed_loop_run(cfg, sessions[0], rate_hz=400.0, seed=7, roles=roles)
     summary = _closed_loop_summary(nodes, hostile)
     assert hostile.sent >= 100, summary
-    for name, node in nodes.items():
-        assert node.exit_code == 0, summary
+    for node in nodes.values():               # it neither stopped nor froze
+        assert node.exit_code == 0 and node.failure is None, summary
         assert node.counters.cycles == cfg.n_cycles, summary
-    ref = _tracking_error(trace_from_nodes(ref_nodes, cfg.period_s))
-    got = _tracking_error(trace_from_nodes(nodes, cfg.period_s))
-    assert np.all(np.abs(got - ref) <= 1e-3), f"tracking error per axis {got} against {ref}\n{summary}"
+    return _tracking_error(trace_from_nodes(nodes, cfg.period_s)), summary
+
+
+def test_a_hostile_sender_on_the_robot_bus_changes_nothing(sessions, undisturbed):
+    """The fieldbus, where anyone's tools are: forged and mangled frames of every kind,
+    with the live cycle numbers, do not move the robot."""
+    cfg, ref = undisturbed
+    got, summary = _hostile_run(cfg, sessions, ("robot",))
+    assert np.all(np.abs(got - ref) <= 1e-4), f"tracking error per axis {got} against {ref}\n{summary}"
+
+
+def test_a_hostile_sender_on_both_buses_stops_and_freezes_nothing(sessions, undisturbed):
+    """The plant bus too (the wiring inside each joint): a well-formed torque for the live
+    cycle that comes before the joint's own cannot be told from it and acts for that
+    cycle, saturated at the drive's peak; the robot keeps tracking all the same."""
+    cfg, ref = undisturbed
+    got, summary = _hostile_run(cfg, sessions, ("robot", "plant"))
+    assert np.all(got <= 2 * ref), f"tracking error per axis {got} against {ref}\n{summary}"
 
 
 # --- the C kernel under ASan and UBSan -----------------------------------------------------

@@ -2121,7 +2121,8 @@ class HostileSender:
     """
 
     def __new__(cls, session: dict, rate_hz: float = 300.0, seed: int = 0,
-                cycle_of: Callable[[], int] | None = None, until: Callable[[], bool] | None = None):
+                cycle_of: Callable[[], int] | None = None, until: Callable[[], bool] | None = None,
+                roles: tuple[str, ...] = ("robot", "plant")):
         from robot_bus.node import Node
 
         class _Hostile(Node):
@@ -2163,7 +2164,7 @@ class HostileSender:
                 n = 1 + (now_ns - self._next) // self.period_ns
                 for _ in range(min(int(n), 20)):
                     f = self.forge(now_ns)
-                    if f is not None:
+                    if f is not None and f.role in roles:
                         self.send(f.role, f.cob, f.data, fd=len(f.data) > 8)
                         self.sent += 1
                         self.log.append((now_ns, self.ctx.cycle, f.role, f.cob, f.data.hex()))
@@ -2210,9 +2211,10 @@ class HostileSender:
 
 
 def closed_loop_run(cfg, session: dict | None = None, rate_hz: float = 0.0, seed: int = 0,
-                    timeout_s: float = 300.0):
+                    timeout_s: float = 300.0, roles: tuple[str, ...] = ("robot", "plant")):
     """The nine nodes in one process over python-can ``virtual`` (robot_bus.node.run_in_process),
-    plus a hostile sender when ``rate_hz`` > 0.  Returns (nodes, hostile or None)."""
+    plus a hostile sender on the buses ``roles`` when ``rate_hz`` > 0.  Returns (nodes,
+    hostile or None)."""
     from robot_bus.node import run_in_process as run_nodes
     from robot_emu.wiring import NODE_NAMES, Built, build_node, open_node_buses
     built = Built(cfg)
@@ -2222,7 +2224,7 @@ def closed_loop_run(cfg, session: dict | None = None, rate_hz: float = 0.0, seed
     hostile = None
     if rate_hz > 0:
         hostile = HostileSender(session, rate_hz, seed, cycle_of=lambda: max(ctrl.cycle, 0),
-                                until=lambda: ctrl.done)
+                                until=lambda: ctrl.done, roles=roles)
         all_nodes.append(hostile)
     buses = {n.name: open_node_buses(n, cfg.bus_config) for n in all_nodes}
     try:
