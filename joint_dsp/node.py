@@ -194,17 +194,17 @@ class JointDspNode(Node):
             timeout_ns = self._command_timeout_ns()
             if self.state == p.JointState.OPERATIONAL:        # -> HOLD, the master is gone
                 deadlines.append(self._last_command_ns + timeout_ns)
-            if self._last_sensors_ns is not None:             # -> BRAKED, the plant is gone,
-                sensors_due = self._last_sensors_ns + timeout_ns   # if the master still is
-                if sensors_due - self._last_command_ns < self._master_alive_ns():
-                    deadlines.append(sensors_due)
+            if self._last_sensors_ns is not None and self._master_outlived_plant():
+                deadlines.append(self._last_sensors_ns + timeout_ns)   # -> BRAKED
         deadlines = [d for d in deadlines if d is not None]
         return min(deadlines) if deadlines else None
 
-    def _master_alive_ns(self) -> int:
-        # COMMAND(k) lands a little after SENSORS(k): a master that died with the plant's
-        # last answer went quiet at about the same time, a live one spoke well within
-        return self._command_timeout_ns() * 3 // 4
+    def _master_outlived_plant(self) -> bool:
+        """COMMANDs kept coming after the last SENSORS: the plant is what went silent.
+        (COMMAND(k) lands a little after SENSORS(k); a master that died with the plant's
+        last answer went quiet at about the same time.)"""
+        return (self._last_command_ns is not None and self._last_sensors_ns is not None
+                and self._last_command_ns - self._last_sensors_ns > self._command_timeout_ns() // 4)
 
     def current_cycle(self) -> int | None:
         return None if self._last_sensor_cycle is None else self._cycle_full
@@ -234,12 +234,11 @@ class JointDspNode(Node):
         if self.state not in (p.JointState.OPERATIONAL, p.JointState.HOLD):
             return
         timeout_ns = self._command_timeout_ns()
-        command_age_ns = None if self._last_command_ns is None else now_ns - self._last_command_ns
-        commands_silent = command_age_ns is not None and command_age_ns >= timeout_ns
+        commands_silent = (self._last_command_ns is not None
+                           and now_ns - self._last_command_ns >= timeout_ns)
         sensors_silent = (self._last_sensors_ns is not None
                           and now_ns - self._last_sensors_ns >= timeout_ns)
-        master_alive = command_age_ns is not None and command_age_ns < self._master_alive_ns()
-        if sensors_silent and master_alive:
+        if sensors_silent and self._master_outlived_plant():
             # the master is alive and the plant is not: no sensors, no law
             self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT, p.PLANT_NODE_ID,
                         now_ns, "sensors (plant) fell silent")

@@ -1396,6 +1396,10 @@ class MutatedGenerator(Generator):
                     dt = self.max_silence_ns
                 else:
                     self.lossy = True
+            if self.ctx.kind == "controller" and self.ctx.session["pacing"] == "realtime":
+                # every later answer of the peer comes dt later: against the master's
+                # absolute deadlines that is a joint too slow, which it may call a fault
+                self.lossy = True
             self.offset += dt
             return [g.with_(t=g.t + dt)]
         elif m == "second":
