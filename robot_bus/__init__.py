@@ -1,1 +1,1 @@
-"""Robot bus: frame codec, bus-time model and python-can transports (issue 3)."""
+"""Robot bus: frame codec, bus-time model and python-can transports."""

@@ -238,7 +238,9 @@ def test_injected_frames_are_rejected_counted_and_the_robot_stays_safe(guest_run
     for a in p.JOINT_NODE_IDS:
         j = reports[f"joint-{a}"]["rejected_by_reason"]
         assert j.get("COMMAND length", 0) == 1 + 3, j              # cansend + cangen x3
-        assert j.get("set-point out of range", 0) == 1, j
+        # the out-of-range COMMAND carries cycle 1, long past by then: refused as stale
+        # before its set-points matter (those of the live cycle: test_hostile_frames.py)
+        assert j.get("COMMAND stale", 0) == 1, j
     # safe: nobody faulted, every joint stayed OPERATIONAL to the end (STATUS in the trace)
     ctrl_trace = np.load(guest_run / "robot-controller.npz") \
         if (guest_run / "robot-controller.npz").exists() else None
@@ -248,7 +250,7 @@ def test_injected_frames_are_rejected_counted_and_the_robot_stays_safe(guest_run
     assert all(reports[f"joint-{a}"]["state"] == "STOPPED" for a in p.JOINT_NODE_IDS)
 
 
-# --- captures on real SocketCAN (issue 4) -------------------------------------------
+# --- captures on real SocketCAN -----------------------------------------------------
 
 def candump_frames(path: Path) -> list[can.Message]:
     """A candump -L log read by python-can's own reader."""

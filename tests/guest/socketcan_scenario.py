@@ -33,7 +33,7 @@ BAD_COMMAND_RANGE = "200##1" + "0100" + "017f" + ("ffffff7f" + "0000") * 7 + "00
 INJECT = [
     ["cansend", "vcan0", "200##1010203"],            # COMMAND with 3 bytes
     ["cansend", "vcan0", "123#DEADBEEF"],            # unknown COB-ID
-    ["cansend", "vcan0", BAD_COMMAND_RANGE],         # set-points far beyond the limits
+    ["cansend", "vcan0", BAD_COMMAND_RANGE],         # a past cycle, set-points beyond the limits
     ["cansend", "vcan0", "181##100"],                # STATUS of joint 1 with 1 byte
     ["cangen", "vcan0", "-I", "7F0", "-L", "8", "-n", "5", "-g", "5"],   # unknown IDs
     ["cangen", "vcan0", "-I", "200", "-L", "5", "-n", "3", "-g", "5"],   # classic, short COMMAND
