@@ -124,17 +124,9 @@ _MODES = {m.value: m.name for m in p.CommandMode}
 QPOS = p.POSITION_LSB_RAD
 QTAU = p.PLANT_TORQUE_LSB_NM
 BTAU = p.BUS_TORQUE_LSB_NM
+# the wire's invalid marker (a reading that is none) reads as NaN; inline in the hot path
 _INVALID32 = p.INVALID_INT32
 _INVALID16 = p.INVALID_INT16
-
-
-def _si32(raw: int, lsb: float) -> float:
-    """A 32-bit wire value in SI units; the invalid marker is NaN."""
-    return NAN if raw == _INVALID32 else raw * lsb
-
-
-def _si16(raw: int, lsb: float) -> float:
-    return NAN if raw == _INVALID16 else raw * lsb
 
 
 class _Cycle:
@@ -402,7 +394,9 @@ class CycleDecoder:
             for a, d in enumerate(sensors):
                 if d is not None:
                     _c, _s, _r, r1, r2, rt = _SENSORS.unpack(d)
-                    q1[a], q2[a], tau[a] = _si32(r1, QPOS), _si32(r2, QPOS), _si32(rt, QTAU)
+                    q1[a] = NAN if r1 == _INVALID32 else r1 * QPOS
+                    q2[a] = NAN if r2 == _INVALID32 else r2 * QPOS
+                    tau[a] = NAN if rt == _INVALID32 else rt * QTAU
             out.append((JOINT_STATES_TOPIC, ros2.JOINT_STATE_TYPE, t,
                         {"header": head, "name": list(JOINT_NAMES), "position": q2,
                          "velocity": [], "effort": tau}))
@@ -412,7 +406,8 @@ class CycleDecoder:
             tau_m = [NAN] * N
             for a, d in enumerate(motor):
                 if d is not None:
-                    tau_m[a] = _si32(_MOTOR.unpack(d)[3], QTAU)
+                    rm = _MOTOR.unpack(d)[3]
+                    tau_m[a] = NAN if rm == _INVALID32 else rm * QTAU
             out.append((MOTOR_STATES_TOPIC, ros2.JOINT_STATE_TYPE, t,
                         {"header": head, "name": list(JOINT_NAMES),
                          "position": q1 if q1 is not None else [NAN] * N,
@@ -422,7 +417,8 @@ class CycleDecoder:
             for a, d in enumerate(status):
                 if d is not None:
                     _c, _st, _f, r2, rt, _rm = _STATUS.unpack(d)
-                    sq2[a], stau[a] = _si32(r2, QPOS), _si16(rt, BTAU)
+                    sq2[a] = NAN if r2 == _INVALID32 else r2 * QPOS
+                    stau[a] = NAN if rt == _INVALID16 else rt * BTAU
             out.append((JOINT_STATUS_TOPIC, ros2.JOINT_STATE_TYPE, t,
                         {"header": head, "name": list(JOINT_NAMES), "position": sq2,
                          "velocity": [], "effort": stau}))
@@ -431,8 +427,10 @@ class CycleDecoder:
             out.append((SET_POINTS_TOPIC, ros2.SET_POINTS_TYPE, t,
                         {"header": head, "cycle": c.cycle & 0xFFFFFFFF, "mode": _MODES[v[1]],
                          "enable_mask": v[2],
-                         "q2d_rad": [_si32(r, QPOS) for r in v[3:3 + 2 * N:2]],
-                         "gravity_nm": [_si16(r, BTAU) for r in v[4:4 + 2 * N:2]]}))
+                         "q2d_rad": [NAN if r == _INVALID32 else r * QPOS
+                                     for r in v[3:3 + 2 * N:2]],
+                         "gravity_nm": [NAN if r == _INVALID16 else r * BTAU
+                                        for r in v[4:4 + 2 * N:2]]}))
         measured = (NAN if c.next_start_ns is None
                     else (c.next_start_ns - c.start_ns) / 1e3)
         out.append((BUS_STATS_TOPIC, ros2.BUS_CYCLE_STATS_TYPE, t,
