@@ -16,6 +16,8 @@ Interfaces:
   process on this host and never a network; only ``allow_lan=True`` changes that
   and nothing in this project asks for it.  Each bus gets its own UDP port,
   because a Linux socket bound to a port receives every group joined on it.
+  A node's socket carries a BPF filter on the CAN ID (``udp_filter``), so
+  like on socketcan it wakes only for its own frames.
 - ``virtual``: in one process (tests, the single-process harness).
 
 Interface and channels come from flags, a config file, or python-can's own
@@ -27,6 +29,7 @@ from __future__ import annotations
 import errno
 import os
 import select
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -182,7 +185,8 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
     """``can.Bus`` for one endpoint.
 
     ``filters``: the standard COB-IDs this node wants (exact match; kernel
-    filters on socketcan, python-can's software filter elsewhere).  None: all.
+    filters on socketcan, a socket filter on udp_multicast (``udp_filter``),
+    python-can's software filter on virtual and behind both).  None: all.
     """
     can_filters = None
     if filters is not None:
@@ -219,7 +223,26 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
         raise err from exc
     if endpoint.interface == "udp_multicast":
         enlarge_receive_buffer(bus)
+        if filters is not None:
+            _filter_in_kernel(bus, endpoint, filters)
     return bus
+
+
+_filter_warned: set[str] = set()
+
+
+def _filter_in_kernel(bus, endpoint: BusEndpoint, filters: Iterable[int]) -> None:
+    """A socket filter, so the node is woken only by its own frames (as on socketcan);
+    python-can's software filter stays behind it for what the kernel lets through."""
+    from . import udp_filter
+    try:
+        udp_filter.attach(bus, filters)
+    except udp_filter.FilterUnavailable as exc:
+        reason = str(exc)
+        if reason not in _filter_warned:     # once per process, not per bus
+            _filter_warned.add(reason)
+            print(f"warning: {endpoint.describe()}: no kernel-side CAN ID filter ({reason}); "
+                  f"every frame of the bus wakes this node", file=sys.stderr)
 
 
 def _quiet_half_built_bus(exc: BaseException) -> None:

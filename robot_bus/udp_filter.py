@@ -1,0 +1,198 @@
+"""Kernel-side CAN ID filters for python-can's ``udp_multicast`` bus.
+
+On ``udp_multicast`` every socket joined to a group receives every datagram
+of that group: without help, each of the nine nodes is woken, unpacks and
+discards every frame of the bus (~30 per cycle).  SocketCAN avoids that with
+its kernel filters; this module does the same for UDP with a classic BPF
+socket filter (``SO_ATTACH_FILTER``) that reads the CAN ID out of python-can's
+datagram and drops the frames a node did not subscribe to before they reach
+its socket buffer.  The wire format does not change: a plain
+``can.Bus(interface="udp_multicast")``, the monitor and the recorder open
+their own sockets without a filter and still see every frame.
+
+python-can packs a frame as a msgpack map whose first two entries are
+``timestamp`` (a float64) and ``arbitration_id``, so the ID sits at a fixed
+offset after a fixed prefix (``datagram_layout`` derives both from python-can's
+own ``pack_message`` and checks them).  The filter is conservative: a datagram
+whose prefix is not the expected one (another sender's packer, a hostile
+datagram) passes to Python, which decodes and counts it as before; only
+well-formed frames with an ID outside the node's set are dropped.
+
+This reaches into python-can's private parts (``bus._multicast._socket``) in
+this one place, for the versions in ``SUPPORTED_PYTHON_CAN``; ``attach``
+says why in one line and returns False when it cannot filter (another
+version, another packing, a kernel without socket filters), and the node then
+filters in Python as before.
+"""
+from __future__ import annotations
+
+import ctypes
+import socket
+import struct
+from dataclasses import dataclass
+from typing import Iterable
+
+import can
+
+SUPPORTED_PYTHON_CAN = ((4, 3), (5, 0))        # [lower, upper)
+SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
+SO_DETACH_FILTER = getattr(socket, "SO_DETACH_FILTER", 27)
+UDP_HEADER_BYTES = 8          # a UDP socket's filter sees the UDP header at offset 0
+MAX_FILTER_IDS = 200          # jump offsets of classic BPF are 8 bits
+
+# classic BPF opcodes (linux/filter.h)
+BPF_LD_W_ABS, BPF_LD_H_ABS, BPF_LD_B_ABS = 0x20, 0x28, 0x30
+BPF_LD_W_LEN = 0x80
+BPF_JEQ_K, BPF_JGT_K, BPF_JGE_K = 0x15, 0x25, 0x35
+BPF_RET_K = 0x06
+ACCEPT, DROP = 0xFFFFFFFF, 0
+
+# msgpack markers for the ID's encoding
+MSGPACK_POSITIVE_FIXINT_MAX, MSGPACK_UINT8, MSGPACK_UINT16, MSGPACK_UINT32 = 0x7F, 0xCC, 0xCD, 0xCE
+
+
+class FilterUnavailable(Exception):
+    """This python-can / kernel cannot take a kernel-side filter (the reason)."""
+
+
+@dataclass(frozen=True)
+class DatagramLayout:
+    """Where python-can's datagram holds the CAN ID.
+
+    ``prefix``: (offset, bytes) runs that every packed frame carries (the map
+    header, the key names, the float64 marker); ``id_offset``: the byte where the
+    ID's msgpack encoding starts.  Offsets are into the UDP payload.
+    """
+
+    prefix: tuple[tuple[int, bytes], ...]
+    id_offset: int
+
+
+def _python_can_version() -> tuple[int, int]:
+    major, minor = (int(x) for x in can.__version__.split(".")[:2])
+    return major, minor
+
+
+def datagram_layout() -> DatagramLayout:
+    """The layout, derived from python-can's own packer and checked on probes.
+
+    Raises FilterUnavailable when the packer does not put a fixed prefix before a
+    plain msgpack unsigned integer ID.
+    """
+    lo, hi = SUPPORTED_PYTHON_CAN
+    if not lo <= _python_can_version() < hi:
+        raise FilterUnavailable(f"python-can {can.__version__} is outside the versions whose "
+                                f"udp_multicast datagram is known ({lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]})")
+    try:
+        from can.interfaces.udp_multicast.utils import pack_message
+    except ImportError as exc:
+        raise FilterUnavailable(f"python-can's udp_multicast packer is missing ({exc})") from exc
+    encodings = {0x05: bytes([0x05]), 0x7F: bytes([0x7F]), 0x80: bytes([MSGPACK_UINT8, 0x80]),
+                 0x7FF: bytes([MSGPACK_UINT16, 0x07, 0xFF]),
+                 0x1FFFFFFF: bytes([MSGPACK_UINT32, 0x1F, 0xFF, 0xFF, 0xFF])}
+    packed = {}
+    for can_id, timestamp in zip(encodings, (0.0, 1.5, 1e9, 12345.678, 7.0)):
+        msg = can.Message(timestamp=timestamp, arbitration_id=can_id,
+                          is_extended_id=can_id > 0x7FF, data=b"\x01")
+        packed[can_id] = pack_message(msg)
+    # the map header, then "timestamp": float64, then "arbitration_id": <the ID>
+    first = packed[0x05]
+    ts_key, id_key = b"\xa9timestamp\xcb", b"\xaearbitration_id"
+    ts_at = first.find(ts_key) + len(ts_key)
+    id_offset = first.find(id_key) + len(id_key)
+    if first[0] & 0xF0 != 0x80 or ts_at != 1 + len(ts_key) or id_offset != ts_at + 8 + len(id_key):
+        raise FilterUnavailable("python-can's datagram does not start with a map of timestamp "
+                                "(float64) and arbitration_id")
+    runs = ((0, first[:ts_at]), (ts_at + 8, first[ts_at + 8:id_offset]))
+    for can_id, blob in packed.items():
+        if any(blob[o:o + len(r)] != r for o, r in runs) or \
+                blob[id_offset:id_offset + len(encodings[can_id])] != encodings[can_id]:
+            raise FilterUnavailable("python-can's datagram puts the CAN ID at no fixed offset")
+    return DatagramLayout(tuple(runs), id_offset)
+
+
+def _instr(code: int, jt: int, jf: int, k: int) -> tuple[int, int, int, int]:
+    return (code, jt, jf, k & 0xFFFFFFFF)
+
+
+def build_program(can_ids: Iterable[int], layout: DatagramLayout) -> list[tuple[int, int, int, int]]:
+    """Classic BPF: accept a datagram whose CAN ID is in ``can_ids``, or whose prefix
+    is not python-can's (Python decides about those); drop the rest."""
+    ids = sorted(set(int(i) for i in can_ids))
+    if len(ids) > MAX_FILTER_IDS:
+        raise FilterUnavailable(f"{len(ids)} IDs are more than one filter holds ({MAX_FILTER_IDS})")
+    base = UDP_HEADER_BYTES
+    # the ID decode block and the ID list follow; "accept" is the last instruction
+    n_decode = 9
+    n_tail = len(ids) + 2                         # the ID compares, drop, accept
+    checks: list[tuple[int, int, int]] = []        # (load opcode, offset, expected value)
+    for offset, run in layout.prefix:
+        i = 0
+        while i < len(run):
+            n = 4 if len(run) - i >= 4 else 2 if len(run) - i >= 2 else 1
+            op = {4: BPF_LD_W_ABS, 2: BPF_LD_H_ABS, 1: BPF_LD_B_ABS}[n]
+            checks.append((op, base + offset + i, int.from_bytes(run[i:i + n], "big")))
+            i += n
+    prog: list[tuple[int, int, int, int]] = []
+    # shorter than a frame with a 16-bit ID: not python-can's; Python counts it
+    prog.append(_instr(BPF_LD_W_LEN, 0, 0, 0))
+    prog.append(_instr(BPF_JGE_K, 0, 2 * len(checks) + n_decode + len(ids) + 2 - 1,
+                       base + layout.id_offset + 3))
+    for j, (op, off, value) in enumerate(checks):
+        prog.append(_instr(op, 0, 0, off))
+        to_accept = (len(checks) - j - 1) * 2 + n_decode + n_tail - 1
+        prog.append(_instr(BPF_JEQ_K, 0, to_accept, value))
+    id_at = base + layout.id_offset
+    # each branch leaves the ID in A and jumps to the ID list
+    decode = [
+        _instr(BPF_LD_B_ABS, 0, 0, id_at),                                  # 0: the marker
+        _instr(BPF_JGT_K, 0, 7, MSGPACK_POSITIVE_FIXINT_MAX),               # 1: <= 0x7F: the ID
+        _instr(BPF_JEQ_K, 0, 2, MSGPACK_UINT8),                             # 2
+        _instr(BPF_LD_B_ABS, 0, 0, id_at + 1),                              # 3
+        _instr(0x05, 0, 0, 4),                                              # 4: ja ids
+        _instr(BPF_JEQ_K, 0, 2, MSGPACK_UINT16),                            # 5
+        _instr(BPF_LD_H_ABS, 0, 0, id_at + 1),                              # 6
+        _instr(0x05, 0, 0, 1),                                              # 7: ja ids
+        _instr(BPF_RET_K, 0, 0, ACCEPT),                                    # 8: uint32 or other: Python
+    ]
+    assert len(decode) == n_decode
+    prog.extend(decode)
+    for j, can_id in enumerate(ids):
+        prog.append(_instr(BPF_JEQ_K, len(ids) - j, 0, can_id))           # hit: to accept
+    prog.append(_instr(BPF_RET_K, 0, 0, DROP))
+    prog.append(_instr(BPF_RET_K, 0, 0, ACCEPT))
+    for code, jt, jf, _k in prog:
+        if jt > 255 or jf > 255:
+            raise FilterUnavailable("the filter's jumps do not fit classic BPF")
+    return prog
+
+
+def _socket_of(bus) -> socket.socket:
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if not isinstance(sock, socket.socket):
+        raise FilterUnavailable("this python-can's udp_multicast bus keeps no socket at "
+                                "bus._multicast._socket")
+    return sock
+
+
+def attach_to_socket(sock: socket.socket, can_ids: Iterable[int],
+                     layout: DatagramLayout | None = None) -> int:
+    """Attach the filter for ``can_ids`` to a UDP socket; returns its length."""
+    prog = build_program(can_ids, layout or datagram_layout())
+    array = (ctypes.c_uint8 * (8 * len(prog)))()
+    for i, (code, jt, jf, k) in enumerate(prog):
+        struct.pack_into("HBBI", array, 8 * i, code, jt, jf, k)
+    fprog = struct.pack("HL", len(prog), ctypes.addressof(array))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, fprog)
+    except OSError as exc:
+        raise FilterUnavailable(f"the kernel refused the socket filter ({exc})") from exc
+    return len(prog)
+
+
+def attach(bus, can_ids: Iterable[int]) -> int:
+    """Attach the kernel filter for ``can_ids`` to a python-can udp_multicast bus.
+
+    Returns the program's length.  Raises FilterUnavailable (one-line reason) when
+    this python-can or kernel cannot take it; the bus then works unfiltered."""
+    return attach_to_socket(_socket_of(bus), can_ids)

@@ -1,0 +1,153 @@
+"""Kernel-side CAN ID filters on udp_multicast: a node's socket receives only the
+frames it subscribed to (read raw off the socket and unpacked by msgpack, so
+python-can's own software filter plays no part), while a plain python-can bus
+on the same group still receives every frame, and datagrams that are not
+python-can's reach the node to be counted."""
+import select
+import socket
+import time
+
+import can
+import msgpack
+import pytest
+from can.interfaces.udp_multicast.utils import pack_message
+
+from conftest import random_udp_port
+
+from robot_bus import protocol as p
+from robot_bus import transport, udp_filter
+from robot_bus.transport import bus_config, open_bus
+from robot_emu.wiring import open_node_buses
+
+
+def raw_datagrams(bus, wait_s: float = 0.3) -> list[bytes]:
+    """Everything queued on the bus's own socket, below python-can."""
+    sock = bus._multicast._socket
+    out, deadline = [], time.monotonic() + wait_s
+    while (left := deadline - time.monotonic()) > 0 and select.select([sock], [], [], left)[0]:
+        out.append(sock.recv(65536))
+    return out
+
+
+def send_every_standard_id(bus, listener=None) -> set[int]:
+    """0x000..0x7FF once each; the IDs ``listener`` received meanwhile (drained between
+    batches, so a plain socket's default buffer does not overflow)."""
+    heard = set()
+    for batch in range(0, 0x800, 128):
+        for can_id in range(batch, batch + 128):
+            bus.send(can.Message(arbitration_id=can_id, data=bytes([can_id & 0xFF]) * 8,
+                                 is_extended_id=False, is_fd=False))
+        while listener is not None and (m := listener.recv(0.05)) is not None:
+            heard.add(m.arbitration_id)
+    return heard
+
+
+@pytest.fixture
+def cfg():
+    return bus_config("udp_multicast", robot_port=random_udp_port(), environ={})
+
+
+class _Joint:
+    """The subscriptions of joint 3, as JointDspNode states them."""
+
+    def subscriptions(self):
+        from joint_dsp.node import JointDspNode
+        return JointDspNode.subscriptions(self)
+
+    axis = 3
+    node_id = 3
+
+
+def test_a_joints_socket_receives_only_its_ids_and_a_plain_bus_receives_all(cfg):
+    joint = _Joint()
+    buses = open_node_buses(joint, cfg)
+    plain = can.Bus(interface="udp_multicast", channel=cfg.robot.channel, port=cfg.robot.port,
+                    hop_limit=0, fd=True)
+    sender = open_bus(cfg.robot)
+    try:
+        seen = send_every_standard_id(sender, listener=plain)
+        ids = [msgpack.unpackb(d)["arbitration_id"] for d in raw_datagrams(buses["robot"])]
+        assert sorted(ids) == sorted(joint.subscriptions()["robot"])
+        assert sorted(ids) == [p.NMT_ID, p.COMMAND_ID, p.SDO_REQUEST_BASE + 3]
+        assert seen == set(range(0x800))
+        # the plant bus socket of the joint holds nothing of the robot bus
+        assert raw_datagrams(buses["plant"], 0.05) == []
+    finally:
+        for b in {*buses.values(), plain, sender}:
+            b.shutdown()
+
+
+def test_the_filter_passes_frames_of_every_id_encoding_it_subscribed(cfg):
+    ids = [0x00, 0x05, 0x7F, 0x80, 0xFF, 0x100, 0x181, 0x7FF]
+    rx = open_bus(cfg.robot, filters=ids)
+    sender = open_bus(cfg.robot)
+    try:
+        send_every_standard_id(sender)
+        got = [msgpack.unpackb(d)["arbitration_id"] for d in raw_datagrams(rx)]
+        assert got == ids          # in send order, each once
+        # what python-can makes of them: the same frames, data intact
+        sender.send(can.Message(arbitration_id=0x181, data=bytes(range(48)), is_fd=True,
+                                bitrate_switch=True, is_extended_id=False))
+        m = rx.recv(1.0)
+        assert (m.arbitration_id, bytes(m.data), m.is_fd) == (0x181, bytes(range(48)), True)
+    finally:
+        rx.shutdown()
+        sender.shutdown()
+
+
+def test_datagrams_that_are_not_python_cans_reach_the_node_to_be_counted(cfg):
+    rx = open_bus(cfg.robot, filters=[p.COMMAND_ID])
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    frame = udp_filter.datagram_layout()
+    dropped = pack_message(can.Message(timestamp=1.0, arbitration_id=0x123, data=b"x",
+                                       is_extended_id=False))
+    foreign = [
+        b"",                                                      # empty
+        b"\x8b\xa9timestamp",                                     # cut inside the prefix
+        dropped[:frame.id_offset + 1],                            # cut after the ID's marker
+        msgpack.packb({"timestamp": 1, "arbitration_id": 0x123}),  # an int timestamp
+        msgpack.packb({"arbitration_id": 0x123, "timestamp": 1.0}),  # keys in another order
+        msgpack.packb({"timestamp": 1.0, "arbitration_id": 0x12345678,
+                       "is_extended_id": True}),                  # a 29-bit ID: Python decides
+        bytes(range(200)),                                        # noise
+    ]
+    try:
+        for d in [*foreign, dropped]:
+            tx.sendto(d, (cfg.robot.channel, cfg.robot.port))
+        assert sorted(raw_datagrams(rx)) == sorted(foreign)
+    finally:
+        tx.close()
+        rx.shutdown()
+
+
+def test_a_python_can_whose_datagram_is_unknown_gets_no_filter_and_one_warning(cfg, monkeypatch,
+                                                                              capsys):
+    monkeypatch.setattr(udp_filter, "SUPPORTED_PYTHON_CAN", ((0, 1), (0, 2)))
+    monkeypatch.setattr(transport, "_filter_warned", set())
+    buses = [open_bus(cfg.robot, filters=[p.COMMAND_ID]) for _ in range(2)]
+    sender = open_bus(cfg.robot)
+    try:
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("warning: udp_multicast 239.74.163.2:"), err
+        assert f"python-can {can.__version__} is outside" in err[0]
+        sender.send(can.Message(arbitration_id=0x181, data=b"\x00", is_extended_id=False))
+        # unfiltered socket, python-can's software filter still drops the foreign ID
+        assert len(raw_datagrams(buses[0])) == 1
+        assert buses[1].recv(0.1) is None
+    finally:
+        for b in [*buses, sender]:
+            b.shutdown()
+
+
+def test_the_filter_program_is_classic_bpf_the_kernel_takes_for_many_ids():
+    layout = udp_filter.datagram_layout()
+    many = list(range(0x700, 0x700 + udp_filter.MAX_FILTER_IDS))
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert udp_filter.attach_to_socket(s, many, layout) == len(
+            udp_filter.build_program(many, layout))
+    finally:
+        s.close()
+    with pytest.raises(udp_filter.FilterUnavailable, match="more than one filter holds"):
+        udp_filter.build_program(range(udp_filter.MAX_FILTER_IDS + 1), layout)
