@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -202,9 +202,8 @@ def _struct_dtype(ctype_name: str) -> np.dtype:
                      "itemsize": ffi.sizeof(ctype)})
 
 
-@dataclass(frozen=True)
-class LawOutput:
-    """One cycle's result of one joint, in SI units."""
+class LawOutput(NamedTuple):
+    """One cycle's result of one joint, in SI units (a tuple: cheap once a cycle)."""
 
     tau_m_nm: float
     q1d_rad: float
@@ -220,6 +219,25 @@ class LawOutput:
     @property
     def saturated(self) -> bool:
         return bool(self.flags & FLAG_SATURATED)
+
+
+def quantize_scalar(name: str, value: float) -> tuple[int, bool]:
+    """One SI signal value -> (Q-format int, clipped): ``quantize_signal`` for a scalar,
+    bit for bit, in plain Python (numpy costs microseconds per scalar)."""
+    scaled = value * _SCALE[name]
+    if scaled != scaled or scaled in _INFINITIES:
+        return JLQ_INVALID, False
+    if scaled > INT32_MAX:
+        return INT32_MAX, True
+    if scaled < -INT32_MAX:
+        return -INT32_MAX, True
+    raw = round(scaled)             # half to even, as np.rint
+    return (INT32_MAX if raw > INT32_MAX else -INT32_MAX if raw < -INT32_MAX else raw), False
+
+
+_SCALE = {name: 2.0 ** frac for name, frac in Q_FORMATS.items()}
+_LSB = {name: 2.0 ** -frac for name, frac in Q_FORMATS.items()}
+_INFINITIES = (math.inf, -math.inf)
 
 
 class JointLawBank:
@@ -309,10 +327,19 @@ class JointLawBank:
 
 
 class JointLaw:
-    """One joint's law: the scalar API a joint DSP node uses."""
+    """One joint's law: the scalar API a joint DSP node uses.
+
+    Validation and parameter conversion are the bank's; the cycle itself goes
+    straight through cffi to ``jl*_step`` on the bank's first struct, with no
+    numpy: a few microseconds a cycle.
+    """
 
     def __init__(self, config: LawConfig, variant: str = "float"):
-        self._bank = JointLawBank([config], variant)
+        self._bank = b = JointLawBank([config], variant)
+        self._fixed = variant == "fixed"
+        self._step_one = lib.jlq_step if self._fixed else lib.jlf_step
+        self._c = (b._params, b._states, b._inputs, b._outputs)
+        self._in, self._out = b._inputs[0], b._outputs[0]
 
     @property
     def variant(self) -> str:
@@ -331,9 +358,30 @@ class JointLaw:
 
     def step(self, q1_rad: float, q2_rad: float, tau_nm: float, q2d_rad: float,
              gravity_nm: float) -> LawOutput:
-        r = self._bank.step(q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm)
-        return LawOutput(float(r["tau_m"][0]), float(r["q1d"][0]), float(r["q1_dot"][0]),
-                         float(r["tau_dot"][0]), float(r["q2_error"][0]), int(r["flags"][0]))
+        if not self._fixed:
+            i = self._in
+            i.q1, i.q2, i.tau, i.q2d, i.g = q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm
+            self._step_one(*self._c)
+            o = self._out
+            return LawOutput(o.tau_m, o.q1d, o.q1_dot, o.tau_dot, o.q2_error, o.flags)
+        q = quantize_scalar
+        (q1, c1), (q2, c2), (tau, c3) = q("q1", q1_rad), q("q2", q2_rad), q("tau", tau_nm)
+        (q2d, c4), (g, c5) = q("q2d", q2d_rad), q("g", gravity_nm)
+        out = self.step_fixed(q1, q2, tau, q2d, g)
+        if c1 or c2 or c3 or c4 or c5:
+            out = out._replace(flags=out.flags | FLAG_INPUT_CLIPPED)
+        return out
+
+    def step_fixed(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> LawOutput:
+        """Fixed variant: one cycle on Q-format int32 inputs (the wire already carries
+        positions in Q7.24 and plant torques in Q15.16), the result in SI units.  The
+        caller guarantees int32 values (``step_raw`` checks them)."""
+        i = self._in
+        i.q1, i.q2, i.tau, i.q2d, i.g = q1, q2, tau, q2d, g
+        self._step_one(*self._c)
+        o, lsb = self._out, _LSB
+        return LawOutput(o.tau_m * lsb["tau_m"], o.q1d * lsb["q1d"], o.q1_dot * lsb["q1_dot"],
+                         o.tau_dot * lsb["tau_dot"], o.q2_error * lsb["q2_error"], o.flags)
 
     def step_raw(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> dict[str, int]:
         """Fixed variant only: one cycle on Q-format integers, bit-exact."""

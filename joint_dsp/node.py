@@ -37,7 +37,8 @@ import numpy as np
 
 from joint_dsp.errors import JointDspError
 from joint_dsp.gains import JointGains, JointPlantLinear, validate_gains
-from joint_dsp.kernel import (FLAG_INVALID_INPUT, FrictionCompensation, JointLaw, LawConfig)
+from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, FLAG_INVALID_INPUT, JLQ_INVALID,
+                              FrictionCompensation, JointLaw, LawConfig, quantize_scalar)
 from robot_bus import protocol as p
 from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node, Outgoing
 
@@ -604,7 +605,18 @@ class JointDspNode(Node):
             self._record(cycle, math.nan, math.nan, sensors, None)
             return
         q2d, g = setpoint
-        out = self.law.step(q1, q2, tau, q2d, g)
+        if self.law.variant == "fixed":
+            # the wire carries the kernel's own formats (positions Q7.24, plant torques
+            # Q15.16): the readings go in as received, NaN (refused) as the invalid value
+            quantize = quantize_scalar
+            (q2d_q, c1), (g_q, c2) = quantize("q2d", q2d), quantize("g", g)
+            out = self.law.step_fixed(JLQ_INVALID if q1 != q1 else sensors.q1_raw,
+                                      JLQ_INVALID if q2 != q2 else sensors.q2_raw,
+                                      JLQ_INVALID if tau != tau else sensors.tau_raw, q2d_q, g_q)
+            if c1 or c2:
+                out = out._replace(flags=out.flags | FLAG_INPUT_CLIPPED)
+        else:
+            out = self.law.step(q1, q2, tau, q2d, g)
         if out.flags & FLAG_INVALID_INPUT:
             self._invalid_inputs += 1
             if self._invalid_inputs >= INVALID_INPUT_CYCLES_TO_BRAKE:

@@ -295,3 +295,43 @@ def test_fixed_variant_is_deterministic_bit_for_bit():
         law = JointLaw(CONFIG, "fixed")
         runs.append([law.step(*s).tau_m_nm for s in samples])
     assert runs[0] == runs[1]
+
+
+EDGES = [0.0, -0.0, 1e-9, -1e-9, 0.5 * 2**-24, 1.5 * 2**-24, 2.5 * 2**-24, -2.5 * 2**-24,
+         127.99999994, 128.0, -128.0, 1e300, -1e300, math.inf, -math.inf, math.nan, 3.14159]
+
+
+@pytest.mark.parametrize("name", ["q1", "tau", "g"])
+def test_the_scalar_quantizer_is_the_array_quantizer_bit_for_bit(name):
+    from joint_dsp.kernel import quantize_scalar
+    rng = np.random.default_rng(3)
+    values = EDGES + [x * 2.0 ** -Q for x in (0.5, 1.5, 2.5, -3.5) for Q in (16, 24)] + \
+        list(rng.normal(0, 50, 500)) + list(rng.integers(-2**31, 2**31, 100) * 2.0 ** -16 + 2.0 ** -17)
+    raw, clipped = quantize_signal(name, values)
+    assert [quantize_scalar(name, v) for v in values] == list(zip(raw.tolist(), clipped.tolist()))
+
+
+@pytest.mark.parametrize("variant", ["float", "fixed"])
+def test_the_scalar_law_is_the_bank_bit_for_bit(variant):
+    """JointLaw steps the kernel through cffi without numpy; JointLawBank through numpy
+    views: the same outputs, flags included, on a walk with saturation, invalid and
+    clipped inputs."""
+    law, bank = JointLaw(CONFIG, variant), JointLawBank([CONFIG], variant)
+    rng = np.random.default_rng(11)
+    samples = list(zip(*random_walk(rng, 400, tau_step_nm=0.5, q_step_rad=3e-3)))
+    samples[50] = (math.nan,) + samples[50][1:]
+    samples[120] = samples[120][:2] + (1e9,) + samples[120][3:]
+    samples[200] = samples[200][:3] + (4.0,) + samples[200][4:]       # saturates tau_m
+    for s in samples:
+        a = law.step(*s)
+        b = bank.step(*(np.array([x]) for x in s))
+        assert a == (b["tau_m"][0], b["q1d"][0], b["q1_dot"][0], b["tau_dot"][0],
+                     b["q2_error"][0], b["flags"][0])
+        assert all(type(x) is float for x in a[:5]) and type(a.flags) is int
+    if variant == "fixed":
+        # Q-format ints straight from the wire give what their SI values give
+        by_si, by_raw = JointLaw(CONFIG, variant), JointLaw(CONFIG, variant)
+        for s in samples[:100]:
+            raw = [int(quantize_signal(n, [x])[0][0])
+                   for n, x in zip(("q1", "q2", "tau", "q2d", "g"), s)]
+            assert by_raw.step_fixed(*raw) == by_si.step(*s)
