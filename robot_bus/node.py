@@ -7,13 +7,18 @@ never touches a bus.  Two runners move frames:
 - ``run_node``: one node in its own process, ``select`` over its buses'
   file descriptors (socketcan, udp_multicast), with a short spin before
   a deadline so real-time SYNC is on time.
-- ``run_in_process``: several nodes in one thread over python-can ``virtual``
-  buses (fast tests); round-robin, deterministic in lockstep.
+- ``run_direct``: several nodes in one thread, each frame handed from the
+  sender's outbox to its subscribers as it is (no python-can, no copies), as
+  socketcan's kernel filters would pass it; round-robin, deterministic in
+  lockstep.  What the tests and the in-process harness run.
+- ``run_in_process``: the same over python-can ``virtual`` buses, where
+  something else on those buses (a recorder) must see the frames.
 """
 from __future__ import annotations
 
 import collections
 import csv
+import gc
 import os
 import select
 import sys
@@ -140,6 +145,7 @@ class Node:
         self.on_fault: Callable[["Node"], None] | None = None   # e.g. write the record at once
         self.internal_errors = 0
         self.internal_error_text: str | None = None
+        self.runtime_notes: list[str] = []     # what the OS granted (run_node, real time)
 
     # --- to override -----------------------------------------------------------------
     def subscriptions(self) -> Mapping[str, Iterable[int] | None]:
@@ -180,7 +186,8 @@ class Node:
                 "emcy_unsent": len(self._emcy_queue),
                 "fault": self.fault_reason, "fault_record": self.fault_record_path,
                 "internal_errors": self.internal_errors,
-                "internal_error": self.internal_error_text}
+                "internal_error": self.internal_error_text,
+                "runtime": self.runtime_notes}
 
     # --- what the runners call -----------------------------------------------------
     def handle_frame(self, role: str, arbitration_id: int, data: bytes, now_ns: int) -> None:
@@ -337,11 +344,16 @@ def _receive(node: Node, bus: can.BusABC) -> can.Message | None:
 
 
 def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-4,
-             handle_signals: bool = True, max_frames_per_wake: int = 256) -> int:
+             handle_signals: bool = True, max_frames_per_wake: int = 256,
+             realtime: bool = False) -> int:
     """Run one node until it is done; returns its exit code.
 
     ``buses``: role -> bus; the same bus object may serve both roles.
     SIGTERM / SIGINT ask the node to stop (safe state, report, exit).
+    ``realtime``: ask the OS for the node's SCHED_FIFO priority, locked memory and
+    1 ns timer slack, and freeze the garbage collector after start-up
+    (``robot_bus.realtime``); what was granted is in ``node.runtime_notes``.
+    Deadlines are absolute; the last ``spin_s`` before one is spun, not slept.
     """
     if handle_signals:
         def _stop(signum, _frame):
@@ -356,10 +368,29 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
                                   f"use run_in_process for the virtual interface")
         by_fd.setdefault(fd, (role, bus))
     fds = list(by_fd)
-    spin_ns = int(spin_s * 1e9)
     clock = time.monotonic_ns
+    undo_realtime = None
+    if realtime:
+        from .realtime import freeze_gc, node_priority, realtime_setup
+        node.runtime_notes, undo_realtime = realtime_setup(priority=node_priority(node.name),
+                                                           lock_memory=True)
     node.start(clock())
     _flush(node, buses)
+    if realtime:
+        node.runtime_notes.append(freeze_gc())
+    try:
+        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake)
+    finally:
+        if undo_realtime is not None:
+            undo_realtime()
+            gc.enable()
+    _flush(node, buses)
+    return node.exit_code
+
+
+def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int) -> None:
+    spin_ns = int(spin_s * 1e9)
+    clock = time.monotonic_ns
     while not node.done:
         now = clock()
         deadline = node.deadline_ns(now)
@@ -392,8 +423,6 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         if deadline is not None and now >= deadline:
             node.handle_timer(now)
             _flush(node, buses)
-    _flush(node, buses)
-    return node.exit_code
 
 
 def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> str:
@@ -444,6 +473,82 @@ def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, ca
             if deadline is not None and now >= deadline:
                 node.handle_timer(now)
                 _flush(node, buses)
+        live = [n for n in live if not n.done]
+        if not progressed:
+            if clock() > t_end:
+                for node in live:
+                    node.stop("in-process run timed out")
+                raise p.RobotBusError(f"in-process run did not finish within {timeout_s} s; "
+                                      f"still running: {', '.join(n.name for n in live)}")
+            if idle is not None:
+                idle()
+    return {n.name: n.exit_code for n in nodes}
+
+
+def _plant_bus_id(arbitration_id: int) -> bool:
+    return arbitration_id & 0x780 in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE)
+
+
+def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: float = 600.0,
+               idle: Callable[[], None] | None = None) -> dict[str, int]:
+    """Run several nodes in this thread until all are done (or ``timeout_s``), frames
+    routed straight from outbox to inbox by the nodes' ``subscriptions()``.
+
+    ``shared_bus``: robot and plant bus are one bus (every frame reaches every
+    subscriber of its ID, on the role its ID range belongs to, as ``_role_of``).
+    A node never receives its own frames.  Returns node name -> exit code.
+    """
+    clock = time.monotonic_ns
+    t_end = clock() + int(timeout_s * 1e9)
+    inbox: dict[str, collections.deque] = {n.name: collections.deque() for n in nodes}
+    # role -> [(inbox, node, IDs or None)]
+    receivers: dict[str, list] = {"robot": [], "plant": []}
+    for node in nodes:
+        subs = node.subscriptions()
+        if shared_bus:
+            ids = None if any(v is None for v in subs.values()) else \
+                frozenset(i for v in subs.values() for i in v)
+            for role in receivers:
+                receivers[role].append((inbox[node.name], node, ids))
+        else:
+            for role, ids in subs.items():
+                receivers[role].append((inbox[node.name], node,
+                                        None if ids is None else frozenset(ids)))
+
+    def route(sender: Node) -> None:
+        out = sender.outbox
+        if not out:
+            return
+        for o in out:
+            cob = o.arbitration_id
+            role = ("plant" if _plant_bus_id(cob) else "robot") if shared_bus else o.role
+            for box, node, ids in receivers[role]:
+                if node is not sender and (ids is None or cob in ids):
+                    box.append((role, cob, o.data))
+        sender.counters.frames_sent += len(out)
+        out.clear()
+
+    for node in nodes:
+        node.start(clock())
+        route(node)
+    live = list(nodes)
+    while live:
+        progressed = False
+        for node in live:
+            box = inbox[node.name]
+            while box:
+                role, cob, data = box.popleft()
+                progressed = True
+                if node.done:
+                    continue
+                node.counters.frames_received += 1
+                node.handle_frame(role, cob, data, clock())
+                route(node)
+            now = clock()
+            deadline = node.deadline_ns(now)
+            if deadline is not None and now >= deadline:
+                node.handle_timer(now)
+                route(node)
         live = [n for n in live if not n.done]
         if not progressed:
             if clock() > t_end:

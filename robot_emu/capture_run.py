@@ -66,7 +66,7 @@ def record_in_process(config: RunConfig, path: str | Path, *, names: Sequence[st
                            + setup_attachments(config), **writer_options)
     recorder = Recorder(sources, writer, decoder=decoder_for_sources(sources) if decoded else None)
     try:
-        reports, nodes = run_in_process(config, names)
+        reports, nodes = run_in_process(config, names, via_python_can=True)
         recorder.drain()
         recorder.stop("end of run")
     finally:

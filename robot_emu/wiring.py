@@ -2,8 +2,8 @@
 
 ``RunConfig`` is plain data (JSON-serializable) so the launcher can hand the
 same configuration to nine processes.  ``build_node`` makes one node of it;
-``run_in_process`` runs all nine over python-can's ``virtual`` interface in
-this process; ``merge_traces`` turns the nodes' records into one ``Trace``
+``run_in_process`` runs all nine in this process (frames handed from node to
+node, or over python-can's ``virtual`` interface); ``merge_traces`` turns the nodes' records into one ``Trace``
 with the single-process loop's signals, so the two can be compared.
 """
 from __future__ import annotations
@@ -456,14 +456,24 @@ def open_node_buses(node, bus: BusConfig) -> dict:
 
 
 def run_in_process(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
-                   timeout_s: float = 600.0) -> tuple[dict, dict]:
-    """All nodes in this thread over ``virtual`` buses: (reports, nodes)."""
+                   timeout_s: float = 600.0, via_python_can: bool = False) -> tuple[dict, dict]:
+    """All nodes in this thread: (reports, nodes).
+
+    Frames go straight from node to node (``robot_bus.node.run_direct``), or with
+    ``via_python_can`` over python-can ``virtual`` buses, where a listener opened
+    on the same channels (a recorder) sees them too.
+    """
+    from robot_bus.node import run_direct
     from robot_bus.node import run_in_process as run_nodes
     built = Built(config)
     bus = config.bus_config
     if bus.robot.interface != "virtual":
         raise ConfigError("run_in_process needs the virtual interface")
     nodes = {n: build_node(n, built, record=True) for n in names}
+    if not via_python_can:
+        run_direct(list(nodes.values()), shared_bus=bus.robot.same_bus(bus.plant),
+                   timeout_s=timeout_s)
+        return {n: node.report() for n, node in nodes.items()}, nodes
     buses = {n: open_node_buses(node, bus) for n, node in nodes.items()}
     try:
         run_nodes(list(nodes.values()), buses, timeout_s=timeout_s)

@@ -50,11 +50,15 @@ def reference_trace(cfg: RunConfig):
 
 
 
-@pytest.mark.parametrize("variant", ["fixed", "float"])
-def test_lockstep_over_virtual_bus_is_bit_identical_to_the_single_process_loop(variant):
+@pytest.mark.parametrize("variant,via_python_can", [("fixed", False), ("float", False),
+                                                    ("fixed", True)])
+def test_lockstep_in_one_process_is_bit_identical_to_the_single_process_loop(variant,
+                                                                           via_python_can):
+    """Nine nodes in one process, frames handed from node to node or carried by python-can's
+    virtual bus: the single-process loop's trace, bit for bit."""
     cfg = short_config()
     cfg.scenario["variant"] = variant
-    reports, nodes = run_in_process(cfg)
+    reports, nodes = run_in_process(cfg, via_python_can=via_python_can)
     assert all(r["exit_code"] == 0 for r in reports.values()), reports
     trace = trace_from_nodes(nodes, cfg.period_s)
     assert trace.n_cycles == cfg.n_cycles

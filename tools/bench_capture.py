@@ -108,7 +108,7 @@ def message_sync_run(frames, bus, channel: str) -> tuple[array.array, array.arra
 
 def under(fn, *, slack_1ns: bool, priority: int | None):
     """fn() with timer slack 1 ns and/or SCHED_FIFO ``priority``; both undone after."""
-    from robot_bus.capture.replay import realtime_setup
+    from robot_bus.realtime import realtime_setup
     undo_slack = None
     if not slack_1ns:   # realtime_setup always sets the slack: keep the default here
         import ctypes

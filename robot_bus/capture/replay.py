@@ -24,7 +24,6 @@ the count cover every frame.
 from __future__ import annotations
 
 import array
-import ctypes
 import gc
 import math
 import os
@@ -49,7 +48,6 @@ MAX_TIMING_SAMPLES = 2_000_000  # per-frame samples kept (2 x 8 bytes each)
 STOP_POLL_S = 0.1              # a long sleep wakes this often to see Ctrl-C / progress
 PROGRESS_SLACK_NS = 200_000    # progress is printed only in a wait at least this long ...
 PROGRESS_FORCE_NS = 1_000_000_000  # ... or when it is this overdue (no such wait came)
-PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
 BUSY_WINDOW_NS = 100_000_000   # the spin budget is counted per window of this length
 RT_BUSY_FRACTION = 0.6         # under SCHED_FIFO/RR: spin only while awake less than this share of a window
 
@@ -435,57 +433,6 @@ class ReplayReport:
     @property
     def total_failed(self) -> int:
         return sum(self.failed.values())
-
-
-def _prctl():
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl
-    except (OSError, AttributeError):
-        return None
-
-
-def realtime_setup(*, priority: int | None = None, cpu: int | None = None) -> tuple[list[str], Callable[[], None]]:
-    """Tighten this thread's timing where the OS allows: (notes, undo).
-
-    Always: timer slack 1 ns (the default 50 us lets every sleep overshoot by
-    up to that).  On request: SCHED_FIFO at ``priority`` and pinning to ``cpu``.
-    Refusals (no permission, no such CPU) are noted, never raised.
-    """
-    notes: list[str] = []
-    undo: list[Callable[[], None]] = []
-    prctl = _prctl()
-    if prctl is not None:
-        old = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
-        if old >= 0 and prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
-            notes.append(f"timer slack 1 ns (was {old} ns)")
-            undo.append(lambda: prctl(PR_SET_TIMERSLACK, old, 0, 0, 0))
-        else:
-            notes.append("timer slack unchanged (prctl refused)")
-    if cpu is not None:
-        try:
-            old_cpus = os.sched_getaffinity(0)
-            os.sched_setaffinity(0, {cpu})
-            notes.append(f"pinned to CPU {cpu}")
-            undo.append(lambda: os.sched_setaffinity(0, old_cpus))
-        except (OSError, ValueError, AttributeError) as exc:
-            notes.append(f"not pinned to CPU {cpu}: {exc}")
-    if priority is not None:
-        try:
-            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            notes.append(f"SCHED_FIFO priority {priority}")
-            undo.append(lambda: os.sched_setscheduler(0, old_policy, old_param))
-        except (OSError, ValueError, AttributeError) as exc:
-            notes.append(f"no SCHED_FIFO priority {priority}: {exc}")
-
-    def undo_all() -> None:
-        for u in reversed(undo):
-            try:
-                u()
-            except OSError:
-                pass
-    return notes, undo_all
 
 
 def host_steal_ns() -> int | None:

@@ -161,6 +161,18 @@ def node_table(reports: dict) -> str:
     return "\n".join(lines)
 
 
+def runtime_lines(reports: dict) -> list[str]:
+    """What the OS granted the nodes for real time, one line per distinct grant."""
+    from robot_emu.launcher import node_list
+    by_notes: dict[tuple, list[str]] = {}
+    for name in NODE_NAMES:
+        notes = (reports.get(name) or {}).get("runtime")
+        if notes:
+            by_notes.setdefault(tuple(notes), []).append(name)
+    return [f"real time: {node_list(names)}: {', '.join(notes)}"
+            for notes, names in by_notes.items()]
+
+
 def fault_record_lines(reports: dict, out: Path) -> list[str]:
     """One line per node that wrote a fault record: where it is and what the fault was."""
     lines = []
@@ -270,6 +282,8 @@ def _launch(args, stop) -> int:
     table = node_table(result.reports)
     faults = fault_record_lines(result.reports, out)
     print(table)
+    for line in runtime_lines(result.reports):
+        print(line)
     for line in faults:
         print(line)
     controller = result.reports.get("robot-controller")

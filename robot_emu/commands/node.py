@@ -144,7 +144,13 @@ def run(args) -> int:
             node.failure = node.failure or f"stopped by {stopped[0]} before it ran"
             code = node.exit_code
         else:
-            code = run_node(node, buses)
+            realtime = config.pacing == "realtime"
+            # only the controller's deadline (the next SYNC) is worth a spin; the others
+            # wait for frames and would take the CPU from their peers
+            spin_s = 2e-4 if args.name == "robot-controller" or not realtime else 0.0
+            code = run_node(node, buses, realtime=realtime, spin_s=spin_s)
+            if node.runtime_notes:
+                print(f"{args.name}: {', '.join(node.runtime_notes)}", file=sys.stderr)
     finally:
         for bus in set(buses.values()):
             bus.shutdown()

@@ -13,6 +13,7 @@ import sys
 
 from robot_bus.capture import CaptureError
 from robot_bus.capture import replay as rp
+from robot_bus.realtime import realtime_setup
 from robot_bus.transport import TransportError, bus_config
 from robot_emu.commands.launch import add_bus_arguments
 
@@ -198,7 +199,7 @@ def run(args) -> int:
                 f"replay: {sent} frames sent, pass {loop + 1}")
         print(("\r" + line) if tty else line, end="" if tty else "\n", file=sys.stderr, flush=True)
 
-    notes, undo = rp.realtime_setup(priority=args.rt_priority or None, cpu=args.cpu)
+    notes, undo = realtime_setup(priority=args.rt_priority or None, cpu=args.cpu)
     steal_before = rp.host_steal_ns()
     try:
         report = rp.play(plan, buses, spin_ns=round(args.spin_us * 1e3),

@@ -1,0 +1,105 @@
+"""What the operating system grants a time-critical process, asked for once.
+
+A node of the emulated robot (and the capture replayer) asks for these at
+start-up; each is optional, and a refusal is one note, never an error, so the
+same command runs as root on a tuned box, in a container, or as a user:
+
+- timer slack 1 ns (``prctl``): the default 50 us lets every sleep overshoot;
+- pinning to one CPU (``sched_setaffinity``), on request;
+- SCHED_FIFO at a priority (``sched_setscheduler``), on request;
+- all memory locked (``mlockall``), on request: no page fault inside a cycle;
+- the garbage collector frozen (``freeze_gc``): what start-up built is never
+  scanned again and no automatic collection runs inside a cycle.
+
+Priorities of the robot's nodes: the controller above the joints above the
+plant (``NODE_PRIORITIES``): the controller's SYNC starts every cycle, a joint
+answers within it, the plant's integration may take the rest of the period.
+"""
+from __future__ import annotations
+
+import ctypes
+import gc
+import os
+from typing import Callable
+
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+# SCHED_FIFO priority of each kind of node (1..99); below the kernel's own threads (99, 50)
+NODE_PRIORITIES = {"robot-controller": 45, "joint": 40, "plant": 35}
+
+
+def node_priority(node_name: str) -> int:
+    """The SCHED_FIFO priority of a node of the robot, by its name."""
+    kind = "joint" if node_name.startswith("joint-") else node_name
+    return NODE_PRIORITIES.get(kind, min(NODE_PRIORITIES.values()))
+
+
+def _libc():
+    try:
+        return ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
+
+
+def realtime_setup(*, priority: int | None = None, cpu: int | None = None,
+                   lock_memory: bool = False) -> tuple[list[str], Callable[[], None]]:
+    """Tighten this thread's timing where the OS allows: (notes, undo).
+
+    Always: timer slack 1 ns.  On request: SCHED_FIFO at ``priority``, pinning
+    to ``cpu``, ``mlockall``.  Refusals (no permission, no such CPU, a memlock
+    limit) are noted, never raised.
+    """
+    notes: list[str] = []
+    undo: list[Callable[[], None]] = []
+    libc = _libc()
+    prctl = getattr(libc, "prctl", None)
+    if prctl is not None:
+        old = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if old >= 0 and prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+            notes.append(f"timer slack 1 ns (was {old} ns)")
+            undo.append(lambda: prctl(PR_SET_TIMERSLACK, old, 0, 0, 0))
+        else:
+            notes.append("timer slack unchanged (prctl refused)")
+    if cpu is not None:
+        try:
+            old_cpus = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {cpu})
+            notes.append(f"pinned to CPU {cpu}")
+            undo.append(lambda: os.sched_setaffinity(0, old_cpus))
+        except (OSError, ValueError, AttributeError) as exc:
+            notes.append(f"not pinned to CPU {cpu}: {exc}")
+    if priority is not None:
+        try:
+            old_policy, old_param = os.sched_getscheduler(0), os.sched_getparam(0)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO priority {priority}")
+            undo.append(lambda: os.sched_setscheduler(0, old_policy, old_param))
+        except (OSError, ValueError, AttributeError) as exc:
+            notes.append(f"no SCHED_FIFO priority {priority} ({exc}); "
+                         f"runs at normal priority")
+    if lock_memory:
+        mlockall = getattr(libc, "mlockall", None)
+        if mlockall is not None and mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            notes.append("memory locked")
+            undo.append(lambda: libc.munlockall())
+        else:
+            err = ctypes.get_errno() if mlockall is not None else 0
+            notes.append(f"memory not locked (mlockall: {os.strerror(err) if err else 'missing'};"
+                         f" `ulimit -l` too low?)")
+
+    def undo_all() -> None:
+        for u in reversed(undo):
+            try:
+                u()
+            except OSError:
+                pass
+    return notes, undo_all
+
+
+def freeze_gc() -> str:
+    """Collect once, freeze what survives, disable automatic collection; the note."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    return "gc frozen after start-up"
