@@ -33,6 +33,13 @@ amplitude error is (h omega)^6 / 144 = 5e-6 and phase error (h omega)^5 / 120
 slow joint modes (~10 Hz) are exact to far below sensor resolution.  For the
 default lwr7, omega_max = 858 rad/s (137 Hz) -> 3 sub-steps per 1 ms.
 
+Call pattern: each RK4 stage is one Pinocchio ``aba`` (the rigid-body part) and
+one call into ``rk4.c`` (springs, friction, motor side, the stage and the
+update), so a 1 ms period is 12 ``aba`` calls and 13 C calls, no numpy.  The C
+performs the same IEEE operations in the same order as a numpy formulation
+would (no FMA contraction): tests/test_plant_integrator.py holds it to that
+formulation bit for bit.
+
 Brakes: an engaged brake locks that axis's motor (q1_dot = 0, q1_dd = 0; tau_m
 ignored); the link still moves through the spring.  It is the plant's safe
 state for an axis whose joint DSP asks for it or falls silent.
@@ -52,6 +59,7 @@ import pinocchio as pin
 from robot_model import RobotModel
 from robot_model.model import joint_vector
 
+from ._rk4 import ffi as _ffi, lib as _rk4
 from .errors import PlantError
 from .sensors import SensorModel, Sensors
 
@@ -105,7 +113,7 @@ class FlexibleJointPlant:
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise PlantError(f"{name} must be a finite number > 0, got {value!r}")
         self.model = model
-        self.friction = bool(friction)
+        self._friction = bool(friction)
         self.sensor_model = sensor_model if sensor_model is not None else SensorModel(model)
         n = model.n_joints
         self.n_joints = n
@@ -133,17 +141,26 @@ class FlexibleJointPlant:
         self._x_saved = np.zeros(4 * n)
         self._xt = np.zeros(4 * n)
         self._k_bufs = [np.zeros(4 * n) for _ in range(4)]
-        self._acc = np.zeros(4 * n)
         self._tau_m = np.zeros(n)
+        self._tau = np.zeros(n)
+        self._tau_s = np.zeros(n)
         self._xv = self._views(self._x)
-        self._xtv = self._views(self._xt)
-        self._kv = [(kb[: 2 * n], kb[2 * n : 3 * n], kb[3 * n :]) for kb in self._k_bufs]
-        self._tmp = [np.zeros(n) for _ in range(7)]
-        self._mask = np.zeros(n, dtype=bool)
+        self._xt_q2, self._xt_v2 = self._xt[n : 2 * n], self._xt[3 * n :]
         self._brakes = np.zeros(n, dtype=bool)
         self._time_s = 0.0
-        self._f_frictionless, self._f_friction = self._make_derivatives()
+        self._c_params = self._make_stage_params()
+        self._c_work = self._make_work()
         self.reset(np.zeros(n))
+
+    @property
+    def friction(self) -> bool:
+        """Whether tau_F of eq. (4) acts (False: frictionless, for energy checks)."""
+        return self._friction
+
+    @friction.setter
+    def friction(self, on: bool) -> None:
+        self._friction = bool(on)
+        self._c_params.friction = int(self._friction)
 
     def _views(self, x: np.ndarray):
         n = self._n
@@ -253,32 +270,18 @@ class FlexibleJointPlant:
 
         substeps = self.substeps_for(period_s)
         h = period_s / substeps
-        h2, h6 = 0.5 * h, h / 6.0
-        x, xt, acc = self._x, self._xt, self._acc
-        k1, k2, k3, k4 = self._k_bufs
-        kv1, kv2, kv3, kv4 = self._kv
-        xv, xtv = self._xv, self._xtv
-        f = self._f_friction if self.friction else self._f_frictionless
-        if self._brakes.any():
-            f = self._braked(f)
+        x = self._x
         np.copyto(self._x_saved, x)
+        begin, stage, aba, from_buffer = _rk4.pfj_substep_begin, _rk4.pfj_stage, pin.aba, _ffi.from_buffer
+        w, q2t, v2t, tau_s = self._c_work, self._xt_q2, self._xt_v2, self._tau_s
+        model, data, world = self._pin_model, self._pin_data, pin.Convention.WORLD
         for _ in range(substeps):
-            f(xv, kv1, tau)
-            np.multiply(k1, h2, out=xt)
-            xt += x
-            f(xtv, kv2, tau)
-            np.multiply(k2, h2, out=xt)
-            xt += x
-            f(xtv, kv3, tau)
-            np.multiply(k3, h, out=xt)
-            xt += x
-            f(xtv, kv4, tau)
-            np.add(k2, k3, out=acc)
-            acc *= 2.0
-            acc += k1
-            acc += k4
-            acc *= h6
-            x += acc
+            # per stage: q2_dd from Pinocchio, the rest in C (rk4.c)
+            begin(w)
+            stage(w, 0, h, from_buffer("double[]", aba(model, data, q2t, v2t, tau_s, world)))
+            stage(w, 1, h, from_buffer("double[]", aba(model, data, q2t, v2t, tau_s, world)))
+            stage(w, 2, h, from_buffer("double[]", aba(model, data, q2t, v2t, tau_s, world)))
+            stage(w, 3, h, from_buffer("double[]", aba(model, data, q2t, v2t, tau_s, world)))
         if not np.isfinite(x).all():
             np.copyto(x, self._x_saved)
             raise PlantError(
@@ -287,65 +290,26 @@ class FlexibleJointPlant:
             )
         self._time_s += period_s
 
-    def _braked(self, f):
-        braked, n = self._brakes, self._n
+    def _make_stage_params(self):
+        """The C stage kernel's parameters: pointers into arrays this plant keeps."""
+        n = self._n
+        c = _ffi.new("pfj_params_t *")
+        self._c_keep = [np.ascontiguousarray(a, dtype=np.float64) for a in
+                        (self._k, self._d, self._inv_j, self._d1, self._tau_c, self._mu,
+                         self._b_stick)]
+        (c.stiffness, c.damping, c.inv_inertia, c.viscous, c.coulomb, c.mu,
+         c.b_stick) = (_ffi.from_buffer("double[]", a) for a in self._c_keep)
+        c.braked = _ffi.from_buffer("uint8_t[]", self._brakes.view(np.uint8))
+        c.n, c.eps, c.friction = n, self._eps, int(self._friction)
+        return c
 
-        def locked(xv, kv, tau_m):
-            f(xv, kv, tau_m)
-            kv[0][:n][braked] = 0.0   # q1_dot = 0
-            kv[1][braked] = 0.0       # q1_dd = 0
-        return locked
-
-    def _make_derivatives(self):
-        """Build f(x_views, k_views, tau_m) closures; locals avoid attribute look-ups in the hot loop."""
-        model, data, aba, world = self._pin_model, self._pin_data, pin.aba, pin.Convention.WORLD
-        k, d, inv_j, d1, tau_c, mu, b_stick = self._k, self._d, self._inv_j, self._d1, self._tau_c, self._mu, self._b_stick
-        eps, mask = self._eps, self._mask
-        ts, tau, t, fmax, stick, slip, neg = self._tmp
-        subtract, multiply, copyto = np.subtract, np.multiply, np.copyto
-
-        def spring(q1, q2, v1, v2):
-            # tau = K (q1 - q2) (eq. 3);  tau_s = tau + D (q1_dot - q2_dot)
-            subtract(q1, q2, out=t)
-            multiply(k, t, out=tau)
-            subtract(v1, v2, out=t)
-            multiply(d, t, out=ts)
-            np.add(ts, tau, out=ts)
-
-        def frictionless(xv, kv, tau_m):
-            q1, q2, v1, v2, vel = xv
-            kvel, a1, a2 = kv
-            spring(q1, q2, v1, v2)
-            copyto(a2, aba(model, data, q2, v2, ts, world))  # eq. (2) solved for q2_dd
-            copyto(kvel, vel)
-            subtract(tau_m, ts, out=a1)
-            a1 *= inv_j
-
-        def with_friction(xv, kv, tau_m):
-            q1, q2, v1, v2, vel = xv
-            kvel, a1, a2 = kv
-            spring(q1, q2, v1, v2)
-            copyto(a2, aba(model, data, q2, v2, ts, world))
-            copyto(kvel, vel)
-            # breakaway F = tau_C + mu |tau| (eq. 4, tau = spring torque)
-            np.abs(tau, out=fmax)
-            multiply(fmax, mu, out=fmax)
-            np.add(fmax, tau_c, out=fmax)
-            subtract(tau_m, ts, out=a1)  # net rotor torque n = tau_m - tau_s
-            # sticking (|q1_dot| <= eps): tau_F = clip(n + b q1_dot, -F, F)
-            multiply(b_stick, v1, out=stick)
-            np.add(stick, a1, out=stick)
-            np.minimum(stick, fmax, out=stick)
-            np.negative(fmax, out=neg)
-            np.maximum(stick, neg, out=stick)
-            # sliding: tau_F = F sign(q1_dot) + d1 q1_dot
-            np.copysign(fmax, v1, out=slip)
-            multiply(d1, v1, out=neg)
-            np.add(slip, neg, out=slip)
-            np.abs(v1, out=neg)
-            np.greater(neg, eps, out=mask)
-            copyto(stick, slip, where=mask)
-            a1 -= stick
-            a1 *= inv_j
-
-        return frictionless, with_friction
+    def _make_work(self):
+        buf = lambda a: _ffi.from_buffer("double[]", a)  # noqa: E731
+        w = _ffi.new("pfj_work_t *")
+        w.params = self._c_params
+        self._c_bufs = [buf(a) for a in (self._x, self._xt, self._tau, self._tau_s, self._tau_m,
+                                         *self._k_bufs)]
+        w.x, w.xt, w.tau, w.tau_s, w.tau_m = self._c_bufs[:5]
+        for i in range(4):
+            w.k[i] = self._c_bufs[5 + i]
+        return w
