@@ -287,11 +287,25 @@ def _member(frame: str, field: str, enum_cls, value) -> int:
                           f"(accepted: {allowed})")
 
 
+_DEFINED_BITS: dict[type, int] = {}
+
+
+def _defined_bits(flag_cls) -> int:
+    defined = _DEFINED_BITS.get(flag_cls)
+    if defined is None:
+        defined = 0
+        for f in flag_cls:
+            defined |= int(f)
+        _DEFINED_BITS[flag_cls] = defined
+    return defined
+
+
 def _bits(frame: str, field: str, flag_cls, value) -> int:
     """An int (or ``flag_cls`` value) with only the bits ``flag_cls`` defines."""
-    defined = 0
-    for f in flag_cls:
-        defined |= int(f)
+    defined = _defined_bits(flag_cls)
+    kind = type(value)
+    if (kind is int or kind is flag_cls) and 0 <= value <= 0xFF and not value & ~defined:
+        return int(value)              # the cyclic case, without the checks' formatting
     names = ", ".join(f"0x{int(f):02x} {f.name.lower().replace('_', ' ')}" for f in flag_cls)
     if isinstance(value, bool) or (isinstance(value, Enum) and not isinstance(value, flag_cls)) \
             or not isinstance(value, numbers.Integral):
@@ -471,7 +485,21 @@ def _payload(name: str, data, expected: int):
     return data
 
 
+_MEMBERS: dict[type, dict[int, Enum]] = {}
+
+
 def _enum(enum_cls, name: str, field: str, raw: int):
+    members = _MEMBERS.get(enum_cls)
+    if members is None:      # every value of one byte that is a member (flags: combinations)
+        members = _MEMBERS[enum_cls] = {}
+        for v in range(256):
+            try:
+                members[v] = enum_cls(v)
+            except ValueError:
+                pass
+    member = members.get(raw)
+    if member is not None:
+        return member
     try:
         return enum_cls(raw)
     except ValueError:
@@ -679,10 +707,11 @@ def decode_sensors(data) -> SensorsFrame:
     if status & ~int(SensorStatus.BRAKE_ENGAGED | SensorStatus.TORQUE_HELD):
         raise FrameValueError(f"SENSORS: status 0x{status:02x} has undefined bits "
                               f"(defined: 0x01 brake engaged, 0x02 torque held)")
-    return SensorsFrame(cyc, SensorStatus(status), q1, q2, tau)
+    return SensorsFrame(cyc, _enum(SensorStatus, "SENSORS", "status", status), q1, q2, tau)
 
 
 # --- MOTOR_TORQUE (plant bus) -------------------------------------------------------
+_BRAKE_BIT = int(MotorControl.BRAKE)
 # cycle u16, kernel flags u8, control u8, tau_m int32 (Q15.16)
 _MOTOR = struct.Struct("<HBBi")
 MOTOR_TORQUE_LENGTH = _MOTOR.size
@@ -702,7 +731,7 @@ class MotorTorque:
 
     @property
     def brake(self) -> bool:
-        return bool(self.control & MotorControl.BRAKE)
+        return bool(self.control & _BRAKE_BIT)
 
 
 def encode_motor_torque(cycle: int, flags: int, control: int, tau_m_nm: float) -> bytes:
@@ -723,7 +752,7 @@ def decode_motor_torque(data) -> MotorTorque:
         raise FrameValueError(f"MOTOR_TORQUE: tau_m is raw {tau}, the invalid marker, which no "
                               f"command carries (accepted: raw {VALID_INT32[0]:+d}.."
                               f"{VALID_INT32[1]:+d})")
-    return MotorTorque(cyc, flags, MotorControl(control), tau)
+    return MotorTorque(cyc, flags, _enum(MotorControl, "MOTOR_TORQUE", "control", control), tau)
 
 
 # --- NMT, heartbeat, EMCY -----------------------------------------------------------

@@ -281,14 +281,17 @@ def test_a_schema_that_does_not_parse_is_one_error_line(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def disordered(real) -> list[CapturedFrame]:
-    """The real capture's frames with receive times jittered by up to +-0.5 ms (as a
+    """The real capture's frames with receive times jittered by +-0.5 ms or more (as a
     recorder of two buses sees them: its file order is not time order) and every 7th
     frame at the time of the one before it (ties)."""
     rng = random.Random(7)
     frames = list(Capture(real).frames())
+    # at least 4 frame gaps of jitter, however the recorded run was paced
+    gaps = sorted(b.time_ns - a.time_ns for a, b in zip(frames, frames[1:]))
+    jitter_ns = max(500_000, 4 * gaps[len(gaps) // 2])
     out = []
     for i, f in enumerate(frames):
-        t = f.time_ns + rng.randint(-500_000, 500_000)
+        t = f.time_ns + rng.randint(-jitter_ns, jitter_ns)
         if i % 7 == 0 and out:
             t = out[-1].time_ns
         out.append(f._replace(time_ns=t))

@@ -102,10 +102,25 @@ def test_gains_file_with_unstable_or_broken_gains_is_refused(model, tmp_path, ca
 
 
 def test_shipped_default_gains_are_what_the_gains_command_designs(model):
+    """The robust design is deterministic for given numpy/scipy/Pinocchio versions; across
+    versions its optimizer may stop a little elsewhere (seen: 0.5 % in K_P).  The shipped
+    gains must stay what the design asks for: its bandwidth, and damping as good as a
+    fresh design's, with gains within 2 % of it."""
+    from joint_dsp.gains import bandwidth_hz, worst_damping_ratio
+    from robot_emu.commands.gains import joint_plant_linear
     shipped = load_gains(None, model)
     assert shipped.design == "robust" and shipped.bandwidth_hz == DEFAULT_BANDWIDTH_HZ
-    for axis in (0, 6):  # the robust design is deterministic; two axes keep this quick
-        assert design_axis(model, axis, "robust", DEFAULT_BANDWIDTH_HZ[axis]) == shipped.gains[axis]
+    for axis in (0, 6):  # two axes keep this quick
+        fresh = design_axis(model, axis, "robust", DEFAULT_BANDWIDTH_HZ[axis])
+        plant = joint_plant_linear(model, axis)
+        m_lo, m_hi = plant.link_inertia_min_kgm2, plant.link_inertia_max_kgm2
+        ship = shipped.gains[axis]
+        assert bandwidth_hz(plant, ship, m_hi) == pytest.approx(DEFAULT_BANDWIDTH_HZ[axis], rel=0.01)
+        inertias = np.geomspace(m_lo, m_hi, 9)
+        worst = min(worst_damping_ratio(plant, ship, m) for m in inertias)
+        worst_fresh = min(worst_damping_ratio(plant, fresh, m) for m in inertias)
+        assert worst >= worst_fresh - 0.01, (axis, worst, worst_fresh)
+        assert np.allclose(ship.as_tuple(), fresh.as_tuple(), rtol=0.02), (axis, ship, fresh)
 
 
 def test_gains_command_prints_gains_poles_and_margins(tmp_path):
