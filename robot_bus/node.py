@@ -368,6 +368,7 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
                                   f"use run_in_process for the virtual interface")
         by_fd.setdefault(fd, (role, bus))
     fds = list(by_fd)
+    ports = _fast_ports(node, by_fd, buses)
     clock = time.monotonic_ns
     undo_realtime = None
     if realtime:
@@ -375,22 +376,66 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         node.runtime_notes, undo_realtime = realtime_setup(priority=node_priority(node.name),
                                                            lock_memory=True)
     node.start(clock())
-    _flush(node, buses)
+    _flush_fast(node, buses, {role: ports[b.fileno()] for role, b in buses.items()
+                              if b.fileno() in ports})
     if realtime:
         node.runtime_notes.append(freeze_gc())
     try:
-        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake)
+        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake, ports)
     finally:
         if undo_realtime is not None:
             undo_realtime()
             gc.enable()
-    _flush(node, buses)
+    _flush_fast(node, buses, {role: ports[b.fileno()] for role, b in buses.items()
+                              if b.fileno() in ports})
     return node.exit_code
 
 
-def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int) -> None:
+def _fast_ports(node: Node, by_fd, buses) -> dict:
+    """fd -> FastUdpPort for the node's udp_multicast buses (python-can's socket, no
+    can.Message per frame); where python-can's datagram is not the known one, none."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    from .udp_datagram import FastUdpPort, FilterUnavailable
+    subs = node.subscriptions()
+    shared = buses.get("robot") is buses.get("plant")
+    ports = {}
+    for fd, (role, bus) in by_fd.items():
+        if not isinstance(bus, UdpMulticastBus):
+            continue
+        if shared:
+            ids = None if any(v is None for v in subs.values()) else \
+                [i for v in subs.values() for i in v]
+        else:
+            ids = subs.get(role)
+        try:
+            ports[fd] = FastUdpPort(bus, fd=bus.protocol == can.CanProtocol.CAN_FD, ids=ids)
+        except FilterUnavailable as exc:
+            print(f"warning: {node.name}: frames through python-can, not the fast path ({exc})",
+                  file=sys.stderr)
+            return {}
+    return ports
+
+
+def _flush_fast(node: Node, buses, send_ports: Mapping) -> None:
+    if not node.outbox:
+        return
+    for out in node.outbox:
+        port = send_ports.get(out.role)
+        if port is not None:
+            port.send(out.arbitration_id, out.data, out.fd)
+        else:
+            buses[out.role].send(_message(out))
+    node.counters.frames_sent += len(node.outbox)
+    node.outbox.clear()
+
+
+def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int,
+           ports: Mapping | None = None) -> None:
     spin_ns = int(spin_s * 1e9)
     clock = time.monotonic_ns
+    ports = ports or {}
+    send_ports = {role: ports[b.fileno()] for role, b in buses.items() if b.fileno() in ports}
+    shared = buses.get("robot") is buses.get("plant")
     while not node.done:
         now = clock()
         deadline = node.deadline_ns(now)
@@ -407,6 +452,23 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
             ready.sort(key=lambda f: by_fd[f][0] != "robot")   # made these SENSORS
         for fd in ready:
             role, bus = by_fd[fd]
+            port = ports.get(fd)
+            if port is not None:
+                before = port.undecodable
+                for can_id, data, standard in port.receive():
+                    if _FRAME_LOG:
+                        print(f"{clock()} rx {role} 0x{can_id:03x} {data[:4].hex()}",
+                              file=sys.stderr)
+                    if not standard:
+                        node.counters.reject("not a standard data frame")
+                        continue
+                    node.counters.frames_received += 1
+                    r = ("plant" if _plant_bus_id(can_id) else "robot") if shared else role
+                    node.handle_frame(r, can_id, data, clock())
+                    _flush_fast(node, buses, send_ports)
+                for _ in range(port.undecodable - before):
+                    node.counters.reject("undecodable datagram")
+                continue
             for _ in range(max_frames_per_wake):
                 msg = _receive(node, bus)
                 if msg is None:
@@ -418,11 +480,11 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
                 if msg is _UNDECODABLE:
                     continue
                 _deliver(node, _role_of(role, msg, buses), msg, clock())
-                _flush(node, buses)
+                _flush_fast(node, buses, send_ports)
         now = clock()
         if deadline is not None and now >= deadline:
             node.handle_timer(now)
-            _flush(node, buses)
+            _flush_fast(node, buses, send_ports)
 
 
 def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> str:

@@ -704,7 +704,7 @@ def encode_sensors(cycle: int, status: int, q1_rad: float, q2_rad: float, tau_nm
 def decode_sensors(data) -> SensorsFrame:
     cyc, status, _reserved, q1, q2, tau = _SENSORS.unpack(_payload("SENSORS", data,
                                                                    SENSORS_LENGTH))
-    if status & ~int(SensorStatus.BRAKE_ENGAGED | SensorStatus.TORQUE_HELD):
+    if status & ~_defined_bits(SensorStatus):
         raise FrameValueError(f"SENSORS: status 0x{status:02x} has undefined bits "
                               f"(defined: 0x01 brake engaged, 0x02 torque held)")
     return SensorsFrame(cyc, _enum(SensorStatus, "SENSORS", "status", status), q1, q2, tau)
@@ -731,7 +731,7 @@ class MotorTorque:
 
     @property
     def brake(self) -> bool:
-        return bool(self.control & _BRAKE_BIT)
+        return bool(int.__and__(self.control, _BRAKE_BIT))      # not IntFlag's __and__: slow
 
 
 def encode_motor_torque(cycle: int, flags: int, control: int, tau_m_nm: float) -> bytes:
@@ -745,7 +745,7 @@ def encode_motor_torque(cycle: int, flags: int, control: int, tau_m_nm: float) -
 
 def decode_motor_torque(data) -> MotorTorque:
     cyc, flags, control, tau = _MOTOR.unpack(_payload("MOTOR_TORQUE", data, MOTOR_TORQUE_LENGTH))
-    if control & ~int(MotorControl.BRAKE):
+    if control & ~_BRAKE_BIT:
         raise FrameValueError(f"MOTOR_TORQUE: control 0x{control:02x} has undefined bits "
                               f"(defined: 0x01 brake)")
     if tau == INVALID_INT32:   # a torque command has no "invalid" value

@@ -16,7 +16,7 @@ Interfaces:
   process on this host and never a network; only ``allow_lan=True`` changes that
   and nothing in this project asks for it.  Each bus gets its own UDP port,
   because a Linux socket bound to a port receives every group joined on it.
-  A node's socket carries a BPF filter on the CAN ID (``udp_filter``), so
+  A node's socket carries a BPF filter on the CAN ID (``udp_datagram``), so
   like on socketcan it wakes only for its own frames.
 - ``virtual``: in one process (tests, the single-process harness).
 
@@ -185,7 +185,7 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
     """``can.Bus`` for one endpoint.
 
     ``filters``: the standard COB-IDs this node wants (exact match; kernel
-    filters on socketcan, a socket filter on udp_multicast (``udp_filter``),
+    filters on socketcan, a socket filter on udp_multicast (``udp_datagram``),
     python-can's software filter on virtual and behind both).  None: all.
     """
     can_filters = None
@@ -234,10 +234,10 @@ _filter_warned: set[str] = set()
 def _filter_in_kernel(bus, endpoint: BusEndpoint, filters: Iterable[int]) -> None:
     """A socket filter, so the node is woken only by its own frames (as on socketcan);
     python-can's software filter stays behind it for what the kernel lets through."""
-    from . import udp_filter
+    from . import udp_datagram
     try:
-        udp_filter.attach(bus, filters)
-    except udp_filter.FilterUnavailable as exc:
+        udp_datagram.attach(bus, filters)
+    except udp_datagram.FilterUnavailable as exc:
         reason = str(exc)
         if reason not in _filter_warned:     # once per process, not per bus
             _filter_warned.add(reason)

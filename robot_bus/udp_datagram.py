@@ -1,9 +1,10 @@
-"""Kernel-side CAN ID filters for python-can's ``udp_multicast`` bus.
+"""python-can's ``udp_multicast`` datagram, known in this one place: kernel-side
+CAN ID filters and a fast path for the nodes' own frames.
 
-On ``udp_multicast`` every socket joined to a group receives every datagram
-of that group: without help, each of the nine nodes is woken, unpacks and
-discards every frame of the bus (~30 per cycle).  SocketCAN avoids that with
-its kernel filters; this module does the same for UDP with a classic BPF
+**Filters.** On ``udp_multicast`` every socket joined to a group receives every
+datagram of that group: without help, each of the nine nodes is woken, unpacks
+and discards every frame of the bus (~30 per cycle).  SocketCAN avoids that
+with its kernel filters; ``attach`` does the same for UDP with a classic BPF
 socket filter (``SO_ATTACH_FILTER``) that reads the CAN ID out of python-can's
 datagram and drops the frames a node did not subscribe to before they reach
 its socket buffer.  The wire format does not change: a plain
@@ -18,17 +19,25 @@ whose prefix is not the expected one (another sender's packer, a hostile
 datagram) passes to Python, which decodes and counts it as before; only
 well-formed frames with an ID outside the node's set are dropped.
 
-This reaches into python-can's private parts (``bus._multicast._socket``) in
-this one place, for the versions in ``SUPPORTED_PYTHON_CAN``; ``attach``
-says why in one line and returns False when it cannot filter (another
-version, another packing, a kernel without socket filters), and the node then
-filters in Python as before.
+**Fast path.** ``FastUdpPort`` reads and writes the same datagrams on the
+bus's socket without building a ``can.Message`` per frame: it packs exactly
+the bytes ``pack_message`` packs (checked when the port is made) and accepts
+what it unpacks only when it is a plain data frame python-can would accept;
+anything else goes through python-can's own ``unpack_message(check=True)``,
+which stays the judge of what is undecodable.
+
+This reaches into python-can's private parts (``bus._multicast._socket`` and
+``_send_destination``) here only, for the versions in
+``SUPPORTED_PYTHON_CAN``; when it cannot (another version, another packing, a
+kernel without socket filters) ``FilterUnavailable`` says why in one line and
+the node runs through python-can as before.
 """
 from __future__ import annotations
 
 import ctypes
 import socket
 import struct
+import time
 from dataclasses import dataclass
 from typing import Iterable
 
@@ -196,3 +205,130 @@ def attach(bus, can_ids: Iterable[int]) -> int:
     Returns the program's length.  Raises FilterUnavailable (one-line reason) when
     this python-can or kernel cannot take it; the bus then works unfiltered."""
     return attach_to_socket(_socket_of(bus), can_ids)
+
+
+def _send_destination(bus):
+    dest = getattr(getattr(bus, "_multicast", None), "_send_destination", None)
+    if not (isinstance(dest, tuple) and len(dest) >= 2):
+        raise FilterUnavailable("this python-can's udp_multicast bus keeps no destination at "
+                                "bus._multicast._send_destination")
+    return dest
+
+
+# what pack_message puts in every datagram, in its order
+PACKED_KEYS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
+               "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
+               "error_state_indicator")
+
+
+class FastUdpPort:
+    """One udp_multicast bus of a node, read and written on python-can's socket.
+
+    ``receive()`` returns ``[(arbitration_id, data, is_standard_data_frame)]`` for every
+    datagram queued (never blocks): frames outside ``ids`` (None: all) are dropped as
+    python-can's software filter drops them, FD frames on a classic bus as python-can
+    drops them, and a datagram python-can cannot unpack counts in ``undecodable``.
+    ``send(arbitration_id, data, fd)`` sends what ``bus.send(can.Message(...,
+    is_extended_id=False, is_fd=fd, bitrate_switch=fd))`` would send.
+    """
+
+    def __init__(self, bus, *, fd: bool, ids=None):
+        import msgpack
+        from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+        datagram_layout()                               # the version and packing check
+        self.bus, self.fd = bus, bool(fd)
+        self.sock = _socket_of(bus)
+        self.destination = _send_destination(bus)
+        self.ids = None if ids is None else frozenset(ids)
+        self.undecodable = 0
+        self._packb, self._unpackb = msgpack.Packer(use_bin_type=True).pack, msgpack.unpackb
+        self._unpack_message = unpack_message
+        for can_id, data, fd_frame in ((0x080, b"", False), (0x181, bytes(range(16)), True),
+                                       (0x7FF, bytes(8), False), (0x200, bytes(range(48)), True)):
+            msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
+                              is_fd=fd_frame, bitrate_switch=fd_frame)
+            if self.pack(can_id, data, fd_frame) != pack_message(msg):
+                raise FilterUnavailable("python-can packs a frame into other bytes than this "
+                                        "fast path would")
+
+    def fileno(self) -> int:
+        return self.sock.fileno()
+
+    def pack(self, arbitration_id: int, data: bytes, fd: bool) -> bytes:
+        return self._packb({"timestamp": 0.0, "arbitration_id": arbitration_id,
+                            "is_extended_id": False, "is_remote_frame": False,
+                            "is_error_frame": False, "channel": None, "dlc": len(data),
+                            "data": data, "is_fd": fd, "bitrate_switch": fd,
+                            "error_state_indicator": False})
+
+    def send(self, arbitration_id: int, data: bytes, fd: bool) -> None:
+        if fd and not self.fd:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        packed = self.pack(arbitration_id, data, fd)
+        try:
+            sent = self.sock.sendto(packed, self.destination)
+        except OSError as error:
+            raise can.CanOperationError("failed to send via socket") from error
+        if sent != len(packed):
+            raise can.CanOperationError("not all data was sent")
+
+    def receive(self) -> list:
+        out = []
+        recv, unpackb, ids = self.sock.recv, self._unpackb, self.ids
+        while True:
+            try:
+                raw = recv(65536, socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return out
+            try:
+                d = unpackb(raw, raw=False)
+            except Exception:      # noqa: BLE001 - whatever msgpack makes of noise
+                d = None
+            frame = self._plain(d) if type(d) is dict else None
+            if frame is None:
+                frame = self._judged(raw)          # python-can decides
+                if frame is None:
+                    continue
+            can_id, data, is_fd, standard = frame
+            if is_fd and not self.fd:
+                continue                           # python-can drops it on a classic bus
+            if ids is not None and not (standard is not None and can_id in ids):
+                continue                           # python-can's software filter
+            out.append((can_id, data, standard))
+
+    @staticmethod
+    def _plain(d: dict):
+        """(id, data, is_fd, True) for a data frame python-can would accept as it is."""
+        if len(d) != len(PACKED_KEYS):
+            return None
+        try:
+            can_id, data, dlc = d["arbitration_id"], d["data"], d["dlc"]
+            ext, rtr, err = d["is_extended_id"], d["is_remote_frame"], d["is_error_frame"]
+            is_fd, brs, esi = d["is_fd"], d["bitrate_switch"], d["error_state_indicator"]
+            d["timestamp"], d["channel"]
+        except KeyError:
+            return None
+        if not (type(can_id) is int and 0 <= can_id < 0x800 and type(data) is bytes
+                and type(dlc) is int and dlc == len(data) and ext is False and rtr is False
+                and err is False and type(is_fd) is bool and type(brs) is bool
+                and type(esi) is bool):
+            return None
+        if is_fd:
+            if len(data) > 64:
+                return None
+        elif len(data) > 8 or brs or esi:
+            return None
+        return can_id, data, is_fd, True
+
+    def _judged(self, raw: bytes):
+        """python-can's own verdict on an unusual datagram: (id, data, is_fd, standard data
+        frame?) with None for 'extended' (it never matches a filter), or None if it cannot
+        be unpacked (counted)."""
+        try:
+            msg = self._unpack_message(raw, replace={"timestamp": time.time()}, check=True)
+        except Exception:      # noqa: BLE001 - python-can raises CanOperationError for these
+            self.undecodable += 1
+            return None
+        standard = not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+        return (msg.arbitration_id, bytes(msg.data), msg.is_fd,
+                None if msg.is_extended_id else standard)

@@ -15,7 +15,7 @@ from can.interfaces.udp_multicast.utils import pack_message
 from conftest import random_udp_port
 
 from robot_bus import protocol as p
-from robot_bus import transport, udp_filter
+from robot_bus import transport, udp_datagram
 from robot_bus.transport import bus_config, open_bus
 from robot_emu.wiring import open_node_buses
 
@@ -99,7 +99,7 @@ def test_datagrams_that_are_not_python_cans_reach_the_node_to_be_counted(cfg):
     rx = open_bus(cfg.robot, filters=[p.COMMAND_ID])
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-    frame = udp_filter.datagram_layout()
+    frame = udp_datagram.datagram_layout()
     dropped = pack_message(can.Message(timestamp=1.0, arbitration_id=0x123, data=b"x",
                                        is_extended_id=False))
     foreign = [
@@ -123,7 +123,7 @@ def test_datagrams_that_are_not_python_cans_reach_the_node_to_be_counted(cfg):
 
 def test_a_python_can_whose_datagram_is_unknown_gets_no_filter_and_one_warning(cfg, monkeypatch,
                                                                               capsys):
-    monkeypatch.setattr(udp_filter, "SUPPORTED_PYTHON_CAN", ((0, 1), (0, 2)))
+    monkeypatch.setattr(udp_datagram, "SUPPORTED_PYTHON_CAN", ((0, 1), (0, 2)))
     monkeypatch.setattr(transport, "_filter_warned", set())
     buses = [open_bus(cfg.robot, filters=[p.COMMAND_ID]) for _ in range(2)]
     sender = open_bus(cfg.robot)
@@ -141,13 +141,93 @@ def test_a_python_can_whose_datagram_is_unknown_gets_no_filter_and_one_warning(c
 
 
 def test_the_filter_program_is_classic_bpf_the_kernel_takes_for_many_ids():
-    layout = udp_filter.datagram_layout()
-    many = list(range(0x700, 0x700 + udp_filter.MAX_FILTER_IDS))
+    layout = udp_datagram.datagram_layout()
+    many = list(range(0x700, 0x700 + udp_datagram.MAX_FILTER_IDS))
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
-        assert udp_filter.attach_to_socket(s, many, layout) == len(
-            udp_filter.build_program(many, layout))
+        assert udp_datagram.attach_to_socket(s, many, layout) == len(
+            udp_datagram.build_program(many, layout))
     finally:
         s.close()
-    with pytest.raises(udp_filter.FilterUnavailable, match="more than one filter holds"):
-        udp_filter.build_program(range(udp_filter.MAX_FILTER_IDS + 1), layout)
+    with pytest.raises(udp_datagram.FilterUnavailable, match="more than one filter holds"):
+        udp_datagram.build_program(range(udp_datagram.MAX_FILTER_IDS + 1), layout)
+
+
+# --- the fast path: python-can's datagrams without a can.Message per frame ----------------
+
+FD_LENGTHS = (0, 1, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def test_the_fast_path_packs_exactly_what_python_can_packs(cfg):
+    bus = open_bus(cfg.robot)
+    try:
+        port = udp_datagram.FastUdpPort(bus, fd=True)
+        for can_id in (0, 0x7F, 0x80, 0xFF, 0x100, 0x181, 0x7FF):
+            for n in FD_LENGTHS:
+                for fd in ((False, True) if n <= 8 else (True,)):
+                    data = bytes((can_id + i) & 0xFF for i in range(n))
+                    msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
+                                      is_fd=fd, bitrate_switch=fd)
+                    assert port.pack(can_id, data, fd) == pack_message(msg)
+    finally:
+        bus.shutdown()
+
+
+def hostile_datagrams() -> list[bytes]:
+    """Datagrams python-can's own unpacker accepts, drops or refuses."""
+    base = {"timestamp": 1.0, "arbitration_id": 0x080, "is_extended_id": False,
+            "is_remote_frame": False, "is_error_frame": False, "channel": None, "dlc": 1,
+            "data": b"\x05", "is_fd": False, "bitrate_switch": False,
+            "error_state_indicator": False}
+    variants = [{}, {"arbitration_id": 0x800}, {"arbitration_id": -1},
+                {"arbitration_id": 0x080, "is_extended_id": True},
+                {"is_remote_frame": True, "data": b"", "dlc": 0}, {"is_error_frame": True},
+                {"dlc": 2}, {"data": bytes(9), "dlc": 9}, {"is_fd": True, "data": bytes(12), "dlc": 12},
+                {"is_fd": True, "data": bytes(65), "dlc": 65}, {"bitrate_switch": True},
+                {"is_fd": True, "error_state_indicator": True}, {"timestamp": -5.0},
+                {"channel": "x"}, {"arbitration_id": 1.5}, {"arbitration_id": True},
+                {"data": "text"}, {"dlc": None}, {"is_fd": 1}, {"surplus": 1}]
+    out = [msgpack.packb({**base, **v}, use_bin_type=True) for v in variants]
+    less = dict(base)
+    del less["channel"]
+    out += [msgpack.packb(less, use_bin_type=True), msgpack.packb([1, 2, 3]), b"\xc1", b"",
+            msgpack.packb({**base, "is_fd": True, "data": bytes(8), "dlc": 8})[:-3]]
+    return out
+
+
+@pytest.mark.parametrize("fd", [True, False])
+@pytest.mark.parametrize("ids", [None, [0x080]])
+def test_the_fast_path_accepts_drops_and_refuses_what_python_can_does(cfg, fd, ids):
+    """Each datagram goes to a python-can bus and to the fast port: what python-can returns
+    (a frame, nothing, or 'could not unpack') is what the port returns or counts."""
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+    ref = can.Bus(interface="udp_multicast", channel=cfg.robot.channel, port=cfg.robot.port,
+                  hop_limit=0, fd=fd,
+                  can_filters=None if ids is None else [{"can_id": i, "can_mask": 0x7FF,
+                                                          "extended": False} for i in ids])
+    fast_bus = open_bus(cfg.robot, fd=fd)      # no kernel filter: the port's own decision
+    port = udp_datagram.FastUdpPort(fast_bus, fd=fd, ids=ids)
+    try:
+        for d in hostile_datagrams():
+            tx.sendto(d, (cfg.robot.channel, cfg.robot.port))
+            time.sleep(0.01)
+            try:
+                m = ref.recv(0.0)
+                want = [] if m is None else [(m.arbitration_id, bytes(m.data), not (
+                    m.is_error_frame or m.is_remote_frame or m.is_extended_id))]
+                refused = 0
+            except can.CanOperationError:
+                want, refused = [], 1
+            except TypeError:        # python-can's filter on a float ID: a crash there,
+                want, refused = [], None   # dropped here
+            before = port.undecodable
+            got = [(i, dd, bool(s)) for i, dd, s in port.receive()]
+            if refused is None:
+                assert got == [], d
+                continue
+            assert (got, port.undecodable - before) == (want, refused), d
+    finally:
+        tx.close()
+        ref.shutdown()
+        fast_bus.shutdown()
