@@ -3,8 +3,11 @@
 
 Transports (columns of the table):
 
-- ``virtual``: all nine nodes in this process over python-can's virtual bus
-  (``robot_emu.wiring.run_in_process``);
+- ``direct``: all nine nodes in this process, frames handed from node to node
+  (``robot_emu.wiring.run_in_process``, ``robot_bus.node.run_direct``):
+  the nodes' own cost with no bus at all; lockstep only;
+- ``virtual``: the same over python-can's virtual bus
+  (``run_in_process(via_python_can=True)``);
 - ``udp_multicast``: nine processes (``robot_emu.launcher.Launcher``) over
   host-local UDP multicast (hop_limit 0, nothing leaves this machine), each
   run on its own random ports;
@@ -20,12 +23,14 @@ table shows medians over the repeats, latencies pooled over all of them):
 1. lockstep (``pacing='lockstep'``: the next SYNC as soon as the cycle is
    complete): cycles per second = 1 / the median cycle wall time the robot
    controller measured, and CPU time per cycle per node = the node's
-   ``cpu_s / cycles`` from its report.  In ``virtual`` all nodes share one
-   process, so the report's cpu_s is the whole process; the per-node split
-   there comes from one extra run that times each node's callbacks
-   (``on_frame`` / ``on_timer``) with the thread CPU clock (marked "(cb)"),
-   and what is left (python-can's virtual bus, the round-robin runner) is
-   shown as "bus and runner".
+   ``cpu_s / cycles`` from its report.  In ``direct`` and ``virtual`` all
+   nodes share one process, so the report's cpu_s is the whole process; the
+   per-node split there comes from one extra run that times each node's
+   callbacks (``on_frame`` / ``on_timer`` / ``next_deadline_ns``) with the
+   thread CPU clock (marked "(cb)"): the node callback CPU per cycle; what is
+   left (the bus, the round-robin runner) is shown as "bus and runner".
+   The single-process loop (``ClosedLoop``, the fixed kernel: all joints in one
+   C call, no frames) is timed as well, as cycles/s and x real time.
 2. real time (``pacing='realtime'``: SYNC every 1 ms of wall clock, the
    launch command's 20 ms node timeout): a passive listener records every
    frame - for udp_multicast and socketcan a separate process on both buses
@@ -55,12 +60,16 @@ table shows medians over the repeats, latencies pooled over all of them):
      and the failure that ended a run.  A run that faults ends early (the
      controller holds for 0.1 s, then NMT STOP): its numbers cover what ran.
 
-Ratios against the first transport measured (normally virtual) are printed
+``--png FILE`` draws the "cycle done" latency of every real-time run as a
+histogram (one panel per transport, the 1 ms deadline marked).
+
+Ratios against the first transport measured (normally direct) are printed
 in parentheses where a ratio means something (cycles/s, CPU per cycle).  The
 script never fails on a timing: a run that faults is reported with its
 failure and its numbers as far as it got.
 
-    python tools/bench_bus.py [--quick] [--repeats N] [--transport virtual,udp_multicast]
+    python tools/bench_bus.py [--quick] [--repeats N] [--transport direct,udp_multicast]
+                              [--json FILE] [--png FILE]
 """
 from __future__ import annotations
 
@@ -82,7 +91,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-TRANSPORTS = ("virtual", "udp_multicast", "socketcan")
+TRANSPORTS = ("direct", "virtual", "udp_multicast", "socketcan")
+IN_PROCESS = ("direct", "virtual")
 LATENCY_ROWS = ("COMMAND", "SENSORS", "MOTOR_TORQUE", "STATUS", "cycle done")
 PERIOD_S = 1e-3
 LISTENER_LINGER_S = 0.3
@@ -113,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "fighting over a small machine's cores; 0: leave the environment "
                         "alone). Start-up is not part of any number in the table")
     p.add_argument("--json", metavar="FILE", help="also write every measurement as JSON")
+    p.add_argument("--png", metavar="FILE",
+                   help="histogram of the real-time runs' cycle-done latency")
     p.add_argument("--keep", metavar="DIR", help="keep the node logs and listener records here")
     p.add_argument("--listen", metavar="SPEC.json", help=argparse.SUPPRESS)  # internal
     return p
@@ -430,7 +442,7 @@ class CallbackTimer:
 
 
 def run_virtual(pacing: str, n_cycles: int, work: Path, *, timer: CallbackTimer | None = None,
-                listen_frames: bool = False) -> dict:
+                listen_frames: bool = False, transport: str = "virtual") -> dict:
     import robot_emu.wiring as wiring
     from robot_bus.transport import open_bus
     config = run_config("virtual", pacing, n_cycles, None)
@@ -444,13 +456,14 @@ def run_virtual(pacing: str, n_cycles: int, work: Path, *, timer: CallbackTimer 
     t0, c0 = time.perf_counter(), time.process_time()
     failure = None
     try:
-        reports, _nodes = wiring.run_in_process(config, timeout_s=600.0)
+        reports, _nodes = wiring.run_in_process(config, timeout_s=600.0,
+                                                via_python_can=transport == "virtual")
     except Exception as exc:   # noqa: BLE001 - a bench reports, it does not stop
         reports, failure = {}, f"{type(exc).__name__}: {exc}"
     finally:
         wiring.build_node = original
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    out = {"transport": "virtual", "pacing": pacing, "wall_s": wall, "process_cpu_s": cpu,
+    out = {"transport": transport, "pacing": pacing, "wall_s": wall, "process_cpu_s": cpu,
            "nodes": node_summary(reports), "failures": [failure] if failure else []}
     for name, r in reports.items():
         if r.get("failure") and r.get("exit_code"):
@@ -506,6 +519,54 @@ def run_launcher(transport: str, pacing: str, n_cycles: int, work: Path, env: di
     return out
 
 
+def single_process_loop(n_cycles: int, repeats: int, variant: str = "fixed") -> dict:
+    """The nine nodes' work without frames: ClosedLoop, all joints in one C call."""
+    from robot_emu.closed_loop import ClosedLoop
+    from robot_emu.wiring import Built
+    config = run_config("virtual", "lockstep", n_cycles, None)
+    config.scenario["variant"] = variant
+    built = Built(config)
+    rates = []
+    for _ in range(repeats):
+        loop = ClosedLoop(built.model, built.plant(), built.gains, built.trajectory,
+                          variant=variant,
+                          friction_compensation=built.scenario.friction_compensation)
+        t0 = time.perf_counter()
+        loop.run(n_cycles * PERIOD_S)
+        rates.append(n_cycles / (time.perf_counter() - t0))
+    return {"variant": variant, "cycles": n_cycles, "repeats": repeats,
+            "cycles_per_s": statistics.median(rates)}
+
+
+def latency_histogram(raw: dict, path: str) -> None:
+    """One panel per transport: the cycle-done latency of its real-time runs, pooled."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    panels = []
+    for t, runs in raw.items():
+        pooled = [x for r in runs["realtime"]
+                  for x in (r.get("analysis") or {}).get("latency_s", {}).get("cycle done", [])]
+        if pooled:
+            panels.append((t, pooled))
+    fig, axes = plt.subplots(max(1, len(panels)), 1, figsize=(8, 2.6 * max(1, len(panels))),
+                             squeeze=False)
+    for ax, (t, lat) in zip(axes[:, 0], panels):
+        us = [x * 1e6 for x in lat]
+        ax.hist(us, bins=100, color="tab:blue")
+        ax.axvline(PERIOD_S * 1e6, color="tab:red", lw=1.2, label="1 ms deadline")
+        ax.set_yscale("log")
+        ax.set_title(f"{t}: last STATUS after SYNC ({len(us)} cycles)")
+        ax.set_xlabel("latency, us")
+        ax.set_ylabel("cycles")
+        ax.legend()
+    if not panels:
+        axes[0, 0].text(0.5, 0.5, "no real-time run completed a cycle", ha="center")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def socketcan_status() -> tuple[bool, str]:
     from robot_bus.transport import socketcan_available
     if socketcan_available("vcan0") and socketcan_available("vcan1"):
@@ -546,7 +607,7 @@ def summarize(runs: list[dict]) -> dict:
                 vals.append(n["cpu_s"] / n["cycles"])
         cpu[name] = _median(vals)
     s["cpu_s_per_cycle"] = cpu
-    if runs and runs[0]["transport"] == "virtual":
+    if runs and runs[0]["transport"] in IN_PROCESS:
         s["cpu_all_s_per_cycle"] = _median([r["cpu_s_all"] / r["cycles"] if r.get("cycles")
                                             and r.get("cpu_s_all") else None for r in runs])
     else:
@@ -644,15 +705,22 @@ def table(results: dict, transports: list[str], unavailable: dict, args, meta: d
         for name in NODE_ORDER:
             def per_node(t, name=name):
                 s = lock[t] or {}
-                if t == "virtual":
+                if t in IN_PROCESS:
                     split = s.get("callback_cpu_s_per_cycle", {}).get(name)
                     return _fmt_us(split) + " (cb)" if split is not None else "-"
                 return _fmt_us(s.get("cpu_s_per_cycle", {}).get(name))
             lines.append(row(f"    {name}", [cell(t, per_node) for t in cols]))
-        if "virtual" in cols and (lock.get("virtual") or {}).get("bus_runner_s_per_cycle"):
-            lines.append(row("    bus and runner (virtual)", [
-                _fmt_us(lock["virtual"]["bus_runner_s_per_cycle"]) + " (rest)"
-                if t == "virtual" else "" for t in cols]))
+        if any((lock.get(t) or {}).get("bus_runner_s_per_cycle") for t in IN_PROCESS):
+            lines.append(row("    bus and runner (in process)", [
+                _fmt_us(lock[t]["bus_runner_s_per_cycle"]) + " (rest)"
+                if t in IN_PROCESS and (lock.get(t) or {}).get("bus_runner_s_per_cycle")
+                else "" for t in cols]))
+        loop = results.get("_single_process_loop")
+        if loop:
+            lines.append(f"single-process loop (ClosedLoop, {loop['variant']} kernel, "
+                         f"{loop['cycles']} cycles): {_fmt_rate(loop['cycles_per_s'])} cycles/s = "
+                         f"{loop['cycles_per_s'] * PERIOD_S:.1f}x real time (median of "
+                         f"{loop['repeats']})")
     if not args.no_realtime:
         lines.append(f"real time at 1 kHz ({args.realtime_cycles} cycles, {args.repeats} "
                      f"repeats; latencies from SYNC in us: p50 / p99 / p99.9 / max, pooled)")
@@ -770,9 +838,9 @@ def main(argv=None) -> int:
     for t in transports:
         if not args.no_lockstep:
             plan += [(t, "lockstep", args.lockstep_cycles, i) for i in range(args.repeats)]
-            if t == "virtual":
+            if t in IN_PROCESS:
                 plan.append((t, "lockstep-split", args.lockstep_cycles, 0))
-        if not args.no_realtime:
+        if not args.no_realtime and t != "direct":    # direct: nothing to listen on
             plan += [(t, "realtime", args.realtime_cycles, i) for i in range(args.repeats)]
     raw: dict = {t: {"lockstep": [], "realtime": [], "split": None} for t in transports}
     t_start = time.perf_counter()
@@ -781,10 +849,10 @@ def main(argv=None) -> int:
         log(f"[{step}/{len(plan)}] {t}: {what}, {n} cycles, repeat {i + 1}/"
             f"{1 if pacing == 'lockstep-split' else args.repeats} "
             f"({time.perf_counter() - t_start:.0f} s so far)")
-        if t == "virtual":
+        if t in IN_PROCESS:
             timer = CallbackTimer() if pacing == "lockstep-split" else None
             r = run_virtual("lockstep" if timer else pacing, n, work, timer=timer,
-                            listen_frames=pacing == "realtime")
+                            listen_frames=pacing == "realtime", transport=t)
         else:
             r = run_launcher(t, pacing, n, work, env, listen_frames=pacing == "realtime")
         cps = 1e6 / r["cycle_wall_us_median"] if r.get("cycle_wall_us_median") else None
@@ -813,6 +881,12 @@ def main(argv=None) -> int:
             total = split["cpu_s_all"] / n if split.get("cpu_s_all") else None
             if total is not None:
                 results[t]["lockstep"]["bus_runner_s_per_cycle"] = total - sum(per.values())
+    if not args.no_lockstep:
+        log(f"single-process loop: {args.lockstep_cycles} cycles x {args.repeats}")
+        results["_single_process_loop"] = single_process_loop(args.lockstep_cycles, args.repeats)
+    if args.png:
+        latency_histogram(raw, args.png)
+        log(f"latency histogram: {args.png}")
     load = os.getloadavg()
     meta = {"host": f"{os.cpu_count()} CPUs, load average {load[0]:.1f} / {load[1]:.1f} / "
                     f"{load[2]:.1f} at the end, python {sys.version.split()[0]}, "
