@@ -194,6 +194,12 @@ class FlexibleJointPlant:
         q1, q2, v1, v2, _ = self._xv
         return PlantState(q1.copy(), v1.copy(), q2.copy(), v2.copy())
 
+    def positions_rad(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q1, q2): read-only views of the state, no copy (valid until the next step)."""
+        q1, q2 = self._xv[0].view(), self._xv[1].view()
+        q1.flags.writeable = q2.flags.writeable = False
+        return q1, q2
+
     def snapshot(self) -> tuple:
         """Everything ``step`` changes, for ``restore``: state, time and brakes."""
         return self._x.copy(), self._time_s, self._brakes.copy()

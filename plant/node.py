@@ -290,11 +290,11 @@ class PlantNode(Node):
             data = p.encode_sensors(k, s, float(sensors.q1_rad[a]), float(sensors.q2_rad[a]),
                                     float(sensors.tau_nm[a]))
             self.send("plant", p.SENSORS_BASE + a + 1, data, fd=True)
-            if row is not None:
-                wire = p.decode_sensors(data)
-                row["q1_meas_rad"].append(wire.q1_rad)
-                row["q2_meas_rad"].append(wire.q2_rad)
-                row["tau_meas_nm"].append(wire.tau_nm)
+            if row is not None:        # what the joints read off the wire
+                q1_w, q2_w, tau_w = p.sensors_readings(data)
+                row["q1_meas_rad"].append(q1_w)
+                row["q2_meas_rad"].append(q2_w)
+                row["tau_meas_nm"].append(tau_w)
         self._row = row
         self._sensors_sent_ns = now_ns
         if self.dead.all() or self.stopped:    # no torque to wait for: the brakes hold
@@ -345,7 +345,8 @@ class PlantNode(Node):
         self._torque[a] = torque
         if self.dead[a]:       # it is back
             self.dead[a] = False
-        if all(self._torque[i] is not None or self.dead[i] for i in range(p.N_AXES)):
+        if None not in self._torque or all(self._torque[i] is not None or self.dead[i]
+                                           for i in range(p.N_AXES)):
             self._integrate(now_ns)
 
     def _integrate(self, now_ns: int) -> None:
@@ -376,15 +377,15 @@ class PlantNode(Node):
         self.plant.step(tau_applied, self.config.period_s)
         self.integrated = True
         self.counters.cycles += 1
-        on_time = all(self._torque[a] is not None for a in range(p.N_AXES))
+        on_time = None not in self._torque
         self.window.record(on_time)
         if not on_time:
             self.counters.missed_cycles += 1
-        state = self.plant.state
+        q1, q2 = self.plant.positions_rad()
         missing = sum(1 << a for a in range(p.N_AXES) if self._torque[a] is None)
         brakes = sum(1 << a for a in range(p.N_AXES) if self.brakes[a])
         self.record_cycle((self.cycle, now_ns, brakes, missing, *tau_applied.tolist(),
-                           *state.q1_rad.tolist(), *state.q2_rad.tolist()))
+                           *q1.tolist(), *q2.tolist()))
         if self._row is not None:
             row = self._row
             row["tau_m_nm"] = tau_applied.tolist()

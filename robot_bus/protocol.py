@@ -328,6 +328,12 @@ def _wire_bound(lsb: float, hi: int) -> float:
 
 def _command_raw(frame: str, field: str, unit: str, value, lsb: float, hi: int) -> int:
     """A command value as its raw wire value, rounded half to even; refused if there is none."""
+    if type(value) is float:       # the cyclic case; NaN and inf fail the range test
+        scaled = value / lsb
+        if -hi - 0.5 <= scaled <= hi + 0.5:
+            raw = round(scaled)
+            if -hi <= raw <= hi:
+                return raw
     bound = _wire_bound(lsb, hi)
     wire_range = f"-{bound:.6g}..+{bound:.6g} {unit}"
     x = _real(frame, field, value, f"a finite number in {wire_range}")
@@ -710,6 +716,15 @@ def decode_sensors(data) -> SensorsFrame:
     return SensorsFrame(cyc, _enum(SensorStatus, "SENSORS", "status", status), q1, q2, tau)
 
 
+def sensors_readings(data) -> tuple[float, float, float]:
+    """(q1_rad, q2_rad, tau_nm) of a SENSORS payload as ``decode_sensors`` gives them
+    (NaN for the invalid marker), without the frame object; for the sender's own record."""
+    _c, _s, _r, q1, q2, tau = _SENSORS.unpack(_payload("SENSORS", data, SENSORS_LENGTH))
+    return (_measured(q1, INVALID_INT32, POSITION_LSB_RAD),
+            _measured(q2, INVALID_INT32, POSITION_LSB_RAD),
+            _measured(tau, INVALID_INT32, PLANT_TORQUE_LSB_NM))
+
+
 # --- MOTOR_TORQUE (plant bus) -------------------------------------------------------
 _BRAKE_BIT = int(MotorControl.BRAKE)
 # cycle u16, kernel flags u8, control u8, tau_m int32 (Q15.16)
@@ -997,8 +1012,22 @@ class FrameKind:
     node_id: int | None   # None for broadcast frames (SYNC, COMMAND, NMT)
 
 
+_KINDS: dict[int, FrameKind] = {}     # classify's answers for the IDs it knows
+
+
 def classify(arbitration_id: int) -> FrameKind:
     """What frame this COB-ID carries; ``UnknownFrameError`` if none."""
+    if type(arbitration_id) is int:
+        kind = _KINDS.get(arbitration_id)
+        if kind is not None:
+            return kind
+        kind = _classify(arbitration_id)
+        _KINDS[arbitration_id] = kind
+        return kind
+    return _classify(arbitration_id)
+
+
+def _classify(arbitration_id) -> FrameKind:
     i = arbitration_id
     if type(i) is not int:
         if isinstance(i, bool) or not isinstance(i, numbers.Integral):
