@@ -189,6 +189,16 @@ def quantize_signal(name: str, values) -> tuple[np.ndarray, np.ndarray]:
     return raw, clipped
 
 
+def _quantize_block(x: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``quantize_signal`` row by row (row i scaled by scales[i]), in one pass."""
+    scaled = x * scales
+    finite = np.isfinite(scaled)
+    clipped = finite & (np.abs(scaled) > INT32_MAX)
+    raw = np.where(finite, np.clip(np.rint(scaled), -INT32_MAX, INT32_MAX), 0.0).astype(np.int32)
+    raw[~finite] = JLQ_INVALID
+    return raw, clipped
+
+
 def _struct_dtype(ctype_name: str) -> np.dtype:
     """numpy dtype laid out exactly like the C struct (offsets from cffi)."""
     ctype = ffi.typeof(ctype_name)
@@ -266,6 +276,8 @@ class JointLawBank:
         self.raw_states = np.frombuffer(ffi.buffer(self._states), dtype=_struct_dtype(f"{prefix}_state_t"))
         self.raw_inputs = np.frombuffer(ffi.buffer(self._inputs), dtype=_struct_dtype(f"{prefix}_input_t"))
         self.raw_outputs = np.frombuffer(ffi.buffer(self._outputs), dtype=_struct_dtype(f"{prefix}_output_t"))
+        self._signals = np.zeros((len(INPUT_FIELDS), self.n))
+        self._scales = np.array([[2.0 ** Q_FORMATS[name]] for name in INPUT_FIELDS])
         self._configs: list[LawConfig] = [None] * self.n  # type: ignore[list-item]
         for i, config in enumerate(configs):
             self.set_config(i, config)
@@ -303,16 +315,22 @@ class JointLawBank:
         """One cycle for all joints; returns SI arrays keyed by output field plus ``flags``."""
         signals = (q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm)
         inputs = self.raw_inputs
-        clipped = np.zeros(self.n, dtype=bool)
         for name, values in zip(INPUT_FIELDS, signals):
             if np.shape(values) not in ((self.n,), ()):
                 raise ParameterError(f"{name}: expected {self.n} values, got shape {np.shape(values)}")
-            if self.variant == "fixed":
-                raw, clip = quantize_signal(name, values)
-                inputs[name] = raw
-                clipped |= clip
-            else:
+        if self.variant == "fixed":
+            # the five signals at once: quantize_signal's operations on a (5, n) block
+            x = self._signals
+            for i, values in enumerate(signals):
+                x[i] = values
+            raw, clip = _quantize_block(x, self._scales)
+            for i, name in enumerate(INPUT_FIELDS):
+                inputs[name] = raw[i]
+            clipped = clip.any(axis=0)
+        else:
+            for name, values in zip(INPUT_FIELDS, signals):
                 inputs[name] = values
+            clipped = np.zeros(self.n, dtype=bool)
         out = self.step_raw()
         result = {name: self._to_si(name, out[name]) for name in OUTPUT_FIELDS}
         flags = out["flags"].copy()
