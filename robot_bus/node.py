@@ -537,14 +537,21 @@ def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, ca
                 _flush(node, buses)
         live = [n for n in live if not n.done]
         if not progressed:
-            if clock() > t_end:
-                for node in live:
-                    node.stop("in-process run timed out")
-                raise p.RobotBusError(f"in-process run did not finish within {timeout_s} s; "
-                                      f"still running: {', '.join(n.name for n in live)}")
-            if idle is not None:
-                idle()
+            _nothing_moved(live, t_end, timeout_s, idle)
     return {n.name: n.exit_code for n in nodes}
+
+
+def _nothing_moved(live: Sequence[Node], t_end_ns: int, timeout_s: float,
+                   idle: Callable[[], None] | None) -> None:
+    """A round of an in-process run where no frame moved: past the time limit the live
+    nodes stop and the run fails; else ``idle``."""
+    if time.monotonic_ns() > t_end_ns:
+        for node in live:
+            node.stop("in-process run timed out")
+        raise p.RobotBusError(f"in-process run did not finish within {timeout_s} s; "
+                              f"still running: {', '.join(n.name for n in live)}")
+    if idle is not None:
+        idle()
 
 
 def _plant_bus_id(arbitration_id: int) -> bool:
@@ -613,11 +620,5 @@ def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: fl
                 route(node)
         live = [n for n in live if not n.done]
         if not progressed:
-            if clock() > t_end:
-                for node in live:
-                    node.stop("in-process run timed out")
-                raise p.RobotBusError(f"in-process run did not finish within {timeout_s} s; "
-                                      f"still running: {', '.join(n.name for n in live)}")
-            if idle is not None:
-                idle()
+            _nothing_moved(live, t_end, timeout_s, idle)
     return {n.name: n.exit_code for n in nodes}
