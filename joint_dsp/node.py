@@ -186,19 +186,24 @@ class JointDspNode(Node):
                 "plant": [p.SENSORS_BASE + self.axis]}
 
     def next_deadline_ns(self):
-        deadlines = [super().next_deadline_ns()]
+        best = super().next_deadline_ns()           # called at every wake: no lists
         if self._pending:
-            deadlines.append(min(at for _s, _d, at in self._pending.values())
-                             + self._command_wait_ns())
-        if self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD) \
+            d = min(at for _s, _d, at in self._pending.values()) + self._command_wait_ns()
+            if best is None or d < best:
+                best = d
+        state = self.state
+        if (state == p.JointState.OPERATIONAL or state == p.JointState.HOLD) \
                 and self._last_command_ns is not None:
             timeout_ns = self._command_timeout_ns()
-            if self.state == p.JointState.OPERATIONAL:        # -> HOLD, the master is gone
-                deadlines.append(self._last_command_ns + timeout_ns)
+            if state == p.JointState.OPERATIONAL:        # -> HOLD, the master is gone
+                d = self._last_command_ns + timeout_ns
+                if best is None or d < best:
+                    best = d
             if self._last_sensors_ns is not None and self._master_outlived_plant():
-                deadlines.append(self._last_sensors_ns + timeout_ns)   # -> BRAKED
-        deadlines = [d for d in deadlines if d is not None]
-        return min(deadlines) if deadlines else None
+                d = self._last_sensors_ns + timeout_ns   # -> BRAKED
+                if best is None or d < best:
+                    best = d
+        return best
 
     def _master_outlived_plant(self) -> bool:
         """COMMANDs kept coming after the last SENSORS: the plant is what went silent.
