@@ -885,8 +885,11 @@ def main(argv=None) -> int:
         log(f"single-process loop: {args.lockstep_cycles} cycles x {args.repeats}")
         results["_single_process_loop"] = single_process_loop(args.lockstep_cycles, args.repeats)
     if args.png:
-        latency_histogram(raw, args.png)
-        log(f"latency histogram: {args.png}")
+        try:
+            latency_histogram(raw, args.png)
+            log(f"latency histogram: {args.png}")
+        except OSError as exc:
+            print(f"error: --png {args.png}: cannot write it ({exc.strerror})", file=sys.stderr)
     load = os.getloadavg()
     meta = {"host": f"{os.cpu_count()} CPUs, load average {load[0]:.1f} / {load[1]:.1f} / "
                     f"{load[2]:.1f} at the end, python {sys.version.split()[0]}, "
@@ -907,9 +910,14 @@ def main(argv=None) -> int:
         runs = {t: {"lockstep": [slim(r) for r in v["lockstep"]],
                     "realtime": [slim(r) for r in v["realtime"]], "split": slim(v["split"])}
                 for t, v in raw.items()}
-        Path(args.json).write_text(json.dumps({"meta": meta, "results": results,
-                                               "unavailable": unavailable, "runs": runs},
-                                              indent=1, default=str))
+        try:
+            Path(args.json).write_text(json.dumps({"meta": meta, "results": results,
+                                                   "unavailable": unavailable, "runs": runs},
+                                                  indent=1, default=str))
+        except OSError as exc:
+            print(f"error: --json {args.json}: cannot write it ({exc.strerror}); the table "
+                  f"above is the whole result", file=sys.stderr)
+            return 2
     return 0
 
 
