@@ -369,6 +369,7 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         by_fd.setdefault(fd, (role, bus))
     fds = list(by_fd)
     ports = _fast_ports(node, by_fd, buses)
+    send_ports = {role: ports[b.fileno()] for role, b in buses.items() if b.fileno() in ports}
     clock = time.monotonic_ns
     undo_realtime = None
     if realtime:
@@ -376,18 +377,16 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         node.runtime_notes, undo_realtime = realtime_setup(priority=node_priority(node.name),
                                                            lock_memory=True)
     node.start(clock())
-    _flush_fast(node, buses, {role: ports[b.fileno()] for role, b in buses.items()
-                              if b.fileno() in ports})
+    _flush_fast(node, buses, send_ports)
     if realtime:
         node.runtime_notes.append(freeze_gc())
     try:
-        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake, ports)
+        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake, ports, send_ports)
     finally:
         if undo_realtime is not None:
             undo_realtime()
             gc.enable()
-    _flush_fast(node, buses, {role: ports[b.fileno()] for role, b in buses.items()
-                              if b.fileno() in ports})
+    _flush_fast(node, buses, send_ports)
     return node.exit_code
 
 
@@ -430,11 +429,10 @@ def _flush_fast(node: Node, buses, send_ports: Mapping) -> None:
 
 
 def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int,
-           ports: Mapping | None = None) -> None:
+           ports: Mapping, send_ports: Mapping) -> None:
+    """The loop of run_node: wait for a frame or the node's deadline, hand it over."""
     spin_ns = int(spin_s * 1e9)
     clock = time.monotonic_ns
-    ports = ports or {}
-    send_ports = {role: ports[b.fileno()] for role, b in buses.items() if b.fileno() in ports}
     shared = buses.get("robot") is buses.get("plant")
     while not node.done:
         now = clock()
