@@ -259,26 +259,31 @@ def _quiet_half_built_bus(exc: BaseException) -> None:
 UDP_RECEIVE_BUFFER_BYTES = 8 << 20
 
 
-def enlarge_receive_buffer(bus, size_bytes: int = UDP_RECEIVE_BUFFER_BYTES) -> None:
-    """Give a bus's socket (udp_multicast or socketcan) a larger receive buffer.
+def enlarge_receive_buffer(bus, size_bytes: int = UDP_RECEIVE_BUFFER_BYTES) -> int | None:
+    """Give a bus's socket (udp_multicast or socketcan) a larger receive buffer; returns
+    the size granted (bytes), None if the bus has no socket.
 
     Every udp_multicast node receives every frame; the default ~200 kB socket
     buffer (~250 datagrams) overflows when a node is busy for ~10 ms (a gain
     validation, a loaded host) and frames are lost.  8 MB holds seconds of
-    traffic.  python-can keeps the socket private, hence the attribute walk.
+    traffic.  Without CAP_NET_ADMIN (SO_RCVBUFFORCE) the kernel caps the size at
+    net.core.rmem_max, silently: the caller compares what it got.  python-can
+    keeps the socket private, hence the attribute walk.
     """
     import socket
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None) or getattr(bus, "socket", None)
     if not isinstance(sock, socket.socket):
-        return
+        return None
     for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
         if option is None:
             continue
         try:
             sock.setsockopt(socket.SOL_SOCKET, option, size_bytes)
-            return
+            break
         except OSError:
             continue
+    # the kernel reports twice what it grants (the doubling covers its bookkeeping)
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2
 
 
 def with_ports(config: BusConfig, robot_port: int) -> BusConfig:

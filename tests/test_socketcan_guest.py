@@ -295,7 +295,8 @@ def test_canplayer_playback_is_recorded_frame_for_frame_also_remapped(guest_run)
     assert len(logged["vcan0"]) > 300 and len(logged["vcan1"]) > 500
     cap = Capture(guest_run / "played.mcap")
     assert not cap.truncated
-    assert (guest_run / "played.exit").read_text().strip() == "0"      # no socket drops
+    assert (guest_run / "played.exit").read_text().strip() == "0", \
+        (guest_run / "played.record.stderr").read_text()               # no socket drops
     # the kernel's backlog drops (no socket sees them), in case frames are missing
     softnet = (guest_run / "softnet_stat.txt").read_text()
     got = {ch: list(cap.frames(channels=[ch])) for ch in ("vcan0", "vcan1")}

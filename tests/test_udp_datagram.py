@@ -3,6 +3,7 @@ frames it subscribed to (read raw off the socket and unpacked by msgpack, so
 python-can's own software filter plays no part), while a plain python-can bus
 on the same group still receives every frame, and datagrams that are not
 python-can's reach the node to be counted."""
+import os
 import select
 import socket
 import time
@@ -231,3 +232,19 @@ def test_the_fast_path_accepts_drops_and_refuses_what_python_can_does(cfg, fd, i
         tx.close()
         ref.shutdown()
         fast_bus.shutdown()
+
+
+def test_the_receive_buffer_granted_is_reported_as_the_kernel_caps_it(cfg, monkeypatch):
+    """SO_RCVBUF is capped at net.core.rmem_max without CAP_NET_ADMIN, silently: the size
+    returned is what the kernel granted (the recorder warns when it is less than asked)."""
+    from pathlib import Path
+    rmem_max = int(Path("/proc/sys/net/core/rmem_max").read_text())
+    bus = open_bus(cfg.robot)
+    try:
+        if hasattr(socket, "SO_RCVBUFFORCE") and os.geteuid() == 0:
+            assert transport.enlarge_receive_buffer(bus, 3 * rmem_max) == 3 * rmem_max
+        monkeypatch.delattr(socket, "SO_RCVBUFFORCE", raising=False)   # as an unprivileged user
+        assert transport.enlarge_receive_buffer(bus, 3 * rmem_max) == rmem_max
+        assert transport.enlarge_receive_buffer(bus, rmem_max // 2) == rmem_max // 2
+    finally:
+        bus.shutdown()

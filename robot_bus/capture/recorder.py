@@ -112,7 +112,7 @@ class SocketcanSource:
                                f"mtu 72 up`)") from exc
         s.setblocking(False)
         self._sock = s
-        enlarge_receive_buffer(self, receive_buffer_bytes)
+        self.receive_buffer_bytes = enlarge_receive_buffer(self, receive_buffer_bytes)
         self.drops = 0
         self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
 
@@ -170,7 +170,7 @@ class UdpMulticastSource:
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
         sock.setblocking(False)
-        enlarge_receive_buffer(self._bus, receive_buffer_bytes)
+        self.receive_buffer_bytes = enlarge_receive_buffer(self._bus, receive_buffer_bytes)
         self._unpack = msgpack.unpackb
         self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
         self.drops = 0

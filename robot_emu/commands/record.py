@@ -115,7 +115,15 @@ def run(args) -> int:
         raise ConfigError("the virtual interface lives inside one process; a recorder of its "
                           "own cannot hear it (use socketcan or udp_multicast, or "
                           "robot_emu.capture_run.record_in_process)")
-    sources = open_sources(bus, roles, receive_buffer_bytes=int(args.receive_buffer_kib * 1024))
+    asked = int(args.receive_buffer_kib * 1024)
+    sources = open_sources(bus, roles, receive_buffer_bytes=asked)
+    for source in sources:
+        granted = getattr(source, "receive_buffer_bytes", None)
+        if granted is not None and granted < asked:
+            print(f"warning: {source.name}: socket receive buffer {granted // 1024} KiB, not the "
+                  f"{asked // 1024} KiB asked: net.core.rmem_max caps it for a process without "
+                  f"CAP_NET_ADMIN (`sysctl -w net.core.rmem_max={asked}` lifts the cap); a burst "
+                  f"beyond it is dropped and counted", file=sys.stderr)
     decoder = None
     if not args.no_decode:
         from robot_emu.capture_run import decoder_for_sources

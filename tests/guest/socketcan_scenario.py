@@ -77,6 +77,10 @@ def play_and_record() -> None:
     # echoes every frame through the per-CPU backlog (netdev_max_backlog, 1000), which the
     # slow TCG guest can overflow; those drops reach no socket (softnet_stat counts them)
     Path("/proc/sys/net/core/netdev_max_backlog").write_text("100000\n")
+    # and a socket buffer that holds the whole burst whichever way the recorder asks
+    # for it (SO_RCVBUF is capped by rmem_max, SO_RCVBUFFORCE is not)
+    for knob in ("rmem_max", "rmem_default"):
+        Path(f"/proc/sys/net/core/{knob}").write_text(f"{64 << 20}\n")
     softnet = Path("/proc/net/softnet_stat").read_text()
     rec = start_recorder(OUT / "played.mcap")
     subprocess.run(["canplayer", "-I", play_log], check=True, timeout=600)
