@@ -45,7 +45,6 @@ import can
 
 SUPPORTED_PYTHON_CAN = ((4, 3), (5, 0))        # [lower, upper)
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
-SO_DETACH_FILTER = getattr(socket, "SO_DETACH_FILTER", 27)
 UDP_HEADER_BYTES = 8          # a UDP socket's filter sees the UDP header at offset 0
 MAX_FILTER_IDS = 200          # jump offsets of classic BPF are 8 bits
 
@@ -54,6 +53,7 @@ BPF_LD_W_ABS, BPF_LD_H_ABS, BPF_LD_B_ABS = 0x20, 0x28, 0x30
 BPF_LD_W_LEN = 0x80
 BPF_JEQ_K, BPF_JGT_K, BPF_JGE_K = 0x15, 0x25, 0x35
 BPF_RET_K = 0x06
+BPF_JA = 0x05
 ACCEPT, DROP = 0xFFFFFFFF, 0
 
 # msgpack markers for the ID's encoding
@@ -158,10 +158,10 @@ def build_program(can_ids: Iterable[int], layout: DatagramLayout) -> list[tuple[
         _instr(BPF_JGT_K, 0, 7, MSGPACK_POSITIVE_FIXINT_MAX),               # 1: <= 0x7F: the ID
         _instr(BPF_JEQ_K, 0, 2, MSGPACK_UINT8),                             # 2
         _instr(BPF_LD_B_ABS, 0, 0, id_at + 1),                              # 3
-        _instr(0x05, 0, 0, 4),                                              # 4: ja ids
+        _instr(BPF_JA, 0, 0, 4),                                            # 4: to the IDs
         _instr(BPF_JEQ_K, 0, 2, MSGPACK_UINT16),                            # 5
         _instr(BPF_LD_H_ABS, 0, 0, id_at + 1),                              # 6
-        _instr(0x05, 0, 0, 1),                                              # 7: ja ids
+        _instr(BPF_JA, 0, 0, 1),                                            # 7: to the IDs
         _instr(BPF_RET_K, 0, 0, ACCEPT),                                    # 8: uint32 or other: Python
     ]
     assert len(decode) == n_decode
