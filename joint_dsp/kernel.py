@@ -61,6 +61,8 @@ DERIVED_FROM = {
     "filter_a": "derivative_filter_s / (derivative_filter_s + period_s)",
     "filter_b": "1 / (derivative_filter_s + period_s)",
 }
+_SCALE = {name: 2.0 ** frac for name, frac in Q_FORMATS.items()}   # SI -> raw
+_LSB = {name: 2.0 ** -frac for name, frac in Q_FORMATS.items()}    # raw -> SI
 # A parameter may lose at most this fraction to rounding into its Q format.
 MAX_PARAM_QUANTIZATION_ERROR = 1e-3
 
@@ -73,7 +75,7 @@ def q_name(field_name: str) -> str:
 
 def lsb(field_name: str) -> float:
     """Value of one LSB of a fixed-point field, in its SI unit."""
-    return 2.0 ** -Q_FORMATS[field_name]
+    return _LSB[field_name]
 
 
 @dataclass(frozen=True)
@@ -180,18 +182,12 @@ def quantize_signal(name: str, values) -> tuple[np.ndarray, np.ndarray]:
     Rounds to nearest, saturates to +-INT32_MAX (never wraps) and maps
     non-finite values to JLQ_INVALID.
     """
-    x = np.asarray(values, dtype=np.float64)
-    scaled = x * 2.0 ** Q_FORMATS[name]
-    finite = np.isfinite(scaled)
-    clipped = finite & (np.abs(scaled) > INT32_MAX)
-    raw = np.where(finite, np.clip(np.rint(scaled), -INT32_MAX, INT32_MAX), 0.0).astype(np.int32)
-    raw[~finite] = JLQ_INVALID
-    return raw, clipped
+    return _quantize_scaled(np.asarray(values, dtype=np.float64) * _SCALE[name])
 
 
-def _quantize_block(x: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``quantize_signal`` row by row (row i scaled by scales[i]), in one pass."""
-    scaled = x * scales
+def _quantize_scaled(scaled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Values already multiplied by 2**frac -> (int32 raw, clipped): quantize_signal's
+    rounding, saturation and invalid marker, for an array of any shape."""
     finite = np.isfinite(scaled)
     clipped = finite & (np.abs(scaled) > INT32_MAX)
     raw = np.where(finite, np.clip(np.rint(scaled), -INT32_MAX, INT32_MAX), 0.0).astype(np.int32)
@@ -241,12 +237,9 @@ def quantize_scalar(name: str, value: float) -> tuple[int, bool]:
         return INT32_MAX, True
     if scaled < -INT32_MAX:
         return -INT32_MAX, True
-    raw = round(scaled)             # half to even, as np.rint
-    return (INT32_MAX if raw > INT32_MAX else -INT32_MAX if raw < -INT32_MAX else raw), False
+    return round(scaled), False     # half to even, as np.rint; |scaled| <= INT32_MAX here
 
 
-_SCALE = {name: 2.0 ** frac for name, frac in Q_FORMATS.items()}
-_LSB = {name: 2.0 ** -frac for name, frac in Q_FORMATS.items()}
 _INFINITIES = (math.inf, -math.inf)
 
 
@@ -277,7 +270,7 @@ class JointLawBank:
         self.raw_inputs = np.frombuffer(ffi.buffer(self._inputs), dtype=_struct_dtype(f"{prefix}_input_t"))
         self.raw_outputs = np.frombuffer(ffi.buffer(self._outputs), dtype=_struct_dtype(f"{prefix}_output_t"))
         self._signals = np.zeros((len(INPUT_FIELDS), self.n))
-        self._scales = np.array([[2.0 ** Q_FORMATS[name]] for name in INPUT_FIELDS])
+        self._scales = np.array([[_SCALE[name]] for name in INPUT_FIELDS])
         self._configs: list[LawConfig] = [None] * self.n  # type: ignore[list-item]
         for i, config in enumerate(configs):
             self.set_config(i, config)
@@ -319,11 +312,11 @@ class JointLawBank:
             if np.shape(values) not in ((self.n,), ()):
                 raise ParameterError(f"{name}: expected {self.n} values, got shape {np.shape(values)}")
         if self.variant == "fixed":
-            # the five signals at once: quantize_signal's operations on a (5, n) block
+            # the five signals at once: quantize_signal on a (5, n) block
             x = self._signals
             for i, values in enumerate(signals):
                 x[i] = values
-            raw, clip = _quantize_block(x, self._scales)
+            raw, clip = _quantize_scaled(x * self._scales)
             for i, name in enumerate(INPUT_FIELDS):
                 inputs[name] = raw[i]
             clipped = clip.any(axis=0)

@@ -310,11 +310,17 @@ def _message(out: Outgoing) -> can.Message:
                        is_fd=out.fd, bitrate_switch=out.fd)
 
 
-def _flush(node: Node, buses: Mapping[str, can.BusABC]) -> None:
+def _flush(node: Node, buses: Mapping[str, can.BusABC], send_ports: Mapping | None = None) -> None:
+    """Send the node's outbox: through a role's fast port where it has one, else python-can."""
     if not node.outbox:
         return
+    ports = send_ports or {}
     for out in node.outbox:
-        buses[out.role].send(_message(out))
+        port = ports.get(out.role)
+        if port is not None:
+            port.send(out.arbitration_id, out.data, out.fd)
+        else:
+            buses[out.role].send(_message(out))
     node.counters.frames_sent += len(node.outbox)
     node.outbox.clear()
 
@@ -324,14 +330,20 @@ _UNDECODABLE = can.Message()   # marker: something was read, but it was not a fr
 
 
 def _deliver(node: Node, role: str, msg: can.Message, now_ns: int) -> None:
+    _hand_over(node, role, msg.arbitration_id, bytes(msg.data),
+               not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id), now_ns)
+
+
+def _hand_over(node: Node, role: str, can_id: int, data: bytes, standard: bool,
+               now_ns: int) -> None:
+    """One received frame to the node; anything but a standard data frame is counted."""
     if _FRAME_LOG:
-        print(f"{now_ns} rx {role} 0x{msg.arbitration_id:03x} {bytes(msg.data[:4]).hex()}",
-              file=sys.stderr)
-    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
+        print(f"{now_ns} rx {role} 0x{can_id:03x} {data[:4].hex()}", file=sys.stderr)
+    if not standard:
         node.counters.reject("not a standard data frame")
         return
     node.counters.frames_received += 1
-    node.handle_frame(role, msg.arbitration_id, bytes(msg.data), now_ns)
+    node.handle_frame(role, can_id, data, now_ns)
 
 
 def _receive(node: Node, bus: can.BusABC) -> can.Message | None:
@@ -377,7 +389,7 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         node.runtime_notes, undo_realtime = realtime_setup(priority=node_priority(node.name),
                                                            lock_memory=True)
     node.start(clock())
-    _flush_fast(node, buses, send_ports)
+    _flush(node, buses, send_ports)
     if realtime:
         node.runtime_notes.append(freeze_gc())
     try:
@@ -386,8 +398,16 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         if undo_realtime is not None:
             undo_realtime()
             gc.enable()
-    _flush_fast(node, buses, send_ports)
+    _flush(node, buses, send_ports)
     return node.exit_code
+
+
+def subscribed_ids(subscriptions: Mapping[str, Iterable[int] | None]) -> list[int] | None:
+    """The COB-IDs of all roles together, for a node whose roles share one bus
+    (None: every frame, if any role wants every frame)."""
+    if any(ids is None for ids in subscriptions.values()):
+        return None
+    return [i for ids in subscriptions.values() for i in ids]
 
 
 def _fast_ports(node: Node, by_fd, buses) -> dict:
@@ -401,11 +421,7 @@ def _fast_ports(node: Node, by_fd, buses) -> dict:
     for fd, (role, bus) in by_fd.items():
         if not isinstance(bus, UdpMulticastBus):
             continue
-        if shared:
-            ids = None if any(v is None for v in subs.values()) else \
-                [i for v in subs.values() for i in v]
-        else:
-            ids = subs.get(role)
+        ids = subscribed_ids(subs) if shared else subs.get(role)
         try:
             ports[fd] = FastUdpPort(bus, fd=bus.protocol == can.CanProtocol.CAN_FD, ids=ids)
         except FilterUnavailable as exc:
@@ -413,19 +429,6 @@ def _fast_ports(node: Node, by_fd, buses) -> dict:
                   file=sys.stderr)
             return {}
     return ports
-
-
-def _flush_fast(node: Node, buses, send_ports: Mapping) -> None:
-    if not node.outbox:
-        return
-    for out in node.outbox:
-        port = send_ports.get(out.role)
-        if port is not None:
-            port.send(out.arbitration_id, out.data, out.fd)
-        else:
-            buses[out.role].send(_message(out))
-    node.counters.frames_sent += len(node.outbox)
-    node.outbox.clear()
 
 
 def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int,
@@ -454,16 +457,9 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
             if port is not None:
                 before = port.undecodable
                 for can_id, data, standard in port.receive():
-                    if _FRAME_LOG:
-                        print(f"{clock()} rx {role} 0x{can_id:03x} {data[:4].hex()}",
-                              file=sys.stderr)
-                    if not standard:
-                        node.counters.reject("not a standard data frame")
-                        continue
-                    node.counters.frames_received += 1
-                    r = ("plant" if _plant_bus_id(can_id) else "robot") if shared else role
-                    node.handle_frame(r, can_id, data, clock())
-                    _flush_fast(node, buses, send_ports)
+                    _hand_over(node, _role_by_id(role, can_id, shared), can_id, data,
+                               bool(standard), clock())
+                    _flush(node, buses, send_ports)
                 for _ in range(port.undecodable - before):
                     node.counters.reject("undecodable datagram")
                 continue
@@ -478,21 +474,23 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
                 if msg is _UNDECODABLE:
                     continue
                 _deliver(node, _role_of(role, msg, buses), msg, clock())
-                _flush_fast(node, buses, send_ports)
+                _flush(node, buses, send_ports)
         now = clock()
         if deadline is not None and now >= deadline:
             node.handle_timer(now)
-            _flush_fast(node, buses, send_ports)
+            _flush(node, buses, send_ports)
 
 
 def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> str:
+    return _role_by_id(role, msg.arbitration_id, buses.get("robot") is buses.get("plant"))
+
+
+def _role_by_id(role: str, arbitration_id: int, shared: bool) -> str:
     """On a shared robot+plant bus, the plant-bus frames still arrive as role 'plant'."""
-    if buses.get("robot") is buses.get("plant"):
-        base = msg.arbitration_id & 0x780
-        if base in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE):
-            return "plant"
-        return "robot"
-    return role
+    if not shared:
+        return role
+    return "plant" if arbitration_id & 0x780 in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE) \
+        else "robot"
 
 
 def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, can.BusABC]], *,
@@ -552,17 +550,13 @@ def _nothing_moved(live: Sequence[Node], t_end_ns: int, timeout_s: float,
         idle()
 
 
-def _plant_bus_id(arbitration_id: int) -> bool:
-    return arbitration_id & 0x780 in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE)
-
-
 def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: float = 600.0,
                idle: Callable[[], None] | None = None) -> dict[str, int]:
     """Run several nodes in this thread until all are done (or ``timeout_s``), frames
     routed straight from outbox to inbox by the nodes' ``subscriptions()``.
 
     ``shared_bus``: robot and plant bus are one bus (every frame reaches every
-    subscriber of its ID, on the role its ID range belongs to, as ``_role_of``).
+    subscriber of its ID, on the role its ID range belongs to, ``_role_by_id``).
     A node never receives its own frames.  Returns node name -> exit code.
     """
     clock = time.monotonic_ns
@@ -573,10 +567,10 @@ def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: fl
     for node in nodes:
         subs = node.subscriptions()
         if shared_bus:
-            ids = None if any(v is None for v in subs.values()) else \
-                frozenset(i for v in subs.values() for i in v)
+            ids = subscribed_ids(subs)
             for role in receivers:
-                receivers[role].append((inbox[node.name], node, ids))
+                receivers[role].append((inbox[node.name], node,
+                                        None if ids is None else frozenset(ids)))
         else:
             for role, ids in subs.items():
                 receivers[role].append((inbox[node.name], node,
@@ -588,7 +582,7 @@ def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: fl
             return
         for o in out:
             cob = o.arbitration_id
-            role = ("plant" if _plant_bus_id(cob) else "robot") if shared_bus else o.role
+            role = _role_by_id(o.role, cob, shared_bus)
             for box, node, ids in receivers[role]:
                 if node is not sender and (ids is None or cob in ids):
                     box.append((role, cob, o.data))

@@ -263,10 +263,9 @@ def enlarge_receive_buffer(bus, size_bytes: int = UDP_RECEIVE_BUFFER_BYTES) -> i
     """Give a bus's socket (udp_multicast or socketcan) a larger receive buffer; returns
     the size granted (bytes), None if the bus has no socket.
 
-    Every udp_multicast node receives every frame; the default ~200 kB socket
-    buffer (~250 datagrams) overflows when a node is busy for ~10 ms (a gain
-    validation, a loaded host) and frames are lost.  8 MB holds seconds of
-    traffic.  Without CAP_NET_ADMIN (SO_RCVBUFFORCE) the kernel caps the size at
+    The default ~200 kB socket buffer (~250 datagrams) overflows when a node or a
+    recorder is busy for ~10 ms (a gain validation, a loaded host) and frames are
+    lost.  8 MB holds seconds of traffic.  Without CAP_NET_ADMIN (SO_RCVBUFFORCE) the kernel caps the size at
     net.core.rmem_max, silently: the caller compares what it got.  python-can
     keeps the socket private, hence the attribute walk.
     """

@@ -35,6 +35,7 @@ the node runs through python-can as before.
 from __future__ import annotations
 
 import ctypes
+import functools
 import socket
 import struct
 import time
@@ -83,7 +84,8 @@ def _python_can_version() -> tuple[int, int]:
 
 
 def datagram_layout() -> DatagramLayout:
-    """The layout, derived from python-can's own packer and checked on probes.
+    """The layout, derived from python-can's own packer and checked on probes (once
+    per process: every node socket asks).
 
     Raises FilterUnavailable when the packer does not put a fixed prefix before a
     plain msgpack unsigned integer ID.
@@ -92,6 +94,11 @@ def datagram_layout() -> DatagramLayout:
     if not lo <= _python_can_version() < hi:
         raise FilterUnavailable(f"python-can {can.__version__} is outside the versions whose "
                                 f"udp_multicast datagram is known ({lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]})")
+    return _derived_layout()
+
+
+@functools.lru_cache(maxsize=1)
+def _derived_layout() -> DatagramLayout:
     try:
         from can.interfaces.udp_multicast.utils import pack_message
     except ImportError as exc:

@@ -3,8 +3,9 @@
 ``RunConfig`` is plain data (JSON-serializable) so the launcher can hand the
 same configuration to nine processes.  ``build_node`` makes one node of it;
 ``run_in_process`` runs all nine in this process (frames handed from node to
-node, or over python-can's ``virtual`` interface); ``merge_traces`` turns the nodes' records into one ``Trace``
-with the single-process loop's signals, so the two can be compared.
+node, or over python-can's ``virtual`` interface); ``merge_traces`` turns the
+nodes' records into one ``Trace`` with the single-process loop's signals, so
+the two can be compared.
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from joint_dsp.node import JointDspNode, JointNodeConfig
 from plant import FlexibleJointPlant, SensorModel
 from plant.node import PlantNode, PlantNodeConfig
 from robot_bus import protocol as p
-from robot_bus.node import write_fault_record
+from robot_bus.node import subscribed_ids, write_fault_record
 from robot_bus.protocol import RobotBusError
 from robot_bus.transport import INTERFACES, BusConfig, bus_config, open_bus
 from robot_controller import CentralTerms
@@ -444,10 +445,7 @@ def open_node_buses(node, bus: BusConfig) -> dict:
     """{role: can.Bus} with the node's filters; one bus object when both roles share a bus."""
     subs = node.subscriptions()
     if bus.robot.same_bus(bus.plant):
-        ids = None
-        if all(v is not None for v in subs.values()):
-            ids = [i for v in subs.values() for i in v]
-        b = open_bus(bus.robot, fd=bus.fd, filters=ids)
+        b = open_bus(bus.robot, fd=bus.fd, filters=subscribed_ids(subs))
         return {"robot": b, "plant": b}
     out = {}
     for role in subs:
