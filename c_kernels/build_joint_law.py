@@ -2,12 +2,13 @@
 
 The one law source is compiled twice, as static libraries with the strict
 flags (the fixed-point one also with -mgeneral-regs-only, so no floating
-point can hide in it): ``jl_float`` and ``jl_fixed``.  They are linked into
+point can hide in it): ``jl_float`` and ``jl_fixed``; the fixed one also holds
+the joint's cycle on wire payloads (joint_wire.c, integer only as well).  They are linked into
 the private module ``c_kernels._joint_law`` together with the host-only timing
 helpers; the cffi glue itself is built with the compiler's default flags,
 since generated code is not -pedantic clean.  The cdef is read from
-joint_law.h between its CDEF markers, so the header is the single declaration
-of the C interface.
+joint_law.h and joint_wire.h between their CDEF markers, so the headers are the
+single declaration of the C interface.
 """
 import platform
 from pathlib import Path
@@ -26,7 +27,7 @@ GENERAL_REGS_ONLY = (["-mgeneral-regs-only"]
 C_LIBRARIES = [
     ("jl_float", {"sources": ["c_kernels/joint_law_float.c"],
                   "include_dirs": ["c_kernels"], "cflags": STRICT_FLAGS}),
-    ("jl_fixed", {"sources": ["c_kernels/joint_law_fixed.c"],
+    ("jl_fixed", {"sources": ["c_kernels/joint_law_fixed.c", "c_kernels/joint_wire.c"],
                   "include_dirs": ["c_kernels"],
                   "cflags": STRICT_FLAGS + GENERAL_REGS_ONLY}),
 ]
@@ -38,11 +39,19 @@ def read_cdef(header: Path) -> str:
     return text[text.index(begin) + len(begin):text.index(end)]
 
 
+HEADERS = ("joint_law.h", "joint_wire.h")
+PREAMBLE = "".join(f'#include "{h}"\n' for h in HEADERS)
+
+
+def cdef(source_dir: Path = HERE) -> str:
+    return "".join(read_cdef(source_dir / h) for h in HEADERS)
+
+
 ffibuilder = FFI()
-ffibuilder.cdef(read_cdef(HERE / "joint_law.h"))
+ffibuilder.cdef(cdef())
 ffibuilder.set_source(
     "c_kernels._joint_law",
-    '#include "joint_law.h"',
+    PREAMBLE,
     sources=["c_kernels/joint_law_bench.c"],
     include_dirs=[str(HERE)],
     libraries=[name for name, _ in C_LIBRARIES],

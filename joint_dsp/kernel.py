@@ -36,6 +36,9 @@ FLAG_NOT_PRIMED = lib.JL_FLAG_NOT_PRIMED
 FLAG_INTERNAL_SAT = lib.JL_FLAG_INTERNAL_SAT
 FLAG_INPUT_CLIPPED = lib.JL_FLAG_INPUT_CLIPPED
 JLQ_INVALID = lib.JLQ_INVALID
+WIRE_REFUSED_Q1 = lib.JLW_REFUSED_Q1     # step_wire: readings the joint refused
+WIRE_REFUSED_Q2 = lib.JLW_REFUSED_Q2
+WIRE_REFUSED_TAU = lib.JLW_REFUSED_TAU
 INT32_MAX = 2**31 - 1
 
 # Fractional bits of every fixed-point field (joint_law.h documents the formats).
@@ -351,6 +354,11 @@ class JointLaw:
         self._step_one = lib.jlq_step if self._fixed else lib.jlf_step
         self._c = (b._params, b._states, b._inputs, b._outputs)
         self._in, self._out = b._inputs[0], b._outputs[0]
+        if self._fixed:
+            self._wire = ffi.new("jlw_cycle_t *")
+            self._motor = ffi.new("unsigned char[]", lib.JLW_MOTOR_TORQUE_LENGTH)
+            self._status = ffi.new("unsigned char[]", lib.JLW_STATUS_LENGTH)
+            self._motor_bytes, self._status_bytes = ffi.buffer(self._motor), ffi.buffer(self._status)
 
     @property
     def variant(self) -> str:
@@ -393,6 +401,23 @@ class JointLaw:
         o, lsb = self._out, _LSB
         return LawOutput(o.tau_m * lsb["tau_m"], o.q1d * lsb["q1d"], o.q1_dot * lsb["q1_dot"],
                          o.tau_dot * lsb["tau_dot"], o.q2_error * lsb["q2_error"], o.flags)
+
+    def step_wire(self, sensors: bytes, cycle16: int, state: int, refused: int, q2d: int,
+                  g: int, host_flags: int = 0) -> tuple[LawOutput, bytes, bytes]:
+        """Fixed variant: one cycle on a received SENSORS payload (``jlw_step``):
+        (result in SI units, MOTOR_TORQUE payload, STATUS payload).  ``refused``:
+        ``WIRE_REFUSED_*`` bits of readings the caller judged implausible; ``q2d``
+        (Q7.24) and ``g`` (Q15.16) as the law follows them; the caller guarantees
+        16 payload bytes and int32 values."""
+        w = self._wire
+        w.cycle16, w.state, w.refused, w.q2d, w.g, w.host_flags = (cycle16, state, refused,
+                                                                   q2d, g, host_flags)
+        p, st, _i, outs = self._c
+        lib.jlw_step(p, st, sensors, w, self._motor, self._status, outs)
+        o, lsb = self._out, _LSB
+        return (LawOutput(o.tau_m * lsb["tau_m"], o.q1d * lsb["q1d"], o.q1_dot * lsb["q1_dot"],
+                          o.tau_dot * lsb["tau_dot"], o.q2_error * lsb["q2_error"], o.flags),
+                self._motor_bytes[:], self._status_bytes[:])
 
     def step_raw(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> dict[str, int]:
         """Fixed variant only: one cycle on Q-format integers, bit-exact."""

@@ -37,10 +37,12 @@ import numpy as np
 
 from joint_dsp.errors import JointDspError
 from joint_dsp.gains import JointGains, JointPlantLinear, validate_gains
-from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, FLAG_INVALID_INPUT, JLQ_INVALID,
-                              FrictionCompensation, JointLaw, LawConfig, quantize_scalar)
+from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, FLAG_INVALID_INPUT, WIRE_REFUSED_Q1,
+                              WIRE_REFUSED_Q2, WIRE_REFUSED_TAU, FrictionCompensation, JointLaw,
+                              LawConfig, quantize_scalar)
 from robot_bus import protocol as p
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node, Outgoing
+from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node,
+                            Outgoing, Trace)
 
 INVALID_INPUT_CYCLES_TO_BRAKE = 3
 # COMMAND(k) normally arrives one cycle ahead of SENSORS(k); more lead than that (plus the
@@ -138,6 +140,7 @@ class JointDspNode(Node):
         self.control_mode = p.CONTROL_MODE_STATE_FEEDBACK
         self._reset_parameters()
         self._period_ns = int(round(config.period_s * 1e9))
+        self._derive_timeouts()
         self._max_step_rad = config.max_velocity_rad_per_s * config.period_s
         lo, hi = config.position_limits_rad
         self._sensor_range_rad = (lo - SENSOR_POSITION_MARGIN_RAD, hi + SENSOR_POSITION_MARGIN_RAD)
@@ -164,10 +167,10 @@ class JointDspNode(Node):
         self._last_command_data: bytes | None = None   # the COMMAND the law last ran on
         self._cycle_full = 0
         self.record = record
-        self.trace: dict[str, list] = {k: [] for k in (
+        self.trace = Trace((
             "cycle", "q2d_rad", "gravity_nm", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm",
             "tau_m_nm", "q1d_rad", "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s", "flags",
-            "state")}
+            "state"))
 
     def _reset_parameters(self) -> None:
         """The object dictionary's application part as at power-on (NMT reset node)."""
@@ -219,15 +222,21 @@ class JointDspNode(Node):
         """How long SENSORS(k) waits for COMMAND(k) before the cycle runs late: in real
         time the grace; in lockstep half the timeout, so a late answer reaches the plant
         before it gives the axis up (after the timeout)."""
-        if self.config.pacing == "realtime":
-            return int(self.config.command_grace_s * 1e9)
-        return int(self.config.timeout_s * 1e9) // 2
+        return self._wait_ns
 
     def _command_timeout_ns(self) -> int:
+        return self._timeout_ns
+
+    def _derive_timeouts(self) -> None:
+        config = self.config
+        if config.pacing == "realtime":
+            self._wait_ns = int(config.command_grace_s * 1e9)
+        else:
+            self._wait_ns = int(config.timeout_s * 1e9) // 2
         # lockstep: a stalled cycle silences everybody; the master diagnoses first
         # (after timeout_s), the joints only when the master itself is gone
-        factor = 2 if self.config.pacing == "lockstep" else 1
-        return int(factor * self.config.timeout_s * 1e9)
+        factor = 2 if config.pacing == "lockstep" else 1
+        self._timeout_ns = int(factor * config.timeout_s * 1e9)
 
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
@@ -446,7 +455,7 @@ class JointDspNode(Node):
                     or (self.config.pacing == "lockstep"
                         and p.cycle_delta(c, self._cycle_full) > 1)]:
             del self._pending[key]
-        self._run(sensors, entry, now_ns, on_time)
+        self._run(sensors, data, entry, now_ns, on_time)
 
     def _sensors_refusal(self, d: int, data: bytes, now_ns: int) -> str | None:
         """Why SENSORS, ``d`` cycles after the last one, cannot be the plant's next."""
@@ -585,7 +594,8 @@ class JointDspNode(Node):
             self._held = (held[0] + math.copysign(self._max_step_rad, target[0] - held[0]),
                           target[1])
 
-    def _run(self, sensors: p.SensorsFrame, entry, now_ns: int, on_time: bool) -> None:
+    def _run(self, sensors: p.SensorsFrame, data: bytes, entry, now_ns: int,
+             on_time: bool) -> None:
         cycle = self._cycle_full
         q1, q2, tau = self._measured(sensors, now_ns)
         if (entry is not None and entry is not _REFUSED and self._started
@@ -610,16 +620,19 @@ class JointDspNode(Node):
             self._record(cycle, math.nan, math.nan, sensors, None)
             return
         q2d, g = setpoint
+        state = self.state
+        answers = None
         if self.law.variant == "fixed":
-            # the wire carries the kernel's own formats (positions Q7.24, plant torques
-            # Q15.16): the readings go in as received, NaN (refused) as the invalid value
+            # the embedded way: the wire carries the kernel's own formats (positions
+            # Q7.24, plant torques Q15.16), so the received payload goes into the kernel
+            # and its integers into the answers (jlw_step); refused readings go in as
+            # the invalid value
             quantize = quantize_scalar
             (q2d_q, c1), (g_q, c2) = quantize("q2d", q2d), quantize("g", g)
-            out = self.law.step_fixed(JLQ_INVALID if q1 != q1 else sensors.q1_raw,
-                                      JLQ_INVALID if q2 != q2 else sensors.q2_raw,
-                                      JLQ_INVALID if tau != tau else sensors.tau_raw, q2d_q, g_q)
-            if c1 or c2:
-                out = out._replace(flags=out.flags | FLAG_INPUT_CLIPPED)
+            refused = ((q1 != q1) * WIRE_REFUSED_Q1 | (q2 != q2) * WIRE_REFUSED_Q2
+                       | (tau != tau) * WIRE_REFUSED_TAU)
+            out, *answers = self.law.step_wire(data, cycle & 0xFFFF, int(state), refused,
+                                               q2d_q, g_q, FLAG_INPUT_CLIPPED if c1 or c2 else 0)
         else:
             out = self.law.step(q1, q2, tau, q2d, g)
         if out.flags & FLAG_INVALID_INPUT:
@@ -631,9 +644,12 @@ class JointDspNode(Node):
             self._invalid_inputs = 0
         braked = self.state == p.JointState.BRAKED
         tau_m = 0.0 if braked else out.tau_m_nm
-        control = p.MotorControl.BRAKE if braked else 0
-        self._send_answers(p.encode_motor_torque(cycle, out.flags, control, tau_m),
-                           p.encode_status(cycle, self.state, out.flags, q2, tau, tau_m))
+        if answers is None or self.state != state:
+            # the float variant, or this cycle braked the joint: the codec answers
+            control = p.MotorControl.BRAKE if braked else 0
+            answers = (p.encode_motor_torque(cycle, out.flags, control, tau_m),
+                       p.encode_status(cycle, self.state, out.flags, q2, tau, tau_m))
+        self._send_answers(*answers)
         self.record_cycle((cycle, now_ns, int(self.state), out.flags, q1, q2, tau, q2d, g, tau_m,
                            out.q1_dot_rad_per_s, out.tau_dot_nm_per_s, int(on_time)))
         self._record(cycle, q2d, g, sensors, out)
@@ -649,19 +665,13 @@ class JointDspNode(Node):
     def _record(self, cycle, q2d, g, sensors, out) -> None:
         if not self.record:
             return
-        t = self.trace
-        t["cycle"].append(cycle)
-        t["q2d_rad"].append(q2d)
-        t["gravity_nm"].append(g)
-        t["q1_meas_rad"].append(sensors.q1_rad)
-        t["q2_meas_rad"].append(sensors.q2_rad)
-        t["tau_meas_nm"].append(sensors.tau_nm)
-        t["tau_m_nm"].append(out.tau_m_nm if out else 0.0)
-        t["q1d_rad"].append(out.q1d_rad if out else math.nan)
-        t["q1_dot_est_rad_per_s"].append(out.q1_dot_rad_per_s if out else math.nan)
-        t["tau_dot_est_nm_per_s"].append(out.tau_dot_nm_per_s if out else math.nan)
-        t["flags"].append(out.flags if out else 0)
-        t["state"].append(int(self.state))
+        if out is None:
+            self.trace.append((cycle, q2d, g, sensors.q1_rad, sensors.q2_rad, sensors.tau_nm,
+                               0.0, math.nan, math.nan, math.nan, 0, int(self.state)))
+        else:
+            self.trace.append((cycle, q2d, g, sensors.q1_rad, sensors.q2_rad, sensors.tau_nm,
+                               out.tau_m_nm, out.q1d_rad, out.q1_dot_rad_per_s,
+                               out.tau_dot_nm_per_s, out.flags, int(self.state)))
 
     # --- NMT and SDO -----------------------------------------------------------------
     def _on_nmt(self, data: bytes, now_ns: int) -> None:

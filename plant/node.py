@@ -28,7 +28,7 @@ import numpy as np
 
 from plant.dynamics import FlexibleJointPlant
 from robot_bus import protocol as p
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node
+from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node, Trace
 
 
 # real time: a SYNC may lead the cycle the clock started at by the clock's run, plus this
@@ -93,9 +93,9 @@ class PlantNode(Node):
         self.saturated_cycles = np.zeros(n, dtype=int)
         self._period_ns = int(round(config.period_s * 1e9))
         self.record = record
-        self.trace: dict[str, list] = {k: [] for k in (
+        self.trace = Trace((
             "cycle", "q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm", "brakes",
-            "q1_rad", "q2_rad", "q1_dot_rad_per_s", "q2_dot_rad_per_s")}
+            "q1_rad", "q2_rad", "q1_dot_rad_per_s", "q2_dot_rad_per_s"))
         self._row: dict | None = None
 
     def subscriptions(self):
@@ -390,8 +390,7 @@ class PlantNode(Node):
             row = self._row
             row["tau_m_nm"] = tau_applied.tolist()
             row["brakes"] = self.brakes.astype(int).tolist()
-            for key in self.trace:
-                self.trace[key].append(row[key])
+            self.trace.append(tuple(row[key] for key in self.trace.columns))
             self._row = None
         if self._stop_pending:
             self._stop_now()
@@ -428,8 +427,8 @@ class PlantNode(Node):
             state = self.plant.state
             self.record_cycle((cycle, t_ns, brakes, missing, *tau_applied.tolist(),
                                *state.q1_rad.tolist(), *state.q2_rad.tolist()))
-        if self.record and self.trace["tau_m_nm"]:
-            self.trace["tau_m_nm"][-1] = tau_applied.tolist()
+        if self.record and self.trace.rows:
+            self.trace.replace_last("tau_m_nm", tau_applied.tolist())
 
     def _applied(self, tau_nm: np.ndarray, now_ns: int | None = None) -> np.ndarray:
         """The torque the motors deliver: none on a braked axis, at most the drive's peak."""

@@ -27,7 +27,7 @@ import time
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, NamedTuple, Sequence
 
 import can
 
@@ -52,12 +52,39 @@ EMCY_LOG_LENGTH = 1000        # EMCYs kept for the report
 _FALLBACK_POLL_NS = 10_000_000
 
 
-@dataclass
-class Outgoing:
+class Outgoing(NamedTuple):
+    """A frame a node sends (a tuple: built several times a cycle)."""
+
     role: str
     arbitration_id: int
     data: bytes
     fd: bool
+
+
+class Trace(Mapping):
+    """A node's per-cycle record: one tuple a cycle appended, read as columns
+    (name -> list, like a dict of lists)."""
+
+    def __init__(self, columns: Sequence[str]):
+        self.columns = tuple(columns)
+        self.rows: list[tuple] = []
+        self.append = self.rows.append
+
+    def replace_last(self, column: str, value) -> None:
+        """The last row's ``column`` re-written (a cycle integrated again)."""
+        row = list(self.rows[-1])
+        row[self.columns.index(column)] = value
+        self.rows[-1] = tuple(row)
+
+    def __getitem__(self, column: str) -> list:
+        i = self.columns.index(column)
+        return [row[i] for row in self.rows]
+
+    def __iter__(self):
+        return iter(self.columns)
+
+    def __len__(self) -> int:
+        return len(self.columns)
 
 
 class CycleWindow:

@@ -379,9 +379,14 @@ def is_implausible_raw(raw: int, bits: int) -> bool:
     if type(bits) is not int or bits not in (16, 32):
         raise FrameValueError(f"is_implausible_raw: bits = {_shown(bits)} is not a field width "
                               f"of this protocol (accepted: 16, 32)")
+    if type(raw) is int and bits == 32 and INT32[0] <= raw <= INT32[1]:
+        return raw in _IMPLAUSIBLE_INT32           # the cyclic case
     lo, hi = INT16 if bits == 16 else INT32
     raw = _integer("is_implausible_raw", f"raw int{bits}", raw, lo, hi)
     return raw == lo or raw == hi or raw == -hi
+
+
+_IMPLAUSIBLE_INT32 = frozenset((INT32[0], INT32[1], -INT32[1]))
 
 
 def saturating_round(value: float, lsb: float, limits: tuple[int, int]) -> tuple[int, bool]:
@@ -608,14 +613,19 @@ def decode_command(data) -> Command:
     q_raw = values[3:3 + 2 * N_AXES:2]
     g_raw = values[4:4 + 2 * N_AXES:2]
     # a set-point has no "invalid" value: the marker would be JLQ_INVALID to the kernel
-    for name, raws, marker in (("q2d", q_raw, INVALID_INT32), ("gravity", g_raw, INVALID_INT16)):
-        if marker in raws:
-            raise FrameValueError(f"COMMAND: {name} of axis {raws.index(marker) + 1} is raw "
-                                  f"{marker}, the invalid marker, which no command carries "
-                                  f"(accepted: raw {marker + 1:+d}..{-marker - 1:+d})")
-    return Command(cyc, mode, mask,
-                   tuple(r * POSITION_LSB_RAD for r in q_raw),
-                   tuple(r * BUS_TORQUE_LSB_NM for r in g_raw), q_raw, g_raw)
+    if INVALID_INT32 in q_raw or INVALID_INT16 in g_raw:
+        for name, raws, marker in (("q2d", q_raw, INVALID_INT32),
+                                   ("gravity", g_raw, INVALID_INT16)):
+            if marker in raws:
+                raise FrameValueError(f"COMMAND: {name} of axis {raws.index(marker) + 1} is "
+                                      f"raw {marker}, the invalid marker, which no command "
+                                      f"carries (accepted: raw {marker + 1:+d}..{-marker - 1:+d})")
+    return Command(cyc, mode, mask, tuple(map(_POSITION_OF_RAW, q_raw)),
+                   tuple(map(_BUS_TORQUE_OF_RAW, g_raw)), q_raw, g_raw)
+
+
+_POSITION_OF_RAW = POSITION_LSB_RAD.__rmul__       # raw int -> rad, as raw * LSB
+_BUS_TORQUE_OF_RAW = BUS_TORQUE_LSB_NM.__rmul__
 
 
 # --- STATUS -------------------------------------------------------------------------

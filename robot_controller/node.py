@@ -33,7 +33,7 @@ import numpy as np
 from joint_dsp.gains import JointGains
 from robot_bus import protocol as p
 from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, EMCY_LOG_LENGTH,
-                            MISSING_CYCLES_TO_FAULT, Node)
+                            MISSING_CYCLES_TO_FAULT, Node, Trace)
 from robot_controller.central import CentralTerms
 from robot_controller.trajectory import Trajectory
 
@@ -138,9 +138,9 @@ class ControllerNode(Node):
         self._seen_operational: set[int] = set()
         self.emcy_received: list[dict] = []
         self.record = record
-        self.trace: dict[str, list] = {k: [] for k in (
+        self.trace = Trace((
             "cycle", "q2d_rad", "gravity_nm", "status_q2_rad", "status_tau_nm",
-            "status_tau_m_nm", "status_state", "status_flags")}
+            "status_tau_m_nm", "status_state", "status_flags"))
         self._row: dict | None = None
         self._err_max = np.zeros(p.N_AXES)
         self._next_progress_ns = 0
@@ -337,8 +337,7 @@ class ControllerNode(Node):
                               ("status_flags", "flags")):
                 row[key] = [float(getattr(self.status[a], attr)) if a in self.status else nan
                             for a in p.JOINT_NODE_IDS]
-            for key in self.trace:
-                self.trace[key].append(row[key])
+            self.trace.append(tuple(row[key] for key in self.trace.columns))
             self._row = None
         if self.progress is not None and now_ns >= self._next_progress_ns:
             self.progress(self.progress_report(now_ns))

@@ -1,5 +1,5 @@
 """The C kernel as C: strict compilation, no floating point and no libm in the
-fixed variant, no globals, and a run under AddressSanitizer and
+fixed variant and the joint's wire cycle, no globals, and a run under AddressSanitizer and
 UndefinedBehaviorSanitizer (tests/c/sanitize_joint_law.c)."""
 import platform
 import shutil
@@ -40,7 +40,7 @@ def symbols(obj: Path) -> list[tuple[str, str]]:
     return rows
 
 
-@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c"])
+@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c", "joint_wire.c"])
 @pytest.mark.parametrize("opt", ["-O0", "-O2", "-O3"])
 def test_both_variants_compile_strict(tmp_path, source, opt):
     compile_object(tmp_path, source, [opt])
@@ -58,6 +58,14 @@ def test_fixed_variant_is_integer_only(tmp_path):
     assert not any(name.startswith("jlf_") for name in exported)
 
 
+def test_wire_cycle_is_integer_only_and_calls_only_the_fixed_law(tmp_path):
+    require(platform.machine().lower() in ("x86_64", "amd64", "aarch64", "arm64"),
+            "-mgeneral-regs-only is an x86/AArch64 flag")
+    rows = symbols(compile_object(tmp_path, "joint_wire.c", ["-mgeneral-regs-only"]))
+    assert [name for kind, name in rows if kind == "U"] == ["jlq_step"]
+    assert {name for kind, name in rows if kind == "T"} == {"jlw_step", "jlw_status_torque"}
+
+
 def test_general_regs_only_really_rejects_floating_point(tmp_path):
     # The flag is a real guard: any float operation in that build is an error.
     require(platform.machine().lower() in ("x86_64", "amd64", "aarch64", "arm64"),
@@ -69,7 +77,7 @@ def test_general_regs_only_really_rejects_floating_point(tmp_path):
     assert result.returncode != 0
 
 
-@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c"])
+@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c", "joint_wire.c"])
 def test_kernel_has_no_globals(tmp_path, source):
     obj = compile_object(tmp_path, source, ["-O2"])
     data = [(kind, name) for kind, name in symbols(obj) if kind in "DdBbCcGgSs"]

@@ -2248,8 +2248,8 @@ ASAN_EXIT, UBSAN_EXIT = 86, 87
 
 
 def build_sanitized_kernel(dest: Path) -> Path:
-    """Compile the kernel (both variants, the project's strict flags, the fixed one also
-    -mgeneral-regs-only) with ASan/UBSan into ``dest/c_kernels``, a copy of the package
+    """Compile the kernel (every source with the package build's flags: both variants,
+    the fixed one and the joint's wire cycle also -mgeneral-regs-only) with ASan/UBSan into ``dest/c_kernels``, a copy of the package
     to put first on PYTHONPATH.  Raises RuntimeError with the compiler's words."""
     import importlib.util
     from cffi import FFI
@@ -2266,16 +2266,18 @@ def build_sanitized_kernel(dest: Path) -> Path:
     if cc is None:
         raise RuntimeError("no C compiler on PATH")
     objects = []
-    for name, extra in (("joint_law_float.c", []), ("joint_law_fixed.c", bjl.GENERAL_REGS_ONLY)):
-        obj = dest / (name[:-2] + ".o")
-        r = subprocess.run([cc, *bjl.STRICT_FLAGS, "-fPIC", *SANITIZE, *extra, "-I", str(pkg), "-c",
-                            str(pkg / name), "-o", str(obj)], capture_output=True, text=True)
-        if r.returncode != 0:
-            raise RuntimeError(f"{name}: {r.stderr.strip()[-600:]}")
-        objects.append(str(obj))
+    for _library, info in bjl.C_LIBRARIES:      # the package build's sources and flags
+        for source in info["sources"]:
+            name = Path(source).name
+            obj = dest / (name[:-2] + ".o")
+            r = subprocess.run([cc, *info["cflags"], "-fPIC", *SANITIZE, "-I", str(pkg), "-c",
+                                str(pkg / name), "-o", str(obj)], capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"{name}: {r.stderr.strip()[-600:]}")
+            objects.append(str(obj))
     ffi = FFI()
-    ffi.cdef(bjl.read_cdef(pkg / "joint_law.h"))
-    ffi.set_source("c_kernels._joint_law", '#include "joint_law.h"',
+    ffi.cdef(bjl.cdef(pkg))
+    ffi.set_source("c_kernels._joint_law", bjl.PREAMBLE,
                    sources=[str(pkg / "joint_law_bench.c")], include_dirs=[str(pkg)],
                    extra_objects=objects, extra_compile_args=SANITIZE,
                    extra_link_args=["-fsanitize=address,undefined"])
