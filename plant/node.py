@@ -277,7 +277,7 @@ class PlantNode(Node):
         self._early = [None] * p.N_AXES
         sensors = self.plant.read_sensors()
         status = p.SensorStatus.BRAKE_ENGAGED
-        held = p.SensorStatus.TORQUE_HELD if np.any(self._missing_in_a_row) else 0
+        held = p.SensorStatus.TORQUE_HELD if self._missing_in_a_row.any() else 0
         row = None
         if self.record:
             state = self.plant.state
@@ -285,10 +285,12 @@ class PlantNode(Node):
                    "q1_rad": state.q1_rad.tolist(), "q2_rad": state.q2_rad.tolist(),
                    "q1_dot_rad_per_s": state.q1_dot_rad_per_s.tolist(),
                    "q2_dot_rad_per_s": state.q2_dot_rad_per_s.tolist()}
-        for a in range(p.N_AXES):
-            s = int(status if self.brakes[a] else 0) | int(held)
-            data = p.encode_sensors(k, s, float(sensors.q1_rad[a]), float(sensors.q2_rad[a]),
-                                    float(sensors.tau_nm[a]))
+        braked = int(status) | int(held)
+        held = int(held)
+        for a, (brake, q1, q2, tau) in enumerate(zip(self.brakes.tolist(), sensors.q1_rad.tolist(),
+                                                    sensors.q2_rad.tolist(),
+                                                    sensors.tau_nm.tolist())):
+            data = p.encode_sensors(k, braked if brake else held, q1, q2, tau)
             self.send("plant", p.SENSORS_BASE + a + 1, data, fd=True)
             if row is not None:        # what the joints read off the wire
                 q1_w, q2_w, tau_w = p.sensors_readings(data)

@@ -49,6 +49,9 @@ MAX_FILE_BYTES = 16 << 20
 
 def joint_vector(value, n: int, name: str, error: type[Exception] = RobotModelError) -> np.ndarray:
     """``value`` as a finite float array of shape (n,), or ``error`` naming ``name``."""
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (n,) \
+            and np.isfinite(value).all():
+        return value                # the cyclic case, without np.all's dispatch
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
