@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="repeats of every run; medians are shown (default 3)")
     p.add_argument("--quick", action="store_true",
                    help="short runs: 300 lockstep cycles, 1 s of real time (default: 2000 "
-                        "cycles, 5 s)")
+                        "cycles, 60 s)")
     p.add_argument("--lockstep-cycles", type=int, metavar="N",
                    help="cycles of each lockstep run (overrides --quick)")
     p.add_argument("--realtime-s", type=float, metavar="S",
@@ -814,7 +814,7 @@ def main(argv=None) -> int:
         print("error: --repeats must be >= 1", file=sys.stderr)
         return 2
     args.lockstep_cycles = args.lockstep_cycles or (300 if args.quick else 2000)
-    realtime_s = args.realtime_s or (1.0 if args.quick else 5.0)
+    realtime_s = args.realtime_s or (1.0 if args.quick else 60.0)
     args.realtime_cycles = int(round(realtime_s / PERIOD_S))
     wanted = list(TRANSPORTS) if args.transport == "all" else \
         [t.strip() for t in args.transport.split(",") if t.strip()]
