@@ -56,7 +56,7 @@ import numbers
 import struct
 import sys
 from dataclasses import dataclass
-from enum import Enum, IntEnum, IntFlag
+from enum import Enum, Flag, IntEnum, IntFlag
 from typing import Sequence
 
 PROTOCOL_VERSION = "1.1"
@@ -499,15 +499,18 @@ def _payload(name: str, data, expected: int):
 _MEMBERS: dict[type, dict[int, Enum]] = {}
 
 
+def _members_of(enum_cls) -> dict[int, Enum]:
+    """raw -> member: every member, and for flags every combination of defined bits."""
+    if issubclass(enum_cls, Flag):
+        defined = _defined_bits(enum_cls)
+        return {v: enum_cls(v) for v in range(defined + 1) if not v & ~defined}
+    return {int(e): e for e in enum_cls}
+
+
 def _enum(enum_cls, name: str, field: str, raw: int):
     members = _MEMBERS.get(enum_cls)
-    if members is None:      # every value of one byte that is a member (flags: combinations)
-        members = _MEMBERS[enum_cls] = {}
-        for v in range(256):
-            try:
-                members[v] = enum_cls(v)
-            except ValueError:
-                pass
+    if members is None:
+        members = _MEMBERS[enum_cls] = _members_of(enum_cls)
     member = members.get(raw)
     if member is not None:
         return member
@@ -516,6 +519,13 @@ def _enum(enum_cls, name: str, field: str, raw: int):
     except ValueError:
         allowed = ", ".join(f"{e.value} ({e.name})" for e in enum_cls)
         raise FrameValueError(f"{name}: {field} = {raw} is not one of {allowed}") from None
+
+
+# built at import: a flag's pseudo-members cost milliseconds to make, too much for the
+# first cycle of a node in real time
+for _cls in (JointState, CommandMode, MotorControl, SensorStatus, NmtCommand, NmtState,
+             EmcyCode, SdoAbort):
+    _MEMBERS[_cls] = _members_of(_cls)
 
 
 def _check_axis_node(name: str, node_id: int) -> None:
