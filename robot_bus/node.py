@@ -32,6 +32,7 @@ from typing import Callable, Iterable, Mapping, NamedTuple, Sequence
 import can
 
 from . import protocol as p
+from .frames import bus_of
 
 PACINGS = ("lockstep", "realtime")
 # every node's heartbeat producer time (CiA 301 object 0x1017)
@@ -514,10 +515,7 @@ def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> st
 
 def _role_by_id(role: str, arbitration_id: int, shared: bool) -> str:
     """On a shared robot+plant bus, the plant-bus frames still arrive as role 'plant'."""
-    if not shared:
-        return role
-    return "plant" if arbitration_id & 0x780 in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE) \
-        else "robot"
+    return bus_of(arbitration_id) if shared else role
 
 
 def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, can.BusABC]], *,

@@ -1,24 +1,11 @@
 """The robot-bus protocol: pure encode/decode of every frame (no I/O).
 
-Layout (CANopen-like COB-IDs, node id n: joints 1..7, robot controller 0x10,
-plant 0x20).  Cyclic frames are CAN FD with bit-rate switch; service frames
-(NMT, EMCY, SDO, heartbeat) are classic 8-byte CANopen frames.  All fields are
-little-endian (CANopen byte order).
-
-=================  ===========  ====  =======  ====================================
-frame              COB-ID       len   kind     sender -> receiver
-=================  ===========  ====  =======  ====================================
-NMT                0x000        2     classic  controller -> all
-SYNC               0x080        4     FD+BRS   controller -> all (cycle k, uint32)
-EMCY               0x080 + n    8     classic  node n -> all
-STATUS             0x180 + n    12    FD+BRS   joint n -> controller
-COMMAND            0x200        48    FD+BRS   controller -> joints (all 7 axes)
-SENSORS            0x280 + n    16    FD+BRS   plant -> joint n   (plant bus)
-MOTOR_TORQUE       0x300 + n    8     FD+BRS   joint n -> plant   (plant bus)
-SDO response       0x580 + n    8     classic  node n -> controller
-SDO request        0x600 + n    8     classic  controller -> node n
-HEARTBEAT          0x700 + n    1     classic  node n -> all
-=================  ===========  ====  =======  ====================================
+CANopen-like COB-IDs (node id n: joints 1..7, robot controller 0x10, plant
+0x20).  Cyclic frames are CAN FD with bit-rate switch; service frames (NMT,
+EMCY, SDO, heartbeat) are classic 8-byte CANopen frames.  All fields are
+little-endian (CANopen byte order).  Every frame's layout, COB-ID, bus and
+length is stated once, in the frame table ``robot_bus.frames``; the codec's
+structs are compiled from it, and its names are re-exported here.
 
 Wire scales (fixed point, the kernel's Q formats; encoders round half to even):
 
@@ -56,62 +43,18 @@ import numbers
 import struct
 import sys
 from dataclasses import dataclass
-from enum import Enum, Flag, IntEnum, IntFlag
+from enum import Enum, Flag
 from typing import Sequence
 
-PROTOCOL_VERSION = "1.1"
-N_AXES = 7
-
-# --- node ids and COB-IDs -----------------------------------------------------------
-CONTROLLER_NODE_ID = 0x10
-PLANT_NODE_ID = 0x20
-JOINT_NODE_IDS = tuple(range(1, N_AXES + 1))
-
-NMT_ID = 0x000
-SYNC_ID = 0x080
-EMCY_BASE = 0x080
-STATUS_BASE = 0x180
-COMMAND_ID = 0x200
-SENSORS_BASE = 0x280
-MOTOR_TORQUE_BASE = 0x300
-SDO_RESPONSE_BASE = 0x580
-SDO_REQUEST_BASE = 0x600
-HEARTBEAT_BASE = 0x700
-
-# EMCY slots: node n sends an EMCY only in cycles k with k % EMCY_SLOTS == emcy_slot(n),
-# at most one per cycle, so a frame that makes every node complain at once (a malformed
-# broadcast) never crowds the cycle's own frames off a 1 ms bus (one classic EMCY is
-# 135 us; the cycle leaves 362 us free)
-EMCY_SLOTS = 9
-
-
-def emcy_slot(node_id: int) -> int:
-    """The cycle slot of ``node_id``'s EMCYs: controller 0, joints 1..7, plant 8."""
-    if node_id == CONTROLLER_NODE_ID:
-        return 0
-    if node_id == PLANT_NODE_ID:
-        return EMCY_SLOTS - 1
-    return node_id % EMCY_SLOTS
-
-# --- wire scales --------------------------------------------------------------------
-POSITION_LSB_RAD = 2.0 ** -24
-PLANT_TORQUE_LSB_NM = 2.0 ** -16
-BUS_TORQUE_LSB_NM = 0.01
-INT16 = (-2 ** 15, 2 ** 15 - 1)      # the wire types' ranges
-INT32 = (-2 ** 31, 2 ** 31 - 1)
-# The minimum of a signed field is no value: in a measurement it marks an invalid
-# reading (the kernel's JLQ_INVALID); commands never carry it.
-INVALID_INT16 = INT16[0]
-INVALID_INT32 = INT32[0]
-VALID_INT16 = (-INT16[1], INT16[1])  # raw values: symmetric, saturation goes to +-MAX
-VALID_INT32 = (-INT32[1], INT32[1])
-POSITION_RANGE_RAD = (VALID_INT32[0] * POSITION_LSB_RAD, VALID_INT32[1] * POSITION_LSB_RAD)
-PLANT_TORQUE_RANGE_NM = (VALID_INT32[0] * PLANT_TORQUE_LSB_NM, VALID_INT32[1] * PLANT_TORQUE_LSB_NM)
-BUS_TORQUE_RANGE_NM = (VALID_INT16[0] * BUS_TORQUE_LSB_NM, VALID_INT16[1] * BUS_TORQUE_LSB_NM)
-CYCLE_MAX = 0xFFFFFFFF               # SYNC's uint32; every frame's cycle k is one
-CYCLE16_MODULO = 1 << 16
-NODE_ID_MAX = 127                    # CiA 301 node ids 1..127; 0 in NMT: every node
-FLOAT32_MAX = struct.unpack("<f", b"\xff\xff\x7f\x7f")[0]
+from .frames import *  # noqa: F401,F403 - the wire's facts, where users of the codec find them
+from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16_MODULO, CYCLE_MAX, EMCY_LENGTH,
+                    FLOAT32_MAX, FRAMES, INT16, INT32, INVALID_INT16, INVALID_INT32,
+                    JOINT_NODE_IDS, LAYOUTS, MOTOR_TORQUE_LENGTH, NMT_LENGTH, NODE_ID_MAX,
+                    N_AXES, PLANT_TORQUE_LSB_NM, POSITION_LSB_RAD, SDO_ABORT, SDO_DOWNLOAD,
+                    SDO_DOWNLOAD_RESPONSE, SDO_LENGTH, SDO_UPLOAD, SDO_UPLOAD_REQUEST,
+                    SENSORS_LENGTH, STATUS_LENGTH, SYNC_LENGTH, VALID_INT16, VALID_INT32,
+                    CommandMode, EmcyCode, JointState, MotorControl, NmtCommand, NmtState,
+                    SdoAbort, SensorStatus)
 
 
 class RobotBusError(Exception):
@@ -132,86 +75,6 @@ class FrameValueError(ProtocolError):
 
 class UnknownFrameError(ProtocolError):
     pass
-
-
-class JointState(IntEnum):
-    """State byte of STATUS and EMCY (what the joint DSP is doing)."""
-
-    BOOT = 0
-    PRE_OPERATIONAL = 1   # configured or waiting for gains; brake engaged
-    OPERATIONAL = 2       # tracking COMMAND's set-point with the law (eq. 6)
-    HOLD = 3              # safe state: law running, set-point frozen at the last valid one
-    BRAKED = 4            # safe state: no torque, brake requested from the plant
-    STOPPED = 5           # NMT stop: brake, no cyclic frames
-
-
-class CommandMode(IntEnum):
-    TRACK = 1   # follow q2d
-    HOLD = 2    # hold the last tracked set-point (safe state requested by the master)
-
-
-class MotorControl(IntFlag):
-    """Control byte of MOTOR_TORQUE."""
-
-    BRAKE = 0x01   # engage the axis brake; the plant ignores tau_m
-
-
-class SensorStatus(IntFlag):
-    """Status byte of SENSORS."""
-
-    BRAKE_ENGAGED = 0x01
-    TORQUE_HELD = 0x02    # the last cycle integrated with a held (late/missing) motor torque
-
-
-class NmtCommand(IntEnum):
-    START = 0x01
-    STOP = 0x02
-    PRE_OPERATIONAL = 0x80
-    RESET_NODE = 0x81
-
-
-class NmtState(IntEnum):
-    """Heartbeat states (CiA 301)."""
-
-    BOOT_UP = 0x00
-    STOPPED = 0x04
-    OPERATIONAL = 0x05
-    PRE_OPERATIONAL = 0x7F
-
-
-class EmcyCode(IntEnum):
-    """EMCY error codes (CiA 301 classes; the low byte is this protocol's)."""
-
-    NO_ERROR = 0x0000
-    INVALID_SENSOR_INPUT = 0x5010      # kernel reported non-finite / invalid input
-    SOFTWARE_INTERNAL = 0x6100
-    PARAMETER_REFUSED = 0x6320         # gains/limits refused (detail: which condition)
-    COMMUNICATION_TIMEOUT = 0x8130     # a node fell silent (detail: node id)
-    FRAME_LENGTH = 0x8210              # cyclic frame with the wrong length (detail: COB-ID)
-    FRAME_RANGE = 0x8250               # value out of range (detail: axis)
-    FRAME_STALE = 0x8260               # stale / reordered cycle counter (detail: COB-ID)
-    FRAME_CONFLICT = 0x8270            # two different frames for one cycle: a second sender (detail: COB-ID)
-    SETPOINT_OUT_OF_RANGE = 0x8611     # set-point outside the joint's position limits
-    SETPOINT_JUMP = 0x8612             # set-point step beyond the axis's velocity limit (detail: axis)
-    TORQUE_SATURATED = 0x8311          # motor torque beyond the drive's peak, saturated (detail: axis)
-
-
-class SdoAbort(IntEnum):
-    """SDO abort codes (CiA 301)."""
-
-    COMMAND_INVALID = 0x05040001
-    READ_ONLY = 0x06010002
-    WRITE_ONLY = 0x06010001
-    NO_OBJECT = 0x06020000
-    LENGTH_MISMATCH = 0x06070010
-    NO_SUBINDEX = 0x06090011
-    VALUE_RANGE = 0x06090030
-    VALUE_TOO_HIGH = 0x06090031
-    VALUE_TOO_LOW = 0x06090032
-    MAX_LESS_THAN_MIN = 0x06090036
-    DEVICE_STATE = 0x08000022
-    NO_DATA = 0x08000024
-    GENERAL = 0x08000000
 
 
 # --- argument checks (every encoder refuses what has no exact wire value) ------------
@@ -534,8 +397,7 @@ def _check_axis_node(name: str, node_id: int) -> None:
 
 
 # --- SYNC ---------------------------------------------------------------------------
-_SYNC = struct.Struct("<I")
-SYNC_LENGTH = _SYNC.size
+_SYNC = LAYOUTS["SYNC"].struct
 
 
 def encode_sync(cycle: int) -> bytes:
@@ -548,9 +410,7 @@ def decode_sync(data) -> int:
 
 # --- COMMAND ------------------------------------------------------------------------
 # cycle u16, mode u8, enable mask u8, 7 x (q2d int32, g int16), reserved u16
-_COMMAND = struct.Struct("<HBB" + "ih" * N_AXES + "H")
-COMMAND_LENGTH = _COMMAND.size
-assert COMMAND_LENGTH == 48
+_COMMAND = LAYOUTS["COMMAND"].struct
 ENABLE_MASK_ALL = (1 << N_AXES) - 1
 
 
@@ -640,9 +500,7 @@ _BUS_TORQUE_OF_RAW = BUS_TORQUE_LSB_NM.__rmul__
 
 # --- STATUS -------------------------------------------------------------------------
 # cycle u16, state u8, kernel flags u8, q2 int32, tau int16, tau_m int16
-_STATUS = struct.Struct("<HBBihh")
-STATUS_LENGTH = _STATUS.size
-assert STATUS_LENGTH == 12
+_STATUS = LAYOUTS["STATUS"].struct
 
 
 @dataclass(frozen=True)
@@ -689,9 +547,7 @@ def decode_status(data) -> Status:
 
 # --- SENSORS (plant bus) ------------------------------------------------------------
 # cycle u16, status u8, reserved u8, q1 int32, q2 int32, tau int32 (Q15.16)
-_SENSORS = struct.Struct("<HBBiii")
-SENSORS_LENGTH = _SENSORS.size
-assert SENSORS_LENGTH == 16
+_SENSORS = LAYOUTS["SENSORS"].struct
 
 
 @dataclass(frozen=True)
@@ -748,9 +604,7 @@ def sensors_readings(data) -> tuple[float, float, float]:
 # --- MOTOR_TORQUE (plant bus) -------------------------------------------------------
 _BRAKE_BIT = int(MotorControl.BRAKE)
 # cycle u16, kernel flags u8, control u8, tau_m int32 (Q15.16)
-_MOTOR = struct.Struct("<HBBi")
-MOTOR_TORQUE_LENGTH = _MOTOR.size
-assert MOTOR_TORQUE_LENGTH == 8
+_MOTOR = LAYOUTS["MOTOR_TORQUE"].struct
 
 
 @dataclass(frozen=True)
@@ -791,8 +645,7 @@ def decode_motor_torque(data) -> MotorTorque:
 
 
 # --- NMT, heartbeat, EMCY -----------------------------------------------------------
-_NMT = struct.Struct("<BB")
-NMT_LENGTH = _NMT.size
+_NMT = LAYOUTS["NMT"].struct
 
 
 def encode_nmt(command: NmtCommand, node_id: int = 0) -> bytes:
@@ -815,8 +668,7 @@ def decode_heartbeat(data) -> NmtState:
 
 
 # error code u16, error register u8, node state u8, cycle u16, detail u16
-_EMCY = struct.Struct("<HBBHH")
-EMCY_LENGTH = _EMCY.size
+_EMCY = LAYOUTS["EMCY"].struct
 
 
 @dataclass(frozen=True)
@@ -843,16 +695,10 @@ def decode_emcy(data) -> Emergency:
 
 
 # --- SDO (expedited, CiA 301) -------------------------------------------------------
-SDO_LENGTH = 8
-_SDO = struct.Struct("<BHB4s")
-SDO_UPLOAD_REQUEST = 0x40
-SDO_DOWNLOAD_RESPONSE = 0x60
-SDO_ABORT = 0x80
-# download request / upload response command specifiers by data size
-_SDO_DOWNLOAD = {4: 0x23, 2: 0x2B, 1: 0x2F}
-_SDO_UPLOAD = {4: 0x43, 2: 0x4B, 1: 0x4F}
-_SIZE_OF = {**{cmd: size for size, cmd in _SDO_DOWNLOAD.items()},
-            **{cmd: size for size, cmd in _SDO_UPLOAD.items()}}
+_SDO = LAYOUTS["SDO_REQUEST"].struct
+# command specifier -> data size
+_SIZE_OF = {**{cmd: size for size, cmd in SDO_DOWNLOAD.items()},
+            **{cmd: size for size, cmd in SDO_UPLOAD.items()}}
 # object types: struct code -> (name, integer limits or None for float32)
 _SDO_TYPES = {"f": ("float32", None), "B": ("u8", (0, 0xFF)), "H": ("u16", (0, 0xFFFF)),
               "I": ("u32", (0, 0xFFFFFFFF)), "b": ("i8", (-0x80, 0x7F)),
@@ -982,7 +828,7 @@ def float32(value: float) -> float:
 
 def encode_sdo_download(obj: SdoObject, value) -> bytes:
     obj = _sdo_object("SDO", obj)
-    return _SDO.pack(_SDO_DOWNLOAD[obj.size], obj.index, obj.subindex, _pack_value(obj, value))
+    return _SDO.pack(SDO_DOWNLOAD[obj.size], obj.index, obj.subindex, _pack_value(obj, value))
 
 
 def encode_sdo_upload_request(obj: SdoObject) -> bytes:
@@ -992,7 +838,7 @@ def encode_sdo_upload_request(obj: SdoObject) -> bytes:
 
 def encode_sdo_upload_response(obj: SdoObject, value) -> bytes:
     obj = _sdo_object("SDO", obj)
-    return _SDO.pack(_SDO_UPLOAD[obj.size], obj.index, obj.subindex, _pack_value(obj, value))
+    return _SDO.pack(SDO_UPLOAD[obj.size], obj.index, obj.subindex, _pack_value(obj, value))
 
 
 def encode_sdo_download_response(index: int, subindex: int) -> bytes:
@@ -1054,32 +900,13 @@ def _classify(arbitration_id) -> FrameKind:
             raise UnknownFrameError(f"COB-ID {_shown(i)} is not an integer, so not a frame of "
                                     f"this protocol (docs/protocol.md lists them)")
         i = int(i)
-    if not 0 <= i <= 0x7FF:   # the masks below would otherwise alias e.g. 0x981 to STATUS 1
+    if not 0 <= i <= 0x7FF:
         raise UnknownFrameError(f"COB-ID {i:#x} is not an 11-bit identifier, so not a frame "
                                 f"of this protocol (docs/protocol.md lists them)")
-    if i == NMT_ID:
-        return FrameKind("NMT", NMT_LENGTH, False, None)
-    if i == SYNC_ID:
-        return FrameKind("SYNC", SYNC_LENGTH, True, None)
-    if i == COMMAND_ID:
-        return FrameKind("COMMAND", COMMAND_LENGTH, True, None)
-    base, node = i & 0x780, i & 0x7F
-    if node in JOINT_NODE_IDS:
-        if base == STATUS_BASE:
-            return FrameKind("STATUS", STATUS_LENGTH, True, node)
-        if base == SENSORS_BASE:
-            return FrameKind("SENSORS", SENSORS_LENGTH, True, node)
-        if base == MOTOR_TORQUE_BASE:
-            return FrameKind("MOTOR_TORQUE", MOTOR_TORQUE_LENGTH, True, node)
-    if node in JOINT_NODE_IDS or node in (CONTROLLER_NODE_ID, PLANT_NODE_ID):
-        if base == EMCY_BASE:
-            return FrameKind("EMCY", EMCY_LENGTH, False, node)
-        if base == HEARTBEAT_BASE:
-            return FrameKind("HEARTBEAT", 1, False, node)
-        if base == SDO_RESPONSE_BASE:
-            return FrameKind("SDO_RESPONSE", SDO_LENGTH, False, node)
-        if base == SDO_REQUEST_BASE:
-            return FrameKind("SDO_REQUEST", SDO_LENGTH, False, node)
+    entry = FRAMES.get(i)
+    if entry is not None:
+        layout, node_id = entry
+        return FrameKind(layout.kind, layout.length, layout.fd, node_id)
     raise UnknownFrameError(f"COB-ID 0x{i:03x} is not a frame of this protocol "
                             f"(docs/protocol.md lists them)")
 

@@ -27,11 +27,10 @@ configuration (``CAN_INTERFACE``/``CAN_CHANNEL``, ``~/.canrc``, ``/etc/can.conf`
 from __future__ import annotations
 
 import errno
-import os
 import select
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from collections import Counter
 from typing import Iterable, Mapping, Sequence

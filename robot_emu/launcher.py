@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from robot_bus import protocol as p
+from robot_bus.frames import node_name, sender_node_id
 from robot_bus.transport import (SYSFS_NET, BusConfig, BusEndpoint, TransportError, listen,
                                  socketcan_interface_problem, socketcan_kernel_problem)
 from robot_emu.config import ConfigError
@@ -68,13 +69,6 @@ def json_messages(lines) -> list[dict]:
     return out
 
 
-def node_name(node_id: int) -> str:
-    if node_id in p.JOINT_NODE_IDS:
-        return f"joint-{node_id}"
-    return {p.CONTROLLER_NODE_ID: "robot-controller",
-            p.PLANT_NODE_ID: "plant"}.get(node_id, f"node 0x{node_id:02x}")
-
-
 def frame_kind(cob_id: int) -> str | None:
     """The protocol's name of a COB-ID's frame (SYNC, STATUS, ...), None if it has none."""
     try:
@@ -85,15 +79,8 @@ def frame_kind(cob_id: int) -> str | None:
 
 def sender_of(cob_id: int) -> str | None:
     """The node that sends this COB-ID in the emulator (None: not a frame of the protocol)."""
-    try:
-        kind = p.classify(cob_id)
-    except p.RobotBusError:
-        return None
-    if kind.name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
-        return "robot-controller"
-    if kind.name == "SENSORS":
-        return "plant"
-    return node_name(kind.node_id)
+    node_id = sender_node_id(cob_id) if type(cob_id) is int else None
+    return None if node_id is None else node_name(node_id)
 
 
 def node_list(names) -> str:

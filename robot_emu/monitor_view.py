@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from robot_bus import protocol as p
+from robot_bus.frames import bus_of
+from robot_bus.frames import node_name as frame_node_name
 from robot_bus.bustime import (CLASSIC_DATA_LENGTHS, FD_DATA_LENGTHS, BusBudgetError, BusTiming,
                                frame_time_s)
 
@@ -45,10 +47,7 @@ _COMMANDS_KEPT = 16        # COMMAND frames kept to match STATUS(k) with COMMAND
 def node_name(node_id: int | None) -> str:
     if node_id is None:
         return "all"
-    if node_id in p.JOINT_NODE_IDS:
-        return f"joint-{node_id}"
-    return {p.PLANT_NODE_ID: "plant", p.CONTROLLER_NODE_ID: "robot-controller"}.get(
-        node_id, f"node-0x{node_id:02x}")
+    return frame_node_name(node_id)
 
 
 def flag_names(flags: int, table=KERNEL_FLAGS) -> list[str]:
@@ -61,14 +60,6 @@ def flag_names(flags: int, table=KERNEL_FLAGS) -> list[str]:
 
 def _flags_text(flags: int, table=KERNEL_FLAGS) -> str:
     return "|".join(flag_names(flags, table)) or "-"
-
-
-def bus_of(arbitration_id: int) -> str:
-    """The bus a frame belongs to by its COB-ID (SENSORS and MOTOR_TORQUE: plant)."""
-    base, node = arbitration_id & 0x780, arbitration_id & 0x7F
-    if node in p.JOINT_NODE_IDS and base in (p.SENSORS_BASE, p.MOTOR_TORQUE_BASE):
-        return "plant"
-    return "robot"
 
 
 @dataclass

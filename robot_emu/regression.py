@@ -41,6 +41,7 @@ from typing import Iterable, Iterator, Sequence
 
 import can
 
+from robot_bus.frames import CONTROLLER_NAME, PLANT_NAME, node_name
 from robot_bus import protocol as p
 from robot_bus.capture import ATTACHMENT_RUN_CONFIG, META_CAPTURE, CaptureError, CapturedFrame
 from robot_bus.capture.reader import Capture
@@ -50,8 +51,7 @@ from robot_emu.wiring import Built, RunConfig, build_node, open_node_buses, prep
 
 EXIT_IDENTICAL = 0
 EXIT_DIFFERENT = 1
-CONTROLLER = "robot-controller"
-PLANT = "plant"
+CONTROLLER, PLANT = CONTROLLER_NAME, PLANT_NAME
 ROLE_ALIASES = {"controller": CONTROLLER, "rc": CONTROLLER, CONTROLLER: CONTROLLER,
                 PLANT: PLANT}
 DEFAULT_MAX_LISTED = 10
@@ -59,13 +59,6 @@ SETTLE_S = 0.3                   # processes: how long to listen for extra answe
 GIVE_UP_AFTER_TIMEOUTS = 3       # waits in a row that timed out: stop waiting, just compare
 NODE_START_TIMEOUT_S = 60.0      # launched processes: imports and kernel build take a while
 CYCLIC = ("STATUS", "SENSORS", "MOTOR_TORQUE")
-
-
-def node_name(node_id: int) -> str:
-    if node_id in p.JOINT_NODE_IDS:
-        return f"joint-{node_id}"
-    return {p.PLANT_NODE_ID: PLANT, p.CONTROLLER_NODE_ID: CONTROLLER}.get(
-        node_id, f"node 0x{node_id:02x}")
 
 
 # --- command line --------------------------------------------------------------------

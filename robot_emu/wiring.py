@@ -22,6 +22,7 @@ from joint_dsp.kernel import FrictionCompensation
 from joint_dsp.node import JointDspNode, JointNodeConfig
 from plant import FlexibleJointPlant, SensorModel
 from plant.node import PlantNode, PlantNodeConfig
+from robot_bus.frames import NODE_NAMES
 from robot_bus import protocol as p
 from robot_bus.node import subscribed_ids, write_fault_record
 from robot_bus.protocol import RobotBusError
@@ -35,7 +36,6 @@ from robot_emu.config import (MAX_DURATION_S, PERIOD_S, ConfigError, Scenario, d
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
 
-NODE_NAMES = ("robot-controller", "plant") + tuple(f"joint-{a}" for a in p.JOINT_NODE_IDS)
 SENSOR_NOISE = dict(q1_noise_std_rad=2e-6, q2_noise_std_rad=1e-5, tau_noise_std_nm=0.05)
 
 

@@ -209,7 +209,9 @@ def _hostile_run(cfg, sessions, roles):
     assert hostile.sent >= 100, summary
     for node in nodes.values():               # it neither stopped nor froze
         assert node.exit_code == 0 and node.failure is None, summary
-        assert node.counters.cycles == cfg.n_cycles, summary
+        # a forged SYNC for the cycle after the master's last cannot be told from the
+        # master's own: the plant and the joints may run that one cycle more
+        assert cfg.n_cycles <= node.counters.cycles <= cfg.n_cycles + 1, summary
     return _tracking_error(trace_from_nodes(nodes, cfg.period_s)), summary
 
 

@@ -5,7 +5,6 @@ sends, and then with what a hostile one sends: the probes that once killed,
 froze or moved the emulated robot.  The broad random search is
 tests/test_fuzz_nodes.py; this file pins the named cases.
 """
-import math
 
 import numpy as np
 import pytest

@@ -204,8 +204,8 @@ def _object_values(obj):
 @given(data=st.data())
 def test_sdo_round_trips_for_every_object(obj, data):
     value = data.draw(_object_values(obj))
-    for encode, specifiers in ((p.encode_sdo_download, p._SDO_DOWNLOAD),
-                               (p.encode_sdo_upload_response, p._SDO_UPLOAD)):
+    for encode, specifiers in ((p.encode_sdo_download, p.SDO_DOWNLOAD),
+                               (p.encode_sdo_upload_response, p.SDO_UPLOAD)):
         f = p.decode_sdo(encode(obj, value))
         assert (f.command, f.index, f.subindex, f.size) == (specifiers[obj.size], obj.index,
                                                             obj.subindex, obj.size)

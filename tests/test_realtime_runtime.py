@@ -2,7 +2,6 @@
 documented order, every step granted or refused in one note, undone on the way
 out; the launcher's summary of what each node got."""
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path

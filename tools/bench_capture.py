@@ -325,7 +325,6 @@ def bench_udp_recorder(n_frames: int, decode: bool, tmp: Path, rate_per_s: float
     1000): a sender at full speed overflows it, and those losses never reach the
     recorder's socket counter; they show as "lost".
     """
-    import can
     from can.interfaces.udp_multicast.utils import pack_message
     from robot_bus.capture.reader import Capture
     from robot_bus.transport import bus_config, open_bus

@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import argparse
 import re
-import struct
 import sys
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+from enum import IntFlag
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,10 +28,11 @@ if str(ROOT) not in sys.path:
 
 from robot_bus import bustime  # noqa: E402
 from robot_bus import protocol as p  # noqa: E402
+from robot_bus.frames import (KERNEL_FLAGS, LAYOUTS, SDO_DATA, SDO_SPECIFIERS,  # noqa: E402
+                              SERVICE_NODE_IDS, Field, Layout)
 
 DBC_PATH = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
 DOC_PATH = ROOT / "docs" / "protocol.md"
-JOINT_LAW_H = ROOT / "c_kernels" / "joint_law.h"
 
 # --- nodes ---------------------------------------------------------------------------
 CONTROLLER = "CONTROLLER"
@@ -42,233 +42,7 @@ NODE_NAME = {**{n: f"JOINT_{n}" for n in p.JOINT_NODE_IDS},
              p.CONTROLLER_NODE_ID: CONTROLLER, p.PLANT_NODE_ID: PLANT}
 NODE_SUFFIX = {**{n: str(n) for n in p.JOINT_NODE_IDS},
                p.CONTROLLER_NODE_ID: "CONTROLLER", p.PLANT_NODE_ID: "PLANT"}
-SERVICE_NODE_IDS = p.JOINT_NODE_IDS + (p.CONTROLLER_NODE_ID, p.PLANT_NODE_ID)
 NO_NODE = "Vector__XXX"
-
-
-def _kernel_flags() -> tuple[tuple[int, str, str], ...]:
-    """JL_FLAG_* of c_kernels/joint_law.h: (bit value, name, comment)."""
-    text = JOINT_LAW_H.read_text()
-    flags = re.findall(r"#define (JL_FLAG_\w+) (\d+)\s*/\*\s*(.*?)\s*\*/", text, re.S)
-    return tuple((int(v), name, " ".join(c.split())) for name, v, c in flags)
-
-
-KERNEL_FLAGS = _kernel_flags()
-KERNEL_FLAGS_TEXT = ", ".join(f"{v} {name}" for v, name, _ in KERNEL_FLAGS)
-
-
-# --- field layouts -------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class Bit:
-    bit: int
-    name: str
-    doc: str
-
-
-@dataclass(frozen=True)
-class Field:
-    """One little-endian field; a DBC signal unless ``reserved``."""
-
-    name: str
-    code: str                        # struct code: B H I b h i, or 4s for the SDO data
-    doc: str
-    scale: float = 1
-    unit: str = ""
-    choices: type | None = None      # IntEnum of the accepted values (VAL_ table)
-    bits: tuple[Bit, ...] = ()       # one-bit signals instead of one signal of the field
-    reserved: bool = False           # sent as 0, ignored on receive: no DBC signal
-    notes: str = ""                  # the document's "range / saturation" remark
-    multiplexer: bool = False
-    role: str = ""                   # "command" or "measurement": a signed value field
-
-    @property
-    def invalid_raw(self) -> int | None:
-        """The raw value that marks an invalid reading (measurements only)."""
-        return -(1 << 8 * self.size - 1) if self.role == "measurement" else None
-
-    @property
-    def size(self) -> int:
-        return struct.calcsize("<" + self.code)
-
-    @property
-    def signed(self) -> bool:
-        return self.code.islower() and self.code != "4s"
-
-    def raw_limits(self) -> tuple[int, int]:
-        """Every raw value that may be on the wire (a measurement's includes its marker)."""
-        if self.choices is not None:
-            values = [int(e) for e in self.choices]
-            return min(values), max(values)
-        lo, hi = self.value_limits()
-        return (self.invalid_raw, hi) if self.invalid_raw is not None else (lo, hi)
-
-    def value_limits(self) -> tuple[int, int]:
-        """The raw values that are values (symmetric for command and measurement fields)."""
-        bits = 8 * self.size
-        hi = (1 << bits - 1) - 1 if self.signed else (1 << bits) - 1
-        if self.role:
-            return -hi, hi
-        return (-hi - 1, hi) if self.signed else (0, hi)
-
-
-def _notes(code: str, role: str) -> str:
-    bits = 8 * struct.calcsize("<" + code)
-    if role == "command":
-        return (f"a command: encoders round half to even and refuse NaN, inf and values "
-                f"beyond +-(2^{bits - 1} - 1) LSB; decoders refuse raw -2^{bits - 1}")
-    return (f"a measurement: encoders round half to even and saturate at +-(2^{bits - 1} - 1) "
-            f"LSB (never wrap); NaN and inf are sent as raw -2^{bits - 1}, the invalid "
-            f"marker, which decoders give as NaN")
-
-
-def _value(name: str, code: str, scale: float, doc: str, role: str) -> Field:
-    return Field(name, code, doc, scale, "rad" if scale == p.POSITION_LSB_RAD else "N m",
-                 notes=_notes(code, role), role=role)
-
-
-def _position(name: str, doc: str, role: str) -> Field:
-    return _value(name, "i", p.POSITION_LSB_RAD, doc, role)
-
-
-def _bus_torque(name: str, doc: str, role: str) -> Field:
-    return _value(name, "h", p.BUS_TORQUE_LSB_NM, doc, role)
-
-
-def _plant_torque(name: str, doc: str, role: str) -> Field:
-    return _value(name, "i", p.PLANT_TORQUE_LSB_NM, doc, role)
-
-
-CYCLE16 = Field("cycle16", "H", "low 16 bits of the SYNC cycle k",
-                notes="wraps modulo 65536; receivers use cycle_delta / unwrap_cycle16; "
-                      "encoders refuse a cycle k outside 0..2^32-1")
-KERNEL_FLAGS_FIELD = Field("flags", "B", f"joint_law.h flags of this cycle ({KERNEL_FLAGS_TEXT})",
-                           notes="passed through as the kernel set them; encoders refuse "
-                                 "values outside 0..255")
-ENUM_NOTES = "encoders and decoders refuse other values"
-
-
-def _command_fields() -> tuple[Field, ...]:
-    fields = [
-        CYCLE16,
-        Field("mode", "B", "command mode", choices=p.CommandMode, notes=ENUM_NOTES),
-        Field("enable_mask", "B", "bit a-1: axis a enabled (brake released, law active)",
-              bits=tuple(Bit(a - 1, f"enable_{a}", f"axis {a} enabled")
-                         for a in p.JOINT_NODE_IDS),
-              notes=f"bit {p.N_AXES} must be 0 (encoders and decoders refuse it)"),
-    ]
-    for a in p.JOINT_NODE_IDS:
-        fields.append(_position(f"q2d_{a}", f"axis {a}: desired link position q2d", "command"))
-        fields.append(_bus_torque(f"gravity_{a}", f"axis {a}: gravity feed-forward g(q2d)",
-                                  "command"))
-    fields.append(Field("reserved", "H", "reserved", reserved=True, notes="sent as 0, ignored"))
-    return tuple(fields)
-
-
-SDO_SPECIFIERS = (
-    (p._SDO_DOWNLOAD[4], "DOWNLOAD_4", "download request, 4 data bytes"),
-    (p._SDO_DOWNLOAD[2], "DOWNLOAD_2", "download request, 2 data bytes"),
-    (p._SDO_DOWNLOAD[1], "DOWNLOAD_1", "download request, 1 data byte"),
-    (p.SDO_UPLOAD_REQUEST, "UPLOAD_REQUEST", "upload request (no data)"),
-    (p._SDO_UPLOAD[4], "UPLOAD_4", "upload response, 4 data bytes"),
-    (p._SDO_UPLOAD[2], "UPLOAD_2", "upload response, 2 data bytes"),
-    (p._SDO_UPLOAD[1], "UPLOAD_1", "upload response, 1 data byte"),
-    (p.SDO_DOWNLOAD_RESPONSE, "DOWNLOAD_RESPONSE", "download confirmed (no data)"),
-    (p.SDO_ABORT, "ABORT", "abort transfer: data = abort code"),
-)
-# data signals of the SDO frame, multiplexed on the command specifier
-SDO_DATA = (
-    (p._SDO_DOWNLOAD[4], Field("download_u32", "I", "download data, 4 bytes")),
-    (p._SDO_DOWNLOAD[2], Field("download_u16", "H", "download data, 2 bytes")),
-    (p._SDO_DOWNLOAD[1], Field("download_u8", "B", "download data, 1 byte")),
-    (p._SDO_UPLOAD[4], Field("upload_u32", "I", "upload data, 4 bytes")),
-    (p._SDO_UPLOAD[2], Field("upload_u16", "H", "upload data, 2 bytes")),
-    (p._SDO_UPLOAD[1], Field("upload_u8", "B", "upload data, 1 byte")),
-    (p.SDO_ABORT, Field("abort_code", "I", "SDO abort code", choices=p.SdoAbort)),
-)
-SDO_FIELDS = (
-    Field("command", "B", "command specifier (CiA 301 expedited transfer)", multiplexer=True,
-          notes="decoders refuse other specifiers"),
-    Field("index", "H", "object index"),
-    Field("subindex", "B", "object subindex"),
-    Field("data", "4s", "value, little-endian, zero-padded (float32 objects: IEEE 754 "
-          "bits); abort code for ABORT",
-          notes="decoded by the object's type; encoders refuse values the type cannot hold "
-                "(float32: NaN, inf, beyond +-3.4e38; integers: non-integers, beyond the type)"),
-)
-
-
-@dataclass(frozen=True)
-class Layout:
-    kind: str                 # protocol.classify(...).name
-    length: int
-    fields: tuple[Field, ...]
-    struct_format: str        # the codec's struct format the fields must equal
-
-
-LAYOUTS = {
-    "NMT": Layout("NMT", p.NMT_LENGTH, (
-        Field("command", "B", "NMT command", choices=p.NmtCommand, notes=ENUM_NOTES),
-        Field("node_id", "B", "addressed node, 0: every node",
-              notes=f"encoders refuse values above {p.NODE_ID_MAX}"),
-    ), p._NMT.format),
-    "SYNC": Layout("SYNC", p.SYNC_LENGTH, (
-        Field("cycle", "I", "cycle counter k", notes="encoders refuse values outside 0..2^32-1"),
-    ), p._SYNC.format),
-    "EMCY": Layout("EMCY", p.EMCY_LENGTH, (
-        Field("error_code", "H", "EMCY error code", choices=p.EmcyCode, notes=ENUM_NOTES),
-        Field("error_register", "B", "CiA 301 object 0x1001: bit 0 generic, bit 4 communication",
-              notes="set by the encoder from the code"),
-        Field("node_state", "B", "the sender's state (joints: JointState)",
-              notes="encoders refuse values outside 0..255"),
-        CYCLE16,
-        Field("detail", "H", "code-specific detail (node id, COB-ID, axis, condition)",
-              notes="encoders refuse values outside 0..65535"),
-    ), p._EMCY.format),
-    "STATUS": Layout("STATUS", p.STATUS_LENGTH, (
-        CYCLE16,
-        Field("state", "B", "joint state", choices=p.JointState, notes=ENUM_NOTES),
-        KERNEL_FLAGS_FIELD,
-        _position("q2", "measured link position the law used", "measurement"),
-        _bus_torque("tau", "measured joint torque", "measurement"),
-        _bus_torque("tau_m", "motor torque command, as reported", "measurement"),
-    ), p._STATUS.format),
-    "COMMAND": Layout("COMMAND", p.COMMAND_LENGTH, _command_fields(), p._COMMAND.format),
-    "SENSORS": Layout("SENSORS", p.SENSORS_LENGTH, (
-        CYCLE16,
-        Field("status", "B", "sensor status",
-              bits=(Bit(0, "brake_engaged", "the axis brake is engaged"),
-                    Bit(1, "torque_held", "the last cycle integrated a held (late or missing) "
-                                          "motor torque")),
-              notes="bits 2..7 must be 0 (encoders and decoders refuse them)"),
-        Field("reserved", "B", "reserved", reserved=True, notes="sent as 0, ignored"),
-        _position("q1", "motor position seen at the link", "measurement"),
-        _position("q2", "link position", "measurement"),
-        _plant_torque("tau", "joint torque sensor", "measurement"),
-    ), p._SENSORS.format),
-    "MOTOR_TORQUE": Layout("MOTOR_TORQUE", p.MOTOR_TORQUE_LENGTH, (
-        CYCLE16,
-        KERNEL_FLAGS_FIELD,
-        Field("control", "B", "control bits",
-              bits=(Bit(0, "brake", "engage the axis brake; the plant ignores tau_m"),),
-              notes="bits 1..7 must be 0 (encoders and decoders refuse them)"),
-        _plant_torque("tau_m", "motor torque", "command"),
-    ), p._MOTOR.format),
-    "SDO_REQUEST": Layout("SDO_REQUEST", p.SDO_LENGTH, SDO_FIELDS, p._SDO.format),
-    "SDO_RESPONSE": Layout("SDO_RESPONSE", p.SDO_LENGTH, SDO_FIELDS, p._SDO.format),
-    "HEARTBEAT": Layout("HEARTBEAT", 1, (
-        Field("state", "B", "NMT state (CiA 301)", choices=p.NmtState, notes=ENUM_NOTES),
-    ), "<B"),
-}
-
-
-def _check_layouts() -> None:
-    for layout in LAYOUTS.values():
-        fmt = "<" + "".join(f.code for f in layout.fields)
-        if fmt != layout.struct_format or struct.calcsize(fmt) != layout.length:
-            raise SystemExit(f"make_dbc: the {layout.kind} layout here ({fmt}) no longer "
-                             f"matches the codec ({layout.struct_format}, {layout.length} "
-                             f"bytes): update tools/make_dbc.py")
 
 
 # --- messages ------------------------------------------------------------------------
@@ -286,7 +60,7 @@ class Message:
 
     @property
     def fd(self) -> bool:
-        return p.classify(self.frame_id).fd
+        return self.layout.fd
 
 
 def messages() -> list[Message]:
@@ -323,10 +97,6 @@ def messages() -> list[Message]:
                            joint, (PLANT,), f"motor torque of axis {n} for cycle k (plant bus)",
                            1, n))
     out.sort(key=lambda m: m.frame_id)
-    for m in out:   # every message must be what the codec says it is
-        kind = p.classify(m.frame_id)
-        assert (kind.name, kind.length, kind.node_id) == (m.layout.kind, m.layout.length,
-                                                          m.node_id), m
     return out
 
 
@@ -410,7 +180,6 @@ def _q(text: str) -> str:
 
 
 def render_dbc() -> str:
-    _check_layouts()
     msgs = messages()
     lines = [
         f'VERSION "robot_bus {p.PROTOCOL_VERSION}"',
@@ -640,7 +409,6 @@ def _doc_budgets() -> list[str]:
 
 
 def doc_sections() -> dict[str, list[str]]:
-    _check_layouts()
     return {"cob-ids": _doc_cob_ids(), "layouts": _doc_layouts(), "enums": _doc_enums(),
             "emcy": _doc_emcy(), "sdo": _doc_sdo(), "budgets": _doc_budgets()}
 

@@ -49,10 +49,10 @@ or error frames all count as undecodable.
 from __future__ import annotations
 
 import math
-import struct
 from typing import Mapping
 
 from .. import protocol as p
+from ..frames import LAYOUTS
 from ..bustime import BusBudgetError, BusTiming, frame_time_s
 from . import ros2
 from .frames import FD_LENGTHS, CaptureError, CapturedFrame
@@ -115,11 +115,11 @@ def _id_table() -> dict[int, tuple]:
 
 
 _IDS = _id_table()
-_SYNC = struct.Struct("<I")
-_COMMAND = struct.Struct("<HBB" + "ih" * N + "H")
-_STATUS = struct.Struct("<HBBihh")
-_SENSORS = struct.Struct("<HBBiii")
-_MOTOR = struct.Struct("<HBBi")
+_SYNC = LAYOUTS["SYNC"].struct
+_COMMAND = LAYOUTS["COMMAND"].struct
+_STATUS = LAYOUTS["STATUS"].struct
+_SENSORS = LAYOUTS["SENSORS"].struct
+_MOTOR = LAYOUTS["MOTOR_TORQUE"].struct
 _MODES = {m.value: m.name for m in p.CommandMode}
 QPOS = p.POSITION_LSB_RAD
 QTAU = p.PLANT_TORQUE_LSB_NM

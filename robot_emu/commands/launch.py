@@ -14,7 +14,6 @@ import signal
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from robot_bus.bustime import BusTiming, check_budget, robot_bus_budget
 from robot_bus.transport import bus_config

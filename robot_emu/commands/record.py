@@ -13,7 +13,6 @@ import json
 import sys
 from pathlib import Path
 
-from robot_bus.capture import CaptureError
 from robot_bus.capture.recorder import (Recorder, capture_attachments, capture_metadata,
                                         directory_attachments, open_sources)
 from robot_bus.capture.writer import (DEFAULT_CHUNK_SIZE_BYTES, DEFAULT_FLUSH_INTERVAL_S,
