@@ -71,11 +71,6 @@ class _ImpliesCheck(argparse.Action):
         namespace.check = True
 
 
-# ArgumentDefaultsHelpFormatter (the replay command's) appends "(default: None)" unless the
-# help mentions %(default); this mentions it as an empty string where the help says it better
-_NO_DEFAULT = "%(default).0s"
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The regression-check flags of `robot-emu replay` (bus flags come from the caller)."""
     g = parser.add_argument_group(
@@ -91,25 +86,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--as", dest="as_roles", metavar="ROLES", action=_ImpliesCheck,
                    help="recorded roles to play (implies --check): 'robot-controller' (live "
                         "joints and plant answer; the default) or 'robot-controller,plant' "
-                        "(the recorded SENSORS too; live joints only, see --joint)" + _NO_DEFAULT)
+                        "(the recorded SENSORS too; live joints only, see --joint)")
     g.add_argument("--joint", type=int, metavar="N", action=_ImpliesCheck,
                    help="one live joint DSP N (1..7) fed with the recorded COMMAND, SDO, NMT "
                         "and SENSORS of axis N; its MOTOR_TORQUE, STATUS and SDO responses are "
-                        "compared (implies --check and --as robot-controller,plant)" + _NO_DEFAULT)
+                        "compared (implies --check and --as robot-controller,plant)")
     g.add_argument("--run-config", dest="check_run_config", metavar="RUN.json",
                    help="run configuration of the live nodes (default: the capture's "
                         "run_config.json attachment; needed for a capture converted from a "
-                        "candump log, which has none)" + _NO_DEFAULT)
+                        "candump log, which has none)")
     g.add_argument("--no-launch", action="store_true",
                    help="with --interface udp_multicast|socketcan: start no live nodes; "
                         "yours (or hardware) answer on the bus, freshly booted")
     g.add_argument("--answer-timeout-s", type=float, metavar="S",
                    help="how long to wait for the live answers of one step before they count "
-                        "as missing (default: the run configuration's timeout_s + 1 s)" + _NO_DEFAULT)
+                        "as missing (default: the run configuration's timeout_s + 1 s)")
     g.add_argument("--max-differences", type=int, default=DEFAULT_MAX_LISTED, metavar="N",
                    help="differences listed in detail (all are counted)")
     g.add_argument("--report-json", metavar="PATH",
-                   help="write the check's report as JSON to PATH" + _NO_DEFAULT)
+                   help="write the check's report as JSON to PATH")
 
 
 def parse_roles(as_roles: str | None, joint: int | None) -> tuple[frozenset, list[int]]:

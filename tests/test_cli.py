@@ -152,3 +152,15 @@ def test_default_gains_keep_the_coupled_arm_well_behaved(model):
     err = np.abs(trace["q2d_rad"] - trace["q2_rad"])
     assert np.max(err[-200:]) < 1e-4                  # every axis settled on its target
     assert np.max(err[200:]) < 0.006                  # no axis ran away meanwhile (step 5 mrad)
+
+
+@pytest.mark.parametrize("command", ["simulate", "gains", "launch", "node", "monitor", "record",
+                                     "replay", "convert", "capture"])
+def test_help_shows_each_default_once(command, capsys):
+    import re
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: None)" not in text and "(default: False)" not in text
+    # an option whose help already states its default gets no second one
+    assert not re.search(r"default[^()]*\)\s*\(default: ", text), text

@@ -31,6 +31,7 @@ from robot_bus.capture.decoded import (BUS_STATS_TOPIC, DEFAULT_PERIOD_S, JOINT_
                                        SET_POINTS_TOPIC, CycleDecoder)
 from robot_bus.capture.frames import FD_LENGTHS
 from robot_bus.capture.reader import Capture
+from robot_emu.commands import HelpFormatter
 from robot_emu.config import ConfigError, axes_argument
 
 NOT_CLEAN = "unknown: recording did not end cleanly"
@@ -54,7 +55,7 @@ def add_parser(subparsers) -> None:
                     "of the frames, robot_bus.bustime, over the duration), the recorder's "
                     "interface drops and rejected frames, the configuration it carries, "
                     "topics with message counts, attachments.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     i.add_argument("capture", metavar="IN.mcap", help="capture file, or a rotated set's base name")
     i.add_argument("--json", action="store_true", help="machine-readable JSON on stdout")
     i.add_argument("--bitrate", type=int, default=BusTiming.nominal_bitrate_bps,
@@ -68,7 +69,7 @@ def add_parser(subparsers) -> None:
                     "tracking error q2d - q2 (mrad), the joint torque tau and the motor "
                     "torque command tau_m (N m), from the capture's decoded topics, or "
                     "decoded from its raw frames when it has none.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     pl.add_argument("capture", metavar="IN.mcap", help="capture file, or a rotated set's base name")
     pl.add_argument("-o", "--out", metavar="OUT.png",
                     help="PNG to write (default: next to the input, IN.png)")

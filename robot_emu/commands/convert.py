@@ -16,6 +16,8 @@ microsecond, so a candump log converts to MCAP with exact times.
 from __future__ import annotations
 
 import argparse
+
+from robot_emu.commands import HelpFormatter
 import json
 import math
 import os
@@ -660,7 +662,7 @@ def add_parser(subparsers) -> None:
                     "counts, about everything OUT cannot hold that IN had (see --formats). "
                     "Example: robot-emu convert candump.log run.mcap --remap robot_bus=vcan0 "
                     "--run-config logs/run_config.json",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("source", metavar="IN", nargs="?",
                    help="input file (.mcap: also the base name of a rotated set)")
     p.add_argument("target", metavar="OUT", nargs="?", help="output file")

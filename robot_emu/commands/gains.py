@@ -16,6 +16,7 @@ from joint_dsp.errors import GainValidationError
 from joint_dsp.gains import (design_pd, design_robust_state_feedback, design_state_feedback,
                              pole_table, validate_gains)
 from robot_controller.central import joint_plant_linear
+from robot_emu.commands import HelpFormatter
 from robot_emu.config import PERIOD_S, ConfigError, GainsFile, floats_argument, load_model
 
 DESIGNS = ("robust", "robust-passive", "placement", "passive", "pd")
@@ -43,7 +44,7 @@ def add_parser(subparsers) -> None:
                     "closed-loop bandwidth (-3 dB of the sampled q2/q2d loop), print the "
                     "closed-loop poles over the axis's inertia range m_ii(q) and the margins of "
                     "conditions (24), (27), (36) of Albu-Schaeffer & Hirzinger 2001.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     which = p.add_mutually_exclusive_group()
     which.add_argument("--axis", type=int, default=2, help="axis number 1..7")
     which.add_argument("--all", action="store_true", help="every axis")

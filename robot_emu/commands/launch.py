@@ -17,6 +17,7 @@ from pathlib import Path
 
 from robot_bus.bustime import BusTiming, check_budget, robot_bus_budget
 from robot_bus.transport import bus_config
+from robot_emu.commands import HelpFormatter
 from robot_emu.config import (ConfigError, check_duration, default_scenario, parse_scenario,
                               read_text, read_yaml)
 from robot_emu.wiring import NODE_NAMES, RunConfig, scenario_to_doc
@@ -117,7 +118,7 @@ def add_parser(subparsers) -> None:
         description="Start the seven joint DSPs, the plant and the robot controller as "
                     "processes on a CAN bus, run a trajectory (default: every axis makes a "
                     "quintic move, then holds; 3 s) and report.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     add_run_arguments(p)
     p.add_argument("--only", metavar="NODES",
                    help=f"start only these nodes (comma list of {', '.join(NODE_NAMES)}, 'joints')")

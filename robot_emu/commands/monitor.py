@@ -20,6 +20,7 @@ import can
 
 from robot_bus.bustime import BusTiming
 from robot_bus.transport import TransportError, bus_config, open_bus
+from robot_emu.commands import HelpFormatter
 from robot_emu.commands.launch import add_bus_arguments
 from robot_emu.config import ConfigError
 from robot_emu.monitor_view import BusMonitor, bus_of, render
@@ -49,7 +50,7 @@ def add_parser(subparsers) -> None:
                     "per COB-ID, bus load (frames seen per second x their worst-case bus "
                     "time), heartbeat states, the last EMCYs and the frames that did not "
                     "decode. Never sends a frame.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     g = p.add_argument_group("bus (as for launch)")
     add_bus_arguments(g)
     g.add_argument("--plant", action="store_true",

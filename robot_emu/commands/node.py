@@ -12,6 +12,7 @@ import os
 import signal
 import sys
 
+from robot_emu.commands import HelpFormatter
 from robot_emu.commands.launch import add_run_arguments, run_config_from_args
 from robot_emu.config import read_text
 from robot_bus.transport import BusConfig
@@ -24,7 +25,7 @@ def add_parser(subparsers) -> None:
         "node", help="run one node (joint-N, plant, robot-controller) on the bus",
         description="Run one node of the emulated robot in this process. The launcher runs "
                     "nine of these; run one yourself to put it next to your own nodes.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("name", choices=NODE_NAMES, metavar="NAME",
                    help=f"one of {', '.join(NODE_NAMES)}")
     p.add_argument("--run-config", metavar="FILE.json",

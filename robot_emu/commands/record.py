@@ -18,6 +18,7 @@ from robot_bus.capture.recorder import (Recorder, capture_attachments, capture_m
 from robot_bus.capture.writer import (DEFAULT_CHUNK_SIZE_BYTES, DEFAULT_FLUSH_INTERVAL_S,
                                       COMPRESSIONS, CaptureWriter)
 from robot_bus.transport import bus_config
+from robot_emu.commands import HelpFormatter
 from robot_emu.commands.launch import add_bus_arguments
 from robot_emu.config import ConfigError
 from robot_emu.wiring import RunConfig
@@ -33,7 +34,7 @@ def add_parser(subparsers) -> None:
                     "(/vcan0/from_can_bus_fd ...), decoded joint states, set-points and bus "
                     "statistics, and the emulator's configuration. Ctrl-C or SIGTERM ends "
                     "it cleanly.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("out", metavar="OUT.mcap", help="capture file to write")
     g = p.add_argument_group("bus")
     add_bus_arguments(g)

@@ -15,6 +15,7 @@ from robot_bus.capture import CaptureError
 from robot_bus.capture import replay as rp
 from robot_bus.realtime import realtime_setup
 from robot_bus.transport import TransportError, bus_config
+from robot_emu.commands import HelpFormatter
 from robot_emu.commands.launch import add_bus_arguments
 
 EXIT_SEND_FAILED = 1
@@ -36,7 +37,7 @@ def add_parser(subparsers) -> None:
         epilog="examples: robot-emu replay run.mcap --speed 2 --loop 3; "
                "robot-emu replay run.mcap --nodes robot-controller --start-s 1 --end-s 2; "
                "robot-emu replay candump.mcap --remap robot_bus=can0 --ids 0x080,0x181-0x187",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("capture", metavar="IN.mcap",
                    help="the capture (a file, or the base name of a rotated set)")
     s = p.add_argument_group("which frames")

@@ -16,6 +16,7 @@ from joint_dsp.gains import design_pd, design_state_feedback
 from plant import FlexibleJointPlant, SensorModel
 from robot_controller import Move
 from robot_controller.central import joint_plant_linear
+from robot_emu.commands import HelpFormatter
 from robot_emu.closed_loop import ClosedLoop, format_summary, summarize
 from robot_emu.config import (DERIVATIVE_FILTER_S, PERIOD_S, ConfigError, axes_argument,
                               check_duration, check_seed, default_scenario, floats_argument,
@@ -30,7 +31,7 @@ def add_parser(subparsers) -> None:
         description="Run the emulated robot in one process: plant sensors -> 7 joint kernels "
                     "(C, eq. 6) -> plant, every 1 ms. Without options: every axis makes a "
                     "quintic point-to-point move, then holds (3 s).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("--config", metavar="SCENARIO.yaml",
                    help="scenario file (initial_q2_deg, moves, duration_s, variant, friction, ...); "
                         "flags below override it")
