@@ -49,7 +49,7 @@ from typing import Sequence
 from .frames import *  # noqa: F401,F403 - the wire's facts, where users of the codec find them
 from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16_MODULO, CYCLE_MAX, EMCY_LENGTH,
                     FLOAT32_MAX, FRAMES, INT16, INT32, INVALID_INT16, INVALID_INT32,
-                    JOINT_NODE_IDS, LAYOUTS, MOTOR_TORQUE_LENGTH, NMT_LENGTH, NODE_ID_MAX,
+                    LAYOUTS, MOTOR_TORQUE_LENGTH, NMT_LENGTH, NODE_ID_MAX,
                     N_AXES, PLANT_TORQUE_LSB_NM, POSITION_LSB_RAD, SDO_ABORT, SDO_DOWNLOAD,
                     SDO_DOWNLOAD_RESPONSE, SDO_LENGTH, SDO_UPLOAD, SDO_UPLOAD_REQUEST,
                     SENSORS_LENGTH, STATUS_LENGTH, SYNC_LENGTH, VALID_INT16, VALID_INT32,
@@ -389,11 +389,6 @@ def _enum(enum_cls, name: str, field: str, raw: int):
 for _cls in (JointState, CommandMode, MotorControl, SensorStatus, NmtCommand, NmtState,
              EmcyCode, SdoAbort):
     _MEMBERS[_cls] = _members_of(_cls)
-
-
-def _check_axis_node(name: str, node_id: int) -> None:
-    if node_id not in JOINT_NODE_IDS:
-        raise FrameValueError(f"{name}: node id {node_id} is not a joint (1..{N_AXES})")
 
 
 # --- SYNC ---------------------------------------------------------------------------

@@ -13,8 +13,7 @@ Interfaces:
   wakes for its own frames.  The production target.
 - ``udp_multicast``: python-can's cross-process bus for hosts without
   SocketCAN.  Always host-local: ``hop_limit=0`` (TTL 0), so frames reach every
-  process on this host and never a network; only ``allow_lan=True`` changes that
-  and nothing in this project asks for it.  Each bus gets its own UDP port,
+  process on this host and never a network.  Each bus gets its own UDP port,
   because a Linux socket bound to a port receives every group joined on it.
   A node's socket carries a BPF filter on the CAN ID (``udp_datagram``), so
   like on socketcan it wakes only for its own frames.
@@ -30,7 +29,7 @@ import errno
 import select
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from collections import Counter
 from typing import Iterable, Mapping, Sequence
@@ -88,7 +87,6 @@ class BusConfig:
     plant: BusEndpoint
     fd: bool = True
     reason: str = ""          # why this configuration was chosen (printed by the launcher)
-    allow_lan: bool = False   # udp_multicast beyond this host; never set by this project
 
     def endpoint(self, role: str) -> BusEndpoint:
         if role not in ROLES:
@@ -180,7 +178,7 @@ def bus_config(interface: str | None = None, robot_channel: str | None = None,
 
 
 def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] | None = None,
-             allow_lan: bool = False, receive_own_messages: bool = False) -> can.BusABC:
+             receive_own_messages: bool = False) -> can.BusABC:
     """``can.Bus`` for one endpoint.
 
     ``filters``: the standard COB-IDs this node wants (exact match; kernel
@@ -192,7 +190,7 @@ def open_bus(endpoint: BusEndpoint, *, fd: bool = True, filters: Iterable[int] |
         can_filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in sorted(set(filters))]
     kwargs: dict = {"fd": fd, "can_filters": can_filters}
     if endpoint.interface == "udp_multicast":
-        kwargs["hop_limit"] = 1 if allow_lan else 0
+        kwargs["hop_limit"] = 0            # host-local: nothing leaves this machine
         kwargs["port"] = endpoint.port or UDP_DEFAULT_PORTS["robot"]
     elif endpoint.interface == "virtual":
         kwargs["receive_own_messages"] = receive_own_messages
@@ -282,12 +280,6 @@ def enlarge_receive_buffer(bus, size_bytes: int = UDP_RECEIVE_BUFFER_BYTES) -> i
             continue
     # the kernel reports twice what it grants (the doubling covers its bookkeeping)
     return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) // 2
-
-
-def with_ports(config: BusConfig, robot_port: int) -> BusConfig:
-    """The same config on other UDP ports (tests run side by side without sharing a bus)."""
-    return replace(config, robot=replace(config.robot, port=robot_port),
-                   plant=replace(config.plant, port=robot_port + 1))
 
 
 # --- checks before a run: is the bus ours, and can it carry CAN FD? ------------------

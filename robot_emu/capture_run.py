@@ -40,11 +40,8 @@ def setup_attachments(config: RunConfig) -> list[Attachment]:
 
 
 def decoder_for_sources(sources):
-    """The decoded channels' producer (robot_bus.capture.decoded), if it exists yet."""
-    try:
-        from robot_bus.capture.decoded import CycleDecoder
-    except ImportError:
-        return None
+    """The decoded channels' producer (robot_bus.capture.decoded)."""
+    from robot_bus.capture.decoded import CycleDecoder
     return CycleDecoder({s.name: s.role for s in sources})
 
 

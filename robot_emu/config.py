@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import yaml
@@ -394,6 +394,3 @@ def floats_argument(text: str, name: str, count: int | None = None) -> list[floa
         raise ConfigError(f"{name} {text!r}: values must be finite")
     return values * count if count is not None and len(values) == 1 else values
 
-
-def sequence_to_text(values: Sequence[float], fmt: str = "{:.4g}") -> str:
-    return ", ".join(fmt.format(v) for v in values)

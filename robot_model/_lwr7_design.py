@@ -1,6 +1,6 @@
 """Design of the shipped 7-axis arm ``data/lwr7.urdf`` (run to regenerate it).
 
-    /tmp/venv/bin/python -m robot_model._lwr7_design      # rewrites data/lwr7.urdf
+    python -m robot_model._lwr7_design      # rewrites data/lwr7.urdf
 
 Kinematics follow the DLR/KUKA LWR: axis 1 vertical (z), 2 pitch (y),
 3 roll along the arm (z), 4 pitch, 5 roll, 6 pitch, 7 roll; q = 0 is the arm

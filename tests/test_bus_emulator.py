@@ -238,8 +238,8 @@ def robot_emu(*args, timeout=300, **kw):
                           text=True, timeout=timeout, **kw)
 
 
-def test_classic_can_at_1_mbit_is_refused_with_the_bus_time_it_needs():
-    r = robot_emu("launch", "--classic-can", "--interface", "virtual")
+def test_a_bit_rate_too_slow_for_the_cycle_is_refused_with_the_bus_time_it_needs():
+    r = robot_emu("launch", "--data-bitrate", "1000000", "--interface", "virtual")
     assert r.returncode == 2
     assert r.stderr.startswith("error: ") and "µs" in r.stderr and "%" in r.stderr, r.stderr
 

@@ -15,7 +15,6 @@ them, else decoded from the raw frames on the fly with the same decoder.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from collections import Counter

@@ -15,7 +15,6 @@ microsecond, so a candump log converts to MCAP with exact times.
 """
 from __future__ import annotations
 
-import argparse
 
 from robot_emu.commands import HelpFormatter
 import json
@@ -376,11 +375,8 @@ def load_run_config(path: str) -> str:
 
 
 def _cycle_decoder(roles: dict[str, str]):
-    """The decoded channels' producer (robot_bus.capture.decoded), if this tree has it."""
-    try:
-        from robot_bus.capture.decoded import ROLES, CycleDecoder
-    except ImportError:
-        return None
+    """The decoded channels' producer (robot_bus.capture.decoded)."""
+    from robot_bus.capture.decoded import ROLES, CycleDecoder
     return CycleDecoder({n: r for n, r in roles.items() if r in ROLES})
 
 

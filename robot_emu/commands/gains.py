@@ -7,7 +7,6 @@ gains, the closed-loop poles over the inertia range and the margins of (24),
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path

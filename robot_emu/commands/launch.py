@@ -40,8 +40,6 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Flags shared by `launch` and `node`: bus, pacing, scenario."""
     g = p.add_argument_group("bus")
     add_bus_arguments(g)
-    g.add_argument("--classic-can", action="store_true",
-                   help="classic CAN at 1 Mbit/s instead of CAN FD (checked against the bus budget)")
     g.add_argument("--data-bitrate", type=int, default=5_000_000,
                    help="CAN FD data-phase bit rate, bit/s (bus budget)")
     g.add_argument("--bitrate", type=int, default=1_000_000,
@@ -93,15 +91,9 @@ def run_config_from_args(args) -> RunConfig:
         scenario.moves = []
     if args.variant:
         scenario.variant = args.variant
-    bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port,
-                     fd=not args.classic_can)
-    timing = (BusTiming(nominal_bitrate_bps=args.bitrate, data_bitrate_bps=args.bitrate, fd=False,
-                        brs=False) if args.classic_can else
-              BusTiming(nominal_bitrate_bps=args.bitrate, data_bitrate_bps=args.data_bitrate))
-    check_budget(robot_bus_budget(timing, 1e-3))
-    if args.classic_can:
-        raise ConfigError("the cyclic frames are CAN FD frames (12-48 bytes); a classic-CAN "
-                          "layout is not implemented")
+    bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
+    check_budget(robot_bus_budget(BusTiming(nominal_bitrate_bps=args.bitrate,
+                                            data_bitrate_bps=args.data_bitrate), 1e-3))
     pacing = args.pacing or ("realtime" if bus.robot.interface == "socketcan" else "lockstep")
     timeout_s = (args.timeout_ms / 1e3 if args.timeout_ms else
                  (0.02 if pacing == "realtime" else 1.0))

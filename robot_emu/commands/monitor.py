@@ -9,7 +9,6 @@ one decoded line per frame instead, ``--json`` the final statistics.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import select
 import signal

@@ -6,7 +6,6 @@ With --json it writes JSON lines on stdout (progress, one final report).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import signal

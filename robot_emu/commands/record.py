@@ -8,7 +8,6 @@ its open chunk: --chunk-size-kib of messages or --flush-interval-s of time.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path

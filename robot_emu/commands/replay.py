@@ -8,7 +8,6 @@ regression test of live nodes against the recorded answers.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 
 from robot_bus.capture import CaptureError
@@ -86,12 +85,8 @@ def add_parser(subparsers) -> None:
     o.add_argument("--dry-run", action="store_true",
                    help="show what would be sent where, and the schedule's length; send nothing")
     o.add_argument("--quiet", action="store_true", help="no progress line once a second")
-    try:
-        from robot_emu import regression
-    except ImportError:     # the regression mode lands separately
-        regression = None
-    if regression is not None:
-        regression.add_arguments(p)
+    from robot_emu import regression
+    regression.add_arguments(p)
     p.set_defaults(run=run)
 
 

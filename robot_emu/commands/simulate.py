@@ -5,7 +5,6 @@ signal, every cycle), a PNG plot and prints a per-axis summary.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
