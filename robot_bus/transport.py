@@ -263,13 +263,17 @@ def enlarge_receive_buffer(bus, size_bytes: int = UDP_RECEIVE_BUFFER_BYTES) -> i
     The default ~200 kB socket buffer (~250 datagrams) overflows when a node or a
     recorder is busy for ~10 ms (a gain validation, a loaded host) and frames are
     lost.  8 MB holds seconds of traffic.  Without CAP_NET_ADMIN (SO_RCVBUFFORCE) the kernel caps the size at
-    net.core.rmem_max, silently: the caller compares what it got.  python-can
-    keeps the socket private, hence the attribute walk.
+    net.core.rmem_max, silently: the caller compares what it got.
     """
     import socket
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None) or getattr(bus, "socket", None)
+
+    from .compat import CompatError, udp_multicast_socket
+    sock = getattr(bus, "socket", None)             # socketcan: public
     if not isinstance(sock, socket.socket):
-        return None
+        try:
+            sock = udp_multicast_socket(bus)
+        except CompatError:
+            return None
     for option in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
         if option is None:
             continue

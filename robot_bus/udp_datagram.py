@@ -26,9 +26,8 @@ what it unpacks only when it is a plain data frame python-can would accept;
 anything else goes through python-can's own ``unpack_message(check=True)``,
 which stays the judge of what is undecodable.
 
-This reaches into python-can's private parts (``bus._multicast._socket`` and
-``_send_destination``) here only, for the versions in
-``SUPPORTED_PYTHON_CAN``; when it cannot (another version, another packing, a
+It uses python-can's private parts (the bus's socket and send destination)
+through ``robot_bus.compat``, for the versions named there; when it cannot (another version, another packing, a
 kernel without socket filters) ``FilterUnavailable`` says why in one line and
 the node runs through python-can as before.
 """
@@ -44,7 +43,8 @@ from typing import Iterable
 
 import can
 
-SUPPORTED_PYTHON_CAN = ((4, 3), (5, 0))        # [lower, upper)
+from . import compat
+
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 UDP_HEADER_BYTES = 8          # a UDP socket's filter sees the UDP header at offset 0
 MAX_FILTER_IDS = 200          # jump offsets of classic BPF are 8 bits
@@ -78,11 +78,6 @@ class DatagramLayout:
     id_offset: int
 
 
-def _python_can_version() -> tuple[int, int]:
-    major, minor = (int(x) for x in can.__version__.split(".")[:2])
-    return major, minor
-
-
 def datagram_layout() -> DatagramLayout:
     """The layout, derived from python-can's own packer and checked on probes (once
     per process: every node socket asks).
@@ -90,8 +85,8 @@ def datagram_layout() -> DatagramLayout:
     Raises FilterUnavailable when the packer does not put a fixed prefix before a
     plain msgpack unsigned integer ID.
     """
-    lo, hi = SUPPORTED_PYTHON_CAN
-    if not lo <= _python_can_version() < hi:
+    if not compat.supported("python-can"):
+        lo, hi = compat.SUPPORTED["python-can"]
         raise FilterUnavailable(f"python-can {can.__version__} is outside the versions whose "
                                 f"udp_multicast datagram is known ({lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]})")
     return _derived_layout()
@@ -184,11 +179,10 @@ def build_program(can_ids: Iterable[int], layout: DatagramLayout) -> list[tuple[
 
 
 def _socket_of(bus) -> socket.socket:
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if not isinstance(sock, socket.socket):
-        raise FilterUnavailable("this python-can's udp_multicast bus keeps no socket at "
-                                "bus._multicast._socket")
-    return sock
+    try:
+        return compat.udp_multicast_socket(bus)
+    except compat.CompatError as exc:
+        raise FilterUnavailable(str(exc)) from None
 
 
 def attach_to_socket(sock: socket.socket, can_ids: Iterable[int],
@@ -215,11 +209,10 @@ def attach(bus, can_ids: Iterable[int]) -> int:
 
 
 def _send_destination(bus):
-    dest = getattr(getattr(bus, "_multicast", None), "_send_destination", None)
-    if not (isinstance(dest, tuple) and len(dest) >= 2):
-        raise FilterUnavailable("this python-can's udp_multicast bus keeps no destination at "
-                                "bus._multicast._send_destination")
-    return dest
+    try:
+        return compat.udp_multicast_destination(bus)
+    except compat.CompatError as exc:
+        raise FilterUnavailable(str(exc)) from None
 
 
 # what pack_message puts in every datagram, in its order

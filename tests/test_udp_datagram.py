@@ -15,6 +15,7 @@ from can.interfaces.udp_multicast.utils import pack_message
 
 from conftest import random_udp_port
 
+from robot_bus import compat
 from robot_bus import protocol as p
 from robot_bus import transport, udp_datagram
 from robot_bus.transport import bus_config, open_bus
@@ -124,7 +125,7 @@ def test_datagrams_that_are_not_python_cans_reach_the_node_to_be_counted(cfg):
 
 def test_a_python_can_whose_datagram_is_unknown_gets_no_filter_and_one_warning(cfg, monkeypatch,
                                                                               capsys):
-    monkeypatch.setattr(udp_datagram, "SUPPORTED_PYTHON_CAN", ((0, 1), (0, 2)))
+    monkeypatch.setitem(compat.SUPPORTED, "python-can", ((0, 1), (0, 2)))
     monkeypatch.setattr(transport, "_filter_warned", set())
     buses = [open_bus(cfg.robot, filters=[p.COMMAND_ID]) for _ in range(2)]
     sender = open_bus(cfg.robot)

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from typing import Callable, Sequence
 
+from ..compat import CompatError, udp_multicast_socket
 from ..protocol import PROTOCOL_VERSION
 from ..transport import BusConfig, BusEndpoint, enlarge_receive_buffer, open_bus
 from . import ATTACHMENT_DBC, ATTACHMENT_RUN_CONFIG, META_CAPTURE, META_RECORDER, capture_channel_name
@@ -161,11 +162,11 @@ class UdpMulticastSource:
         import msgpack
         self.name, self.role, self.endpoint = name, role, endpoint
         self._bus = open_bus(endpoint, fd=fd)      # hop_limit=0: never beyond this host
-        sock = getattr(getattr(self._bus, "_multicast", None), "_socket", None)
-        if not isinstance(sock, socket.socket):
+        try:
+            sock = udp_multicast_socket(self._bus)
+        except CompatError as exc:
             self._bus.shutdown()
-            raise CaptureError("python-can's udp_multicast bus has no _multicast._socket; "
-                               "use PythonCanSource")
+            raise CaptureError(f"{exc}; use PythonCanSource") from None
         self._sock = sock
         sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
         sock.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)

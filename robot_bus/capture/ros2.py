@@ -228,8 +228,8 @@ def encoder_for(type_name: str):
 
 @lru_cache(maxsize=None)
 def _mcap_ros2_encoder(type_name: str, schema_text: str):
-    from mcap_ros2._dynamic import serialize_dynamic
-    return serialize_dynamic(type_name, schema_text)[type_name]
+    from ..compat import ros2_serializer
+    return ros2_serializer(type_name, schema_text)
 
 
 # primitive type -> (struct code, size = CDR alignment)
@@ -387,8 +387,8 @@ class FlatEncoder:
 
 @lru_cache(maxsize=None)
 def decoder_for(type_name: str, schema_text: str):
-    from mcap_ros2._dynamic import generate_dynamic
-    return generate_dynamic(type_name, schema_text)[type_name]
+    from ..compat import ros2_deserializer
+    return ros2_deserializer(type_name, schema_text)
 
 
 def _schema_errors() -> tuple:

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from mcap._chunk_builder import ChunkBuilder
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import MessageIndex
@@ -84,6 +83,9 @@ class _WriteThrough:
             self._fd = -1
 
 
+from ..compat import CompatError, mcap_chunk_builder_class, mcap_install_chunk_builder
+
+ChunkBuilder = mcap_chunk_builder_class()
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish
 
 
@@ -150,14 +152,11 @@ class _FastChunkBuilder(ChunkBuilder):
 
 
 def _install_fast_path(w: Writer):
-    """(chunk builder, statistics, finalize) of a Writer, or None if mcap changed inside."""
+    """(chunk builder, statistics, finalize) of a Writer, or None if mcap changed inside
+    (then mcap's own path writes; ``robot_bus.compat.check`` says what changed)."""
     try:
-        if not isinstance(w._Writer__chunk_builder, ChunkBuilder):
-            return None
-        builder = _FastChunkBuilder()
-        w._Writer__chunk_builder = builder
-        return builder, w._Writer__statistics, w._Writer__maybe_finalize_chunk
-    except AttributeError:
+        return mcap_install_chunk_builder(w, _FastChunkBuilder())
+    except CompatError:
         return None
 
 

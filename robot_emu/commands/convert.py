@@ -30,6 +30,7 @@ from typing import Callable, Iterator
 import can
 from can.util import channel2int
 
+from robot_bus.compat import asc_writer_class, sqlite_writer_busy
 from robot_bus.capture import META_CAPTURE, META_RECORDER, CaptureError
 from robot_bus.capture import replay as replay_selection
 from robot_bus.capture.frames import CapturedFrame, check_frame
@@ -68,17 +69,7 @@ class Format:
                                 ("error", self.error_frames)) if ok]
 
 
-class ASCWriter(can.ASCWriter):
-    """python-can's ASCWriter with its header's milliseconds zero-padded.
-
-    python-can 4.6 writes the start's milliseconds unpadded: 32 ms becomes
-    ``:58.32``, which every ASC reader (python-can's own included) takes for
-    320 ms, so a file started in the first 100 ms of a second came back up to
-    ~0.1-0.9 s late (seen as a flaky round-trip test).
-    """
-
-    def _format_header_datetime(self, dt) -> str:
-        return dt.strftime(self.FORMAT_DATE.format(f"{dt.microsecond // 1000:03d}"))
+ASCWriter = asc_writer_class()
 
 
 FLOAT_S = "float seconds through python-can (~0.24 us)"
@@ -340,7 +331,7 @@ def _wait_for_sqlite_writer(writer) -> None:
     A conversion queues faster than the thread writes.
     """
     if isinstance(writer, can.SqliteWriter):
-        while not writer.buffer.empty() and writer._writer_thread.is_alive():
+        while sqlite_writer_busy(writer):
             time.sleep(0.01)
 
 
