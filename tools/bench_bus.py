@@ -147,6 +147,7 @@ def listen(spec_path: str) -> int:
     after the last node exited) or after spec['max_s']; writes spec['out'] (npz)."""
     import struct
 
+    from robot_bus import compat
     from robot_bus.transport import BusConfig, enlarge_receive_buffer, open_bus
     spec = json.loads(Path(spec_path).read_text())
     cfg = BusConfig.from_dict(spec["bus"])
@@ -165,8 +166,7 @@ def listen(spec_path: str) -> int:
     raw_udp = cfg.robot.interface == "udp_multicast"
     sockets = {}
     for r, b in buses:
-        sock = getattr(getattr(b, "_multicast", None), "_socket", None) if raw_udp else None
-        sockets[b.fileno()] = (r, b, sock if isinstance(sock, socket.socket) else None)
+        sockets[b.fileno()] = (r, b, compat.udp_multicast_socket(b) if raw_udp else None)
     anc_size = socket.CMSG_SPACE(struct.calcsize("@ll"))
     so_timestampns = 35
     print("ready", flush=True)

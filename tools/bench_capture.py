@@ -326,6 +326,7 @@ def bench_udp_recorder(n_frames: int, decode: bool, tmp: Path, rate_per_s: float
     recorder's socket counter; they show as "lost".
     """
     from can.interfaces.udp_multicast.utils import pack_message
+    from robot_bus import compat
     from robot_bus.capture.reader import Capture
     from robot_bus.transport import bus_config, open_bus
     port = random.Random(time.time_ns()).randrange(40000, 60000, 2)
@@ -342,7 +343,10 @@ def bench_udp_recorder(n_frames: int, decode: bool, tmp: Path, rate_per_s: float
     bus = open_bus(bus_config("udp_multicast", robot_port=port).robot)   # hop_limit=0
     cyc = _cycle_frames(0, 0, "x", "x")
     packed = [pack_message(f.to_message()) for f in cyc]
-    send = bus._multicast.send        # python-can's own socket; no Message per frame
+    sock, destination = compat.udp_multicast_socket(bus), compat.udp_multicast_destination(bus)
+
+    def send(datagram):               # python-can's own socket; no Message per frame
+        sock.sendto(datagram, destination)
     t0 = time.perf_counter()
     if rate_per_s is None:
         for i in range(n_frames):
