@@ -292,8 +292,8 @@ def disordered(real) -> list[CapturedFrame]:
     out = []
     for i, f in enumerate(frames):
         t = f.time_ns + rng.randint(-jitter_ns, jitter_ns)
-        if i % 7 == 0 and out:
-            t = out[-1].time_ns
+        if i % 7 == 0 and out and f._replace(time_ns=out[-1].time_ns) != out[-1]:
+            t = out[-1].time_ns        # a tie (not with a twin: the frames stay distinct)
         out.append(f._replace(time_ns=t))
     assert len(set(out)) == len(out)
     assert sum(a.time_ns > b.time_ns for a, b in zip(out, out[1:])) > len(out) // 4

@@ -15,8 +15,6 @@ microsecond, so a candump log converts to MCAP with exact times.
 """
 from __future__ import annotations
 
-
-from robot_emu.commands import HelpFormatter
 import json
 import math
 import os
@@ -38,6 +36,7 @@ from robot_bus.capture.plugin import DEFAULT_CHANNEL, channel_name, channel_role
 from robot_bus.capture.reader import Capture
 from robot_bus.capture.writer import Attachment, CaptureWriter
 from robot_bus.protocol import PROTOCOL_VERSION
+from robot_emu.commands import HelpFormatter
 
 META_CONVERT = "robot_emu.convert"
 PROGRESS_INTERVAL_S = 1.0
