@@ -2,7 +2,7 @@
 
 Every conversion is checked against python-can's own readers (they read the
 intermediate file), with what each format can hold written out here from
-python-can's behaviour, not taken from robot_emu.commands.convert.FORMATS.
+python-can's behaviour, not taken from robot_bus.capture.convert.FORMATS.
 """
 import json
 import subprocess

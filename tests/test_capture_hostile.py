@@ -31,7 +31,7 @@ from robot_bus.transport import bus_config
 from robot_emu.capture_run import record_in_process
 from robot_emu.cli import build_parser, main
 from robot_emu.commands.capture import capture_info
-from robot_emu.commands.convert import convert
+from robot_bus.capture.convert import convert
 from robot_emu.commands.replay import prepare_plan
 from robot_emu.wiring import RunConfig
 
