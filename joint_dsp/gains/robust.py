@@ -170,44 +170,74 @@ def design_robust_state_feedback(plant: JointPlantLinear, bandwidth_hz: float, *
         raise ParameterError(f"bandwidth_hz {target:g} must be below Nyquist {0.5 / T:g} Hz")
     if int(max_evaluations) < 10:
         raise ParameterError(f"max_evaluations must be >= 10, got {max_evaluations}")
-    max_evaluations = int(max_evaluations)
-    J = plant.motor_inertia_kgm2
-    k = plant.stiffness_nm_per_rad
-    d = plant.damping_nms_per_rad
-    fv = plant.viscous_friction_nms_per_rad
-    alpha = plant.gravity_gradient_bound_nm_per_rad
-    m_lo, m_hi = plant.link_inertia_min_kgm2, plant.link_inertia_max_kgm2
-    masses = plant.inertia_samples(int(n_inertia_points))
-    gammas = sorted({-alpha, 0.0, alpha})
-    ev = _RobustEvaluator(plant, masses, gammas, T, Tf, target)
-    fv_eff = fv if fv > 0 else 0.0
+    problem = _RobustProblem(plant, target, keep_passivity, int(n_inertia_points), T, Tf)
+    starts, start_gains, start_zeta = _robust_starts(problem)
+    best_x = _robust_optimize(problem, starts, int(max_evaluations))
+    gains = _match_bandwidth(problem, problem.to_gains(best_x))
+    zeta = problem.ev.worst_damping(np.array(gains.as_tuple()))
+    bw_max = problem.bandwidth_at(gains, problem.m_hi)
+    try:
+        bw_min = problem.bandwidth_at(gains, problem.m_lo)
+    except ParameterError:
+        bw_min = math.nan
+    _check_admissible(problem, gains)
+    ev = problem.ev
+    return RobustDesign(gains=gains, worst_damping_ratio=zeta, bandwidth_at_max_inertia_hz=bw_max,
+                        bandwidth_at_min_inertia_hz=bw_min, evaluations=ev.count,
+                        start_worst_damping_ratio=start_zeta, start_gains=start_gains,
+                        keep_passivity=keep_passivity)
 
-    def to_gains(x):
+
+class _RobustProblem:
+    """The robust design's search space: gains <-> unconstrained parameters x
+    (kP = e^x0, kD = e^x1 - f_v, kT = k (e^x2 - 1), kS = x3 * M w_bw or kT d / k with
+    keep_passivity), and the objective the optimizer minimizes."""
+
+    def __init__(self, plant: JointPlantLinear, target_hz: float, keep_passivity: bool,
+                 n_inertia_points: int, period_s: float, derivative_filter_s: float):
+        self.plant, self.target, self.keep_passivity = plant, target_hz, keep_passivity
+        self.T, self.Tf = period_s, derivative_filter_s
+        self.k = plant.stiffness_nm_per_rad
+        self.d = plant.damping_nms_per_rad
+        fv = plant.viscous_friction_nms_per_rad
+        self.alpha = plant.gravity_gradient_bound_nm_per_rad
+        self.m_lo, self.m_hi = plant.link_inertia_min_kgm2, plant.link_inertia_max_kgm2
+        masses = plant.inertia_samples(n_inertia_points)
+        gammas = sorted({-self.alpha, 0.0, self.alpha})
+        self.ev = _RobustEvaluator(plant, masses, gammas, period_s, derivative_filter_s,
+                                   target_hz)
+        self.fv_eff = fv if fv > 0 else 0.0
+        self.w_bw = 2 * math.pi * target_hz
+        self.M = plant.motor_inertia_kgm2 + self.m_hi
+        self.s_scale = self.M * self.w_bw  # natural size of kD and kS (N m s/rad)
+
+    def to_gains(self, x):
+        k = self.k
         kp = math.exp(x[0])
-        kd = math.exp(x[1]) - fv_eff
+        kd = math.exp(x[1]) - self.fv_eff
         kt = k * math.expm1(x[2])
-        ks = kt * d / k if keep_passivity else x[3] * s_scale
+        ks = kt * self.d / k if self.keep_passivity else x[3] * self.s_scale
         return np.array([kp, kd, kt, ks])
 
-    def from_gains(g):
+    def from_gains(self, g):
+        k = self.k
         kp, kd, kt, ks = g
         kp = max(kp, 1e-6)
-        kd_eff = max(kd + fv_eff, 1e-6)
+        kd_eff = max(kd + self.fv_eff, 1e-6)
         kt = max(kt, -0.95 * k)
         x = [math.log(kp), math.log(kd_eff), math.log1p(kt / k)]
-        if not keep_passivity:
-            x.append(ks / s_scale)
+        if not self.keep_passivity:
+            x.append(ks / self.s_scale)
         return np.array(x)
 
-    w_bw = 2 * math.pi * target
-    M = J + m_hi
-    s_scale = M * w_bw  # natural size of kD and kS (N m s/rad)
-
-    def objective(x):
+    def objective(self, x):
+        """-(worst damping) + 1e3 log(|H(f_bw)| sqrt(2) / |H(0)|)^2 + penalties (a dip
+        below -3 dB before f_bw, the (24) margin, a broken (27))."""
+        ev, k, alpha = self.ev, self.k, self.alpha
         ev.count += 1
         if not np.all(np.isfinite(x)) or np.any(np.abs(x[:3]) > 50):
             return 1e6
-        g = to_gains(x)
+        g = self.to_gains(x)
         zeta = ev.worst_damping(g)
         mag = ev.magnitudes(g)
         if not np.all(np.isfinite(mag)) or mag[0] <= 0:
@@ -222,31 +252,45 @@ def design_robust_state_feedback(plant: JointPlantLinear, bandwidth_hz: float, *
             pen += 1e3 * max(0.0, 1.0 - bound27 / (1.01 * alpha)) ** 2
         return -zeta + pen
 
-    # --- starts
+    def bandwidth_at(self, gains, m):
+        return bandwidth_hz_fn(self.plant, gains, m, period_s=self.T, derivative_filter_s=self.Tf)
+
+
+def _robust_starts(problem: _RobustProblem):
+    """Starting gains: pole placement at m_max and at the geometric-mean inertia, and a
+    rigid-body PD with and without torque feedback; (starts, the m_max design, its worst
+    damping ratio)."""
+    plant, target, k, d = problem.plant, problem.target, problem.k, problem.d
     starts = []
     start_gains = None
     start_zeta = math.nan
-    for m_design in (m_hi, math.sqrt(m_lo * m_hi)):
+    for m_design in (problem.m_hi, math.sqrt(problem.m_lo * problem.m_hi)):
         try:
-            g0 = design_state_feedback(plant, target, m_design, keep_passivity=keep_passivity,
-                                       period_s=T, derivative_filter_s=Tf)
+            g0 = design_state_feedback(plant, target, m_design,
+                                       keep_passivity=problem.keep_passivity,
+                                       period_s=problem.T, derivative_filter_s=problem.Tf)
         except ParameterError:
             continue
-        if m_design == m_hi:
+        if m_design == problem.m_hi:
             start_gains = g0
-            start_zeta = ev.worst_damping(np.array(g0.as_tuple()))
+            start_zeta = problem.ev.worst_damping(np.array(g0.as_tuple()))
         starts.append(np.array(g0.as_tuple()))
     # rigid-body PD: M s^2 + (kD + f_v) s + kP with omega ~ 1.3 w_bw, zeta 0.7
     # and the same with torque feedback kT = c k, kP and kD + f_v scaled by (1 + c)
     # (the low-frequency loop gain drops by 1 / (1 + c)), kS = c d
-    w_pd = 1.3 * w_bw
+    M, w_pd = problem.M, 1.3 * problem.w_bw
     for c in (0.0, 1.0, 4.0):
-        starts.append(np.array([(1 + c) * M * w_pd ** 2, (1 + c) * 1.4 * M * w_pd - fv_eff,
+        starts.append(np.array([(1 + c) * M * w_pd ** 2, (1 + c) * 1.4 * M * w_pd - problem.fv_eff,
                                 c * k, c * d]))
-    xs = [from_gains(g) for g in starts]
-    fs = [objective(x) for x in xs]
+    return starts, start_gains, start_zeta
 
-    # --- Nelder-Mead: a short run from every start, then restarts from the best
+
+def _robust_optimize(problem: _RobustProblem, starts, max_evaluations: int):
+    """Nelder-Mead: a short run from every start, then restarts from the best while it
+    still gains (shrinking the simplex); the best parameters x."""
+    ev, objective = problem.ev, problem.objective
+    xs = [problem.from_gains(g) for g in starts]
+    fs = [objective(x) for x in xs]
     n_par = len(xs[0])
 
     def nelder_mead(x, f, budget, step):
@@ -268,26 +312,25 @@ def design_robust_state_feedback(plant: JointPlantLinear, bandwidth_hz: float, *
             if step < 0.05:
                 break
             step *= 0.3
+    return best_x
 
-    # --- polish the bandwidth exactly: rescale kP
-    g_best = to_gains(best_x)
+
+def _match_bandwidth(problem: _RobustProblem, g_best) -> JointGains:
+    """kP alone rescaled (1-D root find) so that the bandwidth at m_max is the request."""
+    target, k, d, m_hi = problem.target, problem.k, problem.d, problem.m_hi
 
     def with_kp(scale_log):
         g = g_best.copy()
         g[0] *= math.exp(scale_log)
-        if keep_passivity:
+        if problem.keep_passivity:
             g[3] = g[2] * d / k
         return JointGains(*g)
 
-    def _bw_at(g, m):
-        return bandwidth_hz_fn(plant, g, m, period_s=T, derivative_filter_s=Tf)
-
     def bw_err(scale_log):
         try:
-            return math.log(_bw_at(with_kp(scale_log), m_hi) / target)
+            return math.log(problem.bandwidth_at(with_kp(scale_log), m_hi) / target)
         except ParameterError:
             return math.nan
-
 
     e0 = bw_err(0.0)
     scale_log = 0.0
@@ -308,22 +351,17 @@ def design_robust_state_feedback(plant: JointPlantLinear, bandwidth_hz: float, *
         if not (math.isfinite(ehi) and (ehi > 0) != (elo > 0)):
             raise ParameterError(f"robust design: cannot match the bandwidth {target:g} Hz")
         scale_log = scipy.optimize.brentq(bw_err, min(lo, hi), max(lo, hi), xtol=1e-12)
-    gains = with_kp(scale_log)
-    zeta = ev.worst_damping(np.array(gains.as_tuple()))
-    bw_max = _bw_at(gains, m_hi)
-    try:
-        bw_min = _bw_at(gains, m_lo)
-    except ParameterError:
-        bw_min = math.nan
-    report = stability_conditions(plant, gains, period_s=T, derivative_filter_s=Tf)
-    needed = ("(24)", "(27)", "linear-stability") + (("(36)",) if keep_passivity else ())
+    return with_kp(scale_log)
+
+
+def _check_admissible(problem: _RobustProblem, gains: JointGains) -> None:
+    """(24), (27) and the spectral radius < 1 over the range (and (36) with
+    keep_passivity), by stability_conditions; ParameterError naming the first failure."""
+    report = stability_conditions(problem.plant, gains, period_s=problem.T,
+                                  derivative_filter_s=problem.Tf)
+    needed = ("(24)", "(27)", "linear-stability") + (("(36)",) if problem.keep_passivity else ())
     for cond in needed:
         if not report.holds(cond):
             bad = [r for r in report.rows_for(cond) if not r.passed][0]
-            raise ParameterError(f"robust design for {target:g} Hz found no admissible gains: "
-                                 + bad.describe())
-    return RobustDesign(gains=gains, worst_damping_ratio=zeta, bandwidth_at_max_inertia_hz=bw_max,
-                        bandwidth_at_min_inertia_hz=bw_min, evaluations=ev.count,
-                        start_worst_damping_ratio=start_zeta, start_gains=start_gains,
-                        keep_passivity=keep_passivity)
-
+            raise ParameterError(f"robust design for {problem.target:g} Hz found no admissible "
+                                 f"gains: " + bad.describe())
