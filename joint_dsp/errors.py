@@ -1,7 +1,8 @@
 """Exceptions of the joint DSP package: one root, specific subclasses."""
+from robot_errors import RobotEmuError
 
 
-class JointDspError(Exception):
+class JointDspError(RobotEmuError):
     """Root of every error raised by joint_dsp."""
 
 

@@ -1,7 +1,8 @@
 """Exceptions of the plant package: one root for everything it raises."""
+from robot_errors import RobotEmuError
 
 
-class PlantError(ValueError):
+class PlantError(RobotEmuError, ValueError):
     """Bad plant input (shape, finiteness, range) or a state that stopped being finite.
 
     The plant raises before changing anything, or restores the state it had

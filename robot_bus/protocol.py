@@ -46,6 +46,8 @@ from dataclasses import dataclass
 from enum import Enum, Flag
 from typing import Sequence
 
+from .errors import (FrameLengthError, FrameValueError, ProtocolError,  # noqa: F401
+                     RobotBusError, UnknownFrameError)
 from .frames import *  # noqa: F401,F403 - the wire's facts, where users of the codec find them
 from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16_MODULO, CYCLE_MAX, EMCY_LENGTH,
                     FLOAT32_MAX, FRAMES, INT16, INT32, INVALID_INT16, INVALID_INT32,
@@ -57,24 +59,6 @@ from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16_MODULO, CYCLE_MA
                     SdoAbort, SensorStatus)
 
 
-class RobotBusError(Exception):
-    """Root exception of robot_bus."""
-
-
-class ProtocolError(RobotBusError):
-    """A frame that does not follow the protocol."""
-
-
-class FrameLengthError(ProtocolError):
-    pass
-
-
-class FrameValueError(ProtocolError):
-    pass
-
-
-class UnknownFrameError(ProtocolError):
-    pass
 
 
 # --- argument checks (every encoder refuses what has no exact wire value) ------------

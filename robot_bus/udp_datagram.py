@@ -44,6 +44,7 @@ from typing import Iterable
 import can
 
 from . import compat
+from .errors import RobotBusError
 
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 UDP_HEADER_BYTES = 8          # a UDP socket's filter sees the UDP header at offset 0
@@ -61,7 +62,7 @@ ACCEPT, DROP = 0xFFFFFFFF, 0
 MSGPACK_POSITIVE_FIXINT_MAX, MSGPACK_UINT8, MSGPACK_UINT16, MSGPACK_UINT32 = 0x7F, 0xCC, 0xCD, 0xCE
 
 
-class FilterUnavailable(Exception):
+class FilterUnavailable(RobotBusError):
     """This python-can / kernel cannot take a kernel-side filter (the reason)."""
 
 

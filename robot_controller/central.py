@@ -21,9 +21,7 @@ from joint_dsp.gains import (JointGains, JointPlantLinear, design_robust_state_f
                              validate_gains)
 from robot_model import RobotModel
 
-
-class RobotControllerError(ValueError):
-    """Bad robot-controller configuration (gains, schedule, set-points)."""
+from .errors import RobotControllerError
 
 
 class CentralTerms:

@@ -13,13 +13,11 @@ from typing import Sequence
 
 import numpy as np
 
+from .errors import TrajectoryError
+
 MOVE_KINDS = ("step", "ramp", "quintic")
 # peak of ds/du: a ramp moves at its mean speed, the quintic at 15/8 of it (u = 1/2)
 _PEAK_RATE = {"ramp": 1.0, "quintic": 15.0 / 8.0}
-
-
-class TrajectoryError(ValueError):
-    """A move is malformed or leaves the joint limits."""
 
 
 @dataclass(frozen=True)

@@ -8,20 +8,13 @@ from __future__ import annotations
 import argparse
 import sys
 
-from joint_dsp.errors import JointDspError
-from plant import PlantError
-from robot_controller import RobotControllerError, TrajectoryError
 from robot_emu import __version__
-from robot_bus.capture import CaptureError
-from robot_bus.protocol import RobotBusError
 from robot_emu.commands import (capture, convert, gains, launch, monitor, node, record, replay,
                                 simulate)
-from robot_emu.config import ConfigError
-from robot_model import RobotModelError
+from robot_errors import RobotEmuError
 
 COMMANDS = (simulate, gains, launch, node, monitor, record, replay, convert, capture)
-EXPECTED_ERRORS = (ConfigError, JointDspError, PlantError, RobotModelError, RobotControllerError,
-                   TrajectoryError, RobotBusError, CaptureError, OSError)
+EXPECTED_ERRORS = (RobotEmuError, OSError)     # one clean line; anything else is a bug
 
 
 def build_parser() -> argparse.ArgumentParser:

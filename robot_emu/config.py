@@ -25,6 +25,7 @@ from robot_model import RobotModel, RobotModelError
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
 from robot_model.yaml_loader import dump_yaml, load_yaml, yaml_error_text
+from robot_emu.errors import ConfigError
 
 DEFAULT_GAINS_RESOURCE = "lwr7_gains.yaml"
 GAINS_FILE_VERSION = 1
@@ -40,10 +41,6 @@ MAX_SEED = 2**64 - 1
 # |gain| in N m/rad or N m s/rad: far beyond any drive (1e5 N m saturates at 1e-7 rad), and
 # small enough that the stability conditions' products (e.g. (kS k - kT d)^2) stay finite
 MAX_GAIN = 1e12
-
-
-class ConfigError(ValueError):
-    """A configuration file or option is wrong; the message says what and where."""
 
 
 def load_model(urdf_path: str | None = None, drives_path: str | None = None) -> RobotModel:

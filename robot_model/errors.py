@@ -1,7 +1,8 @@
 """Exceptions of the robot_model package: one root for everything it raises."""
+from robot_errors import RobotEmuError
 
 
-class RobotModelError(ValueError):
+class RobotModelError(RobotEmuError, ValueError):
     """A robot description (URDF, drive YAML) or an argument is invalid.
 
     Messages name the file, joint and field that were wrong and the accepted

@@ -8,15 +8,17 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PROJECT = ("c_kernels", "joint_dsp", "plant", "robot_bus", "robot_controller", "robot_model",
-           "robot_emu")
+           "robot_emu", "robot_errors")
+ROOT_ERROR = "robot_errors"       # the exception root: every package may import it
 # package -> the project packages it must never import
 FORBIDDEN = {
     "plant": {"joint_dsp", "robot_controller", "c_kernels", "robot_emu"},
     "joint_dsp": {"plant", "robot_controller", "robot_emu"},
     "robot_controller": {"plant", "robot_emu"},
-    "robot_bus": set(PROJECT) - {"robot_bus"},
-    "robot_model": set(PROJECT) - {"robot_model"},
+    "robot_bus": set(PROJECT) - {"robot_bus", ROOT_ERROR},
+    "robot_model": set(PROJECT) - {"robot_model", ROOT_ERROR},
     "c_kernels": set(PROJECT) - {"c_kernels"},
+    ROOT_ERROR: set(PROJECT) - {ROOT_ERROR},
 }
 
 
@@ -56,6 +58,27 @@ def test_the_readmes_import_column_is_what_the_code_imports():
     rows = re.findall(r"^\| `(\w+)/` \| .*? \| (.*?) \|$", (ROOT / "README.md").read_text(), re.M)
     assert {name for name, _ in rows} == set(PROJECT)
     for name, cell in rows:
-        actual = set().union(*project_imports(name).values()) - {name}
+        actual = set().union(*project_imports(name).values()) - {name, ROOT_ERROR}
         claimed = {n.split(".")[0] for n in re.findall(r"`([\w.]+)`", cell)} & set(PROJECT)
         assert claimed == actual, f"README says {name} imports {sorted(claimed)}"
+
+
+def test_every_public_exception_of_the_project_is_a_robot_emu_error():
+    import importlib
+    import inspect
+    import pkgutil
+
+    from robot_errors import RobotEmuError
+    outside = []
+    for package in PROJECT:
+        module = importlib.import_module(package)
+        names = [package] + [m.name for m in pkgutil.walk_packages(
+            getattr(module, "__path__", []), package + ".")
+            if not m.name.endswith("__main__") and ".build_" not in m.name]
+        for name in names:
+            for attr, obj in vars(importlib.import_module(name)).items():
+                if (inspect.isclass(obj) and issubclass(obj, BaseException)
+                        and obj.__module__ == name and not attr.startswith("_")
+                        and not issubclass(obj, RobotEmuError)):
+                    outside.append(f"{name}.{attr}")
+    assert outside == [], "the CLI catches RobotEmuError: these escape it"
