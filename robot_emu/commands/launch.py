@@ -62,7 +62,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="how long the controller waits for heartbeats and SDO answers")
 
 
-def run_config_from_args(args) -> RunConfig:
+def run_config_from_args(args) -> tuple[RunConfig, str]:
+    """The run configuration the flags ask for, and where its bus came from (for the banner)."""
     for flag, value, most in (("--timeout-ms", getattr(args, "timeout_ms", None), 86400e3),
                               ("--startup-timeout-s", getattr(args, "startup_timeout_s", None), 86400)):
         if value is not None and not (math.isfinite(value) and 0 < value <= most):
@@ -81,8 +82,7 @@ def run_config_from_args(args) -> RunConfig:
                                  robot_port=args.port).to_dict()
         if args.pacing:
             cfg.pacing = args.pacing
-        cfg._reason = f"from {args.launch_config}"
-        return cfg
+        return cfg, f"from {args.launch_config}"
     scenario = (parse_scenario(read_yaml(args.config, "scenario"), 7, args.config)
                 if args.config else default_scenario(7))
     if args.duration_s is not None:
@@ -100,8 +100,7 @@ def run_config_from_args(args) -> RunConfig:
     cfg = RunConfig(scenario=scenario_to_doc(scenario), bus=bus.to_dict(), pacing=pacing,
                     timeout_s=timeout_s, startup_timeout_s=args.startup_timeout_s,
                     gains=args.gains, hold_forever=bool(args.hold))
-    cfg._reason = bus.reason  # for the banner only
-    return cfg
+    return cfg, bus.reason
 
 
 def add_parser(subparsers) -> None:
@@ -202,7 +201,7 @@ def run(args) -> int:
 
 def _launch(args, stop) -> int:
     from robot_emu.launcher import Launcher, preflight, select_nodes
-    config = run_config_from_args(args)
+    config, bus_reason = run_config_from_args(args)
     names = select_nodes(args.only, args.without)
     out = Path(args.out)
     # a --hold run has no end: its nodes do not record (their records would grow for ever)
@@ -211,7 +210,7 @@ def _launch(args, stop) -> int:
     config.fault_dir = str(fault_dir)
     bus = config.bus_config
     print(f"robot-emu launch: {len(names)} nodes ({', '.join(names)})\n"
-          f"  {bus.describe()} ({getattr(config, '_reason', '')})\n"
+          f"  {bus.describe()} ({bus_reason})\n"
           f"  pacing {config.pacing}, {config.scenario['variant']}-point kernel, "
           f"{'hold until Ctrl-C' if config.hold_forever else f'{config.n_cycles} cycles'}",
           file=sys.stderr)
@@ -229,9 +228,7 @@ def _launch(args, stop) -> int:
     if args.record:
         from robot_emu.launcher import RecorderProcess
         from robot_emu.wiring import prepare
-        reason = getattr(config, "_reason", "")
         config = prepare(config)   # once: the recorder attaches what the nodes run
-        config._reason = reason
         stop.defer()
         try:
             recorder = RecorderProcess(config, args.record, out / "logs", attach_dir=fault_dir,

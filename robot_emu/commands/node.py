@@ -115,7 +115,7 @@ def run(args) -> int:
             config = RunConfig.from_json(read_text(args.run_config, "run configuration"),
                                          source=args.run_config)
         else:
-            config = run_config_from_args(args)
+            config, _bus_reason = run_config_from_args(args)
 
         write_line = json_lines(sys.stdout)
 
