@@ -518,44 +518,66 @@ def _role_by_id(role: str, arbitration_id: int, shared: bool) -> str:
     return bus_of(arbitration_id) if shared else role
 
 
+class InProcessRunner:
+    """Nodes in this thread, each on its own python-can buses (``virtual``), stepped
+    from outside: ``start()`` once, then ``pump(node)`` whenever that node should take
+    every frame queued for it and its timer if due.  ``run_in_process`` drives it until
+    the nodes are done; a harness (the regression check) drives it frame by frame."""
+
+    def __init__(self, nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, can.BusABC]]):
+        self.nodes = list(nodes)
+        self.buses_of = buses_of
+
+    def start(self) -> None:
+        for node in self.nodes:
+            node.start(time.monotonic_ns())
+            _flush(node, self.buses_of[node.name])
+
+    def pump(self, node: Node) -> bool:
+        """``node`` takes its queued frames (answering each) and its due timer; True if
+        a frame moved."""
+        clock = time.monotonic_ns
+        buses = self.buses_of[node.name]
+        progressed = False
+        seen = set()
+        for role, bus in buses.items():
+            if id(bus) in seen:
+                continue
+            seen.add(id(bus))
+            queue = getattr(bus, "queue", None)   # python-can virtual bus
+            while True:
+                msg = _receive(node, bus)
+                if msg is None:
+                    if queue is not None and not queue.empty():
+                        continue     # a frame the software filter dropped
+                    break
+                progressed = True
+                if msg is _UNDECODABLE:
+                    continue
+                _deliver(node, _role_of(role, msg, buses), msg, clock())
+                _flush(node, buses)
+        now = clock()
+        deadline = node.deadline_ns(now)
+        if deadline is not None and now >= deadline:
+            node.handle_timer(now)
+            _flush(node, buses)
+        return progressed
+
+
 def run_in_process(nodes: Sequence[Node], buses_of: Mapping[str, Mapping[str, can.BusABC]], *,
                    timeout_s: float = 600.0, idle: Callable[[], None] | None = None) -> dict[str, int]:
     """Run several nodes in this thread until all are done (or ``timeout_s``).
 
     ``buses_of``: node name -> {role: bus}.  Returns node name -> exit code.
     """
-    clock = time.monotonic_ns
-    t_end = clock() + int(timeout_s * 1e9)
-    for node in nodes:
-        node.start(clock())
-        _flush(node, buses_of[node.name])
+    t_end = time.monotonic_ns() + int(timeout_s * 1e9)
+    runner = InProcessRunner(nodes, buses_of)
+    runner.start()
     live = list(nodes)
     while live:
         progressed = False
         for node in live:
-            buses = buses_of[node.name]
-            seen = set()
-            for role, bus in buses.items():
-                if id(bus) in seen:
-                    continue
-                seen.add(id(bus))
-                queue = getattr(bus, "queue", None)   # python-can virtual bus
-                while True:
-                    msg = _receive(node, bus)
-                    if msg is None:
-                        if queue is not None and not queue.empty():
-                            continue     # a frame the software filter dropped
-                        break
-                    progressed = True
-                    if msg is _UNDECODABLE:
-                        continue
-                    _deliver(node, _role_of(role, msg, buses), msg, clock())
-                    _flush(node, buses)
-            now = clock()
-            deadline = node.deadline_ns(now)
-            if deadline is not None and now >= deadline:
-                node.handle_timer(now)
-                _flush(node, buses)
+            progressed |= runner.pump(node)
         live = [n for n in live if not n.done]
         if not progressed:
             _nothing_moved(live, t_end, timeout_s, idle)

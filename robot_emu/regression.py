@@ -478,8 +478,7 @@ class InProcessLive:
     where = "in this process over python-can virtual buses"
 
     def __init__(self, config: RunConfig, names: Sequence[str]):
-        from robot_bus import node as busnode
-        self._busnode = busnode
+        from robot_bus.node import InProcessRunner
         tag = f"regression-{os.getpid()}-{time.monotonic_ns()}"
         self.bus = bus_config("virtual", f"{tag}-robot", f"{tag}-plant")
         config.bus = self.bus.to_dict()
@@ -487,39 +486,18 @@ class InProcessLive:
         self.nodes = [build_node(n, built) for n in names]
         self.buses = {n.name: open_node_buses(n, self.bus) for n in self.nodes}
         self.tap = {role: open_bus(self.bus.endpoint(role), fd=self.bus.fd) for role in ("robot", "plant")}
-        now = time.monotonic_ns()
-        for n in self.nodes:
-            n.start(now)
-            busnode._flush(n, self.buses[n.name])
+        self._runner = InProcessRunner(self.nodes, self.buses)
+        self._runner.start()
 
     def send(self, role: str, frame: CapturedFrame) -> None:
         self.tap[role].send(frame.to_message())
 
     def _pump(self) -> bool:
         """Every live node takes its frames and timers once; True if anything moved."""
-        deliver, flush, role_of = (self._busnode._deliver, self._busnode._flush,
-                                   self._busnode._role_of)
-        clock = time.monotonic_ns
         progressed = False
         for node in self.nodes:
-            if node.done:
-                continue
-            buses = self.buses[node.name]
-            for role, bus in list(dict((id(b), (r, b)) for r, b in buses.items()).values()):
-                while True:
-                    msg = bus.recv(0.0)
-                    if msg is None:
-                        if not bus.queue.empty():
-                            continue     # a frame python-can's software filter dropped
-                        break
-                    progressed = True
-                    deliver(node, role_of(role, msg, buses), msg, clock())
-                    flush(node, buses)
-            now = clock()
-            deadline = node.deadline_ns(now)
-            if deadline is not None and now >= deadline:
-                node.handle_timer(now)
-                flush(node, buses)
+            if not node.done:
+                progressed |= self._runner.pump(node)
         return progressed
 
     def receive(self, timeout_s: float) -> list[tuple[str, can.Message]]:
