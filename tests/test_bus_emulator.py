@@ -203,12 +203,14 @@ def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
     cfg = short_config(0.4)
     built = Built(cfg)
     nodes = {n: build_node(n, built, record=True) for n in NODE_NAMES}
-    far = p.encode_command(60, p.CommandMode.TRACK, 0x7F, [50.0] * 7, [0.0] * 7)
+    # far ahead of any cycle this run reaches: the joints' allowance for a plant that went
+    # silent grows with wall-clock time, and a loaded host may stretch a cycle
+    far = p.encode_command(1050, p.CommandMode.TRACK, 0x7F, [50.0] * 7, [0.0] * 7)
     bad_mode = bytearray(p.encode_command(61, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7))
     bad_mode[2] = 9
     frames = [(p.COMMAND_ID, b"\x01\x02\x03", True),            # wrong length
               (0x123, b"\xde\xad\xbe\xef", False),              # unknown ID
-              (p.COMMAND_ID, far, True),                        # 10 cycles ahead, beyond limits
+              (p.COMMAND_ID, far, True),                        # 1000 cycles ahead, beyond limits
               (p.COMMAND_ID, bytes(bad_mode), True),            # undefined mode
               (p.STATUS_BASE + 2, b"\x00" * 3, True),           # STATUS too short
               (p.SDO_REQUEST_BASE + 5, b"\x99" + b"\x00" * 7, False)]  # bad SDO specifier
