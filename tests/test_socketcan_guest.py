@@ -274,7 +274,11 @@ def test_launch_record_on_socketcan_holds_what_candump_saw_with_the_same_kernel_
         dumped = sorted(((round(m.timestamp * 1e6), frame_key(m))
                          for m in candump_frames(guest_run / f"{channel}.log")))
         recorded = [(f.time_ns // 1000, frame_key(f)) for f in cap.frames(channels=[channel])]
-        assert recorded == sorted(recorded)
+        times_us = [t for t, _ in recorded]
+        assert times_us == sorted(times_us)
+        # two frames within one microsecond are in ns order here, which candump's us cannot
+        # tell: both sides compare sorted by (time, frame)
+        recorded.sort()
         # candump started before and stopped after the recorder: the recording is a
         # contiguous run of candump's frames, with the same kernel receive time of each
         # (candump in us, the recorder in ns)
