@@ -398,6 +398,10 @@ class JointLaw:
         i = self._in
         i.q1, i.q2, i.tau, i.q2d, i.g = q1, q2, tau, q2d, g
         self._step_one(*self._c)
+        return self._fixed_output()
+
+    def _fixed_output(self) -> LawOutput:
+        """The fixed kernel's last output struct in SI units."""
         o, lsb = self._out, _LSB
         return LawOutput(o.tau_m * lsb["tau_m"], o.q1d * lsb["q1d"], o.q1_dot * lsb["q1_dot"],
                          o.tau_dot * lsb["tau_dot"], o.q2_error * lsb["q2_error"], o.flags)
@@ -414,10 +418,7 @@ class JointLaw:
                                                                    q2d, g, host_flags)
         p, st, _i, outs = self._c
         lib.jlw_step(p, st, sensors, w, self._motor, self._status, outs)
-        o, lsb = self._out, _LSB
-        return (LawOutput(o.tau_m * lsb["tau_m"], o.q1d * lsb["q1d"], o.q1_dot * lsb["q1_dot"],
-                          o.tau_dot * lsb["tau_dot"], o.q2_error * lsb["q2_error"], o.flags),
-                self._motor_bytes[:], self._status_bytes[:])
+        return self._fixed_output(), self._motor_bytes[:], self._status_bytes[:]
 
     def step_raw(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> dict[str, int]:
         """Fixed variant only: one cycle on Q-format integers, bit-exact."""

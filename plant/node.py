@@ -276,8 +276,8 @@ class PlantNode(Node):
                 self._torque[a] = early
         self._early = [None] * p.N_AXES
         sensors = self.plant.read_sensors()
-        status = p.SensorStatus.BRAKE_ENGAGED
-        held = p.SensorStatus.TORQUE_HELD if self._missing_in_a_row.any() else 0
+        held = int(p.SensorStatus.TORQUE_HELD) if self._missing_in_a_row.any() else 0
+        braked = int(p.SensorStatus.BRAKE_ENGAGED) | held
         row = None
         if self.record:
             state = self.plant.state
@@ -285,8 +285,6 @@ class PlantNode(Node):
                    "q1_rad": state.q1_rad.tolist(), "q2_rad": state.q2_rad.tolist(),
                    "q1_dot_rad_per_s": state.q1_dot_rad_per_s.tolist(),
                    "q2_dot_rad_per_s": state.q2_dot_rad_per_s.tolist()}
-        braked = int(status) | int(held)
-        held = int(held)
         for a, (brake, q1, q2, tau) in enumerate(zip(self.brakes.tolist(), sensors.q1_rad.tolist(),
                                                     sensors.q2_rad.tolist(),
                                                     sensors.tau_nm.tolist())):

@@ -341,9 +341,8 @@ SDO_FIELDS = (
 )
 
 
-
 # --- frames -------------------------------------------------------------------------
-# who sends a frame kind, and for which node ids there is one
+# the two buses, and who sends a frame kind (SENT_BY_NODE: the node its COB-ID names)
 ROBOT_BUS, PLANT_BUS = "robot", "plant"
 SENT_BY_CONTROLLER, SENT_BY_PLANT, SENT_BY_NODE = "controller", "plant", "node"
 

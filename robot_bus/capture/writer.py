@@ -28,6 +28,7 @@ from mcap.opcode import Opcode
 from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
+from ..compat import CompatError, mcap_chunk_builder_class, mcap_install_chunk_builder
 from .frames import CaptureError, CapturedFrame
 from . import ros2
 
@@ -82,8 +83,6 @@ class _WriteThrough:
             os.close(self._fd)
             self._fd = -1
 
-
-from ..compat import CompatError, mcap_chunk_builder_class, mcap_install_chunk_builder
 
 ChunkBuilder = mcap_chunk_builder_class()
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish

@@ -9,10 +9,8 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        default = action.default
-        if "%(default)" in text or "default" in text.lower() or default is None \
-                or default is False or default is argparse.SUPPRESS \
-                or isinstance(action, (argparse._StoreTrueAction, argparse._HelpAction,
-                                       argparse._VersionAction)):
+        default = action.default     # --help and --version: SUPPRESS; a switch: False
+        if default is None or default is False or default is argparse.SUPPRESS \
+                or "default" in text.lower():
             return text
         return super()._get_help_string(action)
