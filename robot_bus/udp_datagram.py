@@ -21,10 +21,13 @@ well-formed frames with an ID outside the node's set are dropped.
 
 **Fast path.** ``FastUdpPort`` reads and writes the same datagrams on the
 bus's socket without building a ``can.Message`` per frame: it packs exactly
-the bytes ``pack_message`` packs (checked when the port is made) and accepts
-what it unpacks only when it is a plain data frame python-can would accept;
-anything else goes through python-can's own ``unpack_message(check=True)``,
-which stays the judge of what is undecodable.
+the bytes ``pack_message`` packs (checked when the port is made; a cached head
+and tail per kind of frame around the data) and accepts what it unpacks only
+when it is a plain data frame python-can would accept.  A datagram laid out
+exactly as ``pack_message`` lays it out is read by slicing, without a dict;
+any other goes through msgpack, and what is not plain through python-can's
+own ``unpack_message(check=True)``, which stays the judge of what is
+undecodable.
 
 It uses python-can's private parts (the bus's socket and send destination)
 through ``robot_bus.compat``, for the versions named there; when it cannot (another version, another packing, a
@@ -220,6 +223,60 @@ def _send_destination(bus):
 PACKED_KEYS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
                "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
                "error_state_indicator")
+MAX_TEMPLATES = 4096          # cached (ID, length, FD) heads and tails of packed frames
+
+
+def _key(name: str) -> bytes:
+    return bytes([0xA0 | len(name)]) + name.encode()   # msgpack fixstr
+
+
+# A plain data frame as pack_message packs it (keys in PACKED_KEYS order, smallest
+# encodings, channel None), read by slicing instead of building a dict: the bytes
+# before the ID, between the ID and the DLC, and after the data.
+_HEAD = bytes([0x80 | len(PACKED_KEYS)]) + _key("timestamp") + b"\xcb"
+_HEAD_AND_TIME = len(_HEAD) + 8
+_ID_KEY = _key("arbitration_id")
+_MIDDLE = (_key("is_extended_id") + b"\xc2" + _key("is_remote_frame") + b"\xc2"
+           + _key("is_error_frame") + b"\xc2" + _key("channel") + b"\xc0" + _key("dlc"))
+_DATA_KEY_BIN8 = _key("data") + b"\xc4"
+_TAIL_FD = {_key("is_fd") + fd + _key("bitrate_switch") + brs + _key("error_state_indicator")
+            + esi: fd == b"\xc3"
+            for fd, brs, esi in ((b"\xc3", b, e) for b in (b"\xc2", b"\xc3") for e in (b"\xc2", b"\xc3"))}
+_TAIL_FD[_key("is_fd") + b"\xc2" + _key("bitrate_switch") + b"\xc2"
+         + _key("error_state_indicator") + b"\xc2"] = False     # classic: no BRS, no ESI
+_TAIL_LENGTH = len(next(iter(_TAIL_FD)))
+_SHORTEST = (_HEAD_AND_TIME + len(_ID_KEY) + 1 + len(_MIDDLE) + 1 + len(_DATA_KEY_BIN8) + 1
+             + _TAIL_LENGTH)        # a one-byte ID and no data
+
+
+def _canonical(raw: bytes):
+    """(id, data, is_fd, True) of a plain data frame packed exactly as pack_message
+    packs it, which FastUdpPort._plain would accept; None for anything else (the
+    msgpack path decides those)."""
+    at = _HEAD_AND_TIME + len(_ID_KEY)
+    if len(raw) < _SHORTEST or raw[:len(_HEAD)] != _HEAD or raw[_HEAD_AND_TIME:at] != _ID_KEY:
+        return None
+    marker = raw[at]
+    if marker <= MSGPACK_POSITIVE_FIXINT_MAX:
+        can_id, at = marker, at + 1
+    elif marker == MSGPACK_UINT8:
+        can_id, at = raw[at + 1], at + 2
+    elif marker == MSGPACK_UINT16:
+        can_id, at = int.from_bytes(raw[at + 1:at + 3], "big"), at + 3
+    else:
+        return None
+    end = at + len(_MIDDLE)
+    if can_id >= 0x800 or raw[at:end] != _MIDDLE or len(raw) < end + len(_DATA_KEY_BIN8) + 2:
+        return None                       # (a longer ID encoding moved the rest along)
+    dlc = raw[end]
+    at = end + 1 + len(_DATA_KEY_BIN8)
+    if raw[end + 1:at] != _DATA_KEY_BIN8 or raw[at] != dlc or dlc > 64 \
+            or len(raw) != at + 1 + dlc + _TAIL_LENGTH:
+        return None
+    is_fd = _TAIL_FD.get(raw[at + 1 + dlc:])
+    if is_fd is None or (not is_fd and dlc > 8):
+        return None
+    return can_id, raw[at + 1:at + 1 + dlc], is_fd, True
 
 
 class FastUdpPort:
@@ -244,6 +301,7 @@ class FastUdpPort:
         self.undecodable = 0
         self._packb, self._unpackb = msgpack.Packer(use_bin_type=True).pack, msgpack.unpackb
         self._unpack_message = unpack_message
+        self._templates: dict[tuple[int, int, bool], tuple[bytes, bytes]] = {}
         for can_id, data, fd_frame in ((0x080, b"", False), (0x181, bytes(range(16)), True),
                                        (0x7FF, bytes(8), False), (0x200, bytes(range(48)), True)):
             msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
@@ -256,11 +314,25 @@ class FastUdpPort:
         return self.sock.fileno()
 
     def pack(self, arbitration_id: int, data: bytes, fd: bool) -> bytes:
-        return self._packb({"timestamp": 0.0, "arbitration_id": arbitration_id,
-                            "is_extended_id": False, "is_remote_frame": False,
-                            "is_error_frame": False, "channel": None, "dlc": len(data),
-                            "data": data, "is_fd": fd, "bitrate_switch": fd,
-                            "error_state_indicator": False})
+        """msgpack's bytes for the frame: a cached head and tail around the data (a
+        node sends few kinds of frame), packed by msgpack the first time."""
+        key = (arbitration_id, len(data), fd)
+        around = self._templates.get(key)
+        if around is None:
+            around = self._template(arbitration_id, len(data), fd)
+        return around[0] + data + around[1]
+
+    def _template(self, arbitration_id: int, length: int, fd: bool) -> tuple[bytes, bytes]:
+        packed = self._packb({"timestamp": 0.0, "arbitration_id": arbitration_id,
+                              "is_extended_id": False, "is_remote_frame": False,
+                              "is_error_frame": False, "channel": None, "dlc": length,
+                              "data": bytes(length), "is_fd": fd, "bitrate_switch": fd,
+                              "error_state_indicator": False})
+        at = packed.index(_DATA_KEY_BIN8) + len(_DATA_KEY_BIN8) + 1   # after the length byte
+        around = (packed[:at], packed[at + length:])
+        if len(self._templates) < MAX_TEMPLATES:
+            self._templates[(arbitration_id, length, fd)] = around
+        return around
 
     def send(self, arbitration_id: int, data: bytes, fd: bool) -> None:
         if fd and not self.fd:
@@ -281,11 +353,13 @@ class FastUdpPort:
                 raw = recv(65536, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return out
-            try:
-                d = unpackb(raw, raw=False)
-            except Exception:      # noqa: BLE001 - whatever msgpack makes of noise
-                d = None
-            frame = self._plain(d) if type(d) is dict else None
+            frame = _canonical(raw)
+            if frame is None:
+                try:
+                    d = unpackb(raw, raw=False)
+                except Exception:      # noqa: BLE001 - whatever msgpack makes of noise
+                    d = None
+                frame = self._plain(d) if type(d) is dict else None
             if frame is None:
                 frame = self._judged(raw)          # python-can decides
                 if frame is None:

@@ -171,6 +171,9 @@ def test_the_fast_path_packs_exactly_what_python_can_packs(cfg):
                     msg = can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
                                       is_fd=fd, bitrate_switch=fd)
                     assert port.pack(can_id, data, fd) == pack_message(msg)
+                    other = bytes(reversed(data))     # the cached head and tail, new data
+                    msg.data = bytearray(other)
+                    assert port.pack(can_id, other, fd) == pack_message(msg)
     finally:
         bus.shutdown()
 
@@ -195,6 +198,43 @@ def hostile_datagrams() -> list[bytes]:
     out += [msgpack.packb(less, use_bin_type=True), msgpack.packb([1, 2, 3]), b"\xc1", b"",
             msgpack.packb({**base, "is_fd": True, "data": bytes(8), "dlc": 8})[:-3]]
     return out
+
+
+def test_the_sliced_reading_of_a_datagram_agrees_with_msgpack_on_every_mutation():
+    """The fast path reads python-can's own datagrams by slicing; on every one-byte change,
+    truncation and extension of such datagrams it either declines (msgpack then decides)
+    or returns exactly what msgpack's dict, judged as before, gives."""
+    import random
+    rng = random.Random(7)
+    plain = udp_datagram.FastUdpPort._plain
+    seeds = []
+    for can_id in (0, 0x7F, 0x80, 0xFF, 0x100, 0x7FF):
+        for n, fd in ((0, False), (8, False), (3, True), (16, True), (64, True)):
+            msg = can.Message(timestamp=rng.random(), arbitration_id=can_id,
+                              data=bytes(rng.randrange(256) for _ in range(n)),
+                              is_extended_id=False, is_fd=fd, bitrate_switch=fd and n > 8)
+            seeds.append(pack_message(msg))
+    accepted = declined = 0
+    for raw in seeds:
+        assert udp_datagram._canonical(raw) is not None, raw.hex()
+        variants = [raw[:i] for i in range(len(raw))] + [raw + b"\x00", raw + raw[-1:]]
+        for i in range(len(raw)):
+            for value in {0x00, 0x7F, 0x80, 0xC0, 0xC2, 0xC3, 0xCC, 0xCD, 0xFF,
+                          raw[i] ^ 1, rng.randrange(256)}:
+                variants.append(raw[:i] + bytes([value]) + raw[i + 1:])
+        for v in variants:
+            fast = udp_datagram._canonical(v)
+            try:
+                d = msgpack.unpackb(v, raw=False)
+            except Exception:      # noqa: BLE001
+                d = None
+            slow = plain(d) if type(d) is dict else None
+            if fast is None:
+                declined += 1
+            else:
+                accepted += 1
+                assert fast == slow, v.hex()
+    assert accepted > 100 and declined > 1000       # both branches were exercised
 
 
 @pytest.mark.parametrize("fd", [True, False])
