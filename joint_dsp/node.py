@@ -502,13 +502,14 @@ class JointDspNode(Node):
             # it again, in case the first answer went out before its peers expected it
             self.outbox.extend(self._last_answers)
 
-    def _measured(self, sensors: p.SensorsFrame, now_ns: int) -> tuple[float, float, float]:
-        """(q1, q2, tau) as the law may use them: NaN for a reading that cannot be one
-        (the wire's invalid or saturation value, a position beyond the hard stops or
-        further from the last reading than the axis can move since); the kernel answers
-        NaN with zero torque and its invalid-input flag."""
+    def _measured(self, sensors: p.SensorsFrame, now_ns: int) -> tuple[float, float, float, tuple]:
+        """(q1, q2, tau) as the law may use them, then the readings as received.  NaN
+        for a reading that cannot be one (the wire's invalid or saturation value, a
+        position beyond the hard stops or further from the last reading than the axis
+        can move since); the kernel answers NaN with zero torque and its invalid-input
+        flag."""
         lo, hi = self._sensor_range_rad
-        q1, q2, tau = sensors.q1_rad, sensors.q2_rad, sensors.tau_nm
+        q1, q2, tau = readings = sensors.readings
         reach = None
         if self._last_reading is not None:
             cycles = max(1, self._cycle_full - self._last_reading[2])
@@ -528,7 +529,7 @@ class JointDspNode(Node):
             self.counters.reject("SENSORS implausible")
             self.emcy(p.EmcyCode.FRAME_RANGE, self.state, self._cycle_full,
                       p.SENSORS_BASE + self.axis, now_ns)
-        return q1, q2, tau
+        return q1, q2, tau, readings
 
     # --- the cycle -------------------------------------------------------------------
     def _accept_setpoint(self, q2d: float, q2_meas: float, now_ns: int) -> bool:
@@ -597,7 +598,7 @@ class JointDspNode(Node):
     def _run(self, sensors: p.SensorsFrame, data: bytes, entry, now_ns: int,
              on_time: bool) -> None:
         cycle = self._cycle_full
-        q1, q2, tau = self._measured(sensors, now_ns)
+        q1, q2, tau, readings = self._measured(sensors, now_ns)
         if (entry is not None and entry is not _REFUSED and self._started
                 and self.law is not None
                 and self.state in (p.JointState.PRE_OPERATIONAL, p.JointState.OPERATIONAL,
@@ -617,7 +618,7 @@ class JointDspNode(Node):
                                p.encode_status(cycle, self.state, 0, q2, tau, 0.0))
             self.record_cycle((cycle, now_ns, int(self.state), 0, q1, q2, tau, math.nan,
                                math.nan, 0.0, math.nan, math.nan, int(on_time)))
-            self._record(cycle, math.nan, math.nan, sensors, None)
+            self._record(cycle, math.nan, math.nan, readings, None)
             return
         q2d, g = setpoint
         state = self.state
@@ -652,7 +653,7 @@ class JointDspNode(Node):
         self._send_answers(*answers)
         self.record_cycle((cycle, now_ns, int(self.state), out.flags, q1, q2, tau, q2d, g, tau_m,
                            out.q1_dot_rad_per_s, out.tau_dot_nm_per_s, int(on_time)))
-        self._record(cycle, q2d, g, sensors, out)
+        self._record(cycle, q2d, g, readings, out)
 
     def _send_answers(self, motor_torque: bytes, status: bytes) -> None:
         """MOTOR_TORQUE(k) to the plant, then STATUS(k) to the controller."""
@@ -662,16 +663,16 @@ class JointDspNode(Node):
                               Outgoing("robot", p.STATUS_BASE + self.axis, status, True))
         self.outbox.extend(self._last_answers)
 
-    def _record(self, cycle, q2d, g, sensors, out) -> None:
+    def _record(self, cycle, q2d, g, readings, out) -> None:
         if not self.record:
             return
         if out is None:
-            self.trace.append((cycle, q2d, g, sensors.q1_rad, sensors.q2_rad, sensors.tau_nm,
-                               0.0, math.nan, math.nan, math.nan, 0, int(self.state)))
+            self.trace.append((cycle, q2d, g, *readings, 0.0, math.nan, math.nan, math.nan, 0,
+                               int(self.state)))
         else:
-            self.trace.append((cycle, q2d, g, sensors.q1_rad, sensors.q2_rad, sensors.tau_nm,
-                               out.tau_m_nm, out.q1d_rad, out.q1_dot_rad_per_s,
-                               out.tau_dot_nm_per_s, out.flags, int(self.state)))
+            self.trace.append((cycle, q2d, g, *readings, out.tau_m_nm, out.q1d_rad,
+                               out.q1_dot_rad_per_s, out.tau_dot_nm_per_s, out.flags,
+                               int(self.state)))
 
     # --- NMT and SDO -----------------------------------------------------------------
     def _on_nmt(self, data: bytes, now_ns: int) -> None:

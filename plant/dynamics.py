@@ -235,7 +235,7 @@ class FlexibleJointPlant:
 
     def read_sensors(self) -> Sensors:
         """The sensor model's reading of the current state."""
-        return self.sensor_model.read(self.state)
+        return self.sensor_model.read_positions(self._xv[0], self._xv[1])
 
     def total_energy(self) -> float:
         """1/2 q1_d^T J q1_d + 1/2 q2_d^T M q2_d + 1/2 (q1-q2)^T K (q1-q2) + U_G(q2), J."""

@@ -22,7 +22,7 @@ a controller.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -339,7 +339,7 @@ class PlantNode(Node):
                 self.counters.reject("MOTOR_TORQUE conflict")
                 self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.MOTOR_TORQUE_BASE + a + 1,
                           now_ns)
-                self._torque[a] = replace(self._torque[a], tau_m_raw=p.plant_torque_to_wire(
+                self._torque[a] = self._torque[a]._replace(tau_m_raw=p.plant_torque_to_wire(
                     float(self.tau_m_held[a])))
             return
         self._torque[a] = torque
@@ -420,7 +420,7 @@ class PlantNode(Node):
         self.tau_m_held[a] = held
         tau_applied = self._applied(tau, now_ns)
         self.plant.step(tau_applied, self.config.period_s)
-        used[a] = replace(first, tau_m_raw=p.plant_torque_to_wire(float(held)))
+        used[a] = first._replace(tau_m_raw=p.plant_torque_to_wire(float(held)))
         self._before_step = None          # once: a third frame changes nothing more
         if self.history:                  # the record says what was integrated in the end
             cycle, t_ns, brakes, missing = self.history.pop()[:4]

@@ -76,6 +76,9 @@ class SensorModel:
             )
         )
         self._noisy = any(bool(np.any(s > 0)) for s in self._std)
+        self._offsets = np.stack(self._offset)
+        self._counts = np.stack((self.q1_counts_per_rad, self.q2_counts_per_rad,
+                                 self._tau_counts_per_nm))
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
             # numpy would raise a bare ValueError/TypeError
             raise PlantError(f"seed must be None or an integer >= 0, got {seed!r}")
@@ -83,21 +86,29 @@ class SensorModel:
 
     def read(self, state: "PlantState") -> Sensors:
         """Sensor values for ``state`` (draws noise from the model's Generator if enabled)."""
-        q1 = np.asarray(state.q1_rad, dtype=float)
-        q2 = np.asarray(state.q2_rad, dtype=float)
+        return self.read_positions(state.q1_rad, state.q2_rad)
+
+    def read_positions(self, q1_rad, q2_rad) -> Sensors:
+        """``read`` of motor and link positions (the spring torque follows from them),
+        as one (3, n) array: a few numpy calls a cycle, not one per signal."""
+        q1 = np.asarray(q1_rad, dtype=float)
+        q2 = np.asarray(q2_rad, dtype=float)
         if q1.shape != (self.n_joints,) or q2.shape != (self.n_joints,):
             raise PlantError(f"state must hold {self.n_joints} joints, got q1 {q1.shape}, q2 {q2.shape}")
-        tau = self._stiffness * (q1 - q2)
-        values = [q1 + self._offset[0], q2 + self._offset[1], tau + self._offset[2]]
+        x = np.empty((3, self.n_joints))
+        x[0], x[1] = q1, q2
+        np.subtract(q1, q2, out=x[2])
+        x[2] *= self._stiffness
+        x += self._offsets
         if self._noisy:
-            for x, std in zip(values, self._std):
-                x += std * self.rng.standard_normal(self.n_joints)
+            for row, std in zip(x, self._std):       # q1, q2, tau: the Generator's order
+                row += std * self.rng.standard_normal(self.n_joints)
         if self.quantize:
-            for x, c in zip(values, (self.q1_counts_per_rad, self.q2_counts_per_rad, self._tau_counts_per_nm)):
-                np.multiply(x, c, out=x)
-                np.round(x, out=x)
-                np.divide(x, c, out=x)
-        return Sensors(q1_rad=values[0], q2_rad=values[1], tau_nm=values[2])
+            counts = self._counts
+            np.multiply(x, counts, out=x)
+            np.round(x, out=x)
+            np.divide(x, counts, out=x)
+        return Sensors(q1_rad=x[0], q2_rad=x[1], tau_nm=x[2])
 
 
 def _per_joint(value, n: int, name: str, nonnegative: bool) -> np.ndarray:

@@ -44,7 +44,7 @@ import struct
 import sys
 from dataclasses import dataclass
 from enum import Enum, Flag
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 from .errors import (FrameLengthError, FrameValueError, ProtocolError,  # noqa: F401
                      RobotBusError, UnknownFrameError)
@@ -173,14 +173,23 @@ def _wire_bound(lsb: float, hi: int) -> float:
     return (hi + 0.5) * lsb
 
 
-def _command_raw(frame: str, field: str, unit: str, value, lsb: float, hi: int) -> int:
-    """A command value as its raw wire value, rounded half to even; refused if there is none."""
-    if type(value) is float:       # the cyclic case; NaN and inf fail the range test
+def _float_raw(value, lsb: float, hi: int) -> int | None:
+    """The cyclic case of ``_command_raw``: a float with a raw value in +-hi, or None
+    (NaN and inf fail the range test) for the checks to say why."""
+    if type(value) is float:
         scaled = value / lsb
         if -hi - 0.5 <= scaled <= hi + 0.5:
             raw = round(scaled)
             if -hi <= raw <= hi:
                 return raw
+    return None
+
+
+def _command_raw(frame: str, field: str, unit: str, value, lsb: float, hi: int) -> int:
+    """A command value as its raw wire value, rounded half to even; refused if there is none."""
+    raw = _float_raw(value, lsb, hi)
+    if raw is not None:
+        return raw
     bound = _wire_bound(lsb, hi)
     wire_range = f"-{bound:.6g}..+{bound:.6g} {unit}"
     x = _real(frame, field, value, f"a finite number in {wire_range}")
@@ -208,6 +217,10 @@ def _round_saturate(scaled: float, hi: int) -> int:
 def _measurement_raw(frame: str, field: str, value, lsb: float, hi: int) -> int:
     """A measurement as its raw wire value: non-finite -> the invalid marker (-hi - 1),
     beyond the range -> +-hi.  Only a non-number is refused."""
+    if type(value) is float:                 # the cyclic case
+        if value - value == 0.0:             # finite (inf - inf and NaN are NaN)
+            return _round_saturate(value / lsb, hi)
+        return -hi - 1
     x = _real(frame, field, value, "a number (NaN or inf: sent as the invalid marker)")
     if not math.isfinite(x):
         return -hi - 1
@@ -393,8 +406,7 @@ _COMMAND = LAYOUTS["COMMAND"].struct
 ENABLE_MASK_ALL = (1 << N_AXES) - 1
 
 
-@dataclass(frozen=True)
-class Command:
+class Command(NamedTuple):
     """Set-points of all axes for one cycle (what the joints see, after the wire)."""
 
     cycle16: int
@@ -445,11 +457,17 @@ def encode_command(cycle: int, mode: CommandMode, enable_mask: int,
         raise FrameValueError(f"COMMAND: need {N_AXES} set-points and {N_AXES} gravity "
                               f"torques, got {len(q2d)} and {len(gravity)}")
     fields: list[int] = []
+    q_hi, g_hi = VALID_INT32[1], VALID_INT16[1]
     for a, (q, g) in enumerate(zip(q2d, gravity), 1):
-        fields.append(_command_raw("COMMAND", f"q2d of axis {a}", "rad", q, POSITION_LSB_RAD,
-                                   VALID_INT32[1]))
-        fields.append(_command_raw("COMMAND", f"gravity of axis {a}", "N m", g,
-                                   BUS_TORQUE_LSB_NM, VALID_INT16[1]))
+        q_raw = _float_raw(q, POSITION_LSB_RAD, q_hi)
+        if q_raw is None:        # the field's name is formatted only for a refusal
+            q_raw = _command_raw("COMMAND", f"q2d of axis {a}", "rad", q, POSITION_LSB_RAD, q_hi)
+        g_raw = _float_raw(g, BUS_TORQUE_LSB_NM, g_hi)
+        if g_raw is None:
+            g_raw = _command_raw("COMMAND", f"gravity of axis {a}", "N m", g, BUS_TORQUE_LSB_NM,
+                                 g_hi)
+        fields.append(q_raw)
+        fields.append(g_raw)
     return _COMMAND.pack(c16, mode_raw, mask, *fields, 0)
 
 
@@ -477,13 +495,20 @@ _POSITION_OF_RAW = POSITION_LSB_RAD.__rmul__       # raw int -> rad, as raw * LS
 _BUS_TORQUE_OF_RAW = BUS_TORQUE_LSB_NM.__rmul__
 
 
+def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(q2d_rad, gravity_nm) of a COMMAND payload the sender just encoded, as
+    ``decode_command`` gives them (what the joints will see), without its checks."""
+    values = _COMMAND.unpack(_payload("COMMAND", data, COMMAND_LENGTH))
+    return (tuple(map(_POSITION_OF_RAW, values[3:3 + 2 * N_AXES:2])),
+            tuple(map(_BUS_TORQUE_OF_RAW, values[4:4 + 2 * N_AXES:2])))
+
+
 # --- STATUS -------------------------------------------------------------------------
 # cycle u16, state u8, kernel flags u8, q2 int32, tau int16, tau_m int16
 _STATUS = LAYOUTS["STATUS"].struct
 
 
-@dataclass(frozen=True)
-class Status:
+class Status(NamedTuple):
     """A joint's report of one cycle; the raw measurements as on the wire."""
 
     cycle16: int
@@ -529,8 +554,7 @@ def decode_status(data) -> Status:
 _SENSORS = LAYOUTS["SENSORS"].struct
 
 
-@dataclass(frozen=True)
-class SensorsFrame:
+class SensorsFrame(NamedTuple):
     cycle16: int
     status: SensorStatus
     q1_raw: int
@@ -549,6 +573,14 @@ class SensorsFrame:
     def tau_nm(self) -> float:
         return _measured(self.tau_raw, INVALID_INT32, PLANT_TORQUE_LSB_NM)
 
+    @property
+    def readings(self) -> tuple[float, float, float]:
+        """(q1_rad, q2_rad, tau_nm) in one go."""
+        _c, _s, q1, q2, tau = self
+        return (math.nan if q1 == INVALID_INT32 else q1 * POSITION_LSB_RAD,
+                math.nan if q2 == INVALID_INT32 else q2 * POSITION_LSB_RAD,
+                math.nan if tau == INVALID_INT32 else tau * PLANT_TORQUE_LSB_NM)
+
 
 def encode_sensors(cycle: int, status: int, q1_rad: float, q2_rad: float, tau_nm: float) -> bytes:
     """The SENSORS payload; the three readings are always sent (NaN: the invalid marker)."""
@@ -565,10 +597,13 @@ def encode_sensors(cycle: int, status: int, q1_rad: float, q2_rad: float, tau_nm
 def decode_sensors(data) -> SensorsFrame:
     cyc, status, _reserved, q1, q2, tau = _SENSORS.unpack(_payload("SENSORS", data,
                                                                    SENSORS_LENGTH))
-    if status & ~_defined_bits(SensorStatus):
+    if status & ~_SENSOR_STATUS_BITS:
         raise FrameValueError(f"SENSORS: status 0x{status:02x} has undefined bits "
                               f"(defined: 0x01 brake engaged, 0x02 torque held)")
     return SensorsFrame(cyc, _enum(SensorStatus, "SENSORS", "status", status), q1, q2, tau)
+
+
+_SENSOR_STATUS_BITS = _defined_bits(SensorStatus)
 
 
 def sensors_readings(data) -> tuple[float, float, float]:
@@ -586,8 +621,7 @@ _BRAKE_BIT = int(MotorControl.BRAKE)
 _MOTOR = LAYOUTS["MOTOR_TORQUE"].struct
 
 
-@dataclass(frozen=True)
-class MotorTorque:
+class MotorTorque(NamedTuple):
     cycle16: int
     flags: int
     control: MotorControl

@@ -268,8 +268,11 @@ class ControllerNode(Node):
             self._finish(now_ns)
             return
         self.cycle = k
-        self._previous_status, self.status = self.status, {}
-        self._untrusted = set()
+        # the two cycles' dicts change places: no new dict per cycle
+        previous, self._previous_status = self._previous_status, self.status
+        previous.clear()
+        self.status = previous
+        self._untrusted.clear()
         while (self.phase == "run" and self._gain_changes
                and self._gain_changes[0][0] <= k * c.period_s + 1e-12):
             _, axis, gains = self._gain_changes.pop(0)
@@ -301,13 +304,12 @@ class ControllerNode(Node):
         self.send("robot", p.COMMAND_ID, data, fd=True)
         self._account(p.SYNC_LENGTH, True)
         self._account(p.COMMAND_LENGTH, True)
-        cmd = p.decode_command(data)
-        self._q2d_wire[:] = cmd.q2d_rad
+        q2d_wire, g_wire = p.command_setpoints(data)
+        self._q2d_wire[:] = q2d_wire
         self._cycle_sent_ns = now_ns
         self._cycle_wall_ns.append(now_ns)
         if self.record:
-            self._row = {"cycle": k, "q2d_rad": list(cmd.q2d_rad),
-                         "gravity_nm": list(cmd.gravity_nm)}
+            self._row = {"cycle": k, "q2d_rad": list(q2d_wire), "gravity_nm": list(g_wire)}
 
     def _account(self, length: int, fd: bool) -> None:
         if self.bus_time_of is not None:
@@ -503,7 +505,7 @@ class ControllerNode(Node):
         e = abs(self._q2d_wire[axis - 1] - status.q2_rad)
         if e > self._err_max[axis - 1]:
             self._err_max[axis - 1] = e
-        if self.config.pacing == "lockstep" and self._expected <= set(self.status):
+        if self.config.pacing == "lockstep" and self._expected <= self.status.keys():
             self._close_cycle(now_ns)
             if not self.done:
                 self._send_cycle(now_ns)

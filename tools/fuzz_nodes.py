@@ -436,12 +436,18 @@ _MEASUREMENTS = {"STATUS": ("q2_rad", "tau_nm", "tau_m_nm"),
 def _finite_fields(value, frame: str = "") -> list[str]:
     """Numbers of a decoded frame that are not finite (measurement markers excepted)."""
     bad = []
-    if not dataclasses.is_dataclass(value):
+    if dataclasses.is_dataclass(value):
+        fields = vars(value)
+    elif hasattr(value, "_asdict"):       # the cyclic frames decode to NamedTuples
+        fields = value._asdict()
+    else:
+        fields = None
+    if fields is None:
         items = [("value", value)]
     else:
-        items = list(vars(value).items())
+        items = list(fields.items())
         for name in _SI_FIELDS:
-            if name not in vars(value) and hasattr(type(value), name):
+            if name not in fields and hasattr(type(value), name):
                 items.append((name, getattr(value, name)))
     allowed_nan = _MEASUREMENTS.get(frame, ())
     for name, v in items:
