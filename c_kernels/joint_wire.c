@@ -1,5 +1,21 @@
 /* joint_wire.c - see joint_wire.h.  Compiled with the fixed variant's flags. */
 #include "joint_wire.h"
+#include "frame_layout.h"
+
+/* The kernel's Q formats, which the wire carries as they are (C99: no
+ * _Static_assert; a negative array size stops the build instead). */
+#define Q7_24_PER_RAD (1L << 24)
+#define Q15_16_PER_NM (1L << 16)
+typedef char jlw_positions_are_q7_24[
+    (FRAME_SENSORS_Q1_COUNTS_PER_RAD == Q7_24_PER_RAD
+     && FRAME_SENSORS_Q2_COUNTS_PER_RAD == Q7_24_PER_RAD
+     && FRAME_STATUS_Q2_COUNTS_PER_RAD == Q7_24_PER_RAD
+     && FRAME_STATUS_Q2_INVALID == JLQ_INVALID) ? 1 : -1];
+typedef char jlw_plant_torques_are_q15_16[
+    (FRAME_SENSORS_TAU_COUNTS_PER_NM == Q15_16_PER_NM
+     && FRAME_MOTOR_TORQUE_TAU_M_COUNTS_PER_NM == Q15_16_PER_NM
+     && FRAME_STATUS_TAU_COUNTS_PER_NM == FRAME_STATUS_TAU_M_COUNTS_PER_NM
+     && FRAME_STATUS_TAU_MAX == FRAME_STATUS_TAU_M_MAX) ? 1 : -1];
 
 static int32_t get_i32(const unsigned char *p)
 {
@@ -24,22 +40,22 @@ static void put_i32(unsigned char *p, int32_t v)
 
 int32_t jlw_status_torque(q15_16_t tau)
 {
-    /* tau * 100 / 2^16 = tau * 25 / 2^14, exactly, then half to even */
-    const int64_t scaled = (int64_t)tau * 25;
-    int64_t quotient = scaled / 16384;
-    int64_t rest = scaled % 16384;
+    /* tau * counts / 2^16, exactly, then half to even */
+    const int64_t scaled = (int64_t)tau * FRAME_STATUS_TAU_COUNTS_PER_NM;
+    int64_t quotient = scaled / Q15_16_PER_NM;
+    int64_t rest = scaled % Q15_16_PER_NM;
     if (rest < 0) {                 /* floor division */
         quotient -= 1;
-        rest += 16384;
+        rest += Q15_16_PER_NM;
     }
-    if (rest > 8192 || (rest == 8192 && (quotient & 1))) {
+    if (rest > Q15_16_PER_NM / 2 || (rest == Q15_16_PER_NM / 2 && (quotient & 1))) {
         quotient += 1;
     }
-    if (quotient > 32767) {
-        return 32767;
+    if (quotient > FRAME_STATUS_TAU_MAX) {
+        return FRAME_STATUS_TAU_MAX;
     }
-    if (quotient < -32767) {
-        return -32767;
+    if (quotient < -FRAME_STATUS_TAU_MAX) {
+        return -FRAME_STATUS_TAU_MAX;
     }
     return (int32_t)quotient;
 }
@@ -54,10 +70,13 @@ int jlw_step(const jlq_params_t *params, jlq_state_t *state,
     if (!params || !state || !sensors || !cycle || !motor_torque || !status || !out) {
         return JL_ERR_NULL;
     }
-    in.q1 = (cycle->refused & JLW_REFUSED_Q1) ? JLQ_INVALID : get_i32(sensors + 4);
-    q2 = (cycle->refused & JLW_REFUSED_Q2) ? JLQ_INVALID : get_i32(sensors + 8);
+    in.q1 = (cycle->refused & JLW_REFUSED_Q1) ? JLQ_INVALID
+            : get_i32(sensors + FRAME_SENSORS_Q1_OFFSET);
+    q2 = (cycle->refused & JLW_REFUSED_Q2) ? JLQ_INVALID
+         : get_i32(sensors + FRAME_SENSORS_Q2_OFFSET);
     in.q2 = q2;
-    in.tau = (cycle->refused & JLW_REFUSED_TAU) ? JLQ_INVALID : get_i32(sensors + 12);
+    in.tau = (cycle->refused & JLW_REFUSED_TAU) ? JLQ_INVALID
+             : get_i32(sensors + FRAME_SENSORS_TAU_OFFSET);
     in.q2d = cycle->q2d;
     in.g = cycle->g;
     rc = jlq_step(params, state, &in, out);
@@ -66,17 +85,18 @@ int jlw_step(const jlq_params_t *params, jlq_state_t *state,
     }
     out->flags |= cycle->host_flags;
 
-    put_u16(motor_torque, cycle->cycle16);
-    motor_torque[2] = (unsigned char)(out->flags & 0xFFu);
-    motor_torque[3] = 0;                         /* control: no brake */
-    put_i32(motor_torque + 4, out->tau_m);
+    put_u16(motor_torque + FRAME_MOTOR_TORQUE_CYCLE16_OFFSET, cycle->cycle16);
+    motor_torque[FRAME_MOTOR_TORQUE_FLAGS_OFFSET] = (unsigned char)(out->flags & 0xFFu);
+    motor_torque[FRAME_MOTOR_TORQUE_CONTROL_OFFSET] = 0;     /* no brake */
+    put_i32(motor_torque + FRAME_MOTOR_TORQUE_TAU_M_OFFSET, out->tau_m);
 
-    put_u16(status, cycle->cycle16);
-    status[2] = cycle->state;
-    status[3] = (unsigned char)(out->flags & 0xFFu);
-    put_i32(status + 4, q2);                     /* JLQ_INVALID is the wire's marker too */
-    put_u16(status + 8, (uint32_t)(in.tau == JLQ_INVALID ? JLW_INVALID_INT16
-                                   : jlw_status_torque(in.tau)) & 0xFFFFu);
-    put_u16(status + 10, (uint32_t)jlw_status_torque(out->tau_m) & 0xFFFFu);
+    put_u16(status + FRAME_STATUS_CYCLE16_OFFSET, cycle->cycle16);
+    status[FRAME_STATUS_STATE_OFFSET] = cycle->state;
+    status[FRAME_STATUS_FLAGS_OFFSET] = (unsigned char)(out->flags & 0xFFu);
+    put_i32(status + FRAME_STATUS_Q2_OFFSET, q2);   /* JLQ_INVALID is the wire's marker too */
+    put_u16(status + FRAME_STATUS_TAU_OFFSET,
+            (uint32_t)(in.tau == JLQ_INVALID ? FRAME_STATUS_TAU_INVALID
+                       : jlw_status_torque(in.tau)) & 0xFFFFu);
+    put_u16(status + FRAME_STATUS_TAU_M_OFFSET, (uint32_t)jlw_status_torque(out->tau_m) & 0xFFFFu);
     return JL_OK;
 }

@@ -8,15 +8,11 @@
  * conversion to SI units in between.  Integer only, like jlq_*: no malloc, no
  * globals, no libm, no floating point.
  *
- * Payloads are little endian, as robot_bus/protocol.py lays them out (a test
- * checks these lengths and offsets against that codec byte for byte):
- *
- *   SENSORS       cycle u16, status u8, reserved u8, q1 i32 (Q7.24),
- *                 q2 i32 (Q7.24), tau i32 (Q15.16)                 16 bytes
- *   MOTOR_TORQUE  cycle u16, kernel flags u8, control u8, tau_m i32 (Q15.16)
- *                                                                   8 bytes
- *   STATUS        cycle u16, state u8, kernel flags u8, q2 i32 (Q7.24),
- *                 tau i16 (0.01 N m), tau_m i16 (0.01 N m)          12 bytes
+ * Payloads are little endian; their lengths, offsets, scales and markers come
+ * from frame_layout.h, which tools/make_dbc.py generates from the frame table
+ * the Python codec uses (robot_bus/frames.py).  The wire's formats are the
+ * kernel's: positions Q7.24 (SENSORS q1, q2; STATUS q2), plant torques Q15.16
+ * (SENSORS tau, MOTOR_TORQUE tau_m); STATUS torques are 0.01 N m.
  *
  * What stays with the host: which SENSORS answers which COMMAND, whether a
  * reading is plausible (``refused``), the set-point it may follow, and the
@@ -29,19 +25,11 @@
 
 /* CDEF BEGIN */
 
-#define JLW_SENSORS_LENGTH 16
-#define JLW_MOTOR_TORQUE_LENGTH 8
-#define JLW_STATUS_LENGTH 12
-
 /* Readings the host refused (implausible): the kernel sees JLQ_INVALID, STATUS
  * carries the wire's invalid marker. */
 #define JLW_REFUSED_Q1 1
 #define JLW_REFUSED_Q2 2
 #define JLW_REFUSED_TAU 4
-
-/* STATUS torques: int16 in units of 0.01 N m, -32768 = invalid, +-32767 = beyond. */
-#define JLW_STATUS_TORQUE_PER_NM 100
-#define JLW_INVALID_INT16 -32768
 
 typedef struct {
     uint16_t cycle16;      /* the cycle both answers carry */
@@ -59,8 +47,8 @@ int jlw_step(const jlq_params_t *params, jlq_state_t *state,
              const unsigned char *sensors, const jlw_cycle_t *cycle,
              unsigned char *motor_torque, unsigned char *status, jlq_output_t *out);
 
-/* A Q15.16 torque as STATUS carries it: 0.01 N m, rounded half to even,
- * saturated to +-32767. */
+/* A Q15.16 torque as STATUS carries it (FRAME_STATUS_TAU_COUNTS_PER_NM),
+ * rounded half to even, saturated to +-FRAME_STATUS_TAU_MAX. */
 int32_t jlw_status_torque(q15_16_t tau);
 
 /* CDEF END */

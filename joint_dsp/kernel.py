@@ -27,6 +27,7 @@ import numpy as np
 from c_kernels._joint_law import ffi, lib
 from joint_dsp.errors import ParameterError
 from joint_dsp.gains import JointGains
+from robot_bus.frames import MOTOR_TORQUE_LENGTH, STATUS_LENGTH
 
 VARIANTS = ("float", "fixed")
 
@@ -356,8 +357,8 @@ class JointLaw:
         self._in, self._out = b._inputs[0], b._outputs[0]
         if self._fixed:
             self._wire = ffi.new("jlw_cycle_t *")
-            self._motor = ffi.new("unsigned char[]", lib.JLW_MOTOR_TORQUE_LENGTH)
-            self._status = ffi.new("unsigned char[]", lib.JLW_STATUS_LENGTH)
+            self._motor = ffi.new("unsigned char[]", MOTOR_TORQUE_LENGTH)
+            self._status = ffi.new("unsigned char[]", STATUS_LENGTH)
             self._motor_bytes, self._status_bytes = ffi.buffer(self._motor), ffi.buffer(self._status)
 
     @property

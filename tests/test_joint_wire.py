@@ -15,11 +15,20 @@ from test_kernel import CONFIG
 INT32 = (-2**31, 2**31 - 1)
 
 
-def test_the_payload_layouts_are_the_codecs():
-    assert (lib.JLW_SENSORS_LENGTH, lib.JLW_MOTOR_TORQUE_LENGTH, lib.JLW_STATUS_LENGTH) == \
-        (p.SENSORS_LENGTH, p.MOTOR_TORQUE_LENGTH, p.STATUS_LENGTH)
-    assert lib.JLW_INVALID_INT16 == p.INVALID_INT16 and JLQ_INVALID == p.INVALID_INT32
-    assert lib.JLW_STATUS_TORQUE_PER_NM * p.BUS_TORQUE_LSB_NM == pytest.approx(1.0)
+def test_the_c_layout_header_is_the_frame_tables():
+    """joint_wire.c reads and writes payloads through frame_layout.h: the committed
+    header is what tools/make_dbc.py generates from the table the codec uses."""
+    from test_protocol import ROOT, _make_dbc
+    header = (ROOT / "c_kernels" / "frame_layout.h").read_text()
+    assert header == _make_dbc().render_c_header(), \
+        "c_kernels/frame_layout.h is out of date: run python tools/make_dbc.py"
+    defines = dict(line.split(None, 2)[1:] for line in header.splitlines()
+                   if line.startswith("#define FRAME_") and line.count(" ") >= 2)
+    assert int(defines["FRAME_STATUS_LENGTH"]) == p.STATUS_LENGTH
+    assert int(defines["FRAME_SENSORS_TAU_OFFSET"]) == 12
+    assert int(defines["FRAME_STATUS_TAU_COUNTS_PER_NM"]) * p.BUS_TORQUE_LSB_NM == \
+        pytest.approx(1.0)
+    assert JLQ_INVALID == p.INVALID_INT32
 
 
 def codec_status_torque(raw: np.ndarray) -> np.ndarray:

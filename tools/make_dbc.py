@@ -1,16 +1,17 @@
 #!/usr/bin/env python3
-"""Generate robot_bus/data/robot_bus.dbc and the tables of docs/protocol.md.
+"""Generate robot_bus/data/robot_bus.dbc, the tables of docs/protocol.md and
+c_kernels/frame_layout.h.
 
 Everything comes from the frame table robot_bus.frames (COB-IDs, layouts,
 scales, enumerations, buses, senders), robot_bus.protocol (the SDO object
-dictionary) and robot_bus.bustime (the budget tables), so the DBC and the
-document cannot drift from the code.  The DBC is built as cantools Message
+dictionary) and robot_bus.bustime (the budget tables), so the DBC, the
+document and the C side's offsets cannot drift from the code.  The DBC is built as cantools Message
 and Signal objects and written by cantools (``Database.as_dbc_string``, which
 knows the CAN FD attributes); tests/test_protocol.py checks that cantools
 decodes every frame exactly as the codec does.
 
-    python tools/make_dbc.py            write both files
-    python tools/make_dbc.py --check    exit 1 if either is out of date
+    python tools/make_dbc.py            write the three files
+    python tools/make_dbc.py --check    exit 1 if one is out of date
 
 The document's generated parts sit between ``<!-- BEGIN generated: NAME -->``
 and ``<!-- END generated: NAME -->``; the prose around them is hand-written.
@@ -35,6 +36,7 @@ from robot_bus.frames import (KERNEL_FLAGS, LAYOUTS, SDO_DATA, SDO_SPECIFIERS,  
 
 DBC_PATH = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
 DOC_PATH = ROOT / "docs" / "protocol.md"
+C_HEADER_PATH = ROOT / "c_kernels" / "frame_layout.h"
 
 # --- nodes ---------------------------------------------------------------------------
 CONTROLLER = "CONTROLLER"
@@ -433,11 +435,58 @@ def render_doc(text: str) -> str:
     return out
 
 
+# --- the C header -------------------------------------------------------------------
+_C_UNITS = {"rad": "RAD", "N m": "NM"}
+
+
+def _c_name(*parts: str) -> str:
+    return "_".join(["FRAME", *parts]).upper()
+
+
+def render_c_header() -> str:
+    """frame_layout.h: each frame's payload length and its fields' byte offsets, and
+    for each scaled field its counts per SI unit, its largest valid raw value and
+    (measurements) its invalid marker; integer #defines only, so C99 code and
+    cffi's cdef both read it."""
+    lines = ["/*",
+             " * frame_layout.h - the frame table of robot_bus/frames.py for C; generated",
+             " * by tools/make_dbc.py, do not edit (tests check it is current).",
+             " *",
+             " * Payloads are little endian.  Per frame: _LENGTH in bytes; per field:",
+             " * _OFFSET in bytes; per scaled field: _COUNTS_PER_<UNIT> (1 / its LSB),",
+             " * _MAX (the largest valid raw value; -_MAX the smallest) and, for a",
+             " * measurement, _INVALID (the raw value of an invalid reading).",
+             " */",
+             "#ifndef FRAME_LAYOUT_H", "#define FRAME_LAYOUT_H", ""]
+    for layout in LAYOUTS.values():
+        lines.append(f"/* {layout.kind}: {layout.length} bytes, {layout.bus} bus */")
+        lines.append(f"#define {_c_name(layout.kind, 'LENGTH')} {layout.length}")
+        offset = 0
+        for f in layout.fields:
+            lines.append(f"#define {_c_name(layout.kind, f.name, 'OFFSET')} {offset}")
+            if f.role:
+                per_unit = 1 / f.scale
+                if per_unit != int(per_unit):
+                    raise SystemExit(f"make_dbc: {layout.kind}.{f.name}: 1 / LSB = {per_unit} "
+                                     f"is no integer; C cannot take it as a count")
+                top = (1 << 8 * f.size - 1) - 1
+                lines.append(f"#define {_c_name(layout.kind, f.name, 'COUNTS_PER', _C_UNITS[f.unit])}"
+                             f" {int(per_unit)}")
+                lines.append(f"#define {_c_name(layout.kind, f.name, 'MAX')} {top}")
+                if f.invalid_raw is not None:
+                    lines.append(f"#define {_c_name(layout.kind, f.name, 'INVALID')} "
+                                 f"({-top} - 1)")
+            offset += f.size
+        lines.append("")
+    lines.append("#endif /* FRAME_LAYOUT_H */")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="exit 1 if a file is out of date")
     args = ap.parse_args(argv)
-    targets = [(DBC_PATH, render_dbc())]
+    targets = [(DBC_PATH, render_dbc()), (C_HEADER_PATH, render_c_header())]
     if DOC_PATH.exists():
         targets.append((DOC_PATH, render_doc(DOC_PATH.read_text())))
     stale = []
