@@ -209,6 +209,13 @@ class Bit:
     doc: str
 
 
+def _flag_bits(flag_type, docs: dict[str, str]) -> tuple[Bit, ...]:
+    """The one-bit signals of an IntFlag's members (each documented in ``docs``)."""
+    if set(docs) != {m.name for m in flag_type}:
+        raise ValueError(f"{flag_type.__name__}: document every member, no other")
+    return tuple(Bit(m.value.bit_length() - 1, m.name.lower(), docs[m.name]) for m in flag_type)
+
+
 @dataclass(frozen=True)
 class Field:
     """One little-endian field; a DBC signal unless ``reserved``."""
@@ -224,6 +231,7 @@ class Field:
     notes: str = ""                  # the document's "range / saturation" remark
     multiplexer: bool = False
     role: str = ""                   # "command" or "measurement": a signed value field
+    flag_type: type | None = None    # the IntFlag whose members ``bits`` are
 
     @property
     def invalid_raw(self) -> int | None:
@@ -408,9 +416,11 @@ LAYOUTS: dict[str, Layout] = {l.kind: l for l in (
     Layout("SENSORS", (
         CYCLE16,
         Field("status", "B", "sensor status",
-              bits=(Bit(0, "brake_engaged", "the axis brake is engaged"),
-                    Bit(1, "torque_held", "the last cycle integrated a held (late or missing) "
-                                          "motor torque")),
+              flag_type=SensorStatus,
+              bits=_flag_bits(SensorStatus, {
+                  "BRAKE_ENGAGED": "the axis brake is engaged",
+                  "TORQUE_HELD": "the last cycle integrated a held (late or missing) motor "
+                                 "torque"}),
               notes="bits 2..7 must be 0 (encoders and decoders refuse them)"),
         Field("reserved", "B", "reserved", reserved=True, notes="sent as 0, ignored"),
         _position("q1", "motor position seen at the link", "measurement"),
@@ -421,7 +431,9 @@ LAYOUTS: dict[str, Layout] = {l.kind: l for l in (
         CYCLE16,
         KERNEL_FLAGS_FIELD,
         Field("control", "B", "control bits",
-              bits=(Bit(0, "brake", "engage the axis brake; the plant ignores tau_m"),),
+              flag_type=MotorControl,
+              bits=_flag_bits(MotorControl,
+                              {"BRAKE": "engage the axis brake; the plant ignores tau_m"}),
               notes="bits 1..7 must be 0 (encoders and decoders refuse them)"),
         _plant_torque("tau_m", "motor torque", "command"),
     ), MOTOR_TORQUE_BASE, JOINT_NODE_IDS, fd=True, bus=PLANT_BUS),

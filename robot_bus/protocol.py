@@ -503,158 +503,145 @@ def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...]]:
             tuple(map(_BUS_TORQUE_OF_RAW, values[4:4 + 2 * N_AXES:2])))
 
 
-# --- STATUS -------------------------------------------------------------------------
-# cycle u16, state u8, kernel flags u8, q2 int32, tau int16, tau_m int16
-_STATUS = LAYOUTS["STATUS"].struct
+# --- STATUS, SENSORS, MOTOR_TORQUE: compiled from the frame table --------------------
+# Each field of the table becomes a member of the frame's NamedTuple (a scaled field
+# as ``<name>_raw``, with an SI property ``<name>_<unit>``; a bit field as its IntFlag,
+# with a bool property per bit), a parameter of its encoder (``cycle``; a scaled field
+# in SI units) and a check of its decoder.  The source is generated once, at import,
+# so the cyclic path runs plain code; ``codec_source(kind)`` shows it.
+_UNIT_SUFFIX = {"rad": "rad", "N m": "nm"}
+_CODEC_SOURCE: dict[str, str] = {}
 
 
-class Status(NamedTuple):
-    """A joint's report of one cycle; the raw measurements as on the wire."""
-
-    cycle16: int
-    state: JointState
-    flags: int            # joint_law.h JL_FLAG_* of this cycle
-    q2_raw: int           # measured link position the law used (Q7.24)
-    tau_raw: int          # measured joint torque (0.01 N m)
-    tau_m_raw: int        # motor torque command (0.01 N m)
-
-    @property
-    def q2_rad(self) -> float:
-        return _measured(self.q2_raw, INVALID_INT32, POSITION_LSB_RAD)
-
-    @property
-    def tau_nm(self) -> float:
-        return _measured(self.tau_raw, INVALID_INT16, BUS_TORQUE_LSB_NM)
-
-    @property
-    def tau_m_nm(self) -> float:
-        return _measured(self.tau_m_raw, INVALID_INT16, BUS_TORQUE_LSB_NM)
+def si_name(f) -> str:
+    """The SI name of a scaled field of the table (``q2`` in rad: ``q2_rad``)."""
+    return f"{f.name}_{_UNIT_SUFFIX[f.unit]}"
 
 
-def encode_status(cycle: int, state: JointState, flags: int, q2_rad: float, tau_nm: float,
-                  tau_m_nm: float) -> bytes:
-    """The STATUS payload; the three measurements are always sent (NaN: the invalid marker)."""
-    return _STATUS.pack(_cycle("STATUS", cycle) & 0xFFFF,
-                        _member("STATUS", "state", JointState, state),
-                        _integer("STATUS", "flags", flags, 0, 0xFF),
-                        _measurement_raw("STATUS", "q2", q2_rad, POSITION_LSB_RAD, VALID_INT32[1]),
-                        _measurement_raw("STATUS", "tau", tau_nm, BUS_TORQUE_LSB_NM,
-                                         VALID_INT16[1]),
-                        _measurement_raw("STATUS", "tau_m", tau_m_nm, BUS_TORQUE_LSB_NM,
-                                         VALID_INT16[1]))
+def member_name(f) -> str:
+    """The name of a table field in its decoded frame (a scaled one: ``<name>_raw``)."""
+    return f"{f.name}_raw" if f.role else f.name
 
 
-def decode_status(data) -> Status:
-    cyc, state, flags, q2, tau, tau_m = _STATUS.unpack(_payload("STATUS", data, STATUS_LENGTH))
-    return Status(cyc, _enum(JointState, "STATUS", "state", state), flags, q2, tau, tau_m)
+def _bit_names(f) -> str:
+    return ", ".join(f"0x{1 << b.bit:02x} {b.name.replace('_', ' ')}" for b in f.bits)
 
 
-# --- SENSORS (plant bus) ------------------------------------------------------------
-# cycle u16, status u8, reserved u8, q1 int32, q2 int32, tau int32 (Q15.16)
-_SENSORS = LAYOUTS["SENSORS"].struct
+def _compile_frame(kind: str, class_name: str, doc: str):
+    """(NamedTuple class, encode, decode) of a cyclic frame, from LAYOUTS[kind]."""
+    layout = LAYOUTS[kind]
+    fields = [f for f in layout.fields if not f.reserved]
+    env = {"NamedTuple": NamedTuple, "FrameValueError": FrameValueError, "_S": layout.struct,
+           "_payload": _payload, "_enum": _enum, "_member": _member, "_bits": _bits,
+           "_integer": _integer, "_cycle": _cycle, "_measured": _measured,
+           "_measurement_raw": _measurement_raw, "_command_raw": _command_raw, "math": math}
+    members, props, params, packed, checks, built = [], [], [], [], [], []
+    for i, f in enumerate(layout.fields):
+        var = f"v{i}"
+        if f.reserved:
+            packed.append("0")
+            continue
+        name = member_name(f)
+        typ = f.choices or f.flag_type
+        if typ is not None:
+            env[typ.__name__] = typ
+        members.append(f"    {name}: {typ.__name__ if typ else 'int'}")
+        if f.role:
+            hi = -f.invalid_raw - 1 if f.role == "measurement" else (1 << 8 * f.size - 1) - 1
+            lsb = env[f"LSB_{i}"] = f.scale
+            si = si_name(f)
+            params.append(si)
+            if f.role == "measurement":
+                props.append(f"    @property\n    def {si}(self) -> float:\n"
+                             f"        return _measured(self.{name}, {-hi - 1}, LSB_{i})\n")
+                packed.append(f"_measurement_raw({kind!r}, {f.name!r}, {si}, LSB_{i}, {hi})")
+            else:
+                props.append(f"    @property\n    def {si}(self) -> float:\n"
+                             f"        return self.{name} * LSB_{i}\n")
+                packed.append(f"_command_raw({kind!r}, {f.name!r}, {f.unit!r}, {si}, LSB_{i}, "
+                              f"{hi})")
+                checks.append(
+                    f"    if {var} == {-hi - 1}:   # a command has no invalid value\n"
+                    f"        raise FrameValueError(f\"{kind}: {f.name} is raw {{{var}}}, the "
+                    f"invalid marker, which no command carries (accepted: raw {-hi:+d}..{hi:+d})\")\n")
+            built.append(var)
+        elif f is CYCLE16:
+            params.append("cycle")
+            packed.append(f"_cycle({kind!r}, cycle) & 0xFFFF")
+            built.append(var)
+        elif f.choices is not None:
+            params.append(f.name)
+            packed.append(f"_member({kind!r}, {f.name!r}, {typ.__name__}, {f.name})")
+            built.append(f"_enum({typ.__name__}, {kind!r}, {f.name!r}, {var})")
+        elif f.bits:
+            params.append(f.name)
+            defined = sum(1 << b.bit for b in f.bits)
+            packed.append(f"_bits({kind!r}, {f.name!r}, {typ.__name__}, {f.name})")
+            checks.append(
+                f"    if {var} & {~defined & 0xFF}:\n"
+                f"        raise FrameValueError(f\"{kind}: {f.name} 0x{{{var}:02x}} has undefined "
+                f"bits (defined: {_bit_names(f)})\")\n")
+            built.append(f"_enum({typ.__name__}, {kind!r}, {f.name!r}, {var})")
+            for b in f.bits:
+                props.append(f"    @property\n    def {b.name}(self) -> bool:\n"
+                             f"        return bool(self.{name} >> {b.bit} & 1)   # {b.doc}\n")
+        else:
+            params.append(f.name)
+            packed.append(f"_integer({kind!r}, {f.name!r}, {f.name}, 0, {(1 << 8 * f.size) - 1})")
+            built.append(var)
+    measured = [f for f in fields if f.role == "measurement"]
+    if measured:
+        names = ", ".join(si_name(f) for f in measured)
+        parts = ", ".join(f"math.nan if {member_name(f)} == {f.invalid_raw} else "
+                          f"{member_name(f)} * LSB_{layout.fields.index(f)}" for f in measured)
+        unpacked = ", ".join(member_name(f) if f in measured else "_" for f in fields)
+        props.append(f"    @property\n    def readings(self) -> tuple:\n"
+                     f"        \"\"\"({names}) in one go.\"\"\"\n"
+                     f"        {unpacked}, = self\n        return ({parts})\n")
+    all_vars = ", ".join(f"v{i}" for i in range(len(layout.fields)))
+    func = kind.lower()
+    source = (f"class {class_name}(NamedTuple):\n    {doc!r}\n\n" + "\n".join(members) + "\n\n"
+              + "\n".join(props) + "\n\n"
+              f"def encode_{func}({', '.join(params)}) -> bytes:\n"
+              f"    return _S.pack({', '.join(packed)})\n\n\n"
+              f"def decode_{func}(data) -> {class_name}:\n"
+              f"    {all_vars}, = _S.unpack(_payload({kind!r}, data, {layout.length}))\n"
+              + "".join(checks)
+              + f"    return {class_name}({', '.join(built)})\n")
+    exec(compile(source, f"<robot_bus.protocol: {kind} codec>", "exec"), env)   # noqa: S102
+    _CODEC_SOURCE[kind] = source
+    cls, encode, decode = env[class_name], env[f"encode_{func}"], env[f"decode_{func}"]
+    cls.__module__ = encode.__module__ = decode.__module__ = __name__
+    encode.__doc__ = (f"The {kind} payload (robot_bus.frames.LAYOUTS[{kind!r}]); a measurement "
+                      f"is always sent (NaN or inf: the invalid marker, beyond the range: "
+                      f"saturated), a command without an exact wire value is refused.")
+    decode.__doc__ = f"A {kind} payload as a {class_name}; a malformed one is a ProtocolError."
+    return cls, encode, decode
 
 
-class SensorsFrame(NamedTuple):
-    cycle16: int
-    status: SensorStatus
-    q1_raw: int
-    q2_raw: int
-    tau_raw: int
-
-    @property
-    def q1_rad(self) -> float:
-        return _measured(self.q1_raw, INVALID_INT32, POSITION_LSB_RAD)
-
-    @property
-    def q2_rad(self) -> float:
-        return _measured(self.q2_raw, INVALID_INT32, POSITION_LSB_RAD)
-
-    @property
-    def tau_nm(self) -> float:
-        return _measured(self.tau_raw, INVALID_INT32, PLANT_TORQUE_LSB_NM)
-
-    @property
-    def readings(self) -> tuple[float, float, float]:
-        """(q1_rad, q2_rad, tau_nm) in one go."""
-        _c, _s, q1, q2, tau = self
-        return (math.nan if q1 == INVALID_INT32 else q1 * POSITION_LSB_RAD,
-                math.nan if q2 == INVALID_INT32 else q2 * POSITION_LSB_RAD,
-                math.nan if tau == INVALID_INT32 else tau * PLANT_TORQUE_LSB_NM)
+def codec_source(kind: str) -> str:
+    """The Python source the codec of a compiled frame (STATUS, SENSORS, MOTOR_TORQUE) runs."""
+    return _CODEC_SOURCE[kind]
 
 
-def encode_sensors(cycle: int, status: int, q1_rad: float, q2_rad: float, tau_nm: float) -> bytes:
-    """The SENSORS payload; the three readings are always sent (NaN: the invalid marker)."""
-    return _SENSORS.pack(_cycle("SENSORS", cycle) & 0xFFFF,
-                         _bits("SENSORS", "status", SensorStatus, status), 0,
-                         _measurement_raw("SENSORS", "q1", q1_rad, POSITION_LSB_RAD,
-                                          VALID_INT32[1]),
-                         _measurement_raw("SENSORS", "q2", q2_rad, POSITION_LSB_RAD,
-                                          VALID_INT32[1]),
-                         _measurement_raw("SENSORS", "tau", tau_nm, PLANT_TORQUE_LSB_NM,
-                                          VALID_INT32[1]))
+Status, encode_status, decode_status = _compile_frame(
+    "STATUS", "Status", "A joint's report of one cycle; the raw measurements as on the wire.")
+SensorsFrame, encode_sensors, decode_sensors = _compile_frame(
+    "SENSORS", "SensorsFrame", "The plant's reading of one axis for one cycle, raw as on the wire.")
+MotorTorque, encode_motor_torque, decode_motor_torque = _compile_frame(
+    "MOTOR_TORQUE", "MotorTorque", "A joint's motor torque command for one cycle, raw as on the wire.")
+COMPILED_FRAMES = tuple(_CODEC_SOURCE)       # the kinds whose codec is the table's row
 
 
-def decode_sensors(data) -> SensorsFrame:
-    cyc, status, _reserved, q1, q2, tau = _SENSORS.unpack(_payload("SENSORS", data,
-                                                                   SENSORS_LENGTH))
-    if status & ~_SENSOR_STATUS_BITS:
-        raise FrameValueError(f"SENSORS: status 0x{status:02x} has undefined bits "
-                              f"(defined: 0x01 brake engaged, 0x02 torque held)")
-    return SensorsFrame(cyc, _enum(SensorStatus, "SENSORS", "status", status), q1, q2, tau)
-
-
-_SENSOR_STATUS_BITS = _defined_bits(SensorStatus)
+_SENSORS_STRUCT = LAYOUTS["SENSORS"].struct
+_SENSORS_KEPT = tuple(i for i, f in enumerate(LAYOUTS["SENSORS"].fields) if not f.reserved)
 
 
 def sensors_readings(data) -> tuple[float, float, float]:
     """(q1_rad, q2_rad, tau_nm) of a SENSORS payload as ``decode_sensors`` gives them
-    (NaN for the invalid marker), without the frame object; for the sender's own record."""
-    _c, _s, _r, q1, q2, tau = _SENSORS.unpack(_payload("SENSORS", data, SENSORS_LENGTH))
-    return (_measured(q1, INVALID_INT32, POSITION_LSB_RAD),
-            _measured(q2, INVALID_INT32, POSITION_LSB_RAD),
-            _measured(tau, INVALID_INT32, PLANT_TORQUE_LSB_NM))
-
-
-# --- MOTOR_TORQUE (plant bus) -------------------------------------------------------
-_BRAKE_BIT = int(MotorControl.BRAKE)
-# cycle u16, kernel flags u8, control u8, tau_m int32 (Q15.16)
-_MOTOR = LAYOUTS["MOTOR_TORQUE"].struct
-
-
-class MotorTorque(NamedTuple):
-    cycle16: int
-    flags: int
-    control: MotorControl
-    tau_m_raw: int
-
-    @property
-    def tau_m_nm(self) -> float:
-        return self.tau_m_raw * PLANT_TORQUE_LSB_NM
-
-    @property
-    def brake(self) -> bool:
-        return bool(int.__and__(self.control, _BRAKE_BIT))      # not IntFlag's __and__: slow
-
-
-def encode_motor_torque(cycle: int, flags: int, control: int, tau_m_nm: float) -> bytes:
-    """The MOTOR_TORQUE payload; a torque without an exact wire value is refused."""
-    return _MOTOR.pack(_cycle("MOTOR_TORQUE", cycle) & 0xFFFF,
-                       _integer("MOTOR_TORQUE", "flags", flags, 0, 0xFF),
-                       _bits("MOTOR_TORQUE", "control", MotorControl, control),
-                       _command_raw("MOTOR_TORQUE", "tau_m", "N m", tau_m_nm,
-                                    PLANT_TORQUE_LSB_NM, VALID_INT32[1]))
-
-
-def decode_motor_torque(data) -> MotorTorque:
-    cyc, flags, control, tau = _MOTOR.unpack(_payload("MOTOR_TORQUE", data, MOTOR_TORQUE_LENGTH))
-    if control & ~_BRAKE_BIT:
-        raise FrameValueError(f"MOTOR_TORQUE: control 0x{control:02x} has undefined bits "
-                              f"(defined: 0x01 brake)")
-    if tau == INVALID_INT32:   # a torque command has no "invalid" value
-        raise FrameValueError(f"MOTOR_TORQUE: tau_m is raw {tau}, the invalid marker, which no "
-                              f"command carries (accepted: raw {VALID_INT32[0]:+d}.."
-                              f"{VALID_INT32[1]:+d})")
-    return MotorTorque(cyc, flags, _enum(MotorControl, "MOTOR_TORQUE", "control", control), tau)
+    (NaN for the invalid marker), without its checks; for the sender's own record."""
+    values = _SENSORS_STRUCT.unpack(_payload("SENSORS", data, SENSORS_LENGTH))
+    return tuple.__new__(SensorsFrame, [values[i] for i in _SENSORS_KEPT]).readings
 
 
 # --- NMT, heartbeat, EMCY -----------------------------------------------------------

@@ -206,6 +206,33 @@ class FieldDifference:
                 f"live raw {self.live_raw} ({self.live})")
 
 
+def _table_fields(layout, v, data: bytes) -> dict[str, tuple[object, str]]:
+    """The fields of a frame whose codec is compiled from the table, by its row."""
+    out: dict[str, tuple[object, str]] = {}
+    offset = 0
+    for f in layout.fields:
+        if f.reserved:
+            raw = int.from_bytes(data[offset:offset + f.size], "little")
+            out[f.name] = (raw, f"0x{raw:02x}")
+        elif f.role:
+            name = p.si_name(f)
+            out[name] = (getattr(v, p.member_name(f)), f"{getattr(v, name):.9g} {f.unit}")
+        elif f.choices is not None:
+            value = getattr(v, f.name)
+            out[f.name] = (int(value), value.name)
+        elif f.bits:
+            raw = int(getattr(v, f.name))
+            names = ", ".join(b.name.replace("_", " ") for b in f.bits if raw >> b.bit & 1)
+            out[f.name] = (raw, f"0x{raw:02x}" + (f" {names}" if names else ""))
+        elif f.name == "cycle16":
+            out[f.name] = (v.cycle16, str(v.cycle16))
+        else:
+            raw = getattr(v, f.name)
+            out[f.name] = (raw, f"0x{raw:02x}")
+        offset += f.size
+    return out
+
+
 def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, str]]:
     """Every field of a frame: name -> (raw wire value, value in units).
 
@@ -213,23 +240,8 @@ def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, st
     """
     kind, v = p.decode(arbitration_id, data)
     n = kind.name
-    if n == "STATUS":
-        return {"cycle16": (v.cycle16, str(v.cycle16)), "state": (int(v.state), v.state.name),
-                "flags": (v.flags, f"0x{v.flags:02x}"),
-                "q2_rad": (v.q2_raw, f"{v.q2_rad:.9g} rad"),
-                "tau_nm": (v.tau_raw, f"{v.tau_nm:.9g} N m"),
-                "tau_m_nm": (v.tau_m_raw, f"{v.tau_m_nm:.9g} N m")}
-    if n == "SENSORS":
-        return {"cycle16": (v.cycle16, str(v.cycle16)),
-                "status": (int(v.status), f"0x{int(v.status):02x}"),
-                "reserved": (data[3], f"0x{data[3]:02x}"),
-                "q1_rad": (v.q1_raw, f"{v.q1_rad:.9g} rad"),
-                "q2_rad": (v.q2_raw, f"{v.q2_rad:.9g} rad"),
-                "tau_nm": (v.tau_raw, f"{v.tau_nm:.9g} N m")}
-    if n == "MOTOR_TORQUE":
-        return {"cycle16": (v.cycle16, str(v.cycle16)), "flags": (v.flags, f"0x{v.flags:02x}"),
-                "control": (int(v.control), "brake" if v.brake else "no brake"),
-                "tau_m_nm": (v.tau_m_raw, f"{v.tau_m_nm:.9g} N m")}
+    if n in p.COMPILED_FRAMES:
+        return _table_fields(p.LAYOUTS[n], v, data)
     if n in ("SDO_RESPONSE", "SDO_REQUEST"):
         out = {"command": (v.command, f"0x{v.command:02x}"),
                "index": (v.index, f"0x{v.index:04x}"), "subindex": (v.subindex, str(v.subindex))}

@@ -1,5 +1,6 @@
 """The frame table (robot_bus.frames) is the one statement of the wire: the codec's
 structs are compiled from it, the C headers and its own summary agree with it."""
+import math
 import re
 from pathlib import Path
 
@@ -19,10 +20,32 @@ def test_kernel_flags_are_the_joint_law_headers():
 
 
 def test_the_codec_packs_with_the_tables_structs():
-    for kind, struct_ in (("SYNC", p._SYNC), ("COMMAND", p._COMMAND), ("STATUS", p._STATUS),
-                          ("SENSORS", p._SENSORS), ("MOTOR_TORQUE", p._MOTOR),
-                          ("NMT", p._NMT), ("EMCY", p._EMCY), ("SDO_REQUEST", p._SDO)):
+    for kind, struct_ in (("SYNC", p._SYNC), ("COMMAND", p._COMMAND), ("NMT", p._NMT),
+                          ("EMCY", p._EMCY), ("SDO_REQUEST", p._SDO),
+                          ("STATUS", p.encode_status.__globals__["_S"]),
+                          ("SENSORS", p.decode_sensors.__globals__["_S"]),
+                          ("MOTOR_TORQUE", p.decode_motor_torque.__globals__["_S"])):
         assert struct_ is frames.LAYOUTS[kind].struct
+
+
+def test_a_field_added_to_the_status_table_is_in_its_codec(monkeypatch):
+    """STATUS's codec is compiled from its row of the table: one more field there (here a
+    measured motor position) is a member, an SI property, an encoder argument and a
+    checked decode, with no other change."""
+    status = frames.LAYOUTS["STATUS"]
+    q1 = frames.Field("q1", "i", "measured motor position", scale=frames.POSITION_LSB_RAD,
+                      unit="rad", role="measurement")
+    monkeypatch.setitem(frames.LAYOUTS, "STATUS", frames.Layout(
+        "STATUS", (*status.fields, q1), status.base, status.node_ids, fd=status.fd))
+    cls, encode, decode = p._compile_frame("STATUS", "Status", "test")
+    data = encode(70000, p.JointState.OPERATIONAL, 3, 0.25, -1.5, 2.0, 0.5)
+    assert len(data) == status.length + 4
+    got = decode(data)
+    assert got == cls(70000 & 0xFFFF, p.JointState.OPERATIONAL, 3, 2 ** 22, -150, 200, 2 ** 23)
+    assert got.q1_rad == 0.5 and got.readings == (0.25, -1.5, 2.0, 0.5)
+    assert math.isnan(decode(encode(1, 1, 0, 0.0, 0.0, 0.0, math.nan)).q1_rad)
+    with pytest.raises(p.FrameLengthError):
+        decode(p.encode_status(1, 1, 0, 0.0, 0.0, 0.0))
 
 
 def test_classify_is_the_table():

@@ -10,6 +10,7 @@ from c_kernels._joint_law import lib
 from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, JLQ_INVALID, WIRE_REFUSED_Q1,
                               WIRE_REFUSED_Q2, WIRE_REFUSED_TAU, JointLaw)
 from robot_bus import protocol as p
+from robot_bus.frames import LAYOUTS
 from test_kernel import CONFIG
 
 INT32 = (-2**31, 2**31 - 1)
@@ -60,9 +61,9 @@ def random_sensors(rng: random.Random, cycle16: int) -> bytes:
     def reading(lo, hi):
         return rng.choice([rng.randint(lo, hi), rng.randint(lo, hi), rng.randint(lo, hi),
                            JLQ_INVALID, INT32[1], -INT32[1]])
-    return p._SENSORS.pack(cycle16, rng.choice([0, 1, 2, 3]), 0,
-                           reading(-2**25, 2**25), reading(-2**25, 2**25),
-                           reading(-200 * 65536, 200 * 65536))
+    return LAYOUTS["SENSORS"].struct.pack(cycle16, rng.choice([0, 1, 2, 3]), 0,
+                                          reading(-2**25, 2**25), reading(-2**25, 2**25),
+                                          reading(-200 * 65536, 200 * 65536))
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
