@@ -345,8 +345,8 @@ class PlantNode(Node):
         self._torque[a] = torque
         if self.dead[a]:       # it is back
             self.dead[a] = False
-        if None not in self._torque or all(self._torque[i] is not None or self.dead[i]
-                                           for i in range(p.N_AXES)):
+        if None not in self._torque or (self.dead.any() and all(
+                self._torque[i] is not None or self.dead[i] for i in range(p.N_AXES))):
             self._integrate(now_ns)
 
     def _integrate(self, now_ns: int) -> None:

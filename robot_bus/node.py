@@ -338,8 +338,50 @@ def _message(out: Outgoing) -> can.Message:
                        is_fd=out.fd, bitrate_switch=out.fd)
 
 
-def _flush(node: Node, buses: Mapping[str, can.BusABC], send_ports: Mapping | None = None) -> None:
-    """Send the node's outbox: through a role's fast port where it has one, else python-can."""
+class OwnEchoes:
+    """The frames a node sent on a bus that loops every frame back to its sender
+    (udp_multicast), recognised when they return and kept from the node: on every
+    transport a node sees what SocketCAN shows it, the others' frames only.  Only the
+    IDs it would receive (``ids``; None: all) are kept, at most ``limit`` of them."""
+
+    def __init__(self, ids: Iterable[int] | None, limit: int = 256):
+        self.ids = None if ids is None else frozenset(ids)
+        self.limit = limit
+        self._pending: dict[tuple[int, bytes], int] = {}
+        self._order: collections.deque[tuple[int, bytes]] = collections.deque()
+
+    def sent(self, arbitration_id: int, data: bytes) -> None:
+        if self.ids is not None and arbitration_id not in self.ids:
+            return
+        key = (arbitration_id, bytes(data))
+        self._pending[key] = self._pending.get(key, 0) + 1
+        self._order.append(key)
+        if len(self._order) > self.limit:           # never came back (lost): forgotten
+            self._forget(self._order.popleft())
+
+    def returned(self, arbitration_id: int, data: bytes) -> bool:
+        """Whether this frame is one of ours coming back (it is forgotten then)."""
+        if not self._pending:
+            return False
+        key = (arbitration_id, data)
+        if key not in self._pending:
+            return False
+        self._forget(key)
+        self._order.remove(key)
+        return True
+
+    def _forget(self, key) -> None:
+        n = self._pending[key] - 1
+        if n:
+            self._pending[key] = n
+        else:
+            del self._pending[key]
+
+
+def _flush(node: Node, buses: Mapping[str, can.BusABC], send_ports: Mapping | None = None,
+           echoes: Mapping[str, OwnEchoes] | None = None) -> None:
+    """Send the node's outbox: through a role's fast port where it has one, else python-can;
+    on a bus that echoes, what was sent is remembered to be recognised on its return."""
     if not node.outbox:
         return
     ports = send_ports or {}
@@ -349,6 +391,10 @@ def _flush(node: Node, buses: Mapping[str, can.BusABC], send_ports: Mapping | No
             port.send(out.arbitration_id, out.data, out.fd)
         else:
             buses[out.role].send(_message(out))
+        if echoes:
+            echo = echoes.get(out.role)
+            if echo is not None:
+                echo.sent(out.arbitration_id, out.data)
     node.counters.frames_sent += len(node.outbox)
     node.outbox.clear()
 
@@ -410,6 +456,8 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
     fds = list(by_fd)
     ports = _fast_ports(node, by_fd, buses)
     send_ports = {role: ports[b.fileno()] for role, b in buses.items() if b.fileno() in ports}
+    echo_by_fd = _own_echoes(node, by_fd, buses)
+    echoes = {role: echo_by_fd[b.fileno()] for role, b in buses.items() if b.fileno() in echo_by_fd}
     clock = time.monotonic_ns
     undo_realtime = None
     if realtime:
@@ -417,16 +465,17 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
         node.runtime_notes, undo_realtime = realtime_setup(priority=node_priority(node.name),
                                                            lock_memory=True)
     node.start(clock())
-    _flush(node, buses, send_ports)
+    _flush(node, buses, send_ports, echoes)
     if realtime:
         node.runtime_notes.append(freeze_gc())
     try:
-        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake, ports, send_ports)
+        _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake, ports, send_ports,
+               echoes, echo_by_fd)
     finally:
         if undo_realtime is not None:
             undo_realtime()
             gc.enable()
-    _flush(node, buses, send_ports)
+    _flush(node, buses, send_ports, echoes)
     return node.exit_code
 
 
@@ -459,8 +508,17 @@ def _fast_ports(node: Node, by_fd, buses) -> dict:
     return ports
 
 
+def _own_echoes(node: Node, by_fd, buses) -> dict:
+    """fd -> OwnEchoes for the node's buses that loop frames back (udp_multicast)."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    subs = node.subscriptions()
+    shared = buses.get("robot") is buses.get("plant")
+    return {fd: OwnEchoes(subscribed_ids(subs) if shared else subs.get(role))
+            for fd, (role, bus) in by_fd.items() if isinstance(bus, UdpMulticastBus)}
+
+
 def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int,
-           ports: Mapping, send_ports: Mapping) -> None:
+           ports: Mapping, send_ports: Mapping, echoes: Mapping, echo_by_fd: Mapping) -> None:
     """The loop of run_node: wait for a frame or the node's deadline, hand it over."""
     spin_ns = int(spin_s * 1e9)
     clock = time.monotonic_ns
@@ -482,12 +540,15 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
         for fd in ready:
             role, bus = by_fd[fd]
             port = ports.get(fd)
+            echo = echo_by_fd.get(fd)
             if port is not None:
                 before = port.undecodable
                 for can_id, data, standard in port.receive():
+                    if standard and echo is not None and echo.returned(can_id, data):
+                        continue
                     _hand_over(node, _role_by_id(role, can_id, shared), can_id, data,
                                bool(standard), clock())
-                    _flush(node, buses, send_ports)
+                    _flush(node, buses, send_ports, echoes)
                 for _ in range(port.undecodable - before):
                     node.counters.reject("undecodable datagram")
                 continue
@@ -501,12 +562,16 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
                     break
                 if msg is _UNDECODABLE:
                     continue
+                if echo is not None and not (msg.is_error_frame or msg.is_remote_frame
+                                             or msg.is_extended_id) \
+                        and echo.returned(msg.arbitration_id, bytes(msg.data)):
+                    continue
                 _deliver(node, _role_of(role, msg, buses), msg, clock())
-                _flush(node, buses, send_ports)
+                _flush(node, buses, send_ports, echoes)
         now = clock()
         if deadline is not None and now >= deadline:
             node.handle_timer(now)
-            _flush(node, buses, send_ports)
+            _flush(node, buses, send_ports, echoes)
 
 
 def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> str:

@@ -511,6 +511,7 @@ def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...]]:
 # so the cyclic path runs plain code; ``codec_source(kind)`` shows it.
 _UNIT_SUFFIX = {"rad": "rad", "N m": "nm"}
 _CODEC_SOURCE: dict[str, str] = {}
+_CODEC_ENV: dict[str, dict] = {}
 
 
 def si_name(f) -> str:
@@ -600,6 +601,13 @@ def _compile_frame(kind: str, class_name: str, doc: str):
                      f"        {unpacked}, = self\n        return ({parts})\n")
     all_vars = ", ".join(f"v{i}" for i in range(len(layout.fields)))
     func = kind.lower()
+    readings = ""
+    if measured:
+        parts = ", ".join(f"math.nan if v{i} == {f.invalid_raw} else v{i} * LSB_{i}"
+                          for i, f in enumerate(layout.fields) if f.role == "measurement")
+        readings = (f"\n\ndef readings_{func}(data) -> tuple:\n"
+                    f"    {all_vars}, = _S.unpack(_payload({kind!r}, data, {layout.length}))\n"
+                    f"    return ({parts})\n")
     source = (f"class {class_name}(NamedTuple):\n    {doc!r}\n\n" + "\n".join(members) + "\n\n"
               + "\n".join(props) + "\n\n"
               f"def encode_{func}({', '.join(params)}) -> bytes:\n"
@@ -607,15 +615,22 @@ def _compile_frame(kind: str, class_name: str, doc: str):
               f"def decode_{func}(data) -> {class_name}:\n"
               f"    {all_vars}, = _S.unpack(_payload({kind!r}, data, {layout.length}))\n"
               + "".join(checks)
-              + f"    return {class_name}({', '.join(built)})\n")
+              + f"    return {class_name}({', '.join(built)})\n" + readings)
     exec(compile(source, f"<robot_bus.protocol: {kind} codec>", "exec"), env)   # noqa: S102
     _CODEC_SOURCE[kind] = source
+    _CODEC_ENV[kind] = env
     cls, encode, decode = env[class_name], env[f"encode_{func}"], env[f"decode_{func}"]
     cls.__module__ = encode.__module__ = decode.__module__ = __name__
     encode.__doc__ = (f"The {kind} payload (robot_bus.frames.LAYOUTS[{kind!r}]); a measurement "
                       f"is always sent (NaN or inf: the invalid marker, beyond the range: "
                       f"saturated), a command without an exact wire value is refused.")
     decode.__doc__ = f"A {kind} payload as a {class_name}; a malformed one is a ProtocolError."
+    if measured:
+        readings_of = env[f"readings_{func}"]
+        readings_of.__module__ = __name__
+        readings_of.__doc__ = (f"({names}) of a {kind} payload as decode_{func} gives them "
+                               f"(NaN: the invalid marker), without its checks; for a sender's "
+                               f"record of what it sent.")
     return cls, encode, decode
 
 
@@ -633,15 +648,7 @@ MotorTorque, encode_motor_torque, decode_motor_torque = _compile_frame(
 COMPILED_FRAMES = tuple(_CODEC_SOURCE)       # the kinds whose codec is the table's row
 
 
-_SENSORS_STRUCT = LAYOUTS["SENSORS"].struct
-_SENSORS_KEPT = tuple(i for i, f in enumerate(LAYOUTS["SENSORS"].fields) if not f.reserved)
-
-
-def sensors_readings(data) -> tuple[float, float, float]:
-    """(q1_rad, q2_rad, tau_nm) of a SENSORS payload as ``decode_sensors`` gives them
-    (NaN for the invalid marker), without its checks; for the sender's own record."""
-    values = _SENSORS_STRUCT.unpack(_payload("SENSORS", data, SENSORS_LENGTH))
-    return tuple.__new__(SensorsFrame, [values[i] for i in _SENSORS_KEPT]).readings
+sensors_readings = _CODEC_ENV["SENSORS"]["readings_sensors"]
 
 
 # --- NMT, heartbeat, EMCY -----------------------------------------------------------

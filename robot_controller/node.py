@@ -149,9 +149,6 @@ class ControllerNode(Node):
         self._cycle_wall_ns: collections.deque[int] = collections.deque(maxlen=100_000)
         self.foreign_master_frames = 0
         self.emcy_dropped = 0
-        # udp_multicast loops every frame back to its sender; socketcan does not
-        self.own_frames_echo = False
-        self._sent_recent: collections.deque[tuple[int, bytes]] = collections.deque(maxlen=64)
         self._left_operational = np.zeros(p.N_AXES, dtype=int)
         self._heard_at_ns: dict[int, int] = {}
         self._last_good_command: tuple[list, list] | None = None
@@ -210,11 +207,6 @@ class ControllerNode(Node):
                 self._close_cycle(now_ns)
                 if not self.done:
                     self._send_cycle(now_ns)
-
-    def send(self, role: str, arbitration_id: int, data: bytes, fd: bool = False) -> None:
-        super().send(role, arbitration_id, data, fd)
-        if self.own_frames_echo:
-            self._sent_recent.append((arbitration_id, bytes(data)))
 
     def _missing_nodes(self) -> list[str]:
         need = set(p.JOINT_NODE_IDS) | ({p.PLANT_NODE_ID} if self.config.expect_plant else set())
@@ -443,16 +435,10 @@ class ControllerNode(Node):
             self.counters.reject("unknown COB-ID")
             return
         name = kind.name
-        own_echo = False
-        if self.own_frames_echo and name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
-            try:   # udp_multicast delivers our own frames back: the same bytes
-                self._sent_recent.remove((arbitration_id, bytes(data)))
-                own_echo = True
-            except ValueError:
-                pass
         # bus load per cycle: what the cycle carries; heartbeats come per wall-clock time
-        # (10 Hz, ~0.5 % of the bus in real time) and would inflate a slow lockstep run
-        if name != "HEARTBEAT" and not own_echo:
+        # (10 Hz, ~0.5 % of the bus in real time) and would inflate a slow lockstep run.
+        # (The runner keeps this node's own frames, which udp_multicast loops back, away.)
+        if name != "HEARTBEAT":
             self._account(len(data), kind.fd)
         try:
             if name == "STATUS":
@@ -468,8 +454,6 @@ class ControllerNode(Node):
             elif name == "EMCY":
                 self._on_emcy(kind.node_id, p.decode_emcy(data), now_ns)
             elif name in ("SYNC", "COMMAND", "NMT", "SDO_REQUEST"):
-                if own_echo:
-                    return
                 self.foreign_master_frames += 1
                 self.counters.reject(f"{name} from another master")
                 self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, max(self.cycle, 0), arbitration_id,

@@ -428,11 +428,9 @@ def _build_node(name: str, built: Built, record: bool, progress):
                     JointGains(ch["kp_nm_per_rad"], ch["kd_nms_per_rad"], ch["kt_nm_per_rad"],
                                ch["ks_nms_per_rad"]))
                    for ch in built.scenario.extra.get("gain_changes", [])]
-        node = ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
+        return ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
                               progress=progress, record=record, bus_time_of=bus_time_function(),
                               gain_changes=changes)
-        node.own_frames_echo = c.bus_config.robot.interface == "udp_multicast"
-        return node
     if name == "plant":
         return PlantNode(built.plant(), PlantNodeConfig(period_s=c.period_s, pacing=c.pacing,
                                                         timeout_s=c.timeout_s), record=record)

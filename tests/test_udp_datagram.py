@@ -289,3 +289,55 @@ def test_the_receive_buffer_granted_is_reported_as_the_kernel_caps_it(cfg, monke
         assert transport.enlarge_receive_buffer(bus, rmem_max // 2) == rmem_max // 2
     finally:
         bus.shutdown()
+
+
+def test_a_node_on_udp_multicast_never_sees_its_own_frames_but_sees_a_peers(cfg):
+    """udp_multicast loops every datagram back to its sender; the runner keeps a node's
+    own frames from it (as SocketCAN does), so a second master sending the same COB-IDs
+    is what the node sees, and only that."""
+    import threading
+
+    from robot_bus.node import Node, run_node
+
+    class Listener(Node):
+        name = "listener"
+
+        def __init__(self):
+            super().__init__(heartbeat_period_s=1e9)
+            self.seen = []
+
+        def subscriptions(self):
+            return {"robot": None, "plant": None}
+
+        def start(self, now_ns):
+            for k in range(5):                       # our own SYNCs, twice each
+                self.send("robot", p.SYNC_ID, p.encode_sync(k), fd=True)
+                self.send("robot", p.SYNC_ID, p.encode_sync(k), fd=True)
+
+        def on_frame(self, role, arbitration_id, data, now_ns):
+            self.seen.append((arbitration_id, bytes(data)))
+            if data == p.encode_sync(99):
+                self.done = True
+
+    node = Listener()
+    buses = open_node_buses(node, cfg)
+    peer = can.Bus(interface="udp_multicast", channel=cfg.robot.channel, port=cfg.robot.port,
+                   hop_limit=0, fd=True)
+    try:
+        runner = threading.Thread(target=run_node, args=(node, buses),
+                                  kwargs={"handle_signals": False}, daemon=True)
+        runner.start()
+        time.sleep(0.3)
+        for k in (3, 99):                            # a peer's SYNC 3 looks like one of ours
+            peer.send(can.Message(arbitration_id=p.SYNC_ID, data=p.encode_sync(k),
+                                  is_extended_id=False, is_fd=True, bitrate_switch=True))
+            time.sleep(0.05)
+        runner.join(5.0)
+        assert not runner.is_alive()
+        # ten SYNCs and a heartbeat went out and came back; none of them reached the node
+        assert node.counters.frames_sent == 11
+        assert node.seen == [(p.SYNC_ID, p.encode_sync(3)), (p.SYNC_ID, p.encode_sync(99))]
+    finally:
+        peer.shutdown()
+        for b in set(buses.values()):
+            b.shutdown()
