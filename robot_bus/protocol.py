@@ -49,7 +49,7 @@ from typing import NamedTuple, Sequence
 from .errors import (FrameLengthError, FrameValueError, ProtocolError,  # noqa: F401
                      RobotBusError, UnknownFrameError)
 from .frames import *  # noqa: F401,F403 - the wire's facts, where users of the codec find them
-from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16_MODULO, CYCLE_MAX, EMCY_LENGTH,
+from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16, CYCLE16_MODULO, CYCLE_MAX, EMCY_LENGTH,
                      FLOAT32_MAX, FRAMES, HEARTBEAT_LENGTH, INT16, INT32, INVALID_INT16,
                      INVALID_INT32, LAYOUTS, MOTOR_TORQUE_LENGTH, NMT_LENGTH, NODE_ID_MAX,
                      N_AXES, PLANT_TORQUE_LSB_NM, POSITION_LSB_RAD, SDO_ABORT, SDO_DOWNLOAD,
@@ -549,7 +549,7 @@ def _compile_frame(kind: str, class_name: str, doc: str):
         members.append(f"    {name}: {typ.__name__ if typ else 'int'}")
         if f.role:
             hi = -f.invalid_raw - 1 if f.role == "measurement" else (1 << 8 * f.size - 1) - 1
-            lsb = env[f"LSB_{i}"] = f.scale
+            env[f"LSB_{i}"] = f.scale
             si = si_name(f)
             params.append(si)
             if f.role == "measurement":

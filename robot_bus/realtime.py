@@ -4,7 +4,8 @@ A node of the emulated robot (and the capture replayer) asks for these at
 start-up; each is optional, and a refusal is one note, never an error, so the
 same command runs as root on a tuned box, in a container, or as a user:
 
-- timer slack 1 ns (``prctl``): the default 50 us lets every sleep overshoot;
+- timer slack 1 ns (``prctl``, called here only, as for ``die_with_parent``):
+  the default 50 us lets every sleep overshoot;
 - pinning to one CPU (``sched_setaffinity``), on request;
 - SCHED_FIFO at a priority (``sched_setscheduler``), on request;
 - all memory locked (``mlockall``), on request: no page fault inside a cycle;
@@ -22,6 +23,7 @@ import gc
 import os
 from typing import Callable
 
+PR_SET_PDEATHSIG = 1                           # linux/prctl.h
 PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
@@ -42,6 +44,34 @@ def _libc():
         return None
 
 
+def prctl(option: int, arg: int = 0) -> int:
+    """``prctl(option, arg)`` of this process, the one place it is called: its result,
+    or -1 where the C library has none (not Linux)."""
+    libc = _libc()
+    call = getattr(libc, "prctl", None)
+    if call is None:
+        return -1
+    return call(option, arg, 0, 0, 0)
+
+
+def die_with_parent(signum: int) -> bool:
+    """Ask for ``signum`` when the parent process dies (PR_SET_PDEATHSIG), so a child
+    never outlives whoever started it; safe between fork and exec.  Whether granted."""
+    try:
+        return prctl(PR_SET_PDEATHSIG, signum) == 0
+    except OSError:
+        return False
+
+
+def timer_slack_ns() -> int:
+    """This thread's timer slack, ns (-1: unknown)."""
+    return prctl(PR_GET_TIMERSLACK)
+
+
+def set_timer_slack_ns(slack_ns: int) -> bool:
+    return prctl(PR_SET_TIMERSLACK, slack_ns) == 0
+
+
 def realtime_setup(*, priority: int | None = None, cpu: int | None = None,
                    lock_memory: bool = False) -> tuple[list[str], Callable[[], None]]:
     """Tighten this thread's timing where the OS allows: (notes, undo).
@@ -53,14 +83,12 @@ def realtime_setup(*, priority: int | None = None, cpu: int | None = None,
     notes: list[str] = []
     undo: list[Callable[[], None]] = []
     libc = _libc()
-    prctl = getattr(libc, "prctl", None)
-    if prctl is not None:
-        old = prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
-        if old >= 0 and prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
-            notes.append(f"timer slack 1 ns (was {old} ns)")
-            undo.append(lambda: prctl(PR_SET_TIMERSLACK, old, 0, 0, 0))
-        else:
-            notes.append("timer slack unchanged (prctl refused)")
+    old = timer_slack_ns()
+    if old >= 0 and set_timer_slack_ns(1):
+        notes.append(f"timer slack 1 ns (was {old} ns)")
+        undo.append(lambda: set_timer_slack_ns(old))
+    else:
+        notes.append("timer slack unchanged (prctl refused)")
     if cpu is not None:
         try:
             old_cpus = os.sched_getaffinity(0)

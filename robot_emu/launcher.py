@@ -14,7 +14,6 @@ instead of nine nodes failing later for reasons that point elsewhere.
 """
 from __future__ import annotations
 
-import ctypes
 import errno
 import json
 import os
@@ -31,20 +30,17 @@ from typing import Callable, Sequence
 
 from robot_bus import protocol as p
 from robot_bus.frames import node_name, sender_node_id
+from robot_bus.realtime import die_with_parent
 from robot_bus.transport import (SYSFS_NET, BusConfig, BusEndpoint, TransportError, listen,
                                  socketcan_interface_problem, socketcan_kernel_problem)
 from robot_emu.config import ConfigError
 from robot_emu.wiring import NODE_NAMES, RunConfig
 
-PR_SET_PDEATHSIG = 1
 PREFLIGHT_LISTEN_S = 0.3     # every node sends a heartbeat each 100 ms
 
 
 def _die_with_parent() -> None:
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+    die_with_parent(signal.SIGTERM)
 
 
 def file_tail(path: Path, lines: int) -> str:

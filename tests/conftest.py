@@ -42,19 +42,6 @@ def assert_traces_identical(a, b, what: str = "") -> None:
                                  f"{x[cycle, axis]!r} against {y[cycle, axis]!r}")
 
 
-def load_vcan_guest_tool():
-    """tools/vcan_guest.py as a module (it is a script, not part of the package)."""
-    import importlib.util
-    import sys
-    from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "tools" / "vcan_guest.py"
-    spec = importlib.util.spec_from_file_location("vcan_guest", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses looks the module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def limit_move_speed(cfg, fraction: float = 0.8):
     """Shrink the scenario's moves so no set-point is faster than ``fraction`` of its
     axis's peak velocity: the joint DSPs refuse faster ones over the bus.  Short test

@@ -27,7 +27,7 @@ import can
 import numpy as np
 import pytest
 
-from conftest import IN_CI, assert_traces_identical, load_vcan_guest_tool, require
+from conftest import IN_CI, assert_traces_identical, require
 from robot_bus import protocol as p
 from robot_bus.transport import bus_config
 from robot_emu.closed_loop import Trace
@@ -45,7 +45,7 @@ def guest_run(tmp_path_factory):
     reuse = os.environ.get("ROBOT_EMU_GUEST_RESULTS")   # a kept earlier run (development only)
     if reuse and not IN_CI:
         return Path(reuse)
-    vg = load_vcan_guest_tool()
+    from robot_emu import guest as vg
     ok, reason = vg.guest_available(prepare_if_missing=True)
     require(ok, reason)
     out = tmp_path_factory.mktemp("guest")

@@ -1,4 +1,4 @@
-"""tools/vcan_guest.py: real SocketCAN (vcan0/vcan1, CAN FD) in a QEMU guest.
+"""robot_emu.guest (tools/vcan_guest.py): real SocketCAN (vcan0/vcan1, CAN FD) in a QEMU guest.
 
 Each guest boot costs seconds and a Python process there ~3-10 s of
 imports, so the guest tests share two boots: one shell script whose output
@@ -15,13 +15,15 @@ from pathlib import Path
 
 import pytest
 
-from conftest import load_vcan_guest_tool, require
+from conftest import require
+
+from robot_emu import guest as vg
+from robot_emu.guest.cli import build_parser
+from robot_emu.guest.initramfs import _Cpio
+from robot_emu.guest.qemu import _command_script
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "vcan_guest.py"
-
-
-vg = load_vcan_guest_tool()
 
 
 def require_guest():
@@ -37,7 +39,7 @@ def test_cli_help_documents_every_option():
     for opt in ("--prepare", "--check", "--timeout-s", "--cwd", "--env", "--memory-mb", "--smp",
                 "--keep-logs"):
         assert opt in out
-    parser = vg.build_parser()
+    parser = build_parser()
     for action in parser._actions:
         assert action.help, f"option {action.option_strings or action.dest} has no help"
 
@@ -56,7 +58,7 @@ def test_guest_env_keeps_path_and_puts_tmpdir_on_scratch(monkeypatch):
 
 
 def test_command_script_quotes_arguments():
-    script = vg._command_script(["printf", "%s|", "a b", "'q'", "$HOME", ""], "/a dir",
+    script = _command_script(["printf", "%s|", "a b", "'q'", "$HOME", ""], "/a dir",
                                 {"K": "v w"})
     # Run the generated exec line on the host (minus the guest-only redirections).
     line = [ln for ln in script.splitlines() if ln.startswith("exec /")][0]
@@ -68,7 +70,7 @@ def test_command_script_quotes_arguments():
 def test_cpio_writer_is_readable_by_cpio(tmp_path):
     require(shutil.which("cpio") is not None or shutil.which("busybox") is not None,
             "neither cpio nor busybox to list an archive")
-    c = vg._Cpio()
+    c = _Cpio()
     c.dir("bin")
     c.file("bin/hello", b"hi\n", 0o755)
     c.chardev("console", 5, 1)

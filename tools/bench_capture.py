@@ -108,13 +108,11 @@ def message_sync_run(frames, bus, channel: str) -> tuple[array.array, array.arra
 
 def under(fn, *, slack_1ns: bool, priority: int | None):
     """fn() with timer slack 1 ns and/or SCHED_FIFO ``priority``; both undone after."""
-    from robot_bus.realtime import realtime_setup
+    from robot_bus.realtime import realtime_setup, set_timer_slack_ns, timer_slack_ns
     undo_slack = None
     if not slack_1ns:   # realtime_setup always sets the slack: keep the default here
-        import ctypes
-        prctl = ctypes.CDLL(None).prctl
-        old = prctl(30, 0, 0, 0, 0)
-        undo_slack = lambda: prctl(29, old, 0, 0, 0)   # noqa: E731
+        old = timer_slack_ns()
+        undo_slack = lambda: set_timer_slack_ns(old)   # noqa: E731
     notes, undo = realtime_setup(priority=priority)
     if undo_slack is not None:
         undo_slack()
