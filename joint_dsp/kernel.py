@@ -26,7 +26,7 @@ import numpy as np
 
 from c_kernels._joint_law import ffi, lib
 from joint_dsp.errors import ParameterError
-from joint_dsp.gains import JointGains
+from joint_dsp.gains import DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains
 from robot_bus.frames import MOTOR_TORQUE_LENGTH, STATUS_LENGTH
 
 VARIANTS = ("float", "fixed")
@@ -104,8 +104,8 @@ class LawConfig:
     stiffness_nm_per_rad: float
     motor_torque_limit_nm: float
     friction_compensation: FrictionCompensation = field(default_factory=FrictionCompensation)
-    derivative_filter_s: float = 5e-4
-    period_s: float = 1e-3
+    derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S
+    period_s: float = DEFAULT_PERIOD_S
 
     def kernel_values(self) -> dict[str, float]:
         """The kernel's parameter fields in SI units (validated)."""

@@ -36,7 +36,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from joint_dsp.errors import JointDspError
-from joint_dsp.gains import JointGains, JointPlantLinear, validate_gains
+from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains,
+                             JointPlantLinear, validate_gains)
 from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, FLAG_INVALID_INPUT, WIRE_REFUSED_Q1,
                               WIRE_REFUSED_Q2, WIRE_REFUSED_TAU, FrictionCompensation, JointLaw,
                               LawConfig, quantize_scalar)
@@ -93,8 +94,8 @@ class JointNodeConfig:
     max_velocity_rad_per_s: float = math.radians(180.0)   # bounds a set-point's step per cycle
     plant_linear: JointPlantLinear | None = None   # for gain validation; None: kernel checks only
     variant: str = "fixed"
-    period_s: float = 1e-3
-    derivative_filter_s: float = 5e-4
+    period_s: float = DEFAULT_PERIOD_S
+    derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S
     friction_compensation: FrictionCompensation = field(default_factory=FrictionCompensation)
     strict_passivity: bool = False
     pacing: str = "lockstep"

@@ -28,6 +28,7 @@ import numpy as np
 
 from plant.dynamics import FlexibleJointPlant
 from robot_bus import protocol as p
+from robot_bus.frames import CYCLE_PERIOD_S
 from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node, Trace
 
 
@@ -40,7 +41,7 @@ RESYNC_SYNC_FRAMES = 3
 
 @dataclass(frozen=True)
 class PlantNodeConfig:
-    period_s: float = 1e-3
+    period_s: float = CYCLE_PERIOD_S
     pacing: str = "lockstep"
     timeout_s: float = 0.25
     missing_cycles_to_brake: int = MISSING_CYCLES_TO_FAULT

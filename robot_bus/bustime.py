@@ -44,6 +44,7 @@ import math
 from dataclasses import dataclass, field
 
 from robot_bus import protocol
+from robot_bus.frames import CYCLE_PERIOD_S
 from robot_bus.protocol import RobotBusError
 
 __all__ = [
@@ -265,7 +266,7 @@ def _check_period(period_s) -> float:
     return p
 
 
-def cycle_budget(frames, timing: BusTiming, period_s: float = 1e-3,
+def cycle_budget(frames, timing: BusTiming, period_s: float = CYCLE_PERIOD_S,
                  bus: str = "bus") -> CycleBudget:
     """Budget of ``frames``: (name, data length, fd, count) per kind, as in
     ``protocol.ROBOT_BUS_CYCLE``.
@@ -302,7 +303,7 @@ def _per_axis(cycle, n_axes) -> tuple:
                  for name, length, fd, count in cycle)
 
 
-def robot_bus_budget(timing: BusTiming = BusTiming(), period_s: float = 1e-3,
+def robot_bus_budget(timing: BusTiming = BusTiming(), period_s: float = CYCLE_PERIOD_S,
                      n_axes: int = protocol.N_AXES) -> CycleBudget:
     """Robot bus per cycle: SYNC, COMMAND and ``n_axes`` STATUS frames
     (``protocol.ROBOT_BUS_CYCLE``).  On classic CAN the frames longer than 8
@@ -312,7 +313,7 @@ def robot_bus_budget(timing: BusTiming = BusTiming(), period_s: float = 1e-3,
                         bus="robot bus")
 
 
-def plant_bus_budget(timing: BusTiming = BusTiming(), period_s: float = 1e-3,
+def plant_bus_budget(timing: BusTiming = BusTiming(), period_s: float = CYCLE_PERIOD_S,
                      n_axes: int = protocol.N_AXES) -> CycleBudget:
     """Plant bus per cycle: ``n_axes`` SENSORS and MOTOR_TORQUE frames
     (``protocol.PLANT_BUS_CYCLE``); classic CAN as in ``robot_bus_budget``."""

@@ -80,6 +80,7 @@ VALID_INT32 = (-INT32[1], INT32[1])
 POSITION_RANGE_RAD = (VALID_INT32[0] * POSITION_LSB_RAD, VALID_INT32[1] * POSITION_LSB_RAD)
 PLANT_TORQUE_RANGE_NM = (VALID_INT32[0] * PLANT_TORQUE_LSB_NM, VALID_INT32[1] * PLANT_TORQUE_LSB_NM)
 BUS_TORQUE_RANGE_NM = (VALID_INT16[0] * BUS_TORQUE_LSB_NM, VALID_INT16[1] * BUS_TORQUE_LSB_NM)
+CYCLE_PERIOD_S = 1e-3                 # the nominal cycle: one SYNC, one law step per joint
 CYCLE_MAX = 0xFFFFFFFF               # SYNC's uint32; every frame's cycle k is one
 CYCLE16_MODULO = 1 << 16
 NODE_ID_MAX = 127                    # CiA 301 node ids 1..127; 0 in NMT: every node

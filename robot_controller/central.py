@@ -17,8 +17,8 @@ from typing import Callable
 
 import numpy as np
 
-from joint_dsp.gains import (JointGains, JointPlantLinear, design_robust_state_feedback,
-                             validate_gains)
+from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains,
+                             JointPlantLinear, design_robust_state_feedback, validate_gains)
 from robot_model import RobotModel
 
 from .errors import RobotControllerError
@@ -77,8 +77,8 @@ class GainSchedule:
     @classmethod
     def design(cls, plant: JointPlantLinear, bandwidth_hz_at: Callable[[float], float],
                n_intervals: int = 6, *, keep_passivity: bool = False,
-               strict_passivity: bool = False, period_s: float = 1e-3,
-               derivative_filter_s: float = 5e-4) -> "GainSchedule":
+               strict_passivity: bool = False, period_s: float = DEFAULT_PERIOD_S,
+               derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S) -> "GainSchedule":
         """Gains for each of ``n_intervals`` geometric inertia intervals.
 
         Each interval gets the robust design over its own inertia span (max-min

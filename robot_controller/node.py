@@ -30,7 +30,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from joint_dsp.gains import JointGains
+from joint_dsp.gains import DEFAULT_PERIOD_S, JointGains
 from robot_bus import protocol as p
 from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, EMCY_LOG_LENGTH,
                             MISSING_CYCLES_TO_FAULT, Node, Trace)
@@ -81,7 +81,7 @@ def wire_gains(gains: JointGains) -> JointGains:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    period_s: float = 1e-3
+    period_s: float = DEFAULT_PERIOD_S
     pacing: str = "lockstep"
     n_cycles: int | None = 3000          # None: run until stopped
     timeout_s: float = 0.25              # lockstep: silence that is a fault

@@ -28,7 +28,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from joint_dsp.gains import JointGains
+from joint_dsp.gains import DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains
 from joint_dsp.kernel import FrictionCompensation, JointLawBank, LawConfig
 from plant import FlexibleJointPlant
 from robot_controller import CentralTerms, GainSchedule, Trajectory
@@ -102,8 +102,9 @@ class ClosedLoop:
 
     def __init__(self, model: RobotModel, plant: FlexibleJointPlant,
                  gains: Sequence[JointGains], trajectory: Trajectory, *,
-                 variant: str = "fixed", period_s: float = 1e-3,
-                 derivative_filter_s: float = 5e-4, friction_compensation: bool = False,
+                 variant: str = "fixed", period_s: float = DEFAULT_PERIOD_S,
+                 derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S,
+                 friction_compensation: bool = False,
                  schedules: Mapping[int, GainSchedule] | None = None,
                  controller_model: RobotModel | None = None, through_wire: bool = False):
         n = model.n_joints

@@ -88,8 +88,8 @@ class GainsFile:
     gains: tuple[JointGains, ...]
     bandwidth_hz: tuple[float, ...]
     design: str
-    period_s: float = 1e-3
-    derivative_filter_s: float = 5e-4
+    period_s: float = PERIOD_S
+    derivative_filter_s: float = DERIVATIVE_FILTER_S
     source: str = "<memory>"
 
     def to_yaml(self, model: RobotModel, header: str = "") -> str:

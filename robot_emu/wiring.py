@@ -31,8 +31,8 @@ from robot_controller import CentralTerms
 from robot_controller.central import joint_plant_linear
 from robot_controller.node import ControllerConfig, ControllerNode, JointSetup
 from robot_emu.closed_loop import Trace
-from robot_emu.config import (MAX_DURATION_S, PERIOD_S, ConfigError, Scenario, default_scenario,
-                              load_gains, load_model, parse_scenario)
+from robot_emu.config import (DERIVATIVE_FILTER_S, MAX_DURATION_S, PERIOD_S, ConfigError, Scenario,
+                              default_scenario, load_gains, load_model, parse_scenario)
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
 
@@ -210,14 +210,14 @@ class RunConfig:
     scenario: dict = field(default_factory=lambda: scenario_to_doc(default_scenario(p.N_AXES)))
     bus: dict = field(default_factory=lambda: bus_config("virtual").to_dict())
     pacing: str = "lockstep"
-    period_s: float = 1e-3
+    period_s: float = PERIOD_S
     timeout_s: float = 1.0
     startup_timeout_s: float = 30.0
     hold_after_fault_s: float = 0.1
     urdf: str | None = None
     drives: str | None = None
     gains: str | None = None
-    derivative_filter_s: float = 5e-4
+    derivative_filter_s: float = DERIVATIVE_FILTER_S
     trace_dir: str | None = None
     fault_dir: str | None = None        # each node writes its fault record here (CSV)
     progress_interval_s: float = 0.25

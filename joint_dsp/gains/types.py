@@ -8,9 +8,11 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from robot_bus.frames import CYCLE_PERIOD_S
+
 from ..errors import ParameterError
 
-DEFAULT_PERIOD_S = 1e-3
+DEFAULT_PERIOD_S = CYCLE_PERIOD_S      # the law is sampled once a bus cycle
 DEFAULT_DERIVATIVE_FILTER_S = 5e-4
 
 # Default closed-loop pole pattern: two complex pairs given as

@@ -52,7 +52,7 @@ import math
 from typing import Mapping
 
 from .. import protocol as p
-from ..frames import LAYOUTS
+from ..frames import CYCLE_PERIOD_S, LAYOUTS
 from ..bustime import BusBudgetError, BusTiming, frame_time_s
 from . import ros2
 from .frames import FD_LENGTHS, CaptureError, CapturedFrame
@@ -67,7 +67,7 @@ DECODED_TOPICS = (JOINT_STATES_TOPIC, MOTOR_STATES_TOPIC, JOINT_STATUS_TOPIC, SE
 
 JOINT_NAMES = tuple(f"joint_{a}" for a in p.JOINT_NODE_IDS)
 ROLES = ("robot", "plant", "robot+plant")
-DEFAULT_PERIOD_S = 1e-3        # the protocol's nominal cycle (docs/protocol.md, "The cycle")
+DEFAULT_PERIOD_S = CYCLE_PERIOD_S     # the protocol's nominal cycle (docs/protocol.md, "The cycle")
 # A real-time run on a loaded host answers a few cycles late; 8 cycles = 8 ms at 1 kHz.
 LATE_CYCLES = 8
 
