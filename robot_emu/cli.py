@@ -9,8 +9,9 @@ import argparse
 import sys
 
 from robot_emu import __version__
-from robot_emu.commands import (capture, convert, gains, launch, monitor, node, record, replay,
-                                simulate)
+from robot_emu.commands import (ArgumentParser, capture, convert, gains, launch, monitor, node,
+                                record, replay, simulate)
+from robot_emu.errors import UsageError
 from robot_errors import RobotEmuError
 
 COMMANDS = (simulate, gains, launch, node, monitor, record, replay, convert, capture)
@@ -18,7 +19,7 @@ EXPECTED_ERRORS = (RobotEmuError, OSError)     # one clean line; anything else i
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="robot-emu",
         description="Emulator of a 7-axis flexible-joint robot: joint DSPs running the "
                     "Albu-Schaeffer/Hirzinger state-feedback law (C kernel), a robot "
@@ -33,7 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except UsageError as exc:
+        print(f"error: {one_line(str(exc))}", file=sys.stderr)
+        return 2
     try:
         return args.run(args)
     except KeyboardInterrupt:

@@ -164,3 +164,18 @@ def test_help_shows_each_default_once(command, capsys):
     assert "(default: None)" not in text and "(default: False)" not in text
     # an option whose help already states its default gets no second one
     assert not re.search(r"default[^()]*\)\s*\(default: ", text), text
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["convert", "a.mcap", "b.log", "--ids", "0x80,zz"],
+     "robot-emu convert: argument --ids: CAN ID list '0x80,zz': 'zz' is not an identifier"),
+    (["replay", "a.mcap", "--nodes", "joint-9"],
+     "robot-emu replay: argument --nodes: node list 'joint-9': 'joint-9' is not a node"),
+    (["simulate", "--duration-s", "soon"], "robot-emu simulate: argument --duration-s: invalid"),
+    (["launch", "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+])
+def test_a_refused_command_line_is_one_error_line(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and message in err, err
+    assert "--help)" in err

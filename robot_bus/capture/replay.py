@@ -36,6 +36,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import can
 
+from ..frames import CONTROLLER_NAME, NODE_NAME_BY_ID, PLANT_NAME, node_name
 from ..protocol import (CONTROLLER_NODE_ID, JOINT_NODE_IDS, PLANT_NODE_ID, UnknownFrameError,
                         classify)
 from ..transport import BusConfig, BusEndpoint, open_bus
@@ -57,11 +58,9 @@ SKIP_TIME, SKIP_CHANNEL, SKIP_ERROR, SKIP_ID, SKIP_NODE = (
     "ID not selected", "node not selected")
 
 #: names --nodes accepts: the launcher's node names, and a few aliases
-NODE_IDS_BY_NAME = {"robot-controller": CONTROLLER_NODE_ID, "controller": CONTROLLER_NODE_ID,
-                    "rc": CONTROLLER_NODE_ID, "plant": PLANT_NODE_ID,
-                    **{f"joint-{n}": n for n in JOINT_NODE_IDS}}
-NODE_NAME_BY_ID = {CONTROLLER_NODE_ID: "robot-controller", PLANT_NODE_ID: "plant",
-                   **{n: f"joint-{n}" for n in JOINT_NODE_IDS}}
+# the nodes' names (robot_bus.frames) and the controller's short aliases
+NODE_IDS_BY_NAME = {**{name: node_id for node_id, name in NODE_NAME_BY_ID.items()},
+                    "controller": CONTROLLER_NODE_ID, "rc": CONTROLLER_NODE_ID}
 
 
 # --- which frames ----------------------------------------------------------------------
@@ -77,14 +76,15 @@ def parse_ids(text: str) -> tuple[tuple[int, int], ...]:
             lo = int(lo_text.strip(), 0)
             hi = int(hi_text.strip(), 0) if sep else lo
         except ValueError:
-            raise CaptureError(f"--ids {text!r}: {item!r} is not an identifier or a range; "
-                               f"write e.g. 0x080,0x200,0x181-0x187") from None
+            raise CaptureError(f"CAN ID list {text!r}: {item!r} is not an identifier or a "
+                               f"range; write e.g. 0x080,0x200,0x181-0x187") from None
         if not 0 <= lo <= hi <= 0x1FFFFFFF:
-            raise CaptureError(f"--ids {text!r}: {item!r} is not a range of CAN identifiers "
-                               f"(0 <= low <= high <= 0x1FFFFFFF)")
+            raise CaptureError(f"CAN ID list {text!r}: {item!r} is not a range of CAN "
+                               f"identifiers (0 <= low <= high <= 0x1FFFFFFF)")
         ranges.append((lo, hi))
     if not ranges:
-        raise CaptureError(f"--ids {text!r}: no identifier given; write e.g. 0x080,0x181-0x187")
+        raise CaptureError(f"CAN ID list {text!r}: no identifier given; write e.g. "
+                           f"0x080,0x181-0x187")
     return tuple(ranges)
 
 
@@ -101,11 +101,12 @@ def parse_nodes(text: str) -> frozenset[int]:
         elif item in NODE_IDS_BY_NAME:
             ids.add(NODE_IDS_BY_NAME[item])
         else:
-            raise CaptureError(f"--nodes {text!r}: {item!r} is not a node; nodes: "
-                               f"robot-controller, plant, joint-1 .. joint-{len(JOINT_NODE_IDS)} "
-                               f"(or joints)")
+            raise CaptureError(f"node list {text!r}: {item!r} is not a node; nodes: "
+                               f"{CONTROLLER_NAME}, {PLANT_NAME}, "
+                               f"{node_name(JOINT_NODE_IDS[0])} .. "
+                               f"{node_name(JOINT_NODE_IDS[-1])} (or joints)")
     if not ids:
-        raise CaptureError(f"--nodes {text!r}: no node given")
+        raise CaptureError(f"node list {text!r}: no node given")
     return frozenset(ids)
 
 

@@ -6,8 +6,8 @@ import sys
 from pathlib import Path
 
 from robot_bus.capture import CaptureError
-from robot_bus.capture.convert import convert, formats_table, parse_ids, parse_remap
-from robot_emu.commands import HelpFormatter
+from robot_bus.capture.convert import convert, formats_table, parse_remap
+from robot_emu.commands import HelpFormatter, add_frame_selection
 
 
 def load_run_config(path: str) -> str:
@@ -41,13 +41,8 @@ def add_parser(subparsers) -> None:
                    help="input file (.mcap: also the base name of a rotated set)")
     p.add_argument("target", metavar="OUT", nargs="?", help="output file")
     s = p.add_argument_group("which frames")
-    s.add_argument("--start-s", type=float, metavar="S",
-                   help="from S seconds after IN's first frame (inclusive)")
-    s.add_argument("--end-s", type=float, metavar="S",
-                   help="up to S seconds after IN's first frame (exclusive)")
-    s.add_argument("--ids", metavar="LIST",
-                   help="only these CAN IDs: comma list of IDs and inclusive ranges, "
-                        "e.g. 0x080,0x200,0x181-0x187")
+    add_frame_selection(s, start_help="from S seconds after IN's first frame (inclusive)",
+                        end_help="up to S seconds after IN's first frame (exclusive)")
     s.add_argument("--remap", action="append", metavar="DST=SRC", default=[],
                    help="name IN's channel SRC DST in OUT, canplayer's order <write-if>=<log-if> "
                         "(repeatable or comma separated: robot_bus=vcan0,plant_bus=vcan1; "
@@ -80,7 +75,7 @@ def run(args) -> int:
     run_config_json = load_run_config(args.run_config) if args.run_config else None
     report = convert(
         args.source, args.target, remap=parse_remap(args.remap),
-        ids=parse_ids(args.ids) if args.ids else None, start_s=args.start_s,
+        ids=args.ids, start_s=args.start_s,
         end_s=args.end_s, run_config_json=run_config_json, force=args.force,
         decode=not args.no_decode,
         progress=None if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True)))

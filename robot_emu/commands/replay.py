@@ -14,7 +14,7 @@ from robot_bus.capture import CaptureError
 from robot_bus.capture import replay as rp
 from robot_bus.realtime import realtime_setup
 from robot_bus.transport import TransportError, bus_config
-from robot_emu.commands import HelpFormatter
+from robot_emu.commands import HelpFormatter, add_frame_selection, parsed_by
 from robot_emu.commands.launch import add_bus_arguments
 
 EXIT_SEND_FAILED = 1
@@ -40,14 +40,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("capture", metavar="IN.mcap",
                    help="the capture (a file, or the base name of a rotated set)")
     s = p.add_argument_group("which frames")
-    s.add_argument("--start-s", type=float, metavar="S",
-                   help="first frame to send: S seconds after the capture's first frame")
-    s.add_argument("--end-s", type=float, metavar="S",
-                   help="send frames before S seconds after the capture's first frame")
-    s.add_argument("--ids", metavar="LIST",
-                   help="only these CAN IDs: comma list of IDs and inclusive ranges, "
-                        "e.g. 0x080,0x200,0x181-0x187")
-    s.add_argument("--nodes", metavar="LIST",
+    add_frame_selection(s, start_help="first frame to send: S seconds after the capture's "
+                                      "first frame",
+                        end_help="send frames before S seconds after the capture's first frame")
+    s.add_argument("--nodes", metavar="LIST", type=parsed_by(rp.parse_nodes, "node list"),
                    help="only frames these nodes send: robot-controller (SYNC, COMMAND, NMT, "
                         "SDO requests, its heartbeat/EMCY), plant (SENSORS, ...), joint-N "
                         "(STATUS, MOTOR_TORQUE, SDO responses, heartbeat, EMCY); 'joints' = all 7")
@@ -101,8 +97,7 @@ def _list(text: str | None) -> frozenset[str] | None:
 
 def selection_from_args(args) -> rp.Selection:
     return rp.Selection(start_s=args.start_s, end_s=args.end_s, channels=_list(args.channels),
-                        ids=rp.parse_ids(args.ids) if args.ids is not None else None,
-                        nodes=rp.parse_nodes(args.nodes) if args.nodes is not None else None)
+                        ids=args.ids, nodes=args.nodes)
 
 
 def prepare_plan(args) -> tuple[rp.Plan, rp.Selected, object]:
