@@ -31,6 +31,7 @@ from robot_bus.capture.recorder import (PythonCanSource, Recorder, capture_attac
 from robot_bus.capture.writer import Attachment, CaptureWriter
 from robot_bus.transport import bus_config, open_bus
 from robot_emu import regression
+from robot_emu.regression.engine import _foreign
 from robot_emu.capture_run import record_in_process
 from robot_emu.commands.launch import add_bus_arguments
 from robot_emu.config import ConfigError
@@ -536,10 +537,10 @@ def test_a_foreign_command_is_told_from_the_controllers_by_its_cycle_stamp():
     other = p.encode_command(1, p.CommandMode.TRACK, 0x7F, [0.0] * 7, [0.0] * 7)
     kind = p.classify(p.COMMAND_ID)
     frame = lambda data: CapturedFrame(0, "robot_bus", p.COMMAND_ID, data, True)
-    assert not regression._foreign(frame(ok), kind, 5, command_seen=False)
-    assert regression._foreign(frame(ok), kind, 5, command_seen=True)        # a second one
-    assert regression._foreign(frame(other), kind, 5, command_seen=False)    # another cycle
-    assert regression._foreign(frame(ok[:3]), kind, 5, command_seen=False)   # undecodable
+    assert not _foreign(frame(ok), kind, 5, command_seen=False)
+    assert _foreign(frame(ok), kind, 5, command_seen=True)        # a second one
+    assert _foreign(frame(other), kind, 5, command_seen=False)    # another cycle
+    assert _foreign(frame(ok[:3]), kind, 5, command_seen=False)   # undecodable
 
 
 # --- the command line ---------------------------------------------------------------------
