@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -205,7 +205,7 @@ def check_run_config(values: dict, source: str) -> Scenario | None:
     return scenario
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunConfig:
     scenario: dict = field(default_factory=lambda: scenario_to_doc(default_scenario(p.N_AXES)))
     bus: dict = field(default_factory=lambda: bus_config("virtual").to_dict())
@@ -228,7 +228,7 @@ class RunConfig:
         scenario = check_run_config({f.name: getattr(self, f.name) for f in fields(self)},
                                     "run configuration")
         # keys left out take their defaults; readers such as n_cycles need every key
-        self.scenario = {**scenario_to_doc(scenario), **self.scenario}
+        object.__setattr__(self, "scenario", {**scenario_to_doc(scenario), **self.scenario})
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), indent=1)
@@ -378,14 +378,13 @@ def prepare(config: RunConfig) -> RunConfig:
     Raises ConfigError (or a package's own error) for a bad model, scenario or
     gains file before any process starts.
     """
-    config = RunConfig.from_json(config.to_json())
-    config.derived = None
+    config = replace(RunConfig.from_json(config.to_json()), derived=None)
     built = Built(config)
     built.gains, built.trajectory                    # validates both
     plant = FlexibleJointPlant(built.model)          # computes the fastest mode once
-    config.derived = {"joints": [built.joint_config(a).to_dict() for a in p.JOINT_NODE_IDS],
-                      "plant_substeps": plant.substeps_for(config.period_s)}
-    return config
+    return replace(config, derived={
+        "joints": [built.joint_config(a).to_dict() for a in p.JOINT_NODE_IDS],
+        "plant_substeps": plant.substeps_for(config.period_s)})
 
 
 def bus_time_function():

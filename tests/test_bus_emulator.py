@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +78,7 @@ def test_fixed_point_lockstep_twice_gives_bit_identical_traces():
 
 def test_nine_processes_over_udp_multicast_match_the_single_process_loop(tmp_path):
     cfg = udp_config(0.4)
-    cfg.trace_dir = str(tmp_path / "nodes")
+    cfg = replace(cfg, trace_dir=str(tmp_path / "nodes"))
     launcher = Launcher(cfg, run_dir=tmp_path / "logs")
     launcher.start()
     result = launcher.wait(max_wall_s=240)
@@ -94,7 +95,7 @@ def test_nine_processes_over_udp_multicast_match_the_single_process_loop(tmp_pat
 
 def test_a_joint_that_dies_is_named_the_others_hold_and_nothing_is_left_behind(tmp_path):
     cfg = udp_config(30.0, timeout_s=1.0)          # long: we kill a joint mid-run
-    cfg.trace_dir = str(tmp_path / "nodes")
+    cfg = replace(cfg, trace_dir=str(tmp_path / "nodes"))
     launcher = Launcher(cfg, run_dir=tmp_path / "logs")
     launcher.start()
     seen = {"cycle": 0}
@@ -126,7 +127,7 @@ def test_a_joint_that_dies_is_named_the_others_hold_and_nothing_is_left_behind(t
 def test_a_joint_that_hangs_is_named_and_the_others_hold_and_stop(tmp_path):
     """SIGSTOP: the process lives but answers nothing; lockstep notices after the timeout."""
     cfg = udp_config(30.0, timeout_s=1.0)
-    cfg.fault_dir = str(tmp_path / "faults")
+    cfg = replace(cfg, fault_dir=str(tmp_path / "faults"))
     launcher = Launcher(cfg, run_dir=tmp_path / "logs")
     launcher.start()
     stopped = {}
@@ -300,7 +301,7 @@ def test_when_the_controller_dies_the_joints_blame_it_and_hold_and_the_plant_bra
 def test_a_node_started_by_hand_takes_the_place_of_one_left_out(tmp_path):
     """HIL: --without joint-3, and 'your' joint 3 (here: robot-emu node) joins the bus."""
     cfg = udp_config(0.3)
-    cfg.trace_dir = str(tmp_path / "nodes")
+    cfg = replace(cfg, trace_dir=str(tmp_path / "nodes"))
     names = [n for n in NODE_NAMES if n != "joint-3"]
     launcher = Launcher(cfg, names, run_dir=tmp_path / "logs")
     launcher.start()
@@ -348,9 +349,7 @@ def test_gains_uploaded_on_request_while_running_switch_on_a_deterministic_cycle
     # the commit before SYNC(104), the law switches on COMMAND(104)
     assert np.array_equal(tau[0][:104], tau[1][:104]) and tau[0][104] != tau[1][104]
     # and the same on nine processes over udp_multicast
-    udp = udp_config(0.25)
-    udp.scenario = cfg.scenario
-    udp.trace_dir = str(tmp_path / "nodes")
+    udp = replace(udp_config(0.25), scenario=cfg.scenario, trace_dir=str(tmp_path / "nodes"))
     launcher = Launcher(udp, run_dir=tmp_path / "logs")
     launcher.start()
     result = launcher.wait(max_wall_s=240)

@@ -15,6 +15,7 @@ import struct
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -202,7 +203,7 @@ def test_other_gains_for_one_axis_are_found_where_the_recordings_first_differ(
     gains_path = tmp_path / "gains.yaml"
     gains_path.write_text(yaml.safe_dump(gains))
     cfg = short_config(CYCLES_S)
-    cfg.gains = str(gains_path)
+    cfg = replace(cfg, gains=str(gains_path))
     other = record(tmp_path / "other_gains.mcap", prepare(cfg))
     # the robot controller of that run (it uploads the other gains), the answers of the
     # first; its heartbeats come by the wall clock (their number varies), so ours stay
@@ -362,7 +363,7 @@ def test_a_capture_without_metadata_like_a_converted_candump_log(recorded, base_
 
 def test_a_realtime_capture_is_refused(recorded, base_config, tmp_path, capsys):
     cfg = RunConfig.from_json(base_config.to_json())
-    cfg.pacing = "realtime"
+    cfg = replace(cfg, pacing="realtime")
     rt = rewrite(recorded, tmp_path / "realtime.mcap", run_config=cfg.to_json())
     with pytest.raises(CaptureError, match="realtime pacing.*only lockstep guarantees.*"
                                            "--pacing lockstep"):
@@ -432,7 +433,7 @@ def test_no_launch_checks_a_joint_that_is_already_on_the_bus(recorded, base_conf
     """The HIL case: the joint under test is somebody else's process (here `robot-emu node`)."""
     port = random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
     cfg = RunConfig.from_json(base_config.to_json())
-    cfg.bus = bus_config("udp_multicast", robot_port=port).to_dict()
+    cfg = replace(cfg, bus=bus_config("udp_multicast", robot_port=port).to_dict())
     run_config = tmp_path / "joint3.json"
     run_config.write_text(cfg.to_json())
     node = subprocess.Popen([sys.executable, "-m", "robot_emu", "node", "joint-3", "--run-config",

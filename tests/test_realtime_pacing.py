@@ -5,6 +5,8 @@ for its worst-case bit time.  This checks the pacing logic (absolute SYNC
 deadlines, late and missed frames, success rates, timeouts) independently of
 how loaded the test machine is; tools/bench_bus.py measures the real thing.
 """
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -44,8 +46,9 @@ def test_sync_is_sent_on_absolute_1ms_deadlines_and_nothing_is_late(on_time):
 
 def test_real_time_with_every_frame_on_time_computes_what_lockstep_computes(on_time):
     cfg = config()
-    cfg.pacing = "lockstep"
-    cfg.timeout_s = 1.0        # wall clock here: a loaded host must not make a cycle late
+    cfg = replace(cfg, pacing="lockstep")
+    # wall clock here: a loaded host must not make a cycle late
+    cfg = replace(cfg, timeout_s=1.0)
     lock = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
     rt = trace_from_nodes(on_time[1], cfg.period_s)
     assert_traces_identical(rt, lock, "real time against lockstep")

@@ -21,6 +21,7 @@ import random
 import sys
 import time
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 
 import can
@@ -107,16 +108,14 @@ def test_socketcan_lockstep_tracks_the_move_on_all_axes(guest_run):
 def test_socketcan_trace_matches_one_process_and_udp_multicast(guest_run, tmp_path):
     guest = Trace.load(guest_run / "trace.npz")
     cfg = run_config_of(guest_run)
-    local = RunConfig.from_json(cfg.to_json())
-    local.bus = bus_config("virtual").to_dict()
-    local.trace_dir = None
+    local = replace(RunConfig.from_json(cfg.to_json()), bus=bus_config("virtual").to_dict(),
+                    trace_dir=None)
     reports, nodes = run_in_process(local)
     assert_traces_identical(guest, trace_from_nodes(nodes, local.period_s), "socketcan vs virtual")
-    udp = RunConfig.from_json(cfg.to_json())
-    udp.bus = bus_config("udp_multicast",
-                         robot_port=random.Random().randrange(40000, 60000, 2)).to_dict()
-    udp.timeout_s = 2.0
-    udp.trace_dir = str(tmp_path / "nodes")
+    udp = replace(RunConfig.from_json(cfg.to_json()), timeout_s=2.0,
+                  bus=bus_config("udp_multicast",
+                                 robot_port=random.Random().randrange(40000, 60000, 2)).to_dict(),
+                  trace_dir=str(tmp_path / "nodes"))
     launcher = Launcher(udp, run_dir=tmp_path / "logs")
     launcher.start()
     result = launcher.wait(max_wall_s=300)

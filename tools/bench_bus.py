@@ -396,9 +396,10 @@ def percentiles(values) -> dict | None:
 
 def run_config(transport: str, pacing: str, n_cycles: int, port: int | None):
     from robot_bus.transport import bus_config
+    from robot_bus.frames import N_AXES
     from robot_emu.config import default_scenario
     from robot_emu.wiring import RunConfig, scenario_to_doc
-    scenario = default_scenario(7)
+    scenario = default_scenario(N_AXES)
     scenario.duration_s = n_cycles * PERIOD_S
     bus = bus_config(transport, robot_port=port) if transport == "udp_multicast" else \
         bus_config(transport)

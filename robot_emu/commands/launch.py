@@ -12,9 +12,11 @@ import argparse
 import math
 import signal
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 
+from robot_bus import protocol as p
 from robot_bus.bustime import BusTiming, check_budget, robot_bus_budget
 from robot_bus.transport import bus_config
 from robot_emu.commands import HelpFormatter
@@ -78,13 +80,13 @@ def run_config_from_args(args) -> tuple[RunConfig, str]:
         cfg = RunConfig.from_json(read_text(args.launch_config, "run configuration"),
                                   source=args.launch_config)
         if args.interface or args.channel or args.port:
-            cfg.bus = bus_config(args.interface, args.channel, args.plant_channel,
-                                 robot_port=args.port).to_dict()
+            cfg = replace(cfg, bus=bus_config(args.interface, args.channel, args.plant_channel,
+                                              robot_port=args.port).to_dict())
         if args.pacing:
-            cfg.pacing = args.pacing
+            cfg = replace(cfg, pacing=args.pacing)
         return cfg, f"from {args.launch_config}"
-    scenario = (parse_scenario(read_yaml(args.config, "scenario"), 7, args.config)
-                if args.config else default_scenario(7))
+    scenario = (parse_scenario(read_yaml(args.config, "scenario"), p.N_AXES, args.config)
+                if args.config else default_scenario(p.N_AXES))
     if args.duration_s is not None:
         scenario.duration_s = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
     if args.hold:
@@ -205,9 +207,9 @@ def _launch(args, stop) -> int:
     names = select_nodes(args.only, args.without)
     out = Path(args.out)
     # a --hold run has no end: its nodes do not record (their records would grow for ever)
-    config.trace_dir = None if config.hold_forever else str(out.resolve() / "nodes")
     fault_dir = out.resolve() / "faults"
-    config.fault_dir = str(fault_dir)
+    config = replace(config, fault_dir=str(fault_dir),
+                     trace_dir=None if config.hold_forever else str(out.resolve() / "nodes"))
     bus = config.bus_config
     print(f"robot-emu launch: {len(names)} nodes ({', '.join(names)})\n"
           f"  {bus.describe()} ({bus_reason})\n"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -124,10 +124,8 @@ def _config_for(capture: Capture, run_config: RunConfig | None) -> tuple[RunConf
             f"compares answers bit for bit, which only lockstep guarantees; in real time a late "
             f"frame changes what a node computes (a held set-point, a held torque), so the "
             f"answers depend on that run's timing. Record the run with --pacing lockstep")
-    config = RunConfig.from_json(run_config.to_json())
     # the live nodes write no traces into the recorded run's directory and end with the capture
-    config.trace_dir = None
-    config.hold_forever = False
+    config = replace(RunConfig.from_json(run_config.to_json()), trace_dir=None, hold_forever=False)
     if config.derived is None:
         config = prepare(config)
     return config, source
@@ -336,7 +334,7 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER_NAME,)
     plan = Plan.make(roles, joints, compare_boot_up=bus is None or launch)
     channel_roles = _channel_roles(capture)
     scan = prescan(capture, channel_roles, plan)
-    plan.booted = frozenset(scan.booted)
+    plan = replace(plan, booted=frozenset(scan.booted))
     variant = str(config.scenario.get("variant", "fixed"))
     if answer_timeout_s is None:
         answer_timeout_s = config.timeout_s + 1.0

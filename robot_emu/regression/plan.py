@@ -52,13 +52,13 @@ class Difference:
                 "live": self.live}
 
 
-@dataclass
+@dataclass(frozen=True)
 class Plan:
     """Which recorded frames are played (inputs) and which are compared (answers)."""
 
     roles: frozenset
-    joints: list[int]                 # live joints
-    live_names: list[str]
+    joints: tuple[int, ...]           # live joints
+    live_names: tuple[str, ...]
     inputs: frozenset                 # COB-IDs played from the capture
     answers: frozenset                # COB-IDs compared
     compare_boot_up: bool = True
@@ -73,15 +73,15 @@ class Plan:
         for j in joints:
             answers |= {p.STATUS_BASE + j, p.MOTOR_TORQUE_BASE + j, p.SDO_RESPONSE_BASE + j,
                         p.EMCY_BASE + j, p.HEARTBEAT_BASE + j}
-        names = [f"joint-{j}" for j in joints]
+        names = [node_name(j) for j in joints]
         if PLANT_NAME in roles:
             controller |= {p.SENSORS_BASE + j for j in joints}
         else:
             answers |= {p.SENSORS_BASE + j for j in joints}
             answers |= {p.EMCY_BASE + p.PLANT_NODE_ID, p.HEARTBEAT_BASE + p.PLANT_NODE_ID}
             names = [PLANT_NAME] + names
-        return cls(roles, list(joints), names, frozenset(controller), frozenset(answers),
-                   compare_boot_up)
+        return cls(roles, tuple(joints), tuple(names), frozenset(controller),
+                   frozenset(answers), compare_boot_up)
 
     def describe(self) -> str:
         played = "the recorded robot controller's frames"
