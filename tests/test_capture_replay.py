@@ -256,7 +256,7 @@ def test_remap_targets_resolve_like_canplayer_with_roles_from_the_capture():
 
 @pytest.mark.parametrize("bad", ["vcan0", "=can0", "vcan0=", "a=b=c"])
 def test_bad_remap_syntax_is_named(bad):
-    with pytest.raises(CaptureError, match=r"--remap .*BUS_CHANNEL=CAPTURE_CHANNEL"):
+    with pytest.raises(CaptureError, match=r"remap .*BUS_CHANNEL=CAPTURE_CHANNEL"):
         rp.parse_remap([bad])
     with pytest.raises(CaptureError, match="remapped twice"):
         rp.parse_remap(["b=a", "c=a"])
@@ -343,11 +343,11 @@ def test_timing_stats_percentiles():
 # --- bad input ----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("call, message", [
-    (lambda: rp.schedule_ns([1, 2], 0), r"--speed 0: must be a number > 0"),
-    (lambda: rp.schedule_ns([1, 2], -2.0), r"--speed -2.0"),
-    (lambda: rp.schedule_ns([1, 2], float("nan")), r"--speed nan"),
-    (lambda: rp.schedule_ns([1, 2], 1.0, -1.0), r"--skip-gaps-s -1.0: must be a time >= 0"),
-    (lambda: rp.Selection(start_s=2.0, end_s=1.0).check(), r"--start-s 2.0 is not before --end-s 1.0"),
+    (lambda: rp.schedule_ns([1, 2], 0), r"speed 0: must be a number > 0"),
+    (lambda: rp.schedule_ns([1, 2], -2.0), r"speed -2.0"),
+    (lambda: rp.schedule_ns([1, 2], float("nan")), r"speed nan"),
+    (lambda: rp.schedule_ns([1, 2], 1.0, -1.0), r"skip_gaps_s -1.0: must be a time >= 0"),
+    (lambda: rp.Selection(start_s=2.0, end_s=1.0).check(), r"start_s 2.0 is not before end_s 1.0"),
     (lambda: rp.parse_ids("0x80,zz"), r"'zz' is not an identifier or a range"),
     (lambda: rp.parse_ids("0x187-0x181"), r"'0x187-0x181' is not a range"),
     (lambda: rp.parse_nodes("joint-9"), r"'joint-9' is not a node; nodes: robot-controller"),
@@ -358,10 +358,10 @@ def test_bad_input_names_the_problem(call, message):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--speed", "0"], "--speed 0.0: must be a number > 0"),
+    (["--speed", "0"], "speed 0.0: must be a number > 0"),
     (["--loop", "-1"], "--loop -1: must be >= 0"),
-    (["--start-s", "3", "--end-s", "1"], "--start-s 3.0 is not before --end-s 1.0"),
-    (["--start-s", "30"], r"--start-s 30.0 is after the capture's last frame"),
+    (["--start-s", "3", "--end-s", "1"], "start_s 3.0 is not before end_s 1.0"),
+    (["--start-s", "30"], r"start_s 30.0 is after the capture's last frame"),
     (["--ids", "0x7F0"], r"no frame is left after the filters .* ID not selected"),
     (["--remap", "vcan0"], "write BUS_CHANNEL=CAPTURE_CHANNEL"),
     (["--channels", "vcan3"], r"vcan3 not in .*\(its channels: plant_bus, robot_bus\)"),
@@ -388,7 +388,7 @@ def test_cli_names_the_remap_when_a_channel_is_no_bus_here(tmp_path, capsys):
 def test_an_endless_loop_of_one_instant_is_refused():
     frames = synthetic(1)
     targets = rp.resolve_targets(["robot_bus"], {}, {}, virtual_config("one"))
-    with pytest.raises(CaptureError, match="give --loop-gap-s"):
+    with pytest.raises(CaptureError, match="give loop_gap_s"):
         rp.Plan.build(rp.select_frames(frames, rp.Selection()), targets, loops=0)
     assert rp.Plan.build(rp.select_frames(frames, rp.Selection()), targets, loops=0,
                          loop_gap_s=0.001).period_ns == 1_000_000

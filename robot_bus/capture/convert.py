@@ -137,13 +137,13 @@ def parse_remap(items) -> dict[str, str]:
         dst, sep, src = item.partition("=")
         src, dst = src.strip(), dst.strip()
         if not sep or not src or not dst or "=" in src:
-            raise CaptureError(f"--remap {item!r}: write OUT_CHANNEL=IN_CHANNEL, canplayer's "
+            raise CaptureError(f"remap {item!r}: write OUT_CHANNEL=IN_CHANNEL, canplayer's "
                                f"order (<write-if>=<log-if>; e.g. robot_bus=vcan0, plant_bus=can1)")
         if src in out:
-            raise CaptureError(f"--remap: channel {src!r} is renamed twice ({out[src]}={src}, "
+            raise CaptureError(f"remap: channel {src!r} is renamed twice ({out[src]}={src}, "
                                f"{item})")
         if channel_name(dst) != dst:
-            raise CaptureError(f"--remap {item!r}: {dst!r} cannot name a capture channel (no "
+            raise CaptureError(f"remap {item!r}: {dst!r} cannot name a capture channel (no "
                                f"'/', white space or bare number; e.g. {channel_name(dst)!r})")
         out[src] = dst
     return out
@@ -550,7 +550,7 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
     if report.frames_in == 0:
         report.notes.append(f"{src} held no frames a {sfmt.title} reader recognizes")
     if capture is None and (unknown_remap := sorted(set(remap) - in_channels)):
-        report.notes.append(f"--remap {', '.join(unknown_remap)}: no such channel in {src} "
+        report.notes.append(f"remap {', '.join(unknown_remap)}: no such channel in {src} "
                             f"(channels: {', '.join(sorted(in_channels)) or 'none'})")
     _channel_notes(report, dfmt, numbers, dst)
     if dfmt.suffix == ".asc" and first_out_ns is not None and first_out_ns % 1_000_000:

@@ -54,7 +54,7 @@ RT_BUSY_FRACTION = 0.6         # under SCHED_FIFO/RR: spin only while awake less
 
 #: skip reasons, in the order a frame is tested
 SKIP_TIME, SKIP_CHANNEL, SKIP_ERROR, SKIP_ID, SKIP_NODE = (
-    "outside --start-s/--end-s", "channel not selected", "error frame (not sendable)",
+    "outside start_s/end_s", "channel not selected", "error frame (not sendable)",
     "ID not selected", "node not selected")
 
 #: names --nodes accepts: the launcher's node names, and a few aliases
@@ -141,12 +141,12 @@ class Selection:
     nodes: frozenset[int] | None = None
 
     def check(self) -> None:
-        for name, v in (("--start-s", self.start_s), ("--end-s", self.end_s)):
+        for name, v in (("start_s", self.start_s), ("end_s", self.end_s)):
             if v is not None and not (math.isfinite(v) and v >= 0):
                 raise CaptureError(f"{name} {v}: must be a time >= 0 s from the capture's "
                                    f"first frame")
         if self.start_s is not None and self.end_s is not None and not self.start_s < self.end_s:
-            raise CaptureError(f"--start-s {self.start_s} is not before --end-s {self.end_s}")
+            raise CaptureError(f"start_s {self.start_s} is not before end_s {self.end_s}")
 
 
 @dataclass
@@ -214,7 +214,7 @@ def select_from_capture(capture, selection: Selection) -> Selected:
     if selection.channels is not None:
         unknown = sorted(set(selection.channels) - set(names))
         if unknown:
-            raise CaptureError(f"--channels: {', '.join(unknown)} not in {capture.path} "
+            raise CaptureError(f"channels: {', '.join(unknown)} not in {capture.path} "
                                f"(its channels: {', '.join(names) or 'none'})")
     return select_frames(capture.frames(), selection)
 
@@ -225,7 +225,7 @@ def explain_empty(selected: Selected, selection: Selection) -> str:
         return "the capture holds no raw CAN frames"
     span_s = (selected.last_ns - selected.first_ns) / 1e9
     if selection.start_s is not None and selection.start_s > span_s:
-        return (f"--start-s {selection.start_s} is after the capture's last frame "
+        return (f"start_s {selection.start_s} is after the capture's last frame "
                 f"({span_s:.3f} s after its first)")
     return (f"no frame is left after the filters ({selected.total} in the capture; skipped: "
             f"{selected.describe_skipped()})")
@@ -242,12 +242,12 @@ def schedule_ns(times_ns: Sequence[int], speed: float = 1.0,
     divided by ``speed``.  A frame earlier than its predecessor is due with it.
     """
     if not (isinstance(speed, (int, float)) and math.isfinite(speed) and speed > 0):
-        raise CaptureError(f"--speed {speed}: must be a number > 0 (1 = original timing, "
+        raise CaptureError(f"speed {speed}: must be a number > 0 (1 = original timing, "
                            f"2 = twice as fast)")
     cap_ns = None
     if skip_gaps_s is not None:
         if not (math.isfinite(skip_gaps_s) and skip_gaps_s >= 0):
-            raise CaptureError(f"--skip-gaps-s {skip_gaps_s}: must be a time >= 0 s")
+            raise CaptureError(f"skip_gaps_s {skip_gaps_s}: must be a time >= 0 s")
         cap_ns = round(skip_gaps_s * 1e9)
     out = []
     acc = 0
@@ -275,11 +275,11 @@ def parse_remap(items: Iterable[str] | None) -> dict[str, str]:
         dst, sep, src = item.partition("=")
         src, dst = src.strip(), dst.strip()
         if not sep or not src or not dst or "=" in src:
-            raise CaptureError(f"--remap {item!r}: write BUS_CHANNEL=CAPTURE_CHANNEL, as "
+            raise CaptureError(f"remap {item!r}: write BUS_CHANNEL=CAPTURE_CHANNEL, as "
                                f"canplayer does (<write-if>=<log-if>; e.g. can0=vcan0 sends the "
                                f"capture's vcan0 frames to can0, vcan0=robot_bus)")
         if src in out:
-            raise CaptureError(f"--remap: capture channel {src!r} is remapped twice "
+            raise CaptureError(f"remap: capture channel {src!r} is remapped twice "
                                f"({out[src]}={src}, {item})")
         out[src] = dst
     return out
@@ -325,7 +325,7 @@ def resolve_targets(channels: Iterable[str], remap: Mapping[str, str],
     channels = list(channels)
     unknown = sorted(set(remap) - set(channels))
     if unknown:
-        raise CaptureError(f"--remap: {', '.join(unknown)} is not a channel of the frames to "
+        raise CaptureError(f"remap: {', '.join(unknown)} is not a channel of the frames to "
                            f"replay (they are on {', '.join(sorted(channels)) or 'none'})")
     out = {}
     for ch in channels:
@@ -358,13 +358,13 @@ class Plan:
         if not self.frames:
             raise CaptureError("nothing to replay: no frame selected")
         if not (isinstance(self.loops, int) and self.loops >= 0):
-            raise CaptureError(f"--loop {self.loops}: must be a whole number >= 0 (0 = until Ctrl-C)")
+            raise CaptureError(f"loops {self.loops}: must be a whole number >= 0 (0 = until Ctrl-C)")
         if self.loop_gap_ns < 0:
-            raise CaptureError(f"--loop-gap-s {self.loop_gap_ns / 1e9}: must be >= 0")
+            raise CaptureError(f"loop_gap_s {self.loop_gap_ns / 1e9}: must be >= 0")
         if self.loops == 0 and self.period_ns == 0:
             # every pass due at the same instant: an endless busy loop, not a replay
-            raise CaptureError("--loop 0 of frames that are all due at one instant would repeat "
-                               "without pause; give --loop-gap-s (e.g. 0.001)")
+            raise CaptureError("loops 0 of frames that are all due at one instant would repeat "
+                               "without pause; give loop_gap_s (e.g. 0.001)")
         missing = sorted({f.channel for f in self.frames} - set(self.targets))
         if missing:
             raise CaptureError(f"plan: no bus for channel(s) {', '.join(missing)}")
@@ -383,7 +383,7 @@ class Plan:
               skip_gaps_s: float | None = None, loops: int = 1,
               loop_gap_s: float = 0.0) -> "Plan":
         if not (math.isfinite(loop_gap_s) and loop_gap_s >= 0):
-            raise CaptureError(f"--loop-gap-s {loop_gap_s}: must be a time >= 0 s")
+            raise CaptureError(f"loop_gap_s {loop_gap_s}: must be a time >= 0 s")
         offsets = schedule_ns([f.time_ns for f in selected.frames], speed, skip_gaps_s)
         return cls(selected.frames, offsets, dict(targets), loops, round(loop_gap_s * 1e9))
 
@@ -503,7 +503,7 @@ def play(plan: Plan, buses: Mapping[str, can.BusABC], *, spin_ns: int = DEFAULT_
     dense replay for 50 ms; no limit otherwise.
     """
     if spin_ns < 0:
-        raise CaptureError(f"--spin-us {spin_ns / 1e3}: must be >= 0")
+        raise CaptureError(f"spin_us {spin_ns / 1e3}: must be >= 0")
     if max_busy_fraction is None:
         rt = os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
         max_busy_fraction = RT_BUSY_FRACTION if rt else 1.0
