@@ -382,9 +382,10 @@ def _enum(enum_cls, name: str, field: str, raw: int):
 
 
 # built at import: a flag's pseudo-members cost milliseconds to make, too much for the
-# first cycle of a node in real time
-for _cls in (JointState, CommandMode, MotorControl, SensorStatus, NmtCommand, NmtState,
-             EmcyCode, SdoAbort):
+# first cycle of a node in real time.  Every enumeration a field of the table carries,
+# and the SDO abort codes (they travel in the SDO data field).
+for _cls in {f.choices or f.flag_type for layout in LAYOUTS.values() for f in layout.fields
+             if f.choices or f.flag_type} | {SdoAbort}:
     _MEMBERS[_cls] = _members_of(_cls)
 
 
