@@ -79,6 +79,9 @@ class SensorModel:
         self._offsets = np.stack(self._offset)
         self._counts = np.stack((self.q1_counts_per_rad, self.q2_counts_per_rad,
                                  self._tau_counts_per_nm))
+        for fixed in (self.q1_counts_per_rad, self.q2_counts_per_rad, self.tau_lsb_nm,
+                      self._counts, self._offsets):
+            fixed.flags.writeable = False      # read once into _counts: set at construction
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
             # numpy would raise a bare ValueError/TypeError
             raise PlantError(f"seed must be None or an integer >= 0, got {seed!r}")

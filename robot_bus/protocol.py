@@ -49,14 +49,13 @@ from typing import NamedTuple, Sequence
 from .errors import (FrameLengthError, FrameValueError, ProtocolError,  # noqa: F401
                      RobotBusError, UnknownFrameError)
 from .frames import *  # noqa: F401,F403 - the wire's facts, where users of the codec find them
-from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16, CYCLE16_MODULO, CYCLE_MAX, EMCY_LENGTH,
-                     FLOAT32_MAX, FRAMES, HEARTBEAT_LENGTH, INT16, INT32, INVALID_INT16,
-                     INVALID_INT32, LAYOUTS, MOTOR_TORQUE_LENGTH, NMT_LENGTH, NODE_ID_MAX,
-                     N_AXES, PLANT_TORQUE_LSB_NM, POSITION_LSB_RAD, SDO_ABORT, SDO_DOWNLOAD,
-                     SDO_DOWNLOAD_RESPONSE, SDO_LENGTH, SDO_UPLOAD, SDO_UPLOAD_REQUEST,
-                     SENSORS_LENGTH, STATUS_LENGTH, SYNC_LENGTH, VALID_INT16, VALID_INT32,
-                     CommandMode, EmcyCode, JointState, MotorControl, NmtCommand, NmtState,
-                     SdoAbort, SensorStatus)
+from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16, CYCLE16_MODULO, CYCLE_MAX,
+                     EMCY_LENGTH, FLOAT32_MAX, FRAMES, HEARTBEAT_LENGTH, INT16, INT32,
+                     INVALID_INT16, INVALID_INT32, LAYOUTS, MOTOR_TORQUE_LENGTH, NMT_LENGTH,
+                     NODE_ID_MAX, N_AXES, PLANT_TORQUE_LSB_NM, POSITION_LSB_RAD, SDO_ABORT,
+                     SDO_DOWNLOAD, SDO_DOWNLOAD_RESPONSE, SDO_LENGTH, SDO_UPLOAD,
+                     SDO_UPLOAD_REQUEST, SENSORS_LENGTH, STATUS_LENGTH, SYNC_LENGTH, VALID_INT16,
+                     VALID_INT32, CommandMode, EmcyCode, NmtCommand, NmtState, SdoAbort)
 
 
 

@@ -88,7 +88,7 @@ def realtime_setup(*, priority: int | None = None, cpu: int | None = None,
         notes.append(f"timer slack 1 ns (was {old} ns)")
         undo.append(lambda: set_timer_slack_ns(old))
     else:
-        notes.append("timer slack unchanged (prctl refused)")
+        notes.append("timer slack unchanged (no prctl here, or it refused)")
     if cpu is not None:
         try:
             old_cpus = os.sched_getaffinity(0)

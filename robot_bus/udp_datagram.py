@@ -323,6 +323,8 @@ class FastUdpPort:
         return around[0] + data + around[1]
 
     def _template(self, arbitration_id: int, length: int, fd: bool) -> tuple[bytes, bytes]:
+        if length > 64:              # msgpack would write a longer length field (bin16)
+            raise can.CanOperationError(f"{length} data bytes are more than a CAN FD frame holds")
         packed = self._packb({"timestamp": 0.0, "arbitration_id": arbitration_id,
                               "is_extended_id": False, "is_remote_frame": False,
                               "is_error_frame": False, "channel": None, "dlc": length,

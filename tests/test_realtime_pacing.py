@@ -46,9 +46,8 @@ def test_sync_is_sent_on_absolute_1ms_deadlines_and_nothing_is_late(on_time):
 
 def test_real_time_with_every_frame_on_time_computes_what_lockstep_computes(on_time):
     cfg = config()
-    cfg = replace(cfg, pacing="lockstep")
     # wall clock here: a loaded host must not make a cycle late
-    cfg = replace(cfg, timeout_s=1.0)
+    cfg = replace(cfg, pacing="lockstep", timeout_s=1.0)
     lock = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
     rt = trace_from_nodes(on_time[1], cfg.period_s)
     assert_traces_identical(rt, lock, "real time against lockstep")

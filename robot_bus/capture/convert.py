@@ -30,7 +30,6 @@ from can.util import channel2int
 from ..compat import asc_writer_class, sqlite_writer_busy
 from ..protocol import PROTOCOL_VERSION
 from . import META_CAPTURE, META_RECORDER, CaptureError
-from . import replay as replay_selection
 from .frames import CapturedFrame, check_frame
 from .plugin import DEFAULT_CHANNEL, channel_name, channel_roles
 from .reader import Capture
@@ -124,7 +123,6 @@ def formats_table() -> str:
 
 # --- options ---------------------------------------------------------------------------
 
-parse_ids = replay_selection.parse_ids     # one spelling of --ids for replay and convert
 
 
 def parse_remap(items) -> dict[str, str]:

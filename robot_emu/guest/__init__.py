@@ -17,9 +17,9 @@ How the guest is put together:
   become ``.ko``) because busybox insmod takes plain ``.ko`` only.
 - initramfs: a static busybox, those modules in dependency order (from
   each module's ``.modinfo``: the unpacked package has no ``modules.dep``)
-  and a generated ``/init``. It is built with the standard library (cpio
-  "newc" writer below) and cached under a hash of its contents, so changing
-  this file or busybox rebuilds it.
+  and a generated ``/init``. It is built with the standard library (the cpio
+  "newc" writer of ``initramfs``) and cached under a hash of its contents (the
+  ``/init`` text, busybox, the modules), so changing any of them rebuilds it.
 - ``/init`` loads virtio, 9p and CAN modules, mounts the host ``/`` read-only
   over 9p (tag ``hostroot``) at ``/newroot``, a tmpfs over ``/newroot/run``
   (scratch: ``/run/guest-scratch``, which becomes ``TMPDIR``), a second,

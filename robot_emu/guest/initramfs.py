@@ -16,7 +16,8 @@ from .cache import (BUSYBOX_PACKAGE, GUEST_RESULTS, GUEST_SCRATCH, NINEP_MSIZE, 
 
 
 def _init_script(modules: list[str]) -> str:
-    """The guest's /init (busybox sh). See the module docstring."""
+    """The guest's /init (busybox sh); what it does is in robot_emu.guest's docstring.
+    (Its text is part of the initramfs's hash: a change rebuilds the cached one.)"""
     mods = " ".join(f"{m}:{_norm(_module_stem(m))}" for m in modules)
     vcans = " ".join(VCAN_INTERFACES)
     return f"""#!/bin/busybox sh

@@ -63,7 +63,7 @@ def guest_env(extra: dict | None = None) -> dict[str, str]:
 def _command_script(argv: list[str], cwd: str, env: dict[str, str]) -> str:
     envcmd = "/usr/bin/env" if os.path.exists("/usr/bin/env") else "env"
     assigns = " ".join(shlex.quote(f"{k}={v}") for k, v in env.items())
-    return (f"# written by tools/vcan_guest.py, run by the guest's /init under chroot\n"
+    return (f"# written by robot_emu.guest, run by the guest's /init under chroot\n"
             f"exec </dev/null >{GUEST_RESULTS}/stdout 2>{GUEST_RESULTS}/stderr\n"
             f"cd {shlex.quote(cwd)} || exit 125\n"
             f"exec {envcmd} -i {assigns} {' '.join(shlex.quote(a) for a in argv)}\n")
