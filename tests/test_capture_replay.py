@@ -358,10 +358,10 @@ def test_bad_input_names_the_problem(call, message):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--speed", "0"], "speed 0.0: must be a number > 0"),
+    (["--speed", "0"], "--speed 0.0: must be a number > 0"),
     (["--loop", "-1"], "--loop -1: must be >= 0"),
-    (["--start-s", "3", "--end-s", "1"], "start_s 3.0 is not before end_s 1.0"),
-    (["--start-s", "30"], r"start_s 30.0 is after the capture's last frame"),
+    (["--start-s", "3", "--end-s", "1"], "--start-s 3.0 is not before --end-s 1.0"),
+    (["--start-s", "30"], r"--start-s 30.0 is after the capture's last frame"),
     (["--ids", "0x7F0"], r"no frame is left after the filters .* ID not selected"),
     (["--remap", "vcan0"], "write BUS_CHANNEL=CAPTURE_CHANNEL"),
     (["--channels", "vcan3"], r"vcan3 not in .*\(its channels: plant_bus, robot_bus\)"),

@@ -8,6 +8,7 @@ regression test of live nodes against the recorded answers.
 """
 from __future__ import annotations
 
+import re
 import sys
 
 from robot_bus.capture import CaptureError
@@ -100,8 +101,28 @@ def selection_from_args(args) -> rp.Selection:
                         ids=args.ids, nodes=args.nodes)
 
 
+# the library's parameters, as this command's flags spell them (for its error lines)
+FLAG_OF_PARAMETER = {"start_s": "--start-s", "end_s": "--end-s", "speed": "--speed",
+                     "skip_gaps_s": "--skip-gaps-s", "loop_gap_s": "--loop-gap-s",
+                     "loops": "--loop", "remap": "--remap", "channels": "--channels",
+                     "spin_us": "--spin-us"}
+# names with an underscore are never prose; the one-word ones only where a message starts
+_PARAMETER = re.compile(r"(?<![\w-])(" + "|".join(n for n in FLAG_OF_PARAMETER if "_" in n)
+                        + r")(?![\w-])|^(" + "|".join(n for n in FLAG_OF_PARAMETER if "_" not in n)
+                        + r")(?![\w-])")
+
+
 def prepare_plan(args) -> tuple[rp.Plan, rp.Selected, object]:
-    """Everything before the first frame: read, select, schedule, resolve (no bus opened)."""
+    """Everything before the first frame: read, select, schedule, resolve (no bus opened);
+    a refusal names the flags."""
+    try:
+        return _prepare_plan(args)
+    except CaptureError as exc:
+        raise CaptureError(_PARAMETER.sub(lambda m: FLAG_OF_PARAMETER[m.group(m.lastindex)],
+                                          str(exc))) from exc
+
+
+def _prepare_plan(args) -> tuple[rp.Plan, rp.Selected, object]:
     from robot_bus.capture.reader import Capture
     if args.loop < 0:
         raise CaptureError(f"--loop {args.loop}: must be >= 0 (0 = until Ctrl-C)")
