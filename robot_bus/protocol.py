@@ -403,6 +403,8 @@ def decode_sync(data) -> int:
 # --- COMMAND ------------------------------------------------------------------------
 # cycle u16, mode u8, enable mask u8, 7 x (q2d int32, g int16), reserved u16
 _COMMAND = LAYOUTS["COMMAND"].struct
+_COMMAND_Q2D = slice(3, 3 + 2 * N_AXES, 2)        # the unpacked fields: q2d, gravity by axis
+_COMMAND_GRAVITY = slice(4, 4 + 2 * N_AXES, 2)
 ENABLE_MASK_ALL = (1 << N_AXES) - 1
 
 
@@ -477,8 +479,7 @@ def decode_command(data) -> Command:
     mode = _enum(CommandMode, "COMMAND", "mode", mode_raw)
     if mask >= 1 << N_AXES:
         raise FrameValueError(f"COMMAND: enable mask 0x{mask:02x} has bits beyond axis {N_AXES}")
-    q_raw = values[3:3 + 2 * N_AXES:2]
-    g_raw = values[4:4 + 2 * N_AXES:2]
+    q_raw, g_raw = values[_COMMAND_Q2D], values[_COMMAND_GRAVITY]
     # a set-point has no "invalid" value: the marker would be JLQ_INVALID to the kernel
     if INVALID_INT32 in q_raw or INVALID_INT16 in g_raw:
         for name, raws, marker in (("q2d", q_raw, INVALID_INT32),
@@ -499,8 +500,8 @@ def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """(q2d_rad, gravity_nm) of a COMMAND payload the sender just encoded, as
     ``decode_command`` gives them (what the joints will see), without its checks."""
     values = _COMMAND.unpack(_payload("COMMAND", data, COMMAND_LENGTH))
-    return (tuple(map(_POSITION_OF_RAW, values[3:3 + 2 * N_AXES:2])),
-            tuple(map(_BUS_TORQUE_OF_RAW, values[4:4 + 2 * N_AXES:2])))
+    return (tuple(map(_POSITION_OF_RAW, values[_COMMAND_Q2D])),
+            tuple(map(_BUS_TORQUE_OF_RAW, values[_COMMAND_GRAVITY])))
 
 
 # --- STATUS, SENSORS, MOTOR_TORQUE: compiled from the frame table --------------------
@@ -534,9 +535,16 @@ def _compile_frame(kind: str, class_name: str, doc: str):
     fields = [f for f in layout.fields if not f.reserved]
     env = {"NamedTuple": NamedTuple, "FrameValueError": FrameValueError, "_S": layout.struct,
            "_payload": _payload, "_enum": _enum, "_member": _member, "_bits": _bits,
-           "_integer": _integer, "_cycle": _cycle, "_measured": _measured,
-           "_measurement_raw": _measurement_raw, "_command_raw": _command_raw, "math": math}
+           "_integer": _integer, "_cycle": _cycle, "_measurement_raw": _measurement_raw, "_command_raw": _command_raw, "math": math}
     members, props, params, packed, checks, built = [], [], [], [], [], []
+
+    def si_value(raw: str, f, i: int) -> str:
+        """The expression of field ``i``'s SI value from ``raw`` (a measurement's invalid
+        marker is NaN)."""
+        if f.role == "measurement":
+            return f"math.nan if {raw} == {f.invalid_raw} else {raw} * LSB_{i}"
+        return f"{raw} * LSB_{i}"
+
     for i, f in enumerate(layout.fields):
         var = f"v{i}"
         if f.reserved:
@@ -548,17 +556,15 @@ def _compile_frame(kind: str, class_name: str, doc: str):
             env[typ.__name__] = typ
         members.append(f"    {name}: {typ.__name__ if typ else 'int'}")
         if f.role:
-            hi = -f.invalid_raw - 1 if f.role == "measurement" else (1 << 8 * f.size - 1) - 1
+            hi = (1 << 8 * f.size - 1) - 1          # signed: +-hi valid, -hi - 1 the marker
             env[f"LSB_{i}"] = f.scale
             si = si_name(f)
             params.append(si)
+            props.append(f"    @property\n    def {si}(self) -> float:\n"
+                         f"        return {si_value(f'self.{name}', f, i)}\n")
             if f.role == "measurement":
-                props.append(f"    @property\n    def {si}(self) -> float:\n"
-                             f"        return _measured(self.{name}, {-hi - 1}, LSB_{i})\n")
                 packed.append(f"_measurement_raw({kind!r}, {f.name!r}, {si}, LSB_{i}, {hi})")
             else:
-                props.append(f"    @property\n    def {si}(self) -> float:\n"
-                             f"        return self.{name} * LSB_{i}\n")
                 packed.append(f"_command_raw({kind!r}, {f.name!r}, {f.unit!r}, {si}, LSB_{i}, "
                               f"{hi})")
                 checks.append(
@@ -593,8 +599,7 @@ def _compile_frame(kind: str, class_name: str, doc: str):
     measured = [f for f in fields if f.role == "measurement"]
     if measured:
         names = ", ".join(si_name(f) for f in measured)
-        parts = ", ".join(f"math.nan if {member_name(f)} == {f.invalid_raw} else "
-                          f"{member_name(f)} * LSB_{layout.fields.index(f)}" for f in measured)
+        parts = ", ".join(si_value(member_name(f), f, layout.fields.index(f)) for f in measured)
         unpacked = ", ".join(member_name(f) if f in measured else "_" for f in fields)
         props.append(f"    @property\n    def readings(self) -> tuple:\n"
                      f"        \"\"\"({names}) in one go.\"\"\"\n"
@@ -603,7 +608,7 @@ def _compile_frame(kind: str, class_name: str, doc: str):
     func = kind.lower()
     readings = ""
     if measured:
-        parts = ", ".join(f"math.nan if v{i} == {f.invalid_raw} else v{i} * LSB_{i}"
+        parts = ", ".join(si_value(f"v{i}", f, i)
                           for i, f in enumerate(layout.fields) if f.role == "measurement")
         readings = (f"\n\ndef readings_{func}(data) -> tuple:\n"
                     f"    {all_vars}, = _S.unpack(_payload({kind!r}, data, {layout.length}))\n"
