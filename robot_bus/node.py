@@ -403,14 +403,20 @@ _FRAME_LOG = os.environ.get("ROBOT_EMU_FRAME_LOG") == "1"
 _UNDECODABLE = can.Message()   # marker: something was read, but it was not a frame
 
 
-def _deliver(node: Node, role: str, msg: can.Message, now_ns: int) -> None:
+def _deliver(node: Node, role: str, msg: can.Message, now_ns: int,
+             echo: OwnEchoes | None = None) -> None:
     _hand_over(node, role, msg.arbitration_id, bytes(msg.data),
-               not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id), now_ns)
+               not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id), now_ns,
+               echo)
 
 
 def _hand_over(node: Node, role: str, can_id: int, data: bytes, standard: bool,
-               now_ns: int) -> None:
-    """One received frame to the node; anything but a standard data frame is counted."""
+               now_ns: int, echo: OwnEchoes | None = None) -> None:
+    """One received frame to the node; anything but a standard data frame is counted.
+    One of the node's own frames coming back (``echo``: a bus that loops them) is not
+    the node's to see."""
+    if echo is not None and standard and echo.returned(can_id, data):
+        return
     if _FRAME_LOG:
         print(f"{now_ns} rx {role} 0x{can_id:03x} {data[:4].hex()}", file=sys.stderr)
     if not standard:
@@ -487,18 +493,22 @@ def subscribed_ids(subscriptions: Mapping[str, Iterable[int] | None]) -> list[in
     return [i for ids in subscriptions.values() for i in ids]
 
 
+def _udp_buses(node: Node, by_fd, buses) -> list:
+    """[(fd, bus, the COB-IDs the node takes from it or None: all)] of the node's
+    udp_multicast buses."""
+    from can.interfaces.udp_multicast import UdpMulticastBus
+    subs = node.subscriptions()
+    shared = buses.get("robot") is buses.get("plant")
+    return [(fd, bus, subscribed_ids(subs) if shared else subs.get(role))
+            for fd, (role, bus) in by_fd.items() if isinstance(bus, UdpMulticastBus)]
+
+
 def _fast_ports(node: Node, by_fd, buses) -> dict:
     """fd -> FastUdpPort for the node's udp_multicast buses (python-can's socket, no
     can.Message per frame); where python-can's datagram is not the known one, none."""
-    from can.interfaces.udp_multicast import UdpMulticastBus
     from .udp_datagram import FastUdpPort, FilterUnavailable
-    subs = node.subscriptions()
-    shared = buses.get("robot") is buses.get("plant")
     ports = {}
-    for fd, (role, bus) in by_fd.items():
-        if not isinstance(bus, UdpMulticastBus):
-            continue
-        ids = subscribed_ids(subs) if shared else subs.get(role)
+    for fd, bus, ids in _udp_buses(node, by_fd, buses):
         try:
             ports[fd] = FastUdpPort(bus, fd=bus.protocol == can.CanProtocol.CAN_FD, ids=ids)
         except FilterUnavailable as exc:
@@ -510,11 +520,7 @@ def _fast_ports(node: Node, by_fd, buses) -> dict:
 
 def _own_echoes(node: Node, by_fd, buses) -> dict:
     """fd -> OwnEchoes for the node's buses that loop frames back (udp_multicast)."""
-    from can.interfaces.udp_multicast import UdpMulticastBus
-    subs = node.subscriptions()
-    shared = buses.get("robot") is buses.get("plant")
-    return {fd: OwnEchoes(subscribed_ids(subs) if shared else subs.get(role))
-            for fd, (role, bus) in by_fd.items() if isinstance(bus, UdpMulticastBus)}
+    return {fd: OwnEchoes(ids) for fd, _bus, ids in _udp_buses(node, by_fd, buses)}
 
 
 def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int,
@@ -544,10 +550,8 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
             if port is not None:
                 before = port.undecodable
                 for can_id, data, standard in port.receive():
-                    if standard and echo is not None and echo.returned(can_id, data):
-                        continue
                     _hand_over(node, _role_by_id(role, can_id, shared), can_id, data,
-                               bool(standard), clock())
+                               bool(standard), clock(), echo)
                     _flush(node, buses, send_ports, echoes)
                 for _ in range(port.undecodable - before):
                     node.counters.reject("undecodable datagram")
@@ -562,11 +566,7 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
                     break
                 if msg is _UNDECODABLE:
                     continue
-                if echo is not None and not (msg.is_error_frame or msg.is_remote_frame
-                                             or msg.is_extended_id) \
-                        and echo.returned(msg.arbitration_id, bytes(msg.data)):
-                    continue
-                _deliver(node, _role_of(role, msg, buses), msg, clock())
+                _deliver(node, _role_of(role, msg, buses), msg, clock(), echo)
                 _flush(node, buses, send_ports, echoes)
         now = clock()
         if deadline is not None and now >= deadline:
