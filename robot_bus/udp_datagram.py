@@ -236,15 +236,21 @@ def _key(name: str) -> bytes:
 _HEAD = bytes([0x80 | len(PACKED_KEYS)]) + _key("timestamp") + b"\xcb"
 _HEAD_AND_TIME = len(_HEAD) + 8
 _ID_KEY = _key("arbitration_id")
-_MIDDLE = (_key("is_extended_id") + b"\xc2" + _key("is_remote_frame") + b"\xc2"
-           + _key("is_error_frame") + b"\xc2" + _key("channel") + b"\xc0" + _key("dlc"))
+_FALSE, _TRUE, _NIL = b"\xc2", b"\xc3", b"\xc0"       # msgpack false, true, nil
+_MIDDLE = (_key("is_extended_id") + _FALSE + _key("is_remote_frame") + _FALSE
+           + _key("is_error_frame") + _FALSE + _key("channel") + _NIL + _key("dlc"))
 _DATA_KEY_BIN8 = _key("data") + b"\xc4"
-_TAIL_FD = {_key("is_fd") + fd + _key("bitrate_switch") + brs + _key("error_state_indicator")
-            + esi: fd == b"\xc3"
-            for fd, brs, esi in ((b"\xc3", b, e) for b in (b"\xc2", b"\xc3") for e in (b"\xc2", b"\xc3"))}
-_TAIL_FD[_key("is_fd") + b"\xc2" + _key("bitrate_switch") + b"\xc2"
-         + _key("error_state_indicator") + b"\xc2"] = False     # classic: no BRS, no ESI
-_TAIL_LENGTH = len(next(iter(_TAIL_FD)))
+
+
+def _tail(fd: bytes, brs: bytes, esi: bytes) -> bytes:
+    return (_key("is_fd") + fd + _key("bitrate_switch") + brs
+            + _key("error_state_indicator") + esi)
+
+
+# the tails a plain frame may have -> is_fd: FD with any BRS and ESI; classic with neither
+_TAIL_FD = {_tail(_TRUE, brs, esi): True for brs in (_FALSE, _TRUE) for esi in (_FALSE, _TRUE)}
+_TAIL_FD[_tail(_FALSE, _FALSE, _FALSE)] = False
+_TAIL_LENGTH = len(_tail(_FALSE, _FALSE, _FALSE))
 _SHORTEST = (_HEAD_AND_TIME + len(_ID_KEY) + 1 + len(_MIDDLE) + 1 + len(_DATA_KEY_BIN8) + 1
              + _TAIL_LENGTH)        # a one-byte ID and no data
 
