@@ -210,11 +210,14 @@ class Bit:
     doc: str
 
 
-def _flag_bits(flag_type, docs: dict[str, str]) -> tuple[Bit, ...]:
-    """The one-bit signals of an IntFlag's members (each documented in ``docs``)."""
+def _flags(flag_type, docs: dict[str, str]) -> dict:
+    """A bit field's Field arguments from its IntFlag: the type, and one one-bit signal
+    per member (each documented in ``docs``)."""
     if set(docs) != {m.name for m in flag_type}:
         raise ValueError(f"{flag_type.__name__}: document every member, no other")
-    return tuple(Bit(m.value.bit_length() - 1, m.name.lower(), docs[m.name]) for m in flag_type)
+    return {"flag_type": flag_type,
+            "bits": tuple(Bit(m.value.bit_length() - 1, m.name.lower(), docs[m.name])
+                          for m in flag_type)}
 
 
 @dataclass(frozen=True)
@@ -417,8 +420,7 @@ LAYOUTS: dict[str, Layout] = {l.kind: l for l in (
     Layout("SENSORS", (
         CYCLE16,
         Field("status", "B", "sensor status",
-              flag_type=SensorStatus,
-              bits=_flag_bits(SensorStatus, {
+              **_flags(SensorStatus, {
                   "BRAKE_ENGAGED": "the axis brake is engaged",
                   "TORQUE_HELD": "the last cycle integrated a held (late or missing) motor "
                                  "torque"}),
@@ -432,9 +434,8 @@ LAYOUTS: dict[str, Layout] = {l.kind: l for l in (
         CYCLE16,
         KERNEL_FLAGS_FIELD,
         Field("control", "B", "control bits",
-              flag_type=MotorControl,
-              bits=_flag_bits(MotorControl,
-                              {"BRAKE": "engage the axis brake; the plant ignores tau_m"}),
+              **_flags(MotorControl,
+                       {"BRAKE": "engage the axis brake; the plant ignores tau_m"}),
               notes="bits 1..7 must be 0 (encoders and decoders refuse them)"),
         _plant_torque("tau_m", "motor torque", "command"),
     ), MOTOR_TORQUE_BASE, JOINT_NODE_IDS, fd=True, bus=PLANT_BUS),
