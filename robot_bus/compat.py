@@ -37,10 +37,15 @@ def version_of(distribution: str) -> tuple[int, int]:
     return int(major), int("".join(c for c in minor if c.isdigit()) or 0)
 
 
-def _changed(distribution: str, what: str) -> CompatError:
+def known_versions(distribution: str) -> str:
+    """The releases of ``distribution`` this module knows, as text ("4.3 to <5.0")."""
     lo, hi = SUPPORTED[distribution]
+    return f"{lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]}"
+
+
+def _changed(distribution: str, what: str) -> CompatError:
     return CompatError(f"{distribution} {metadata.version(distribution)} has no {what} "
-                       f"(known for {lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]}); "
+                       f"(known for {known_versions(distribution)}); "
                        f"robot_bus/compat.py needs updating")
 
 
@@ -155,9 +160,8 @@ def check() -> list[str]:
     lines = []
     for distribution in SUPPORTED:
         if not supported(distribution):
-            lo, hi = SUPPORTED[distribution]
             raise CompatError(f"{distribution} {metadata.version(distribution)} is outside "
-                              f"{lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]}, the versions "
+                              f"{known_versions(distribution)}, the versions "
                               f"robot_bus/compat.py knows")
     bus = can.Bus(interface="udp_multicast", channel="239.74.163.250", port=43999,
                   hop_limit=0, fd=True)

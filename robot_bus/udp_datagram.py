@@ -90,9 +90,9 @@ def datagram_layout() -> DatagramLayout:
     plain msgpack unsigned integer ID.
     """
     if not compat.supported("python-can"):
-        lo, hi = compat.SUPPORTED["python-can"]
         raise FilterUnavailable(f"python-can {can.__version__} is outside the versions whose "
-                                f"udp_multicast datagram is known ({lo[0]}.{lo[1]} to <{hi[0]}.{hi[1]})")
+                                f"udp_multicast datagram is known "
+                                f"({compat.known_versions('python-can')})")
     return _derived_layout()
 
 
