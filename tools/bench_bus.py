@@ -94,9 +94,10 @@ if str(REPO) not in sys.path:
 TRANSPORTS = ("direct", "virtual", "udp_multicast", "socketcan")
 IN_PROCESS = ("direct", "virtual")
 LATENCY_ROWS = ("COMMAND", "SENSORS", "MOTOR_TORQUE", "STATUS", "cycle done")
-PERIOD_S = 1e-3
+from robot_bus.frames import CYCLE_PERIOD_S as PERIOD_S  # noqa: E402
+from robot_bus.frames import NODE_NAMES as NODE_ORDER  # noqa: E402 - controller, plant, joints
+
 LISTENER_LINGER_S = 0.3
-NODE_ORDER = ("robot-controller", "plant") + tuple(f"joint-{a}" for a in range(1, 8))
 
 
 def build_parser() -> argparse.ArgumentParser:

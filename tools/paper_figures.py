@@ -42,8 +42,9 @@ from robot_emu.paper import (AXIS1, AXIS1_STEP_PERIOD_S, AXIS2, AXIS1_STEP_RAD, 
                              rise_time_s)
 from robot_model import RobotModel  # noqa: E402
 
+from robot_bus.frames import CYCLE_PERIOD_S as PERIOD_S  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-PERIOD_S = 1e-3
 
 
 def designed_gains(model: RobotModel):

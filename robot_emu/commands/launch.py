@@ -20,8 +20,8 @@ from robot_bus import protocol as p
 from robot_bus.bustime import BusTiming, check_budget, robot_bus_budget
 from robot_bus.transport import bus_config
 from robot_emu.commands import HelpFormatter
-from robot_emu.config import (ConfigError, check_duration, default_scenario, parse_scenario,
-                              read_text, read_yaml)
+from robot_emu.config import (PERIOD_S, ConfigError, check_duration, default_scenario,
+                              parse_scenario, read_text, read_yaml)
 from robot_emu.wiring import NODE_NAMES, RunConfig, scenario_to_doc
 
 EXIT_NODE_FAILED = 1
@@ -95,7 +95,7 @@ def run_config_from_args(args) -> tuple[RunConfig, str]:
         scenario.variant = args.variant
     bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
     check_budget(robot_bus_budget(BusTiming(nominal_bitrate_bps=args.bitrate,
-                                            data_bitrate_bps=args.data_bitrate), 1e-3))
+                                            data_bitrate_bps=args.data_bitrate), PERIOD_S))
     pacing = args.pacing or ("realtime" if bus.robot.interface == "socketcan" else "lockstep")
     timeout_s = (args.timeout_ms / 1e3 if args.timeout_ms else
                  (0.02 if pacing == "realtime" else 1.0))
