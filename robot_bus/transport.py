@@ -29,7 +29,7 @@ import errno
 import select
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from collections import Counter
 from typing import Iterable, Mapping, Sequence
@@ -86,7 +86,7 @@ class BusConfig:
     robot: BusEndpoint
     plant: BusEndpoint
     fd: bool = True
-    reason: str = ""          # why this configuration was chosen (printed by the launcher)
+    reason: str = field(default="", compare=False)   # why it was chosen (the launcher prints it)
 
     def endpoint(self, role: str) -> BusEndpoint:
         if role not in ROLES:

@@ -50,7 +50,7 @@ def record_in_process(config: RunConfig, path: str | Path, *, names: Sequence[st
     """Run ``config`` in process and capture both buses: (capture path, reports, nodes)."""
     if config.derived is None:
         config = prepare(config)
-    bus = config.bus_config
+    bus = config.bus
     sources = []
     for role in ("robot", "plant"):
         ep = bus.endpoint(role)

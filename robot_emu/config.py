@@ -7,12 +7,11 @@ entry and what would be accepted; nothing half-loaded is ever used.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 from joint_dsp.errors import JointDspError
@@ -248,26 +247,65 @@ def _axis_list(value: Any, n: int, where: str) -> tuple[int, ...]:
     return tuple(a - 1 for a in value)
 
 
-@dataclass
-class Scenario:
-    """What `robot-emu simulate` runs: set-points, duration and loop options."""
+def _exact_degrees(x_rad: float) -> float:
+    """The degrees that parse back (math.radians) to exactly ``x_rad``, where a double
+    does; else the nearest: a scenario written out and read back is the same scenario."""
+    d = math.degrees(x_rad)
+    for candidate in (d, math.nextafter(d, math.inf), math.nextafter(d, -math.inf)):
+        if math.radians(candidate) == x_rad:
+            return candidate
+    return d
 
-    initial_q2_rad: np.ndarray
-    moves: list[Move]
+
+@dataclass(frozen=True)
+class GainChange:
+    """New gains for one axis, uploaded by the robot controller over SDO at ``at_s``."""
+
+    at_s: float
+    axis: int                  # 1-based, as on the bus
+    gains: JointGains
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """What a run does: set-points, duration and loop options.
+
+    ``to_doc`` writes the mapping ``parse_scenario`` reads, exactly: a scenario handed
+    to another process as JSON is bit for bit the one this process runs."""
+
+    initial_q2_rad: tuple[float, ...]
+    moves: tuple[Move, ...]
     duration_s: float = 3.0
     variant: str = "fixed"
     friction: bool = True
     friction_compensation: bool = True
     sensor_noise: bool = False
     seed: int = 0
-    extra: dict = field(default_factory=dict)
-    source: str = ""        # the file the set-points come from, for messages
+    gain_changes: tuple[GainChange, ...] = ()
+    source: str = field(default="", compare=False)   # the file it came from, for messages
+
+    def __post_init__(self):
+        object.__setattr__(self, "initial_q2_rad", tuple(float(v) for v in self.initial_q2_rad))
+        object.__setattr__(self, "moves", tuple(self.moves))
+        object.__setattr__(self, "gain_changes", tuple(self.gain_changes))
 
     def trajectory(self, model: RobotModel) -> Trajectory:
         try:
             return Trajectory(self.initial_q2_rad, self.moves, model.position_limits_rad)
         except TrajectoryError as exc:
             raise ConfigError(f"{self.source}: {exc}" if self.source else str(exc)) from exc
+
+    def to_doc(self) -> dict:
+        """The scenario as the YAML/JSON mapping parse_scenario reads."""
+        return {"initial_q2_deg": [_exact_degrees(v) for v in self.initial_q2_rad],
+                "moves": [{"kind": m.kind, "axes": [a + 1 for a in m.axes],
+                           "target_deg": [_exact_degrees(t) for t in m.target_rad],
+                           "start_s": m.start_s, "duration_s": m.duration_s} for m in self.moves],
+                "duration_s": self.duration_s, "variant": self.variant, "friction": self.friction,
+                "friction_compensation": self.friction_compensation,
+                "sensor_noise": self.sensor_noise, "seed": self.seed,
+                "gain_changes": [{"at_s": ch.at_s, "axis": ch.axis, **asdict(ch.gains)}
+                                 for ch in self.gain_changes]}
 
 
 SCENARIO_KEYS = {"initial_q2_deg", "moves", "duration_s", "variant", "friction",
@@ -302,8 +340,8 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
     if not isinstance(initial, list) or len(initial) != n_axes:
         raise ConfigError(f"{source}: initial_q2_deg = {value_text(initial)}: must list {n_axes} "
                           "angles in degrees")
-    initial_rad = np.radians([_number(v, f"{source}: initial_q2_deg[{i}]")
-                              for i, v in enumerate(initial)])
+    initial_rad = tuple(math.radians(_number(v, f"{source}: initial_q2_deg[{i}]"))
+                        for i, v in enumerate(initial))
     moves = []
     for i, m in enumerate(_list(doc, "moves", source, f"moves (mappings with keys {sorted(MOVE_KEYS)})")):
         where = f"{source}: moves[{i}]"
@@ -343,12 +381,13 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
                               f"{sorted(GAIN_CHANGE_KEYS)} (the robot controller uploads it "
                               f"over SDO at at_s)")
         axis = _axis_list([ch["axis"]], n_axes, where)[0]
-        changes.append({"at_s": _time(ch["at_s"], f"{where}: at_s"), "axis": axis + 1,
-                        **{k: _gain(ch[k], f"{where}: {k}") for k in sorted(GAIN_CHANGE_KEYS)
-                           if k.endswith("_per_rad")}})
+        changes.append(GainChange(
+            _time(ch["at_s"], f"{where}: at_s"), axis + 1,
+            JointGains(**{k: _gain(ch[k], f"{where}: {k}") for k in sorted(GAIN_CHANGE_KEYS)
+                          if k.endswith("_per_rad")})))
     duration = doc.get("duration_s", 3.0)
     seed = doc.get("seed", 0)
-    return Scenario(initial_q2_rad=initial_rad, moves=moves, extra={"gain_changes": changes},
+    return Scenario(initial_q2_rad=initial_rad, moves=moves, gain_changes=changes,
                     duration_s=check_duration(duration, f"{source}: duration_s = {value_text(duration)}"),
                     variant=variant, seed=check_seed(seed, f"{source}: seed = {value_text(seed)}"),
                     source=source, **flags)
@@ -366,7 +405,7 @@ def default_scenario(n_axes: int) -> Scenario:
     home_deg = [0.0, 30.0, 0.0, -60.0, 0.0, 45.0, 0.0][:n_axes] + [0.0] * max(0, n_axes - 7)
     delta_deg = [30.0, 20.0, 30.0, 25.0, 40.0, -30.0, 45.0][:n_axes] + [10.0] * max(0, n_axes - 7)
     target = tuple(math.radians(h + d) for h, d in zip(home_deg, delta_deg))
-    return Scenario(initial_q2_rad=np.radians(home_deg),
+    return Scenario(initial_q2_rad=tuple(math.radians(d) for d in home_deg),
                     moves=[Move("quintic", tuple(range(n_axes)), target, 0.2, 1.5)],
                     duration_s=3.0)
 

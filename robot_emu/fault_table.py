@@ -19,7 +19,7 @@ machine.  Measured per fault, from the moment it happens:
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable, Iterable
 
 import numpy as np
@@ -29,6 +29,7 @@ from robot_bus.node import Outgoing
 from robot_bus.simulation import SimulatedBus
 from robot_bus.simulation import Tamper
 from robot_controller import CentralTerms
+from robot_emu.config import default_scenario
 from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, bus_time_function
 
 PERIOD_NS = 1_000_000
@@ -40,10 +41,9 @@ SAFE_STATES = {p.JointState.HOLD, p.JointState.BRAKED, p.JointState.STOPPED}
 
 def fault_run_config() -> RunConfig:
     """Real time with its default 20 ms timeout; the default move, cut short."""
-    cfg = RunConfig(pacing="realtime", timeout_s=0.02)
-    cfg.scenario["duration_s"] = DURATION_S
-    cfg.scenario["moves"][0]["start_s"] = 0.02
-    return cfg
+    scenario = default_scenario(p.N_AXES)
+    return RunConfig(pacing="realtime", timeout_s=0.02, scenario=replace(
+        scenario, duration_s=DURATION_S, moves=[replace(scenario.moves[0], start_s=0.02)]))
 
 
 # --- what a fault does to the frames --------------------------------------------------

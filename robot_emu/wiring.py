@@ -1,7 +1,7 @@
 """Wiring: from one run configuration to the nine nodes (the only place they meet).
 
-``RunConfig`` is plain data (JSON-serializable) so the launcher can hand the
-same configuration to nine processes.  ``build_node`` makes one node of it;
+``RunConfig`` is frozen, typed data with an exact JSON form, so the launcher can
+hand the same configuration to nine processes.  ``build_node`` makes one node of it;
 ``run_in_process`` runs all nine in this process (frames handed from node to
 node, or over python-can's ``virtual`` interface); ``merge_traces`` turns the
 nodes' records into one ``Trace`` with the single-process loop's signals, so
@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
+from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-from joint_dsp.gains import JointGains
 from joint_dsp.kernel import FrictionCompensation
 from joint_dsp.node import JointDspNode, JointNodeConfig
 from plant import FlexibleJointPlant, SensorModel
@@ -37,17 +36,6 @@ from robot_model.drives import finite_number
 from robot_model.errors import value_text
 
 SENSOR_NOISE = dict(q1_noise_std_rad=2e-6, q2_noise_std_rad=1e-5, tau_noise_std_nm=0.05)
-
-
-def scenario_to_doc(s: Scenario) -> dict:
-    """A Scenario as the YAML/JSON mapping parse_scenario reads."""
-    return {"initial_q2_deg": [math.degrees(v) for v in s.initial_q2_rad],
-            "moves": [{"kind": m.kind, "axes": [a + 1 for a in m.axes],
-                       "target_deg": [math.degrees(t) for t in m.target_rad],
-                       "start_s": m.start_s, "duration_s": m.duration_s} for m in s.moves],
-            "duration_s": s.duration_s, "variant": s.variant, "friction": s.friction,
-            "friction_compensation": s.friction_compensation, "sensor_noise": s.sensor_noise,
-            "seed": s.seed, "gain_changes": list(s.extra.get("gain_changes", []))}
 
 
 # field -> (lowest, highest, lowest allowed) in seconds; a day bounds every wait (sleep and
@@ -206,9 +194,41 @@ def check_run_config(values: dict, source: str) -> Scenario | None:
 
 
 @dataclass(frozen=True)
+class PreparedNodes:
+    """What ``prepare`` computes once so that no node process recomputes it: each joint
+    DSP's configuration (drive, limits, validated gains' plant model) and the plant's
+    integration sub-steps per period."""
+
+    joints: tuple[JointNodeConfig, ...]
+    plant_substeps: int
+
+    def __post_init__(self):
+        object.__setattr__(self, "joints", tuple(self.joints))
+
+    def to_doc(self) -> dict:
+        return {"joints": [j.to_dict() for j in self.joints], "plant_substeps": self.plant_substeps}
+
+    @classmethod
+    def from_doc(cls, doc: dict) -> "PreparedNodes":
+        """From what to_doc wrote (check_run_config has checked it)."""
+        return cls(tuple(JointNodeConfig.from_dict(d) for d in doc["joints"]), doc["plant_substeps"])
+
+
+# the members that are objects of their own, with the type each must have
+_TYPED_MEMBERS = {"scenario": (Scenario, "a Scenario (parse_scenario reads a mapping)"),
+                  "bus": (BusConfig, "a BusConfig (bus_config builds one)"),
+                  "derived": ((PreparedNodes, type(None)), "None or PreparedNodes (prepare "
+                              "fills it)")}
+
+
+@dataclass(frozen=True)
 class RunConfig:
-    scenario: dict = field(default_factory=lambda: scenario_to_doc(default_scenario(p.N_AXES)))
-    bus: dict = field(default_factory=lambda: bus_config("virtual").to_dict())
+    """One run of the nine nodes.  ``to_json`` and ``from_json`` carry it, exactly, to the
+    node processes; the scenario it holds is the one they read back (``__post_init__``
+    validates every member and stores the scenario as the JSON round trip makes it)."""
+
+    scenario: Scenario = field(default_factory=lambda: default_scenario(p.N_AXES))
+    bus: BusConfig = field(default_factory=lambda: bus_config("virtual"))
     pacing: str = "lockstep"
     period_s: float = PERIOD_S
     timeout_s: float = 1.0
@@ -222,16 +242,27 @@ class RunConfig:
     fault_dir: str | None = None        # each node writes its fault record here (CSV)
     progress_interval_s: float = 0.25
     hold_forever: bool = False          # no trajectory end: run until stopped
-    derived: dict | None = None         # filled by prepare(): per-node data computed once
+    derived: PreparedNodes | None = None   # filled by prepare(): per-node data computed once
 
     def __post_init__(self):
-        scenario = check_run_config({f.name: getattr(self, f.name) for f in fields(self)},
-                                    "run configuration")
-        # keys left out take their defaults; readers such as n_cycles need every key
-        object.__setattr__(self, "scenario", {**scenario_to_doc(scenario), **self.scenario})
+        for name, (kind, expected) in _TYPED_MEMBERS.items():
+            value = getattr(self, name)
+            if not isinstance(value, kind):
+                raise ConfigError(f"run configuration: {name} is {type(value).__name__}; "
+                                  f"expected {expected}")
+        scenario = check_run_config(self.to_doc(), "run configuration")
+        object.__setattr__(self, "scenario", scenario)
+
+    def to_doc(self) -> dict:
+        """The JSON mapping ``from_doc`` reads."""
+        doc = {f.name: getattr(self, f.name) for f in fields(self)}
+        doc["scenario"] = self.scenario.to_doc()
+        doc["bus"] = self.bus.to_dict()
+        doc["derived"] = None if self.derived is None else self.derived.to_doc()
+        return doc
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self), indent=1)
+        return json.dumps(self.to_doc(), indent=1)
 
     @classmethod
     def from_json(cls, text: str | bytes, source: str = "run configuration") -> "RunConfig":
@@ -250,24 +281,34 @@ class RunConfig:
                               f"{exc.msg}; {expected}") from exc
         except (ValueError, RecursionError) as exc:  # a huge int, or nesting too deep
             raise ConfigError(f"{source}: not valid JSON: {exc}; {expected}") from exc
+        return cls.from_doc(doc, source)
+
+    @classmethod
+    def from_doc(cls, doc, source: str = "run configuration") -> "RunConfig":
+        """A configuration from the mapping to_doc wrote (any subset of its fields);
+        ConfigError naming ``source`` and the field."""
         names = [f.name for f in fields(cls)]
         if not isinstance(doc, dict):
-            raise ConfigError(f"{source}: is {_json_type(doc)}; {expected}: an object with the "
-                              f"fields {names}")
-        unknown = sorted(set(doc) - set(names))
+            raise ConfigError(f"{source}: is {_json_type(doc)}; expected a run configuration "
+                              f"(a launch's logs/run_config.json): an object with the fields "
+                              f"{names}")
+        unknown = sorted(set(doc) - set(names), key=str)
         if unknown:
             raise ConfigError(f"{source}: unknown fields {', '.join(map(value_text, unknown))}; "
                               f"a run configuration has the fields {names}")
-        check_run_config(doc, source)
-        return cls(**doc)
-
-    @property
-    def bus_config(self) -> BusConfig:
-        return BusConfig.from_dict(self.bus)
+        values = dict(doc)
+        scenario = check_run_config(values, source)
+        if scenario is not None:
+            values["scenario"] = scenario
+        if "bus" in values:
+            values["bus"] = BusConfig.from_dict(values["bus"])
+        if values.get("derived") is not None:
+            values["derived"] = PreparedNodes.from_doc(values["derived"])
+        return cls(**values)
 
     @property
     def n_cycles(self) -> int:
-        return int(round(self.scenario["duration_s"] / self.period_s))
+        return int(round(self.scenario.duration_s / self.period_s))
 
 
 class Built:
@@ -281,7 +322,7 @@ class Built:
 
     def __init__(self, config: RunConfig):
         self.config = config
-        self.scenario = parse_scenario(config.scenario, p.N_AXES, "run configuration")
+        self.scenario = config.scenario
         self._model = self._trajectory = self._gains = None
 
     @property
@@ -320,7 +361,7 @@ class Built:
 
     def joint_config(self, axis: int) -> JointNodeConfig:
         if self.config.derived is not None:
-            return JointNodeConfig.from_dict(self.config.derived["joints"][axis - 1])
+            return self.config.derived.joints[axis - 1]
         a = axis - 1
         d = self.model.drives[a]
         c = self.config
@@ -337,7 +378,7 @@ class Built:
     def plant(self) -> FlexibleJointPlant:
         s = self.scenario
         noise = SENSOR_NOISE if s.sensor_noise else {}
-        substeps = self.config.derived["plant_substeps"] if self.config.derived else None
+        substeps = self.config.derived.plant_substeps if self.config.derived else None
         plant = FlexibleJointPlant(self.model, friction=s.friction, substeps_per_period=substeps,
                                    sensor_model=SensorModel(self.model, seed=s.seed, **noise))
         plant.reset(self.trajectory.sample(0.0))
@@ -382,9 +423,8 @@ def prepare(config: RunConfig) -> RunConfig:
     built = Built(config)
     built.gains, built.trajectory                    # validates both
     plant = FlexibleJointPlant(built.model)          # computes the fastest mode once
-    return replace(config, derived={
-        "joints": [built.joint_config(a).to_dict() for a in p.JOINT_NODE_IDS],
-        "plant_substeps": plant.substeps_for(config.period_s)})
+    return replace(config, derived=PreparedNodes(
+        tuple(built.joint_config(a) for a in p.JOINT_NODE_IDS), plant.substeps_for(config.period_s)))
 
 
 def bus_time_function():
@@ -423,10 +463,7 @@ def _build_node(name: str, built: Built, record: bool, progress):
                                timeout_s=c.timeout_s, startup_timeout_s=c.startup_timeout_s,
                                hold_after_fault_s=c.hold_after_fault_s,
                                progress_interval_s=c.progress_interval_s)
-        changes = [(ch["at_s"], ch["axis"],
-                    JointGains(ch["kp_nm_per_rad"], ch["kd_nms_per_rad"], ch["kt_nm_per_rad"],
-                               ch["ks_nms_per_rad"]))
-                   for ch in built.scenario.extra.get("gain_changes", [])]
+        changes = [(ch.at_s, ch.axis, ch.gains) for ch in built.scenario.gain_changes]
         return ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
                               progress=progress, record=record, bus_time_of=bus_time_function(),
                               gain_changes=changes)
@@ -461,7 +498,7 @@ def run_in_process(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
     from robot_bus.node import run_direct
     from robot_bus.node import run_in_process as run_nodes
     built = Built(config)
-    bus = config.bus_config
+    bus = config.bus
     if bus.robot.interface != "virtual":
         raise ConfigError("run_in_process needs the virtual interface")
     nodes = {n: build_node(n, built, record=True) for n in names}

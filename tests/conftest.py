@@ -42,15 +42,15 @@ def assert_traces_identical(a, b, what: str = "") -> None:
                                  f"{x[cycle, axis]!r} against {y[cycle, axis]!r}")
 
 
-def limit_move_speed(cfg, fraction: float = 0.8):
-    """Shrink the scenario's moves so no set-point is faster than ``fraction`` of its
-    axis's peak velocity: the joint DSPs refuse faster ones over the bus.  Short test
-    moves keep their timing and move less.  Returns ``cfg``."""
+def limit_move_speed(doc: dict, fraction: float = 0.8) -> dict:
+    """Shrink a scenario document's moves so no set-point is faster than ``fraction`` of
+    its axis's peak velocity: the joint DSPs refuse faster ones over the bus.  Short test
+    moves keep their timing and move less.  Returns ``doc``."""
     import math
     from robot_model import RobotModel
     v_max = [d.max_velocity_rad_per_s for d in RobotModel.default().drives]
-    current = list(cfg.scenario["initial_q2_deg"])
-    for move in sorted(cfg.scenario["moves"], key=lambda m: m["start_s"]):
+    current = list(doc["initial_q2_deg"])
+    for move in sorted(doc["moves"], key=lambda m: m["start_s"]):
         rate = 15 / 8 if move["kind"] == "quintic" else 1.0
         targets = move["target_deg"]
         if not isinstance(targets, list):
@@ -63,7 +63,38 @@ def limit_move_speed(cfg, fraction: float = 0.8):
             shrunk.append(start + step)
             current[axis - 1] = start + step
         move["target_deg"] = shrunk
-    return cfg
+    return doc
+
+
+def short_run(duration_s: float, move_start_s: float | None = None,
+              move_duration_s: float | None = None, *, move_by_deg: float | None = None,
+              limit_speed: bool = True, **run_fields):
+    """A RunConfig(**run_fields) whose default move is cut short: the run lasts
+    ``duration_s``, the move starts and lasts as given (or moves every axis by
+    ``move_by_deg``), at speeds every joint DSP accepts over the bus."""
+    from dataclasses import replace
+    from robot_bus.protocol import N_AXES
+    from robot_emu.config import parse_scenario
+    from robot_emu.wiring import RunConfig
+    cfg = RunConfig(**run_fields)
+    doc = cfg.scenario.to_doc()
+    doc["duration_s"] = duration_s
+    move = doc["moves"][0]
+    if move_start_s is not None:
+        move["start_s"] = move_start_s
+    if move_duration_s is not None:
+        move["duration_s"] = move_duration_s
+    if move_by_deg is not None:
+        move["target_deg"] = [q + move_by_deg for q in doc["initial_q2_deg"]]
+    if limit_speed:
+        limit_move_speed(doc)
+    return replace(cfg, scenario=parse_scenario(doc, N_AXES, "test scenario"))
+
+
+def with_scenario(cfg, **changes):
+    """``cfg`` with its scenario's fields replaced (RunConfig and Scenario are frozen)."""
+    from dataclasses import replace
+    return replace(cfg, scenario=replace(cfg.scenario, **changes))
 
 
 def random_udp_port() -> int:

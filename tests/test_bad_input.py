@@ -13,6 +13,7 @@ import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -20,11 +21,12 @@ from hypothesis import HealthCheck, assume, given, settings, strategies as st
 
 from joint_dsp.gains import JointGains, validate_gains
 from joint_dsp.node import JointNodeConfig
+from robot_bus.transport import bus_config
 from robot_controller.central import joint_plant_linear
 from robot_emu.cli import EXPECTED_ERRORS, main
 from robot_emu.config import (MAX_DURATION_S, ConfigError, Scenario, default_scenario,
                               parse_gains_file, parse_scenario, parse_yaml, read_yaml)
-from robot_emu.wiring import RunConfig, scenario_to_doc
+from robot_emu.wiring import PreparedNodes, RunConfig
 from robot_model import RobotModel, RobotModelError, parse_drives_yaml
 from robot_model.yaml_loader import dump_yaml, load_yaml
 
@@ -277,15 +279,44 @@ def test_run_configuration_in_binary_is_refused():
 
 
 def test_derived_joint_configuration_is_type_checked():
-    doc = json.loads(RunConfig(derived=derived_doc()).to_json())
-    assert RunConfig.from_json(json.dumps(doc)).derived == doc["derived"]
+    doc = json.loads(RunConfig(derived=PreparedNodes.from_doc(derived_doc())).to_json())
+    assert RunConfig.from_json(json.dumps(doc)).derived.to_doc() == doc["derived"]
     doc["derived"]["joints"][2]["stiffness_nm_per_rad"] = "stiff"
     with pytest.raises(ConfigError, match=r"field 'derived': joints\[2\].stiffness_nm_per_rad = 'stiff'"):
         RunConfig.from_json(json.dumps(doc), "run.json")
-    doc = json.loads(RunConfig(derived=derived_doc()).to_json())
+    doc = json.loads(RunConfig(derived=PreparedNodes.from_doc(derived_doc())).to_json())
     doc["derived"]["joints"][2]["period_s"] = 2.5e-4
     with pytest.raises(ConfigError, match=r"joints\[2\].period_s = 0.00025 but the run's period_s"):
         RunConfig.from_json(json.dumps(doc), "run.json")
+
+
+def test_run_configuration_members_are_typed():
+    """A mapping where an object belongs is refused by name, not run half-parsed."""
+    with pytest.raises(ConfigError, match=r"run configuration: scenario is dict; expected a "
+                                          r"Scenario"):
+        RunConfig(scenario={"duration_s": 1.0})
+    with pytest.raises(ConfigError, match=r"run configuration: bus is dict; expected a BusConfig"):
+        RunConfig(bus=bus_config("virtual").to_dict())
+    with pytest.raises(ConfigError, match=r"derived is dict; expected None or PreparedNodes"):
+        RunConfig(derived=derived_doc())
+
+
+@settings(max_examples=200, deadline=None, database=None)
+@given(initial=st.lists(st.floats(-2.9, 2.9), min_size=7, max_size=7),
+       target=st.floats(-2.9, 2.9))
+def test_a_scenario_reaches_other_processes_bit_for_bit(initial, target):
+    """What a node process reads back from the JSON is the scenario this process runs, to
+    the last bit, for angles in radians that no decimal degree maps to exactly."""
+    from robot_controller import Move
+    scenario = replace(default_scenario(7), initial_q2_rad=initial,
+                       moves=[Move("quintic", (2,), (target,), 0.1, 1.0)])
+    cfg = RunConfig(scenario=scenario)
+    again = RunConfig.from_json(cfg.to_json())
+    assert again.scenario == cfg.scenario and again == cfg
+    assert RunConfig.from_json(again.to_json()).to_json() == cfg.to_json()
+    # the stored angles are where the given ones parse back to: within one ulp
+    for given_rad, stored_rad in zip(initial, cfg.scenario.initial_q2_rad):
+        assert abs(stored_rad - given_rad) <= math.ulp(given_rad)
 
 
 def derived_doc() -> dict:
@@ -417,7 +448,7 @@ def _yaml_text(doc) -> str:
 FUZZ = settings(max_examples=120, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
-SCENARIO = scenario_to_doc(default_scenario(7))
+SCENARIO = default_scenario(7).to_doc()
 SCENARIO["moves"].append({"kind": "step", "axes": [7], "target_deg": 10, "start_s": 2.0})
 SCENARIO["gain_changes"] = [{"at_s": 1.0, "axis": 2, "kp_nm_per_rad": 5000.0,
                              "kd_nms_per_rad": 350.0, "kt_nm_per_rad": 5000.0,
@@ -476,7 +507,7 @@ def test_fuzzed_gains_reach_the_validation_and_are_refused_cleanly(model, values
 
 
 RUN_CONFIG = json.loads(RunConfig().to_json())
-PREPARED = json.loads(RunConfig(derived=derived_doc()).to_json())
+PREPARED = json.loads(RunConfig(derived=PreparedNodes.from_doc(derived_doc())).to_json())
 
 
 @FUZZ
@@ -488,7 +519,7 @@ def test_fuzzed_run_configuration_loads_or_is_refused(doc):
         assume(False)
     loaded = _load(text, RunConfig.from_json)
     if loaded is not None:
-        assert loaded.n_cycles >= 1 and loaded.bus_config is not None
+        assert loaded.n_cycles >= 1 and loaded.bus is not None
         assert RunConfig.from_json(loaded.to_json()) == loaded
 
 

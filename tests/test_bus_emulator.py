@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import (assert_traces_identical, limit_move_speed, processes_mentioning,
-                      random_udp_port)
+from conftest import (assert_traces_identical, processes_mentioning, random_udp_port, short_run,
+                      with_scenario)
 
 from joint_dsp.gains import JointGains
+from robot_emu.config import GainChange
 from robot_bus import protocol as p
 from robot_bus.node import Node
 from robot_bus.transport import bus_config
@@ -27,11 +28,7 @@ from robot_emu.wiring import (NODE_NAMES, Built, RunConfig, build_node, load_nod
                               merge_traces, open_node_buses, run_in_process, trace_from_nodes)
 
 def short_config(duration_s=0.4, bus=None, **kw) -> RunConfig:
-    cfg = RunConfig(bus=(bus or bus_config("virtual")).to_dict(), **kw)
-    cfg.scenario["duration_s"] = duration_s
-    cfg.scenario["moves"][0]["start_s"] = 0.05
-    cfg.scenario["moves"][0]["duration_s"] = 0.3
-    return limit_move_speed(cfg)
+    return short_run(duration_s, 0.05, 0.3, bus=bus or bus_config("virtual"), **kw)
 
 
 def udp_config(duration_s=0.4, **kw) -> RunConfig:
@@ -46,7 +43,7 @@ def reference_trace(cfg: RunConfig):
                       variant=built.scenario.variant,
                       friction_compensation=built.scenario.friction_compensation,
                       through_wire=True)
-    return loop.run(cfg.scenario["duration_s"])
+    return loop.run(cfg.scenario.duration_s)
 
 
 
@@ -57,8 +54,7 @@ def test_lockstep_in_one_process_is_bit_identical_to_the_single_process_loop(var
                                                                            via_python_can):
     """Nine nodes in one process, frames handed from node to node or carried by python-can's
     virtual bus: the single-process loop's trace, bit for bit."""
-    cfg = short_config()
-    cfg.scenario["variant"] = variant
+    cfg = with_scenario(short_config(), variant=variant)
     reports, nodes = run_in_process(cfg, via_python_can=via_python_can)
     assert all(r["exit_code"] == 0 for r in reports.values()), reports
     trace = trace_from_nodes(nodes, cfg.period_s)
@@ -165,7 +161,7 @@ def test_gains_that_break_the_stability_conditions_are_refused_by_the_joint():
     ctrl = nodes["robot-controller"]
     ctrl.setups[2] = type(ctrl.setups[2])(bad, 100.0, ctrl.setups[2].position_limits_rad)
     from robot_bus.node import run_in_process as run_nodes
-    buses = {n: open_node_buses(node, cfg.bus_config) for n, node in nodes.items()}
+    buses = {n: open_node_buses(node, cfg.bus) for n, node in nodes.items()}
     run_nodes(list(nodes.values()), buses, timeout_s=60)
     assert ctrl.exit_code == 4
     assert "joint-3 refused commit_gains" in ctrl.failure and "(27)" in ctrl.failure, ctrl.failure
@@ -217,7 +213,7 @@ def test_bad_frames_are_rejected_and_counted_and_the_robot_keeps_tracking():
               (p.SDO_REQUEST_BASE + 5, b"\x99" + b"\x00" * 7, False)]  # bad SDO specifier
     injector = Injector(frames)
     all_nodes = list(nodes.values()) + [injector]
-    buses = {n.name: open_node_buses(n, cfg.bus_config) for n in all_nodes}
+    buses = {n.name: open_node_buses(n, cfg.bus) for n in all_nodes}
     from robot_bus.node import run_in_process as run_nodes
     run_nodes(all_nodes, buses, timeout_s=120)
     ctrl = nodes["robot-controller"]
@@ -334,7 +330,8 @@ def test_gains_uploaded_on_request_while_running_switch_on_a_deterministic_cycle
            "ks_nms_per_rad": 0.0}
     cfg = short_config(0.25)
     plain = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
-    cfg.scenario["gain_changes"] = [dict(at_s=0.1, axis=2, **new), dict(at_s=0.15, axis=3, **bad)]
+    cfg = with_scenario(cfg, gain_changes=[GainChange(0.1, 2, JointGains(**new)),
+                                           GainChange(0.15, 3, JointGains(**bad))])
     reports, nodes = run_in_process(cfg)
     requests = reports["robot-controller"]["gain_requests"]
     assert requests[0]["result"] == "applied" and requests[0]["done_cycle"] == 104

@@ -15,7 +15,7 @@ from pathlib import Path
 import can
 import pytest
 
-from conftest import limit_move_speed
+from conftest import short_run
 
 from robot_bus import protocol as p
 from robot_bus.capture import META_CAPTURE, CaptureError
@@ -150,12 +150,7 @@ def synthetic(tmp_path_factory):
 def run_capture(tmp_path_factory):
     """A short run of the nine nodes in process, both buses recorded."""
     from robot_emu.capture_run import record_in_process
-    from robot_emu.wiring import RunConfig
-    cfg = RunConfig(bus=bus_config("virtual").to_dict())
-    cfg.scenario["duration_s"] = 0.1
-    cfg.scenario["moves"][0]["start_s"] = 0.02
-    cfg.scenario["moves"][0]["duration_s"] = 0.05
-    limit_move_speed(cfg)
+    cfg = short_run(0.1, 0.02, 0.05, bus=bus_config("virtual"))
     path, _reports, _nodes = record_in_process(cfg, tmp_path_factory.mktemp("run") / "run.mcap")
     return path
 
@@ -319,7 +314,7 @@ def test_a_candump_of_a_run_with_its_run_config_describes_itself(tmp_path, run_c
     assert {n: v["role"] for n, v in channels.items()} == {"vcan0": "robot", "vcan1": "plant"}
     cfg = RunConfig.from_json(c.attachment("run_config.json").decode())
     assert cfg.derived is not None
-    assert cfg.derived == json.loads(run_json.read_text())["derived"]
+    assert cfg.derived.to_doc() == json.loads(run_json.read_text())["derived"]
     assert c.attachment("robot_bus.dbc") == \
         resources.files("robot_bus").joinpath("data/robot_bus.dbc").read_bytes()
     before = list(Capture(run_capture).frames())

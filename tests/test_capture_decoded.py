@@ -11,7 +11,7 @@ from collections import defaultdict
 import numpy as np
 import pytest
 
-from conftest import limit_move_speed
+from conftest import short_run
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -29,11 +29,7 @@ ROLES = {"robot_bus": "robot", "plant_bus": "plant"}
 
 
 def short_config(duration_s: float = 0.25) -> RunConfig:
-    cfg = RunConfig(bus=bus_config("virtual").to_dict())
-    cfg.scenario["duration_s"] = duration_s
-    cfg.scenario["moves"][0]["start_s"] = 0.05
-    cfg.scenario["moves"][0]["duration_s"] = 0.15
-    return limit_move_speed(cfg)
+    return short_run(duration_s, 0.05, 0.15, bus=bus_config("virtual"))
 
 
 @pytest.fixture(scope="module")

@@ -33,20 +33,16 @@ from robot_emu.cli import build_parser, main
 from robot_emu.commands.capture import capture_info
 from robot_bus.capture.convert import convert
 from robot_emu.commands.replay import prepare_plan
-from robot_emu.wiring import RunConfig
+from conftest import short_run
 
 CHUNK, MESSAGE_INDEX, DATA_END, SCHEMA, CHANNEL = 0x06, 0x07, 0x0F, 0x03, 0x04
 STATISTICS, CHUNK_INDEX, FOOTER, ATTACHMENT, METADATA, HEADER = 0x0B, 0x08, 0x02, 0x09, 0x0C, 0x01
 
 
-def small_config(duration_s: float = 0.1) -> RunConfig:
+def small_config(duration_s: float = 0.1):
     """A short run over virtual buses with a move of 1 degree (within every drive's limits)."""
-    cfg = RunConfig(bus=bus_config("virtual").to_dict())
-    cfg.scenario["duration_s"] = duration_s
-    move = cfg.scenario["moves"][0]
-    move["start_s"], move["duration_s"] = 0.02, 0.06
-    move["target_deg"] = [q + 1.0 for q in cfg.scenario["initial_q2_deg"]]
-    return cfg
+    return short_run(duration_s, 0.02, 0.06, move_by_deg=1.0, limit_speed=False,
+                     bus=bus_config("virtual"))
 
 
 @pytest.fixture(scope="module")

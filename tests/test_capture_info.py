@@ -9,7 +9,7 @@ from collections import Counter, defaultdict
 import numpy as np
 import pytest
 
-from conftest import limit_move_speed
+from conftest import short_run
 from mcap.reader import make_reader
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
@@ -28,11 +28,7 @@ RAW = ("from_can_bus", "from_can_bus_fd")
 
 
 def short_config(duration_s: float = 0.15) -> RunConfig:
-    cfg = RunConfig(bus=bus_config("virtual").to_dict())
-    cfg.scenario["duration_s"] = duration_s
-    cfg.scenario["moves"][0]["start_s"] = 0.03
-    cfg.scenario["moves"][0]["duration_s"] = 0.1
-    return limit_move_speed(cfg)
+    return short_run(duration_s, 0.03, 0.1, bus=bus_config("virtual"))
 
 
 @pytest.fixture(scope="module")
@@ -98,8 +94,8 @@ def test_info_reports_recorder_configuration_topics_and_attachments(recorded):
     assert set(conf["channels"]) == {"robot_bus", "plant_bus"}
     run = conf["run_config"]
     assert (run["pacing"], run["variant"], run["n_cycles"], run["period_s"]) == (
-        "lockstep", cfg.scenario["variant"], cfg.n_cycles, cfg.period_s)
-    assert run["duration_s"] == cfg.scenario["duration_s"]
+        "lockstep", cfg.scenario.variant, cfg.n_cycles, cfg.period_s)
+    assert run["duration_s"] == cfg.scenario.duration_s
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     counts = {summary.channels[cid].topic: n

@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from conftest import with_scenario
 from test_bus_emulator import short_config
 
 from robot_bus import protocol as p
@@ -240,7 +241,9 @@ def test_a_live_joint_with_another_configuration_is_found(recorded, base_config,
     """--run-config: live nodes not as recorded (joint 3's derivative filter); the first
     difference is where a recording with that configuration first differs."""
     cfg = RunConfig.from_json(base_config.to_json())
-    cfg.derived["joints"][2]["derivative_filter_s"] *= 2
+    joints = list(cfg.derived.joints)
+    joints[2] = replace(joints[2], derivative_filter_s=2 * joints[2].derivative_filter_s)
+    cfg = replace(cfg, derived=replace(cfg.derived, joints=joints))
     other = record(tmp_path / "other_filter.mcap", cfg)
     run_config = tmp_path / "run.json"
     run_config.write_text(cfg.to_json())
@@ -408,8 +411,7 @@ def test_bad_flags_are_refused(recorded, capsys, argv, message):
 # --- float kernel ---------------------------------------------------------------------
 
 def test_float_kernel_in_lockstep_is_bit_identical_on_one_host(tmp_path, capsys):
-    cfg = short_config(0.1)
-    cfg.scenario["variant"] = "float"
+    cfg = with_scenario(short_config(0.1), variant="float")
     path = record(tmp_path / "float.mcap", prepare(cfg))
     code, out, rep = check(capsys, path, "--check")
     assert code == 0, out
@@ -433,7 +435,7 @@ def test_no_launch_checks_a_joint_that_is_already_on_the_bus(recorded, base_conf
     """The HIL case: the joint under test is somebody else's process (here `robot-emu node`)."""
     port = random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
     cfg = RunConfig.from_json(base_config.to_json())
-    cfg = replace(cfg, bus=bus_config("udp_multicast", robot_port=port).to_dict())
+    cfg = replace(cfg, bus=bus_config("udp_multicast", robot_port=port))
     run_config = tmp_path / "joint3.json"
     run_config.write_text(cfg.to_json())
     node = subprocess.Popen([sys.executable, "-m", "robot_emu", "node", "joint-3", "--run-config",
@@ -484,7 +486,7 @@ class Injector(Node):
 
 def record_with_injector(path: Path, config: RunConfig, injector: Node) -> Path:
     """record_in_process with one more node on the robot bus."""
-    bus = config.bus_config
+    bus = config.bus
     sources = [PythonCanSource(f"{role}_bus", role, bus.endpoint(role), fd=bus.fd)
                for role in ("robot", "plant")]
     writer = CaptureWriter(path, metadata=capture_metadata(bus, sources),

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import limit_move_speed
+from conftest import short_run
 
 from robot_bus import protocol as p
 from robot_bus.capture import CaptureError
@@ -35,11 +35,7 @@ FAST = 50.0          # replay speed in tests that check content, not pacing
 
 def short_config(duration_s=0.1) -> RunConfig:
     """As tests/test_bus_emulator.py: a short move over virtual buses."""
-    cfg = RunConfig(bus=bus_config("virtual").to_dict())
-    cfg.scenario["duration_s"] = duration_s
-    cfg.scenario["moves"][0]["start_s"] = 0.02
-    cfg.scenario["moves"][0]["duration_s"] = 0.05
-    return limit_move_speed(cfg)
+    return short_run(duration_s, 0.02, 0.05, bus=bus_config("virtual"))
 
 
 @pytest.fixture(scope="module")

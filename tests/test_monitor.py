@@ -256,13 +256,13 @@ def test_monitor_decodes_the_nine_process_emulator(tmp_path):
     decoded, cycles consecutive, nothing undecodable."""
     from robot_bus.transport import bus_config
     from robot_emu.launcher import Launcher
-    from robot_emu.wiring import RunConfig, scenario_to_doc
+    from robot_emu.wiring import RunConfig
     from robot_emu.config import default_scenario
     port = random.randint(40000, 59998)
-    scenario = default_scenario(N)
-    scenario.duration_s = 0.3
-    config = RunConfig(scenario=scenario_to_doc(scenario),
-                       bus=bus_config("udp_multicast", robot_port=port).to_dict())
+    from dataclasses import replace
+    scenario = replace(default_scenario(N), duration_s=0.3)
+    config = RunConfig(scenario=scenario,
+                       bus=bus_config("udp_multicast", robot_port=port))
     # one BLAS thread per process: nine processes on a small machine otherwise spend
     # most of their start-up in OpenBLAS threads fighting over the cores
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")

@@ -7,6 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import with_scenario
+
 from plant import FlexibleJointPlant
 from plant_rk4_reference import NumpyRk4
 from robot_model import RobotModel
@@ -40,15 +42,14 @@ def model():
 def test_the_default_move_in_closed_loop_integrates_bit_for_bit(model):
     from robot_emu.closed_loop import ClosedLoop
     from robot_emu.wiring import Built, RunConfig
-    cfg = RunConfig()
-    cfg.scenario["duration_s"] = 0.6
+    cfg = with_scenario(RunConfig(), duration_s=0.6)
     built = Built(cfg)
     plant = built.plant()
     reference = NumpyRk4(plant)
     loop = ClosedLoop(built.model, plant, built.gains, built.trajectory,
                       variant=built.scenario.variant,
                       friction_compensation=built.scenario.friction_compensation)
-    trace = loop.run(cfg.scenario["duration_s"])
+    trace = loop.run(cfg.scenario.duration_s)
     torques = trace["tau_m_nm"]
     assert np.max(np.abs(trace["q2_rad"][-1] - trace["q2_rad"][0])) > 0.05   # it moved
     for k, tau in enumerate(torques):       # the trace holds the state at the start of cycle k

@@ -10,7 +10,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from conftest import assert_traces_identical
+from conftest import assert_traces_identical, short_run
 
 from robot_bus import protocol as p
 from robot_bus.bustime import robot_bus_budget
@@ -20,10 +20,7 @@ FAST_NS = 20_000          # 20 µs per frame: a DSP that keeps up
 
 
 def config(duration_s=0.2) -> RunConfig:
-    cfg = RunConfig(pacing="realtime", timeout_s=0.02)
-    cfg.scenario["duration_s"] = duration_s
-    cfg.scenario["moves"][0]["start_s"] = 0.02
-    return cfg
+    return short_run(duration_s, 0.02, limit_speed=False, pacing="realtime", timeout_s=0.02)
 
 
 @pytest.fixture(scope="module")

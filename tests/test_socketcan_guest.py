@@ -35,7 +35,7 @@ from robot_emu.closed_loop import Trace
 from robot_emu.launcher import Launcher
 from robot_emu.config import parse_scenario, read_yaml
 from robot_emu.wiring import RunConfig, load_node_traces, merge_traces, prepare, run_in_process, \
-    scenario_to_doc, trace_from_nodes
+    trace_from_nodes
 
 ROOT = Path(__file__).resolve().parents[1]
 DBC = ROOT / "robot_bus" / "data" / "robot_bus.dbc"
@@ -52,8 +52,8 @@ def guest_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("guest")
     scenario = parse_scenario(read_yaml(ROOT / "tests" / "guest" / "short_move.yaml", "scenario"),
                               p.N_AXES, "short_move.yaml")
-    cfg = prepare(RunConfig(scenario=scenario_to_doc(scenario),
-                            bus=bus_config("socketcan").to_dict(), pacing="lockstep",
+    cfg = prepare(RunConfig(scenario=scenario,
+                            bus=bus_config("socketcan"), pacing="lockstep",
                             timeout_s=30.0, startup_timeout_s=900.0))
     run_config = out / "run_config.prepared.json"
     run_config.write_text(cfg.to_json())
@@ -76,8 +76,8 @@ def make_play_log(out: Path) -> Path:
     """A short run recorded on the host, converted by robot-emu to a candump log for canplayer."""
     from robot_emu.capture_run import record_in_process
     cap = out / "play.mcap"
-    record_in_process(prepare(RunConfig(scenario=scenario_to_doc(parse_scenario(
-        {"duration_s": 0.05}, p.N_AXES, "play")), bus=bus_config("virtual").to_dict())), cap)
+    record_in_process(prepare(RunConfig(scenario=parse_scenario(
+        {"duration_s": 0.05}, p.N_AXES, "play"), bus=bus_config("virtual"))), cap)
     log = out / "play.log"
     r = subprocess.run([sys.executable, "-m", "robot_emu", "convert", str(cap), str(log),
                         "--remap", "vcan0=robot_bus,vcan1=plant_bus", "--quiet"],
@@ -92,7 +92,7 @@ def run_config_of(guest_dir: Path) -> RunConfig:
 
 def test_socketcan_lockstep_tracks_the_move_on_all_axes(guest_run):
     cfg = run_config_of(guest_run)
-    assert cfg.bus["interface"] == "socketcan" and cfg.pacing == "lockstep"
+    assert cfg.bus.robot.interface == "socketcan" and cfg.pacing == "lockstep"
     trace = Trace.load(guest_run / "trace.npz")
     assert trace.n_cycles == cfg.n_cycles
     q2, q2d = trace["q2_rad"], trace["q2d_rad"]
@@ -108,7 +108,7 @@ def test_socketcan_lockstep_tracks_the_move_on_all_axes(guest_run):
 def test_socketcan_trace_matches_one_process_and_udp_multicast(guest_run, tmp_path):
     guest = Trace.load(guest_run / "trace.npz")
     cfg = run_config_of(guest_run)
-    local = replace(RunConfig.from_json(cfg.to_json()), bus=bus_config("virtual").to_dict(),
+    local = replace(RunConfig.from_json(cfg.to_json()), bus=bus_config("virtual"),
                     trace_dir=None)
     reports, nodes = run_in_process(local)
     assert_traces_identical(guest, trace_from_nodes(nodes, local.period_s), "socketcan vs virtual")

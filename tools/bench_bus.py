@@ -399,13 +399,13 @@ def run_config(transport: str, pacing: str, n_cycles: int, port: int | None):
     from robot_bus.transport import bus_config
     from robot_bus.frames import N_AXES
     from robot_emu.config import default_scenario
-    from robot_emu.wiring import RunConfig, scenario_to_doc
-    scenario = default_scenario(N_AXES)
-    scenario.duration_s = n_cycles * PERIOD_S
+    from robot_emu.wiring import RunConfig
+    from dataclasses import replace
+    scenario = replace(default_scenario(N_AXES), duration_s=n_cycles * PERIOD_S)
     bus = bus_config(transport, robot_port=port) if transport == "udp_multicast" else \
         bus_config(transport)
     # the launch command's defaults: 20 ms node timeout in real time, 1 s in lockstep
-    return RunConfig(scenario=scenario_to_doc(scenario), bus=bus.to_dict(), pacing=pacing,
+    return RunConfig(scenario=scenario, bus=bus, pacing=pacing,
                      period_s=PERIOD_S, timeout_s=0.02 if pacing == "realtime" else 1.0,
                      startup_timeout_s=180.0, progress_interval_s=3600.0)
 
@@ -450,7 +450,7 @@ def run_virtual(pacing: str, n_cycles: int, work: Path, *, timer: CallbackTimer 
     config = run_config("virtual", pacing, n_cycles, None)
     listeners = []
     if listen_frames:
-        bus = config.bus_config
+        bus = config.bus
         listeners = [(0, open_bus(bus.robot)), (1, open_bus(bus.plant))]
     original = wiring.build_node
     if timer is not None:
@@ -523,10 +523,11 @@ def run_launcher(transport: str, pacing: str, n_cycles: int, work: Path, env: di
 
 def single_process_loop(n_cycles: int, repeats: int, variant: str = "fixed") -> dict:
     """The nine nodes' work without frames: ClosedLoop, all joints in one C call."""
+    from dataclasses import replace
     from robot_emu.closed_loop import ClosedLoop
     from robot_emu.wiring import Built
     config = run_config("virtual", "lockstep", n_cycles, None)
-    config.scenario["variant"] = variant
+    config = replace(config, scenario=replace(config.scenario, variant=variant))
     built = Built(config)
     rates = []
     for _ in range(repeats):

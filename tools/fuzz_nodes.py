@@ -187,7 +187,7 @@ def record_session(cfg) -> dict:
     for n, node in nodes.items():
         node.start(now)
         route(n)
-    limit = int((cfg.scenario["duration_s"] + 60.0) * 1e9)
+    limit = int((cfg.scenario.duration_s + 60.0) * 1e9)
     while any(not node.done for node in nodes.values()):
         progressed = False
         for n, node in nodes.items():
@@ -281,7 +281,7 @@ def _built(session: dict, variant: str, hold_forever: bool):
         doc["hold_forever"] = hold_forever
         for j in (doc.get("derived") or {}).get("joints", []):
             j["variant"] = variant
-        _BUILT[key] = Built(RunConfig(**doc))
+        _BUILT[key] = Built(RunConfig.from_doc(doc))
     return _BUILT[key]
 
 
@@ -2236,7 +2236,7 @@ def closed_loop_run(cfg, session: dict | None = None, rate_hz: float = 0.0, seed
         hostile = HostileSender(session, rate_hz, seed, cycle_of=lambda: max(ctrl.cycle, 0),
                                 until=lambda: ctrl.done, roles=roles)
         all_nodes.append(hostile)
-    buses = {n.name: open_node_buses(n, cfg.bus_config) for n in all_nodes}
+    buses = {n.name: open_node_buses(n, cfg.bus) for n in all_nodes}
     try:
         run_nodes(all_nodes, buses, timeout_s=timeout_s)
     finally:

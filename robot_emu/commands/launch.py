@@ -22,7 +22,7 @@ from robot_bus.transport import bus_config
 from robot_emu.commands import HelpFormatter
 from robot_emu.config import (PERIOD_S, ConfigError, check_duration, default_scenario,
                               parse_scenario, read_text, read_yaml)
-from robot_emu.wiring import NODE_NAMES, RunConfig, scenario_to_doc
+from robot_emu.wiring import NODE_NAMES, RunConfig
 
 EXIT_NODE_FAILED = 1
 
@@ -81,25 +81,27 @@ def run_config_from_args(args) -> tuple[RunConfig, str]:
                                   source=args.launch_config)
         if args.interface or args.channel or args.port:
             cfg = replace(cfg, bus=bus_config(args.interface, args.channel, args.plant_channel,
-                                              robot_port=args.port).to_dict())
+                                              robot_port=args.port))
         if args.pacing:
             cfg = replace(cfg, pacing=args.pacing)
         return cfg, f"from {args.launch_config}"
     scenario = (parse_scenario(read_yaml(args.config, "scenario"), p.N_AXES, args.config)
                 if args.config else default_scenario(p.N_AXES))
+    changes = {}
     if args.duration_s is not None:
-        scenario.duration_s = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
+        changes["duration_s"] = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
     if args.hold:
-        scenario.moves = []
+        changes["moves"] = ()
     if args.variant:
-        scenario.variant = args.variant
+        changes["variant"] = args.variant
+    scenario = replace(scenario, **changes)
     bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
     check_budget(robot_bus_budget(BusTiming(nominal_bitrate_bps=args.bitrate,
                                             data_bitrate_bps=args.data_bitrate), PERIOD_S))
     pacing = args.pacing or ("realtime" if bus.robot.interface == "socketcan" else "lockstep")
     timeout_s = (args.timeout_ms / 1e3 if args.timeout_ms else
                  (0.02 if pacing == "realtime" else 1.0))
-    cfg = RunConfig(scenario=scenario_to_doc(scenario), bus=bus.to_dict(), pacing=pacing,
+    cfg = RunConfig(scenario=scenario, bus=bus, pacing=pacing,
                     timeout_s=timeout_s, startup_timeout_s=args.startup_timeout_s,
                     gains=args.gains, hold_forever=bool(args.hold))
     return cfg, bus.reason
@@ -210,10 +212,10 @@ def _launch(args, stop) -> int:
     fault_dir = out.resolve() / "faults"
     config = replace(config, fault_dir=str(fault_dir),
                      trace_dir=None if config.hold_forever else str(out.resolve() / "nodes"))
-    bus = config.bus_config
+    bus = config.bus
     print(f"robot-emu launch: {len(names)} nodes ({', '.join(names)})\n"
           f"  {bus.describe()} ({bus_reason})\n"
-          f"  pacing {config.pacing}, {config.scenario['variant']}-point kernel, "
+          f"  pacing {config.pacing}, {config.scenario.variant}-point kernel, "
           f"{'hold until Ctrl-C' if config.hold_forever else f'{config.n_cycles} cycles'}",
           file=sys.stderr)
     if "robot-controller" not in names:

@@ -130,14 +130,14 @@ def run(args) -> int:
 
         built = Built(config)
         node = build_node(args.name, built, record=config.trace_dir is not None, progress=emit)
-        buses = open_node_buses(node, config.bus_config)
+        buses = open_node_buses(node, config.bus)
         built_node.append(node)
     except BaseException:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         raise
     try:
-        print(waiting_line(args.name, node.subscriptions(), config.bus_config), file=sys.stderr,
+        print(waiting_line(args.name, node.subscriptions(), config.bus), file=sys.stderr,
               flush=True)
         if stopped:
             node.stop(stopped[0])

@@ -105,7 +105,7 @@ def run(args) -> int:
         except (OSError, ValueError, TypeError) as exc:
             raise ConfigError(f"{args.run_config}: not a run configuration ({exc})") from exc
         run_config_json = text
-        bus = config.bus_config
+        bus = config.bus
         if args.interface or args.channel or args.port:
             bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
     else:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -68,34 +69,36 @@ def build_scenario(args, model):
     n = model.n_joints
     scenario = (parse_scenario(read_yaml(args.config, "scenario"), n, args.config)
                 if args.config else default_scenario(n))
+    changes = {}
     if args.initial_deg or args.step_deg or args.move_deg:
-        scenario.source = ""    # the set-points come from flags now
+        changes["source"] = ""    # the set-points come from flags now
     if args.initial_deg:
-        scenario.initial_q2_rad = np.radians(floats_argument(args.initial_deg, "--initial-deg", n))
+        changes["initial_q2_rad"] = np.radians(floats_argument(args.initial_deg, "--initial-deg", n))
+    initial_rad = changes.get("initial_q2_rad", scenario.initial_q2_rad)
     if args.step_deg or args.move_deg:
         if not args.axes:
             raise ConfigError("--step-deg / --move-deg need --axes (e.g. --axes 2)")
         axes = axes_argument(args.axes, n)
         kind, text = ("step", args.step_deg) if args.step_deg else ("quintic", args.move_deg)
         sizes = floats_argument(text, "--step-deg" if args.step_deg else "--move-deg", len(axes))
-        target = tuple(float(scenario.initial_q2_rad[a]) + math.radians(d) for a, d in zip(axes, sizes))
-        scenario.moves = [Move(kind, axes, target, args.start_s,
-                               0.0 if kind == "step" else args.move_duration_s)]
+        target = tuple(float(initial_rad[a]) + math.radians(d) for a, d in zip(axes, sizes))
+        changes["moves"] = [Move(kind, axes, target, args.start_s,
+                                 0.0 if kind == "step" else args.move_duration_s)]
     elif args.axes:
         raise ConfigError("--axes goes with --step-deg or --move-deg")
     if args.duration_s is not None:
-        scenario.duration_s = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
+        changes["duration_s"] = check_duration(args.duration_s, f"--duration-s {args.duration_s}")
     if args.variant:
-        scenario.variant = args.variant
+        changes["variant"] = args.variant
     if args.no_friction:
-        scenario.friction = False
+        changes["friction"] = False
     if args.no_friction_compensation:
-        scenario.friction_compensation = False
+        changes["friction_compensation"] = False
     if args.sensor_noise:
-        scenario.sensor_noise = True
+        changes["sensor_noise"] = True
     if args.seed is not None:
-        scenario.seed = check_seed(args.seed, f"--seed {args.seed}")
-    return scenario
+        changes["seed"] = check_seed(args.seed, f"--seed {args.seed}")
+    return replace(scenario, **changes)
 
 
 def build_gains(args, model):

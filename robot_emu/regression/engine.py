@@ -335,7 +335,7 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER_NAME,)
     channel_roles = _channel_roles(capture)
     scan = prescan(capture, channel_roles, plan)
     plan = replace(plan, booted=frozenset(scan.booted))
-    variant = str(config.scenario.get("variant", "fixed"))
+    variant = config.scenario.variant
     if answer_timeout_s is None:
         answer_timeout_s = config.timeout_s + 1.0
     live = InProcessLive(config, plan.live_names) if bus is None else \

@@ -26,7 +26,7 @@ class InProcessLive:
         from robot_bus.node import InProcessRunner
         tag = f"regression-{os.getpid()}-{time.monotonic_ns()}"
         self.bus = bus_config("virtual", f"{tag}-robot", f"{tag}-plant")
-        config = replace(config, bus=self.bus.to_dict())
+        config = replace(config, bus=self.bus)
         built = Built(config)
         self.nodes = [build_node(n, built) for n in names]
         self.buses = {n.name: open_node_buses(n, self.bus) for n in self.nodes}
@@ -74,7 +74,7 @@ class BusLive:
 
     def __init__(self, config: RunConfig, names: Sequence[str], bus: BusConfig, launch: bool):
         self.bus = bus
-        config = replace(config, bus=bus.to_dict())
+        config = replace(config, bus=bus)
         self.tap = {"robot": open_bus(bus.robot, fd=bus.fd)}
         self.tap["plant"] = (self.tap["robot"] if bus.plant.same_bus(bus.robot)
                              else open_bus(bus.plant, fd=bus.fd))
