@@ -439,8 +439,9 @@ LAYOUTS: dict[str, Layout] = {l.kind: l for l in (
               notes="bits 1..7 must be 0 (encoders and decoders refuse them)"),
         _plant_torque("tau_m", "motor torque", "command"),
     ), MOTOR_TORQUE_BASE, JOINT_NODE_IDS, fd=True, bus=PLANT_BUS),
-    Layout("SDO_RESPONSE", SDO_FIELDS, SDO_RESPONSE_BASE, SERVICE_NODE_IDS),
-    Layout("SDO_REQUEST", SDO_FIELDS, SDO_REQUEST_BASE, SERVICE_NODE_IDS,
+    # the joint DSPs are the SDO servers (the controller and the plant have no dictionary)
+    Layout("SDO_RESPONSE", SDO_FIELDS, SDO_RESPONSE_BASE, JOINT_NODE_IDS),
+    Layout("SDO_REQUEST", SDO_FIELDS, SDO_REQUEST_BASE, JOINT_NODE_IDS,
            sender=SENT_BY_CONTROLLER),
     Layout("HEARTBEAT", (
         Field("state", "B", "NMT state (CiA 301)", choices=NmtState, notes=ENUM_NOTES),
@@ -478,3 +479,12 @@ def sender_node_id(cob_id: int) -> int | None:
     layout, node_id = entry
     return {SENT_BY_CONTROLLER: CONTROLLER_NODE_ID, SENT_BY_PLANT: PLANT_NODE_ID}.get(
         layout.sender, node_id)
+
+
+def cob_ids_sent_by(node_id: int, for_nodes=()) -> frozenset:
+    """The COB-IDs node ``node_id`` sends: its own frames (EMCY, heartbeat, STATUS, ...),
+    its broadcasts (SYNC, COMMAND, NMT) and, of the frames it sends for one other node
+    each (SDO requests, SENSORS), those for ``for_nodes``."""
+    return frozenset(cob for cob, (layout, node) in FRAMES.items()
+                     if sender_node_id(cob) == node_id
+                     and (node is None or layout.sender == SENT_BY_NODE or node in for_nodes))

@@ -139,13 +139,14 @@ def test_every_frame_arrives_with_its_data_flags_and_order_over_virtual(recorded
 
 def expected_sender_ids(node: int) -> set[int]:
     """The COB-IDs node ``node`` sends, written out from docs/protocol.md's table."""
-    own = {p.EMCY_BASE + node, p.HEARTBEAT_BASE + node, p.SDO_RESPONSE_BASE + node}
+    own = {p.EMCY_BASE + node, p.HEARTBEAT_BASE + node}
     if node == p.CONTROLLER_NODE_ID:   # the master: broadcasts and every SDO request
-        every = list(p.JOINT_NODE_IDS) + [p.CONTROLLER_NODE_ID, p.PLANT_NODE_ID]
-        return own | {p.NMT_ID, p.SYNC_ID, p.COMMAND_ID} | {p.SDO_REQUEST_BASE + j for j in every}
+        return own | {p.NMT_ID, p.SYNC_ID, p.COMMAND_ID} | {p.SDO_REQUEST_BASE + j
+                                                            for j in p.JOINT_NODE_IDS}
     if node == p.PLANT_NODE_ID:
         return own | {p.SENSORS_BASE + j for j in p.JOINT_NODE_IDS}
-    return own | {p.STATUS_BASE + node, p.MOTOR_TORQUE_BASE + node}
+    # a joint DSP: its cyclic answers and, as the SDO server, its SDO responses
+    return own | {p.STATUS_BASE + node, p.MOTOR_TORQUE_BASE + node, p.SDO_RESPONSE_BASE + node}
 
 
 def test_nodes_joint_3_over_udp_multicast_sends_exactly_joint_3s_frames(recorded):

@@ -41,11 +41,11 @@ def expected_kinds():
         kinds[p.STATUS_BASE + n] = ("STATUS", n)
         kinds[p.SENSORS_BASE + n] = ("SENSORS", n)
         kinds[p.MOTOR_TORQUE_BASE + n] = ("MOTOR_TORQUE", n)
+        kinds[p.SDO_RESPONSE_BASE + n] = ("SDO_RESPONSE", n)    # the joints serve SDO
+        kinds[p.SDO_REQUEST_BASE + n] = ("SDO_REQUEST", n)
     for n in SERVICE_NODES:
         kinds[p.EMCY_BASE + n] = ("EMCY", n)
         kinds[p.HEARTBEAT_BASE + n] = ("HEARTBEAT", n)
-        kinds[p.SDO_RESPONSE_BASE + n] = ("SDO_RESPONSE", n)
-        kinds[p.SDO_REQUEST_BASE + n] = ("SDO_REQUEST", n)
     return kinds
 
 
@@ -75,7 +75,8 @@ def test_classify_gives_the_codecs_lengths_and_formats():
 
 @pytest.mark.parametrize("cob_id", [0x001, 0x07F, 0x088, 0x08F, 0x180, 0x188, 0x190, 0x1A0,
                                     0x201, 0x280, 0x290, 0x300, 0x308, 0x310, 0x400, 0x481,
-                                    0x580, 0x588, 0x600, 0x700, 0x77F, 0x7FF, 0x800, 0x881,
+                                    0x580, 0x588, 0x590, 0x5A0, 0x600, 0x610, 0x620, 0x700,
+                                    0x77F, 0x7FF, 0x800, 0x881,
                                     0x981, 0x1200, 0x1FFFFFFF, -1])
 def test_unknown_cob_ids(cob_id):
     with pytest.raises(p.UnknownFrameError, match="is not .*frame of this protocol"):
@@ -257,13 +258,13 @@ def test_decode_dispatches_on_the_cob_id():
             (p.SENSORS_BASE + n, p.encode_sensors(7, 1, 0.1, 0.2, 3.0), p.decode_sensors),
             (p.MOTOR_TORQUE_BASE + n, p.encode_motor_torque(7, 0, 1, -4.0),
              p.decode_motor_torque),
+            (p.SDO_REQUEST_BASE + n, p.encode_sdo_abort(1, 2, 3), p.decode_sdo),
+            (p.SDO_RESPONSE_BASE + n, p.encode_sdo_abort(1, 2, 3), p.decode_sdo),
         ]
     for n in SERVICE_NODES:
         cases += [
             (p.EMCY_BASE + n, p.encode_emcy(p.EmcyCode.FRAME_STALE, 2, 7, 0x181), p.decode_emcy),
             (p.HEARTBEAT_BASE + n, p.encode_heartbeat(p.NmtState.OPERATIONAL), p.decode_heartbeat),
-            (p.SDO_REQUEST_BASE + n, p.encode_sdo_abort(1, 2, 3), p.decode_sdo),
-            (p.SDO_RESPONSE_BASE + n, p.encode_sdo_abort(1, 2, 3), p.decode_sdo),
         ]
     for cob_id, data, decoder in cases:
         kind, value = p.decode(cob_id, data)
@@ -1063,7 +1064,7 @@ def _sdo_expected(frame):
     return expected
 
 
-@pytest.mark.parametrize("node", SERVICE_NODES)
+@pytest.mark.parametrize("node", p.JOINT_NODE_IDS)
 @settings(max_examples=40, deadline=None)
 @given(data=st.data())
 def test_cantools_sdo(db, node, data):

@@ -85,11 +85,12 @@ def messages() -> list[Message]:
                            f"emergency of node 0x{n:02x}", node_id=n))
         out.append(Message(p.HEARTBEAT_BASE + n, f"HEARTBEAT_{sfx}", LAYOUTS["HEARTBEAT"], node,
                            others, f"heartbeat of node 0x{n:02x}", node_id=n))
-        client = CONTROLLER if node != CONTROLLER else NO_NODE
+        if n not in LAYOUTS["SDO_REQUEST"].node_ids:
+            continue                      # the SDO servers: the joint DSPs
         out.append(Message(p.SDO_REQUEST_BASE + n, f"SDO_REQUEST_{sfx}", LAYOUTS["SDO_REQUEST"],
-                           client, (node,), f"SDO request to node 0x{n:02x}", node_id=n))
+                           CONTROLLER, (node,), f"SDO request to node 0x{n:02x}", node_id=n))
         out.append(Message(p.SDO_RESPONSE_BASE + n, f"SDO_RESPONSE_{sfx}",
-                           LAYOUTS["SDO_RESPONSE"], node, (client,),
+                           LAYOUTS["SDO_RESPONSE"], node, (CONTROLLER,),
                            f"SDO response of node 0x{n:02x}", node_id=n))
     for n in p.JOINT_NODE_IDS:
         joint = NODE_NAME[n]

@@ -9,7 +9,7 @@ from typing import Iterator, Sequence
 from robot_bus import protocol as p
 from robot_bus.capture import META_CAPTURE, CaptureError, CapturedFrame
 from robot_bus.capture.reader import Capture
-from robot_bus.frames import PLANT_NAME, node_name
+from robot_bus.frames import PLANT_NAME, cob_ids_sent_by, node_name
 
 from .fields import FieldDifference
 
@@ -66,19 +66,15 @@ class Plan:
 
     @classmethod
     def make(cls, roles: frozenset, joints: Sequence[int], compare_boot_up: bool = True) -> "Plan":
-        controller = {p.NMT_ID, p.SYNC_ID, p.COMMAND_ID, p.HEARTBEAT_BASE + p.CONTROLLER_NODE_ID,
-                      p.EMCY_BASE + p.CONTROLLER_NODE_ID}
-        controller |= {p.SDO_REQUEST_BASE + j for j in joints}
-        answers = set()
-        for j in joints:
-            answers |= {p.STATUS_BASE + j, p.MOTOR_TORQUE_BASE + j, p.SDO_RESPONSE_BASE + j,
-                        p.EMCY_BASE + j, p.HEARTBEAT_BASE + j}
+        # from the frame table: who sends which frame
+        controller = set(cob_ids_sent_by(p.CONTROLLER_NODE_ID, joints))
+        answers = set().union(*(cob_ids_sent_by(j) for j in joints))
         names = [node_name(j) for j in joints]
+        plant = cob_ids_sent_by(p.PLANT_NODE_ID, joints)
         if PLANT_NAME in roles:
-            controller |= {p.SENSORS_BASE + j for j in joints}
+            controller |= plant - cob_ids_sent_by(p.PLANT_NODE_ID)    # the live joints' SENSORS
         else:
-            answers |= {p.SENSORS_BASE + j for j in joints}
-            answers |= {p.EMCY_BASE + p.PLANT_NODE_ID, p.HEARTBEAT_BASE + p.PLANT_NODE_ID}
+            answers |= plant
             names = [PLANT_NAME] + names
         return cls(roles, tuple(joints), tuple(names), frozenset(controller),
                    frozenset(answers), compare_boot_up)
