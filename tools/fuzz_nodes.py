@@ -144,8 +144,8 @@ def rel(path: str) -> str:
 def session_config(duration_s: float = 0.5, pacing: str = "lockstep"):
     """A short run whose set-points stay well inside every axis's peak velocity."""
     from robot_emu.wiring import RunConfig
-    cfg = RunConfig(pacing=pacing)
-    s = cfg.scenario
+    doc = RunConfig(pacing=pacing).to_doc()
+    s = doc["scenario"]
     s["duration_s"] = duration_s
     initial = s["initial_q2_deg"]
     move = s["moves"][0]
@@ -154,7 +154,7 @@ def session_config(duration_s: float = 0.5, pacing: str = "lockstep"):
     move["target_deg"] = [q0 + 0.25 * (t - q0) for q0, t in zip(initial, move["target_deg"])]
     move["start_s"] = min(0.05, duration_s / 4)
     move["duration_s"] = 0.3
-    return cfg
+    return RunConfig.from_doc(doc)
 
 
 def record_session(cfg) -> dict:
