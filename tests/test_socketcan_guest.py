@@ -114,7 +114,7 @@ def test_socketcan_trace_matches_one_process_and_udp_multicast(guest_run, tmp_pa
     assert_traces_identical(guest, trace_from_nodes(nodes, local.period_s), "socketcan vs virtual")
     udp = replace(RunConfig.from_json(cfg.to_json()), timeout_s=2.0,
                   bus=bus_config("udp_multicast",
-                                 robot_port=random.Random().randrange(40000, 60000, 2)).to_dict(),
+                                 robot_port=random.Random().randrange(40000, 60000, 2)),
                   trace_dir=str(tmp_path / "nodes"))
     launcher = Launcher(udp, run_dir=tmp_path / "logs")
     launcher.start()
