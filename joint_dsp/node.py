@@ -166,6 +166,7 @@ class JointDspNode(Node):
         self._last_answers: tuple = ()                      # MOTOR_TORQUE, STATUS last sent
         self._answered: tuple | None = None        # (cycle, state) they answered in
         self._last_command_data: bytes | None = None   # the COMMAND the law last ran on
+        self._last_command_cycle: int | None = None    # the cycle it ran in
         self._cycle_full = 0
         self.record = record
         self.trace = Trace((
@@ -333,6 +334,7 @@ class JointDspNode(Node):
         if self._last_sensor_cycle is not None:
             d = p.cycle_delta(c16, self._cycle_full)
             if d == 0 and c16 not in self._pending and self._last_command_data is not None \
+                    and self._last_command_cycle == self._cycle_full \
                     and data != self._last_command_data:
                 # another COMMAND for the cycle that just ran on the first: a second
                 # sender; trust neither from here on
@@ -609,6 +611,7 @@ class JointDspNode(Node):
             self._catch_up()          # no new set-point this cycle (late, refused)
         if entry is not None and entry is not _REFUSED:
             self._last_command_data = entry[1]
+            self._last_command_cycle = cycle
         setpoint = self._held
         running = (self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD)
                    and setpoint is not None and self.law is not None)

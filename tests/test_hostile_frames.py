@@ -429,3 +429,31 @@ def test_no_joint_answering_blames_the_plant_not_the_joints(built):
     rig.t += 5 * int(rig.node.config.timeout_s * 1e9)     # no STATUS, no plant heartbeat
     rig.node.on_timer(rig.t)
     assert rig.node.failure.startswith("plant stopped: no joint answered"), rig.node.failure
+
+
+def test_a_command_that_comes_after_its_cycle_ran_late_is_stale_not_a_second_sender(built):
+    """SENSORS(k), no COMMAND(k) in time: the cycle runs late on the held set-point.  The
+    COMMAND(k) that comes after is late, not another master's: dropped as stale, no EMCY;
+    a different COMMAND for a cycle that did run on one stays a conflict."""
+    rig = JointRig(built)
+    for _ in range(3):
+        rig.cycle()
+    rig.q2d[rig.axis - 1] += 1e-4                 # the next set-point differs from the last
+    rig.node.outbox.clear()
+    rig.plant(p.SENSORS_BASE + rig.axis, rig.sensors())
+    rig.t += rig.node._command_wait_ns() + 1
+    rig.node.on_timer(rig.t)                        # ran late, on the held set-point
+    assert [s.cycle16 for s in rig.statuses(rig.node.outbox)] == [rig.k]
+    emcy_before = len(rig.node.emcy_sent)
+    rig.robot(p.COMMAND_ID, rig.command())          # COMMAND(k), after its cycle
+    assert rig.node.counters.rejected_by_reason.get("COMMAND stale") == 1
+    assert "COMMAND conflict" not in rig.node.counters.rejected_by_reason
+    assert len(rig.node.emcy_sent) == emcy_before
+    rig.k += 1
+    rig.t += NS
+    rig.cycle()                                     # COMMAND(k+1) runs as usual
+    rig.q2d[rig.axis - 1] += 1e-4
+    rig.robot(p.COMMAND_ID, rig.command(rig.k - 1))  # a different COMMAND(k+1): a second sender
+    assert rig.node.counters.rejected_by_reason.get("COMMAND conflict") == 1
+    assert rig.node.emcy_sent[-1][0] == p.EmcyCode.FRAME_CONFLICT
+    assert rig.node.state == S.OPERATIONAL
