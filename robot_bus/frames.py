@@ -488,3 +488,33 @@ def cob_ids_sent_by(node_id: int, for_nodes=()) -> frozenset:
     return frozenset(cob for cob, (layout, node) in FRAMES.items()
                      if sender_node_id(cob) == node_id
                      and (node is None or layout.sender == SENT_BY_NODE or node in for_nodes))
+
+
+def _cycle_fields() -> dict:
+    """kind -> (byte offset, struct code) of the cycle counter its frames carry."""
+    out = {}
+    for kind, layout in LAYOUTS.items():
+        offset = 0
+        for f in layout.fields:
+            if f.name in ("cycle16", "cycle"):
+                out[kind] = (offset, f.code)
+                break
+            offset += struct.calcsize("<" + f.code)
+    return out
+
+
+_CYCLE_FIELDS = _cycle_fields()
+
+
+def cycle16_of(cob_id: int, data: bytes) -> int | None:
+    """The low 16 bits of the cycle a frame of this protocol carries; None for a frame
+    without one (NMT, SDO, heartbeat), an unknown COB-ID or a payload too short."""
+    entry = FRAMES.get(cob_id)
+    where = None if entry is None else _CYCLE_FIELDS.get(entry[0].kind)
+    if where is None:
+        return None
+    offset, code = where
+    end = offset + struct.calcsize("<" + code)
+    if len(data) < end:
+        return None
+    return struct.unpack_from("<" + code, data, offset)[0] & 0xFFFF

@@ -32,9 +32,11 @@ class SimulatedBus:
     def __init__(self, nodes: Sequence[Node], *, cost_ns: Callable[[str], int] = lambda n: 20_000,
                  bus_time_s: Callable[[int, bool], float] | None = None, start_ns: int = 0,
                  tamper: Tamper | None = None,
-                 observe: Callable[["SimulatedBus"], None] | None = None):
+                 observe: Callable[["SimulatedBus"], None] | None = None,
+                 tap: Callable[[str, Outgoing, int], None] | None = None):
         self.nodes = list(nodes)
         self.tamper = tamper
+        self.tap = tap            # (sender, frame, arrival ns) of every frame on a bus
         self.observe = observe
         self.killed: dict[str, int] = {}         # name -> time it died
         self._stalls: dict[str, list[tuple[int, int]]] = {}
@@ -87,6 +89,8 @@ class SimulatedBus:
         arrive = start + duration
         self._bus_free[link] = arrive
         self.frames_on_bus[out.role] += 1
+        if self.tap is not None:
+            self.tap(sender_name, out, arrive)
         for node in self.nodes:
             if node.name == sender_name or node.done:
                 continue

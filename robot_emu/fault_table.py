@@ -25,6 +25,7 @@ from typing import Callable, Iterable
 import numpy as np
 
 from robot_bus import protocol as p
+from robot_bus.frames import cycle16_of
 from robot_bus.node import Outgoing
 from robot_bus.simulation import SimulatedBus
 from robot_bus.simulation import Tamper
@@ -48,19 +49,10 @@ def fault_run_config() -> RunConfig:
 
 # --- what a fault does to the frames --------------------------------------------------
 
-def _cycle16_of(out: Outgoing) -> int | None:
-    if out.arbitration_id == p.SYNC_ID:
-        return int.from_bytes(out.data[:4], "little") & 0xFFFF
-    kind = out.arbitration_id & 0x780
-    cyclic = out.arbitration_id == p.COMMAND_ID or kind in (p.STATUS_BASE, p.SENSORS_BASE,
-                                                            p.MOTOR_TORQUE_BASE)
-    return int.from_bytes(out.data[:2], "little") if cyclic and len(out.data) >= 2 else None
-
-
 def on_frame(cob: int, cycle: int, change: Callable[[Outgoing], list[tuple[Outgoing, int]]]):
     """A tamper rule: frame ``cob`` of ``cycle`` becomes ``change(frame)``."""
     def tamper(_sender: str, out: Outgoing, _t_ns: int):
-        if out.arbitration_id == cob and _cycle16_of(out) == cycle & 0xFFFF:
+        if out.arbitration_id == cob and cycle16_of(out.arbitration_id, out.data) == cycle & 0xFFFF:
             return change(out)
         return [(out, 0)]
     return tamper

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from robot_controller import Move, Trajectory
-from robot_emu.cli import main
+from robot_emu.cli import COMMANDS, main
 from robot_emu.closed_loop import TRACE_SIGNALS, Trace
 from robot_emu.commands.gains import DEFAULT_BANDWIDTH_HZ, design_axis
 from robot_emu.config import ConfigError, load_gains, parse_gains_file
@@ -154,8 +154,7 @@ def test_default_gains_keep_the_coupled_arm_well_behaved(model):
     assert np.max(err[200:]) < 0.006                  # no axis ran away meanwhile (step 5 mrad)
 
 
-@pytest.mark.parametrize("command", ["simulate", "gains", "launch", "node", "monitor", "record",
-                                     "replay", "convert", "capture"])
+@pytest.mark.parametrize("command", [c.__name__.rsplit(".", 1)[1] for c in COMMANDS])
 def test_help_shows_each_default_once(command, capsys):
     import re
     with pytest.raises(SystemExit):

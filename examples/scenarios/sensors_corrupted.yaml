@@ -1,0 +1,14 @@
+# One SENSORS frame of axis 4 with its link position 1 rad off: the joint refuses the reading.
+name: SENSORS corrupted
+scenario:
+  initial_q2_deg: [0, 30, 0, -60, 0, 45, 0]
+  duration_s: 0.3
+  moves:
+    - {kind: quintic, axes: [1, 2, 3, 4, 5, 6, 7],
+       target_deg: [2, 32, 2, -58, 2, 47, 2], start_s: 0.02, duration_s: 0.2}
+faults:
+  - {at_cycle: 80, corrupt: [0x284], byte: 11, xor: 0x01}
+expect:
+  run_completes: true
+  max_deviation_rad: 1.0e-4
+  emcy: [{node: joint-4, code: FRAME_RANGE}]

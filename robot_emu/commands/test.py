@@ -1,0 +1,82 @@
+"""`robot-emu test`: run test scenario files and say pass or fail.
+
+Parses and prints only; the engine is robot_emu.harness.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+from robot_emu.commands import HelpFormatter
+
+EXIT_PASSED, EXIT_FAILED = 0, 1
+
+
+def add_parser(subparsers) -> None:
+    from robot_emu.harness import CRITERIA, FAULT_KINDS
+    p = subparsers.add_parser(
+        "test", help="run test scenarios (YAML) against the emulated robot and judge them",
+        description="Run test scenario files (or every one in a directory) on the nine nodes "
+                    "in this process, several at a time, and judge each by its criteria. "
+                    "Prints a line per run and a results table; writes JUnit XML, and per "
+                    "run a JSON record, a PNG and (failed runs) the MCAP capture. Exit status "
+                    "0: all passed, 1: some failed, 2: bad input. docs/harness.md describes "
+                    "the file format.",
+        epilog="criteria: " + ", ".join(CRITERIA) + ". faults: " + ", ".join(FAULT_KINDS)
+               + ". Example: robot-emu test examples/scenarios/ --junit results.xml",
+        formatter_class=HelpFormatter)
+    p.add_argument("paths", nargs="+", metavar="PATH",
+                   help="test scenario files, or directories searched for them (YAML files "
+                        "with an 'expect:' section)")
+    p.add_argument("--out", metavar="DIR", default="test-results",
+                   help="per-run records, PNGs and captures go here, one folder a scenario")
+    p.add_argument("--junit", metavar="FILE",
+                   help="JUnit XML of the results (default: DIR/junit.xml)")
+    p.add_argument("--jobs", "-j", type=int, metavar="N",
+                   help="runs at a time (default: one a CPU)")
+    p.add_argument("--no-capture", action="store_true",
+                   help="do not write the MCAP capture of failed runs")
+    p.add_argument("--quiet", "-q", action="store_true", help="no line per run")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from robot_emu.config import ConfigError
+    from robot_emu.harness import collect, junit_xml, results_table, run_all
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError(f"--jobs {args.jobs}: expected at least 1")
+    specs = collect(args.paths)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    if not args.quiet:
+        print(f"running {len(specs)} test scenario{'s' if len(specs) != 1 else ''}",
+              file=sys.stderr, flush=True)
+
+    def line(r) -> None:
+        if args.quiet:
+            return
+        if r.error is not None:
+            verdict = f"ERROR {r.error}"
+        elif r.passed:
+            verdict = f"pass  ({len(r.measurements)} criteria)"
+        else:
+            verdict = f"FAIL  {r.failures[0].line()[6:]}"
+            if len(r.failures) > 1:
+                verdict += f" (+{len(r.failures) - 1} more)"
+        print(f"{r.spec.name}: {verdict}  [{r.wall_s:.1f} s]", file=sys.stderr, flush=True)
+
+    results = run_all(specs, out, args.jobs, on_result=line, capture_failed=not args.no_capture)
+    junit = Path(args.junit) if args.junit else out / "junit.xml"
+    junit.write_text(junit_xml(results))
+    print(results_table(results))
+    failed = [r for r in results if not r.passed]
+    print(f"\n{len(results) - len(failed)} of {len(results)} passed in "
+          f"{time.perf_counter() - started:.1f} s; JUnit XML {junit}, records in {out}/")
+    for r in failed:
+        if "mcap" in r.artifacts:
+            print(f"  {r.spec.name}: capture {r.artifacts['mcap']}")
+    if any(r.error is not None for r in results):
+        return 2
+    return EXIT_FAILED if failed else EXIT_PASSED

@@ -1,0 +1,258 @@
+"""Run a test scenario on the nine nodes in this process and judge it.
+
+Lockstep runs hand frames straight from node to node (``run_in_process``),
+bit for bit the single-process loop; real-time runs and every run with
+faults use the simulated CAN FD buses (``robot_bus.simulation``): every node
+its own processor, every frame its worst-case bit time, so a fault's
+reaction is the same on every machine.  Faults are injected there, in the
+bus layer, never in the nodes.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from robot_bus import protocol as p
+from robot_bus.frames import NODE_NAMES, cycle16_of, node_name
+from robot_bus.node import Outgoing
+from robot_bus.simulation import SimulatedBus
+from robot_emu.closed_loop import summarize
+from robot_emu.errors import ConfigError
+from robot_emu.wiring import (Built, RunConfig, build_node, bus_time_function, run_in_process,
+                              trace_from_nodes)
+
+from .criteria import NEEDS_REFERENCE, Measurement, Outcome, evaluate
+from .spec import Fault, TestSpec
+
+# the launch command's node timeouts: 20 ms in real time, 1 s in lockstep
+DEFAULT_TIMEOUT_S = {"realtime": 0.02, "lockstep": 1.0}
+NODE_COST_NS = 20_000            # simulated CPU per frame: a DSP that keeps up
+DUPLICATE_AFTER_NS = 50_000      # a duplicated frame's second copy, 50 us later
+
+
+@dataclass
+class RunResult:
+    spec: TestSpec
+    config: RunConfig
+    measurements: list[Measurement]
+    outcome: Outcome | None
+    wall_s: float
+    error: str | None = None          # the run could not be made (bad gains, ...)
+    artifacts: dict = field(default_factory=dict)   # kind -> path (json, png, mcap)
+
+    @property
+    def passed(self) -> bool:
+        return self.error is None and all(m.passed for m in self.measurements)
+
+    @property
+    def failures(self) -> list[Measurement]:
+        return [m for m in self.measurements if not m.passed]
+
+
+def run_config(spec: TestSpec) -> RunConfig:
+    timeout_s = spec.timeout_s if spec.timeout_s is not None else DEFAULT_TIMEOUT_S[spec.pacing]
+    return RunConfig(scenario=spec.scenario, pacing=spec.pacing, gains=spec.gains,
+                     timeout_s=timeout_s, progress_interval_s=3600.0)
+
+
+def check_spec(spec: TestSpec) -> None:
+    """What a run would refuse (set-points too fast for the drives, gains the stability
+    conditions refuse), as a ConfigError naming the file, before anything runs."""
+    try:
+        built = Built(run_config(spec))
+        built.trajectory, built.gains
+    except ConfigError as exc:
+        raise ConfigError(f"{spec.path or spec.name}: {exc}") from exc
+
+
+# --- faults in the bus layer ----------------------------------------------------------------
+
+def _cycles(fault: Fault) -> tuple[int, int | None]:
+    """The fault's first cycle and how many it lasts (None: to the end)."""
+    first = int(round(fault.at_s / p.CYCLE_PERIOD_S))
+    if fault.duration_s is None:
+        return first, None
+    return first, max(1, int(round(fault.duration_s / p.CYCLE_PERIOD_S)))
+
+
+class FaultTimeline:
+    """The faults of a scenario on the simulated buses.  A fault at cycle k begins when
+    the robot controller starts cycle k: a kill or stall then, and a frame fault acts on
+    the frames of cycles k .. k + n - 1 (by the cycle number they carry; frames without
+    one while the controller is in those cycles).  ``tamper`` passes every frame a node
+    sends through the faults; ``observe`` starts kills and stalls and follows each
+    joint's state until the run's end."""
+
+    def __init__(self, faults: Sequence[Fault], nodes: dict):
+        self.faults = list(faults)
+        self.nodes = nodes
+        self.controller = nodes[node_name(p.CONTROLLER_NODE_ID)]
+        self.started: set[int] = set()          # kills and stalls begun
+        self.states: dict[str, str] = {}        # joint -> its last state before NMT STOPPED
+
+    def observe(self, sim: SimulatedBus) -> None:
+        cycle = self.controller.cycle
+        for i, fault in enumerate(self.faults):
+            if fault.kind not in ("kill", "stall") or i in self.started \
+                    or cycle < _cycles(fault)[0]:
+                continue
+            self.started.add(i)
+            if fault.kind == "kill":
+                sim.kill(fault.target, sim.now_ns)
+            else:
+                sim.stall(fault.target, sim.now_ns, int(round(fault.duration_s * 1e9)))
+        for name, node in self.nodes.items():
+            state = getattr(node, "state", None)
+            if state is not None and state != p.JointState.STOPPED:
+                self.states[name] = state.name
+
+    def _hits(self, fault: Fault, out: Outgoing) -> bool:
+        first, n = _cycles(fault)
+        now = self.controller.cycle
+        if now < first or (n is not None and now > first + n):
+            return False
+        if fault.kind == "silence":
+            return out.role == fault.target
+        if out.arbitration_id not in fault.target:
+            return False
+        c16 = cycle16_of(out.arbitration_id, out.data)
+        if c16 is None:
+            return n is None or now < first + n
+        delta = p.cycle_delta(c16, first)      # the frame's cycle, from the fault's first
+        return delta >= 0 and (n is None or delta < n)
+
+    def tamper(self, sender: str, out: Outgoing, t_ns: int) -> list[tuple[Outgoing, int]]:
+        frames = [(out, 0)]
+        for fault in self.faults:
+            if fault.kind in ("kill", "stall"):
+                continue
+            frames = [f for frame, delay in frames
+                      for f in (_apply(fault, frame, delay) if self._hits(fault, frame)
+                                else [(frame, delay)])]
+        return frames
+
+
+def _apply(fault: Fault, out: Outgoing, delay_ns: int) -> list[tuple[Outgoing, int]]:
+    if fault.kind in ("silence", "drop"):
+        return []
+    if fault.kind == "delay":
+        return [(out, delay_ns + int(round(fault.by_ms * 1e6)))]
+    if fault.kind == "duplicate":
+        return [(out, delay_ns), (out, delay_ns + DUPLICATE_AFTER_NS)]
+    data = bytearray(out.data)                       # corrupt
+    if fault.byte < len(data):
+        data[fault.byte] ^= fault.xor
+    return [(Outgoing(out.role, out.arbitration_id, bytes(data), out.fd), delay_ns)]
+
+
+# --- one run ----------------------------------------------------------------------------------
+
+def simulate(config: RunConfig, faults: Sequence[Fault] = (),
+             tap: Callable[[str, Outgoing, int], None] | None = None) -> tuple[dict, dict]:
+    """The nine nodes on the simulated buses, with ``faults``: (name -> node, joint ->
+    its last state before the run's end)."""
+    built = Built(config)
+    nodes = {n: build_node(n, built, record=True) for n in NODE_NAMES}
+    timeline = FaultTimeline(faults, nodes)
+    sim = SimulatedBus(list(nodes.values()), cost_ns=lambda _name: NODE_COST_NS,
+                       bus_time_s=bus_time_function(), tap=tap, observe=timeline.observe,
+                       tamper=timeline.tamper if faults else None)
+    # after a lost master nobody ends the run: long enough for every timeout to act
+    sim.run(max_sim_s=config.scenario.duration_s + max(0.5, 20 * config.timeout_s))
+    return nodes, timeline.states
+
+
+def _link_positions(nodes: dict):
+    trace = nodes["plant"].trace
+    return np.asarray(trace["cycle"]), np.asarray(trace["q2_rad"])
+
+
+def deviation_rad(nodes: dict, reference: dict) -> np.ndarray:
+    """Per axis, the largest |q2 - q2 of the reference run| over the cycles both have."""
+    (c_ref, q_ref), (c_run, q_run) = _link_positions(reference), _link_positions(nodes)
+    common, i_ref, i_run = np.intersect1d(c_ref, c_run, return_indices=True)
+    if common.size == 0:
+        return np.full(p.N_AXES, np.inf)
+    return np.max(np.abs(q_run[i_run] - q_ref[i_ref]), axis=0)
+
+
+def outcome_of(config: RunConfig, nodes: dict, states: dict | None = None,
+               reference: dict | None = None) -> Outcome:
+    trace = trace_from_nodes(nodes, config.period_s)
+    summary = summarize(trace, Built(config).trajectory)
+    if states is None:
+        # lockstep: the joints run every cycle to the end, then NMT STOP stops them
+        states = {name: p.JointState(node.trace["state"][-1]).name
+                  if len(node.trace["state"]) else node.state.name
+                  for name, node in nodes.items() if hasattr(node, "state")}
+    emcys = [(name, _emcy_name(code), detail) for name, node in nodes.items()
+             for code, detail in node.emcy_sent]
+    return Outcome(trace, summary, {n: node.report() for n, node in nodes.items()}, states,
+                   emcys, config.n_cycles,
+                   None if reference is None else deviation_rad(nodes, reference))
+
+
+def _emcy_name(code: int) -> str:
+    try:
+        return p.EmcyCode(code).name
+    except ValueError:
+        return f"0x{code:04X}"
+
+
+def run_spec(spec: TestSpec) -> RunResult:
+    """Run one test scenario and evaluate every criterion (never raises for a bad run:
+    what went wrong is the result's error)."""
+    started = time.perf_counter()
+    config = None
+    try:
+        config = run_config(spec)
+        if spec.pacing == "lockstep" and not spec.faults:
+            nodes, states = run_in_process(config)[1], None
+        else:
+            nodes, states = simulate(config, spec.faults)
+        reference = None
+        if any(c.name in NEEDS_REFERENCE for c in spec.criteria):
+            reference = (run_in_process(config)[1] if spec.pacing == "lockstep"
+                         else simulate(config)[0])
+        outcome = outcome_of(config, nodes, states, reference)
+    except ConfigError as exc:
+        return RunResult(spec, config, [], None, time.perf_counter() - started, str(exc))
+    measurements = [m for c in spec.criteria for m in evaluate(c, outcome)]
+    internal = [(n, r["internal_errors"]) for n, r in outcome.reports.items()
+                if r.get("internal_errors")]
+    for name, count in internal:         # always a failure: a node's own bug
+        measurements.append(Measurement("no_internal_errors", name, count, "0", False, "",
+                                        outcome.reports[name].get("internal_error") or ""))
+    return RunResult(spec, config, measurements, outcome, time.perf_counter() - started)
+
+
+def capture_run(result: RunResult, path: Path) -> Path:
+    """The run again, both buses captured into an MCAP file (the runs are deterministic,
+    so this is the run that was judged)."""
+    from robot_bus.capture import CapturedFrame, capture_channel_name
+    from robot_bus.capture.recorder import capture_attachments
+    from robot_bus.capture.writer import CaptureWriter
+    from robot_emu.capture_run import record_in_process, setup_attachments
+    config = result.config
+    if config.pacing == "lockstep" and not result.spec.faults:
+        return record_in_process(config, path)[0]
+    bus = config.bus
+    channel = {role: capture_channel_name(bus.endpoint(role).interface,
+                                          bus.endpoint(role).channel, role)
+               for role in ("robot", "plant")}
+    epoch_ns = time.time_ns()
+    writer = CaptureWriter(path, attachments=capture_attachments(config.to_json())
+                           + setup_attachments(config))
+    try:
+        def tap(_sender: str, out: Outgoing, arrive_ns: int) -> None:
+            writer.write_frame(CapturedFrame(epoch_ns + arrive_ns, channel[out.role],
+                                             out.arbitration_id, bytes(out.data), out.fd,
+                                             bitrate_switch=out.fd))
+        simulate(config, result.spec.faults, tap=tap)
+    finally:
+        writer.close()
+    return Path(path)

@@ -1,0 +1,318 @@
+"""Test scenario files: what a harness run does and what it must show.
+
+A test scenario is a YAML mapping with the keys
+
+- ``name`` (optional; the file's stem by default) and ``description``;
+- ``setup``: ``pacing`` (``lockstep``, or ``realtime`` on the simulated CAN FD
+  buses of ``robot_bus.simulation``), ``gains`` (a gains file, relative to the
+  scenario file), ``timeout_ms`` (the nodes' silence timeout);
+- ``scenario``: what `robot-emu simulate --config` reads (moves, duration, ...);
+- ``faults``: a timeline of faults, each at ``at_s`` or ``at_cycle``;
+- ``expect``: the criteria (``CRITERIA`` in robot_emu.harness.criteria).
+
+``load_spec`` validates all of it; a bad file raises one ConfigError naming the
+file, the line, the key and what is allowed.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from robot_bus import protocol as p
+from robot_bus.frames import NODE_NAMES
+from robot_emu.config import Scenario, parse_scenario, read_text
+from robot_emu.errors import ConfigError
+from robot_model.errors import value_text
+from robot_model.yaml_loader import Loader, load_yaml, yaml_error_text
+
+from .criteria import CRITERIA, Criterion, parse_criterion
+
+SPEC_KEYS = ("name", "description", "setup", "scenario", "faults", "expect")
+SETUP_KEYS = ("pacing", "gains", "timeout_ms")
+PACINGS = ("lockstep", "realtime")
+BUS_ROLES = ("robot", "plant")
+# fault kind -> (what its value names, the keys it takes besides at_s / at_cycle)
+FAULT_KINDS = {
+    "kill": ("a node name", ()),
+    "stall": ("a node name", ("duration_s",)),
+    "drop": ("a list of COB-IDs", ("duration_s",)),
+    "delay": ("a list of COB-IDs", ("duration_s", "by_ms")),
+    "duplicate": ("a list of COB-IDs", ("duration_s",)),
+    "corrupt": ("a list of COB-IDs", ("duration_s", "byte", "xor")),
+    "silence": ("a bus: robot or plant", ("duration_s",)),
+}
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One fault of the timeline, from ``at_s`` for ``duration_s`` (None: to the end)."""
+
+    kind: str                          # a FAULT_KINDS key
+    at_s: float
+    target: Any                        # node name, bus role or tuple of COB-IDs
+    duration_s: float | None = None
+    by_ms: float = 0.0                 # delay
+    byte: int = 0                      # corrupt: which payload byte, XORed with xor
+    xor: int = 0xFF
+
+    def describe(self) -> str:
+        what = {"kill": f"{self.target} killed", "stall": f"{self.target} stopped (SIGSTOP)",
+                "silence": f"the {self.target} bus silent"}.get(self.kind)
+        if what is None:
+            ids = ", ".join(f"0x{i:03X}" for i in self.target)
+            what = {"drop": f"{ids} dropped", "delay": f"{ids} {self.by_ms:g} ms late",
+                    "duplicate": f"{ids} duplicated",
+                    "corrupt": f"{ids} byte {self.byte} XOR 0x{self.xor:02X}"}[self.kind]
+        window = "" if self.duration_s is None else f" for {self.duration_s * 1e3:g} ms"
+        return f"{what} at {self.at_s * 1e3:g} ms{window}"
+
+
+@dataclass(frozen=True)
+class TestSpec:
+    """One parsed test scenario."""
+
+    name: str
+    path: Path | None
+    scenario: Scenario
+    pacing: str
+    criteria: tuple[Criterion, ...]
+    faults: tuple[Fault, ...] = ()
+    gains: str | None = None
+    timeout_s: float | None = None     # None: the launch command's default for the pacing
+    description: str = ""
+    lines: dict = field(default_factory=dict, compare=False, repr=False)  # key path -> line
+
+    def line_of(self, *path) -> int | None:
+        return _line_of(self.lines, path)
+
+
+# --- where in the file ------------------------------------------------------------------
+
+def _key_lines(node, prefix=()) -> dict:
+    """{key path: 1-based line} of a composed YAML node (paths of keys and list indices)."""
+    out = {}
+    if isinstance(node, yaml.MappingNode):
+        for key, value in node.value:
+            path = prefix + (key.value,)
+            out[path] = key.start_mark.line + 1
+            out.update(_key_lines(value, path))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            out[prefix + (i,)] = item.start_mark.line + 1
+            out.update(_key_lines(item, prefix + (i,)))
+    return out
+
+
+def _line_of(lines: dict, path: tuple) -> int | None:
+    while path:
+        if path in lines:
+            return lines[path]
+        path = path[:-1]
+    return None
+
+
+class _Where:
+    """Names a place in the file for an error: 'f.yaml:12: faults[1].at_s'."""
+
+    def __init__(self, source: str, lines: dict):
+        self.source = source
+        self.lines = lines
+
+    def __call__(self, *path) -> str:
+        line = _line_of(self.lines, path)
+        key = "".join(f"[{k}]" if isinstance(k, int) else (f".{k}" if i else str(k))
+                      for i, k in enumerate(path))
+        return f"{self.source}{f':{line}' if line else ''}: {key}" if key else self.source
+
+    def error(self, path: tuple, problem: str) -> ConfigError:
+        return ConfigError(f"{self(*path)}: {problem}")
+
+
+# --- parsing ----------------------------------------------------------------------------
+
+def load_spec(path: str | Path) -> TestSpec:
+    """The test scenario in ``path``; ConfigError naming file, line and key if it is bad."""
+    path = Path(path)
+    return parse_spec(read_text(path, "test scenario"), str(path), base_dir=path.parent,
+                      default_name=path.stem)
+
+
+def parse_spec(text: str, source: str, base_dir: Path | None = None,
+               default_name: str = "scenario") -> TestSpec:
+    try:
+        doc = load_yaml(text)
+        lines = _key_lines(yaml.compose(text, Loader=Loader))
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: not valid YAML: {yaml_error_text(exc)}") from exc
+    where = _Where(source, lines)
+    if not isinstance(doc, dict):
+        raise ConfigError(f"{source}: a test scenario is a mapping with the keys "
+                          f"{', '.join(SPEC_KEYS)} ({value_text(doc)} is not)")
+    _known_keys(doc, SPEC_KEYS, (), where)
+    if "expect" not in doc:
+        raise ConfigError(f"{source}: no 'expect' (the criteria); a test scenario states what "
+                          f"it must show, e.g. expect: {{max_tracking_error_rad: 0.01}}; "
+                          f"criteria: {', '.join(CRITERIA)}")
+    name = doc.get("name", default_name)
+    if not isinstance(name, str) or not name.strip():
+        raise where.error(("name",), f"{value_text(name)} is not a name; expected text")
+    description = doc.get("description", "")
+    if not isinstance(description, str):
+        raise where.error(("description",), f"{value_text(description)}; expected text")
+    setup = _mapping(doc.get("setup", {}), ("setup",), where)
+    _known_keys(setup, SETUP_KEYS, ("setup",), where)
+    scenario_doc = _mapping(doc.get("scenario", {}), ("scenario",), where)
+    try:
+        scenario = parse_scenario(scenario_doc, p.N_AXES, where("scenario"))
+    except ConfigError as exc:
+        # the scenario parser names the key; find its line
+        raise ConfigError(_with_scenario_line(str(exc), scenario_doc, where)) from exc
+    faults = tuple(_fault(f, i, scenario.duration_s, where)
+                   for i, f in enumerate(_sequence(doc.get("faults", []), ("faults",), where)))
+    pacing = setup.get("pacing", "realtime" if faults else "lockstep")
+    if pacing not in PACINGS:
+        raise where.error(("setup", "pacing"), f"{value_text(pacing)}; expected one of "
+                          f"{', '.join(PACINGS)}")
+    if faults and pacing == "lockstep":
+        raise where.error(("setup", "pacing"), "lockstep with faults: a lockstep cycle waits "
+                          "for every frame, so a lost one stalls the run instead of testing "
+                          "the reaction; use pacing: realtime (the simulated CAN FD buses)")
+    gains = setup.get("gains")
+    if gains is not None:
+        if not isinstance(gains, str) or not gains:
+            raise where.error(("setup", "gains"), f"{value_text(gains)}; expected the path "
+                              "of a gains file (robot-emu gains --out writes one)")
+        gains_path = Path(gains) if base_dir is None else base_dir / gains
+        if not gains_path.is_file():
+            raise where.error(("setup", "gains"), f"{gains_path} does not exist; expected a "
+                              "gains file, relative to the scenario file")
+        gains = str(gains_path)
+    timeout_s = None
+    if "timeout_ms" in setup:
+        timeout_s = _number(setup["timeout_ms"], ("setup", "timeout_ms"), where, 1.0,
+                            86_400_000.0, "milliseconds") / 1e3
+    expect = _mapping(doc["expect"], ("expect",), where)
+    if not expect:
+        raise where.error(("expect",), f"no criteria; expected some of {', '.join(CRITERIA)}")
+    criteria = []
+    for key, value in expect.items():
+        if key not in CRITERIA:
+            raise where.error(("expect", key), f"unknown criterion; known: "
+                              f"{', '.join(CRITERIA)}")
+        try:
+            criteria.append(parse_criterion(key, value))
+        except ValueError as exc:
+            raise where.error(("expect", key), str(exc)) from exc
+    return TestSpec(name=name.strip(), path=None if base_dir is None else Path(source),
+                    scenario=scenario, pacing=pacing, criteria=tuple(criteria), faults=faults,
+                    gains=gains, timeout_s=timeout_s, description=description, lines=lines)
+
+
+def _with_scenario_line(message: str, doc: dict, where: _Where) -> str:
+    """The scenario parser's message with the line of the first key it names."""
+    prefix = where("scenario") + ": "
+    rest = message[len(prefix):] if message.startswith(prefix) else message
+    for key in doc:
+        if isinstance(key, str) and rest.startswith(key):
+            return f"{where('scenario', key)}{rest[len(key):]}"
+    return message
+
+
+def _known_keys(doc: dict, known, path: tuple, where: _Where) -> None:
+    for key in doc:
+        if key not in known:
+            raise where.error(path + (key,), f"unknown key; expected one of {', '.join(known)}")
+
+
+def _mapping(value, path: tuple, where: _Where) -> dict:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise where.error(path, f"{value_text(value)}; expected a mapping")
+    return value
+
+
+def _sequence(value, path: tuple, where: _Where) -> list:
+    if value is None:
+        return []
+    if not isinstance(value, list):
+        raise where.error(path, f"{value_text(value)}; expected a list")
+    return value
+
+
+def _number(value, path: tuple, where: _Where, lo: float, hi: float, unit: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) \
+            or not math.isfinite(value) or not lo <= value <= hi:
+        raise where.error(path, f"{value_text(value)}; expected {unit} from {lo:g} to {hi:g}")
+    return float(value)
+
+
+def _cob_ids(value, path: tuple, where: _Where) -> tuple[int, ...]:
+    ids = value if isinstance(value, list) else [value]
+    for i, cob in enumerate(ids):
+        if isinstance(cob, bool) or not isinstance(cob, int) or not 0 <= cob <= 0x7FF:
+            raise where.error(path, f"{value_text(cob)}; expected 11-bit COB-IDs (e.g. 0x200 "
+                              f"for COMMAND, 0x284 for SENSORS of axis 4; docs/protocol.md)")
+    if not ids:
+        raise where.error(path, "no COB-IDs; expected at least one")
+    return tuple(ids)
+
+
+def _fault(doc, i: int, duration_s: float, where: _Where) -> Fault:
+    here = ("faults", i)
+    if not isinstance(doc, dict):
+        raise where.error(here, f"{value_text(doc)}; expected a mapping such as "
+                          "{at_s: 0.08, kill: joint-4}")
+    kinds = [k for k in doc if k in FAULT_KINDS]
+    if len(kinds) != 1:
+        raise where.error(here, f"{'no' if not kinds else 'more than one'} fault kind; expected "
+                          f"exactly one of {', '.join(FAULT_KINDS)}")
+    kind = kinds[0]
+    what, extra = FAULT_KINDS[kind]
+    _known_keys(doc, (kind, "at_s", "at_cycle") + extra, here, where)
+    if ("at_s" in doc) == ("at_cycle" in doc):
+        raise where.error(here, "give the time as at_s or at_cycle (one of them)")
+    if "at_s" in doc:
+        at_s = _number(doc["at_s"], here + ("at_s",), where, 0.0, duration_s, "seconds")
+    else:
+        cycle = doc["at_cycle"]
+        last = int(round(duration_s / p.CYCLE_PERIOD_S))
+        if isinstance(cycle, bool) or not isinstance(cycle, int) or not 0 <= cycle <= last:
+            raise where.error(here + ("at_cycle",), f"{value_text(cycle)}; expected a cycle "
+                              f"0..{last}")
+        at_s = cycle * p.CYCLE_PERIOD_S
+    value = doc[kind]
+    if kind in ("kill", "stall"):
+        if value not in NODE_NAMES:
+            raise where.error(here + (kind,), f"{value_text(value)}; expected {what}: "
+                              f"{', '.join(NODE_NAMES)}")
+        target = value
+    elif kind == "silence":
+        if value not in BUS_ROLES:
+            raise where.error(here + (kind,), f"{value_text(value)}; expected {what}")
+        target = value
+    else:
+        target = _cob_ids(value, here + (kind,), where)
+    duration = None
+    if "duration_s" in doc:
+        duration = _number(doc["duration_s"], here + ("duration_s",), where, p.CYCLE_PERIOD_S,
+                           duration_s, "seconds")
+    elif kind == "stall":
+        raise where.error(here, "a stall needs duration_s (how long the node is stopped)")
+    elif kind in ("drop", "delay", "duplicate", "corrupt"):
+        duration = p.CYCLE_PERIOD_S          # one cycle's frames
+    by_ms = _number(doc.get("by_ms", 0.0), here + ("by_ms",), where, 0.0, 1000.0,
+                    "milliseconds") if kind == "delay" else 0.0
+    if kind == "delay" and by_ms == 0.0:
+        raise where.error(here, "a delay needs by_ms > 0 (how late the frames come)")
+    byte = doc.get("byte", 0)
+    if isinstance(byte, bool) or not isinstance(byte, int) or not 0 <= byte <= 63:
+        raise where.error(here + ("byte",), f"{value_text(byte)}; expected a payload byte 0..63")
+    xor = doc.get("xor", 0xFF)
+    if isinstance(xor, bool) or not isinstance(xor, int) or not 1 <= xor <= 0xFF:
+        raise where.error(here + ("xor",), f"{value_text(xor)}; expected a mask 1..255")
+    return Fault(kind, at_s, target, duration, by_ms, byte, xor)

@@ -1,0 +1,204 @@
+"""The test harness: scenario files with criteria, `robot-emu test`, the pytest plugin.
+
+Results are read back by the libraries others use: JUnit XML by junitparser, the
+failed run's capture by mcap's own reader, the records as JSON; fault reactions
+are checked against the fault table's own injection (robot_emu.fault_table).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from junitparser import Failure, JUnitXml
+
+from robot_bus import protocol as p
+from robot_emu import fault_table
+from robot_emu.cli import main
+from robot_emu.errors import ConfigError
+from robot_emu.harness import collect, load_spec, run_spec
+from robot_emu.harness.spec import parse_spec
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "examples" / "scenarios"
+SHORT_MOVE = """\
+scenario:
+  initial_q2_deg: [0, 30, 0, -60, 0, 45, 0]
+  duration_s: 0.3
+  moves:
+    - {kind: quintic, axes: [1, 2, 3, 4, 5, 6, 7],
+       target_deg: [2, 32, 2, -58, 2, 47, 2], start_s: 0.02, duration_s: 0.2}
+"""
+
+
+@pytest.fixture(scope="module")
+def shipped_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("shipped")
+    code = main(["test", str(SCENARIOS), "--out", str(out), "--jobs", "2", "--quiet"])
+    return code, out
+
+
+def test_every_shipped_scenario_passes_with_junit_records_and_plots(shipped_run):
+    code, out = shipped_run
+    assert code == 0
+    suite = next(iter(JUnitXml.fromfile(str(out / "junit.xml"))))
+    cases = list(suite)
+    names = {spec.name for spec in collect([SCENARIOS])}
+    assert {c.name for c in cases} == names and len(names) >= 12
+    assert suite.failures == 0 and suite.errors == 0 and all(c.is_passed for c in cases)
+    for name in names:
+        folder = out / name.replace(" ", "_")
+        record = json.loads((folder / "record.json").read_text())
+        assert record["passed"] and record["measurements"]
+        assert all(m["passed"] for m in record["measurements"])
+        assert record["versions"]["python-can"] and record["run_config"]["scenario"]
+        assert (folder / "trace.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert not (folder / "capture.mcap").exists()          # only failed runs keep one
+
+
+def test_every_fault_class_ships_with_a_scenario():
+    kinds = {f.kind for spec in collect([SCENARIOS]) for f in spec.faults}
+    from robot_emu.harness import FAULT_KINDS
+    assert kinds == set(FAULT_KINDS)
+
+
+def test_a_failed_criterion_names_axis_measured_and_limit_and_keeps_the_capture(tmp_path, capsys):
+    scenario = tmp_path / "tight.yaml"
+    scenario.write_text("name: too tight\n" + SHORT_MOVE + "expect:\n"
+                        "  max_tracking_error_rad: {limit: 1.0e-6, axes: [2]}\n"
+                        "  run_completes: true\n")
+    code = main(["test", str(scenario), "--out", str(tmp_path / "out"), "--jobs", "1"])
+    captured = capsys.readouterr()
+    assert code == 1
+    row = next(line for line in captured.out.splitlines() if "FAIL" in line)
+    assert "max_tracking_error_rad" in row and "axis 2" in row and "<= 1e-06 rad" in row
+    assert "too tight: FAIL  max_tracking_error_rad of axis 2: measured" in captured.err
+    case = next(iter(next(iter(JUnitXml.fromfile(str(tmp_path / "out" / "junit.xml"))))))
+    (failure,) = [r for r in case.result if isinstance(r, Failure)]
+    assert failure.message.startswith("FAIL: max_tracking_error_rad of axis 2: measured")
+    record = json.loads((tmp_path / "out" / "too_tight" / "record.json").read_text())
+    bad = [m for m in record["measurements"] if not m["passed"]]
+    assert [(m["criterion"], m["subject"]) for m in bad] == [("max_tracking_error_rad", "axis 2")]
+    measured = bad[0]["measured"]
+    assert measured > 1e-6
+    # the capture of the failed run, read by mcap's own reader: both buses, every cycle
+    from mcap.reader import make_reader
+    with open(tmp_path / "out" / "too_tight" / "capture.mcap", "rb") as f:
+        reader = make_reader(f)
+        topics = {}
+        for _schema, channel, _message in reader.iter_messages():
+            topics[channel.topic] = topics.get(channel.topic, 0) + 1
+    syncs = sum(n for t, n in topics.items() if "robot" in t)
+    assert syncs >= 300 and any("plant" in t for t in topics)
+
+
+def test_the_measured_tracking_error_is_the_trace_s():
+    """The criterion's number is max |q2d - q2| of the run's own trace, and the limit
+    decides the verdict on either side of it."""
+    spec = parse_spec(SHORT_MOVE + "expect:\n  max_tracking_error_rad: 1.0\n", "s.yaml")
+    result = run_spec(spec)
+    import numpy as np
+    trace = result.outcome.trace
+    expected = np.max(np.abs(trace["q2d_rad"] - trace["q2_rad"]), axis=0)
+    got = [m.measured for m in result.measurements]
+    assert got == pytest.approx(expected.tolist(), rel=0, abs=0)
+    worst = float(np.max(expected))
+    for limit, passed in ((worst * 1.001, True), (worst * 0.999, False)):
+        spec = parse_spec(SHORT_MOVE + f"expect:\n  max_tracking_error_rad: {limit!r}\n",
+                          "s.yaml")
+        assert run_spec(spec).passed is passed
+
+
+def test_a_kill_acts_as_the_fault_tables_own_injection():
+    """joint-4 killed at cycle 80 by the harness's bus layer and by the fault table: the
+    same blame, the same safe state."""
+    spec = parse_spec(SHORT_MOVE + "faults:\n  - {at_cycle: 80, kill: joint-4}\n"
+                      "expect:\n  run_completes: false\n", "s.yaml")
+    result = run_spec(spec)
+    table = fault_table.measure(fault_table.CASE_BY_KEY["joint-killed"])
+    assert result.passed
+    assert result.outcome.reports["robot-controller"]["failure"] == table.blamed
+    live = {n: s for n, s in result.outcome.states.items() if n != "joint-4"}
+    assert set(live.values()) == {"HOLD"} and table.safe_state.startswith("joints HOLD")
+
+
+def test_a_dropped_command_is_run_late_by_every_joint_once():
+    spec = parse_spec(SHORT_MOVE + "faults:\n  - {at_cycle: 80, drop: [0x200]}\n"
+                      "expect:\n  run_completes: true\n  max_deviation_rad: 1.0e-4\n", "s.yaml")
+    result = run_spec(spec)
+    assert result.passed, [m.line() for m in result.failures]
+    for axis in p.JOINT_NODE_IDS:
+        assert result.outcome.reports[f"joint-{axis}"]["late_frames"] == 1
+    assert 0 < max(m.measured for m in result.measurements
+                   if m.criterion == "max_deviation_rad") < 1e-4
+
+
+@pytest.mark.parametrize("text, message", [
+    ("expect:\n  max_trackin_error_rad: 0.1\n",
+     r"s.yaml:2: expect.max_trackin_error_rad: unknown criterion; known: max_tracking_error_rad"),
+    ("scenario: {duration_s: 0.3}\nexpect:\n  emcy: [{node: joint-9, code: FRAME_STALE}]\n",
+     r"s.yaml:3: expect.emcy: node 'joint-9'; expected one of robot-controller"),
+    ("scenario: {duration_s: 0.3}\nfaults:\n  - {at_s: 0.1, kill: joint-4}\n"
+     "setup: {pacing: lockstep}\nexpect: {run_completes: false}\n",
+     r"s.yaml:4: setup.pacing: lockstep with faults"),
+    ("scenario: {duration_s: 0.3}\nfaults:\n  - at_s: 0.1\n    stall: joint-4\n"
+     "expect: {run_completes: false}\n", r"s.yaml:3: faults\[0\]: a stall needs duration_s"),
+    ("scenario:\n  duration_s: 0.3\n  seed: -1\nexpect: {run_completes: true}\n",
+     r"s.yaml:3: scenario.seed = -1: must be an integer"),
+    ("scenario: {duration_s: 0.3}\nfaults:\n  - {at_s: 0.1, drop: [0x900]}\n"
+     "expect: {run_completes: true}\n", r"s.yaml:3: faults\[0\].drop: 2304; expected 11-bit"),
+    ("scenario: {duration_s: 0.3}\n", r"s.yaml: no 'expect'"),
+])
+def test_a_bad_scenario_file_is_one_line_with_file_line_and_key(text, message):
+    with pytest.raises(ConfigError, match=message) as info:
+        parse_spec(text, "s.yaml")
+    assert "\n" not in str(info.value)
+
+
+def test_the_cli_refuses_a_bad_file_with_exit_2_before_running_anything(tmp_path, capsys):
+    (tmp_path / "good.yaml").write_text(SHORT_MOVE + "expect: {run_completes: true}\n")
+    (tmp_path / "bad.yaml").write_text(SHORT_MOVE + "expect:\n  overshoot_percent: -1\n")
+    assert main(["test", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"error: {tmp_path / 'bad.yaml'}:8: expect.overshoot_percent: -1; expected "
+                   "a limit >= 0 in %, or {limit: x, axes: [1, ..]}"]
+    assert not (tmp_path / "out" / "good").exists()
+
+
+def test_set_points_the_drives_refuse_are_bad_input(tmp_path):
+    path = tmp_path / "fast.yaml"
+    path.write_text(SHORT_MOVE.replace("[2, 32, 2, -58, 2, 47, 2]", "[60, 32, 2, -58, 2, 47, 2]")
+                    + "expect: {run_completes: true}\n")
+    with pytest.raises(ConfigError, match=r"fast.yaml: moves\[0\] \(quintic, axis 1\): the "
+                                          r"set-point moves"):
+        collect([path])
+
+
+def test_pytest_collects_scenario_files_with_junit_and_the_results_table(tmp_path):
+    """`pytest examples/scenarios/`: the installed plugin (entry point pytest11) makes each
+    scenario file a test item; a failing one names its criterion."""
+    (tmp_path / "tight.yaml").write_text("name: too tight\n" + SHORT_MOVE + "expect:\n"
+                                         "  max_tracking_error_rad: {limit: 1.0e-6, axes: [3]}\n")
+    for name in ("default_move.yaml", "joint_killed.yaml"):
+        (tmp_path / name).write_text((SCENARIOS / name).read_text())
+    r = subprocess.run([sys.executable, "-m", "pytest", str(tmp_path), "-p", "no:cacheprovider",
+                        "--junitxml", str(tmp_path / "junit.xml"), "--robot-emu-out",
+                        str(tmp_path / "out"), "-q"], capture_output=True, text=True,
+                       timeout=600, cwd=tmp_path)
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "1 failed, 2 passed" in r.stdout
+    assert "FAILED tight.yaml::too tight - FAIL: max_tracking_error_rad of axis 3" in r.stdout
+    assert "FAIL: max_tracking_error_rad of axis 3: measured" in r.stdout
+    assert "robot-emu scenarios" in r.stdout                  # the results table
+    suite = next(iter(JUnitXml.fromfile(str(tmp_path / "junit.xml"))))
+    verdicts = {c.name: c.is_passed for c in suite}
+    assert verdicts == {"default move": True, "joint 4 killed": True, "too tight": False}
+    assert (tmp_path / "out" / "too_tight" / "capture.mcap").exists()
+
+
+def test_the_shipped_scenarios_parse_with_their_criteria():
+    for path in sorted(SCENARIOS.glob("*.yaml")):
+        spec = load_spec(path)
+        assert spec.criteria and spec.path == path
