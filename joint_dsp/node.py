@@ -761,12 +761,20 @@ class JointDspNode(Node):
     def _read(self, name: str):
         c = self.counters
         u32 = 0xFFFFFFFF
+        friction = self.config.friction_compensation
         values = {
             "heartbeat_period_ms": self.heartbeat_period_ns // 1_000_000,
             "control_mode": self.control_mode,
             "motor_torque_limit_nm": self.torque_limit_nm,
             "position_min_rad": self.position_min_rad,
             "position_max_rad": self.position_max_rad,
+            "stiffness_nm_per_rad": self.config.stiffness_nm_per_rad,
+            "derivative_filter_s": self.config.derivative_filter_s,
+            "period_us": round(self.config.period_s * 1e6),
+            "friction_coulomb_nm": friction.coulomb_nm,
+            "friction_torque_dependent": friction.torque_dependent,
+            "friction_viscous_nms_per_rad": friction.viscous_nms_per_rad,
+            "friction_velocity_band_rad_per_s": friction.velocity_band_rad_per_s,
             "cycles_run": min(c.cycles, u32), "late_frames": min(c.late_frames, u32),
             "missed_cycles": min(c.missed_cycles, u32),
             "rejected_frames": min(c.rejected_frames, u32),

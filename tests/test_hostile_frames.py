@@ -457,3 +457,34 @@ def test_a_command_that_comes_after_its_cycle_ran_late_is_stale_not_a_second_sen
     assert rig.node.counters.rejected_by_reason.get("COMMAND conflict") == 1
     assert rig.node.emcy_sent[-1][0] == p.EmcyCode.FRAME_CONFLICT
     assert rig.node.state == S.OPERATIONAL
+
+
+def test_the_laws_parameters_are_readable_over_sdo_and_not_writable(built):
+    """What a foreign node or tool needs to run the same law: K, T_f, the period and the
+    friction compensation, read from the joint as it runs them (against the drive file)."""
+    from robot_emu.config import DERIVATIVE_FILTER_S
+    axis = 2
+    node = build_node(f"joint-{axis}", built)
+    node.start(0)
+    drive = built.model.drives[axis - 1]
+    expected = {"stiffness_nm_per_rad": drive.stiffness_nm_per_rad,
+                "derivative_filter_s": DERIVATIVE_FILTER_S, "period_us": 1000,
+                "friction_coulomb_nm": drive.coulomb_friction_nm,
+                "friction_torque_dependent": drive.torque_dependent_friction,
+                "friction_viscous_nms_per_rad": drive.viscous_friction_nms_per_rad,
+                "friction_velocity_band_rad_per_s": 1e-3}
+
+    def ask(request):
+        node.outbox.clear()
+        node.on_frame("robot", p.SDO_REQUEST_BASE + axis, request, 0)
+        (reply,) = [o for o in node.outbox if o.arbitration_id == p.SDO_RESPONSE_BASE + axis]
+        return p.decode_sdo(reply.data)
+
+    for name, value in expected.items():
+        obj = p.JOINT_OBJECT_BY_NAME[name]
+        answer = ask(p.encode_sdo_upload_request(obj))
+        assert not answer.is_abort, name
+        got = p.unpack_value(obj, answer.data)
+        assert got == (value if obj.kind != "f" else p.float32(value)), name
+        refused = ask(p.encode_sdo_download(obj, got))
+        assert refused.is_abort and refused.abort_code == p.SdoAbort.READ_ONLY, name

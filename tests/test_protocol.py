@@ -1179,3 +1179,17 @@ def test_candump_log_written_by_python_can_decodes_with_cantools(db, tmp_path):
             _decode(db, cob_id, data)
     status = db.decode_message(p.STATUS_BASE + 3, frames[2][1])
     assert status["state"] == "OPERATIONAL" and status["tau"] == 12.34 and status["q2"] == -0.5
+
+
+def test_protocol_md_states_the_default_buses_the_code_uses():
+    """A foreign node finds the buses from the document: the defaults it states are the
+    transport's."""
+    from pathlib import Path
+    from robot_bus.transport import SOCKETCAN_DEFAULT_CHANNELS, UDP_DEFAULT_GROUPS, UDP_DEFAULT_PORTS
+    text = " ".join((Path(__file__).resolve().parents[1] / "docs" / "protocol.md")
+                    .read_text().split())
+    assert (f"the robot bus is {SOCKETCAN_DEFAULT_CHANNELS['robot']} and the plant bus "
+            f"{SOCKETCAN_DEFAULT_CHANNELS['plant']}") in text
+    assert (f"the robot bus on group {UDP_DEFAULT_GROUPS['robot']}, UDP port "
+            f"{UDP_DEFAULT_PORTS['robot']}, the plant bus on {UDP_DEFAULT_GROUPS['plant']}, "
+            f"port {UDP_DEFAULT_PORTS['plant']}") in text
