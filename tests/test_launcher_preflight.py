@@ -203,3 +203,21 @@ def test_launch_on_socketcan_without_socketcan_in_the_kernel_says_so():
         pytest.skip("this kernel has SocketCAN: " + r.stderr[-300:])
     assert r.returncode == 2
     assert r.stderr.strip().splitlines()[-1].startswith("error: this kernel has no SocketCAN")
+
+
+def test_a_partial_launch_says_what_the_missing_node_must_send_and_where():
+    from robot_emu.launcher import external_nodes, select_nodes
+    bus = bus_config("udp_multicast", robot_port=46000)
+    (line,) = external_nodes(bus, select_nodes(None, "joint-3"), 30.0)
+    assert line.startswith("waiting for joint-3 (node 0x03, not started here): it sends ")
+    robot, plant = line.split("; on ")[0], line.split("; on ")[1]
+    assert "udp port 46000 (robot bus, group 239.74.163.2)" in robot
+    for frame in ("EMCY 0x083", "STATUS 0x183", "SDO_RESPONSE 0x583", "HEARTBEAT 0x703"):
+        assert frame in robot
+    assert plant.startswith("udp port 46001 (plant bus = --port + 1") and "MOTOR_TORQUE 0x303" in plant
+    assert "waits 30 s for its boot-up heartbeat" in line
+    (master,) = external_nodes(bus, select_nodes(None, "robot-controller"), 30.0)
+    assert master.startswith("waiting for robot-controller (node 0x10")
+    assert all(f in master for f in ("NMT 0x000", "SYNC 0x080", "COMMAND 0x200",
+                                     "SDO_REQUEST 0x601", "SDO_REQUEST 0x607"))
+    assert external_nodes(bus, select_nodes(None, None), 30.0) == []

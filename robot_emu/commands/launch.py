@@ -204,7 +204,7 @@ def run(args) -> int:
 
 
 def _launch(args, stop) -> int:
-    from robot_emu.launcher import Launcher, preflight, select_nodes
+    from robot_emu.launcher import Launcher, external_nodes, preflight, select_nodes
     config, bus_reason = run_config_from_args(args)
     names = select_nodes(args.only, args.without)
     out = Path(args.out)
@@ -227,6 +227,8 @@ def _launch(args, stop) -> int:
     # before any process starts: another run on these buses, or a bus that cannot work
     for note in preflight(bus, names):
         print(f"  {note}", file=sys.stderr)
+    for line in external_nodes(bus, names, config.startup_timeout_s):
+        print(f"  {line}", file=sys.stderr)
     _clear_fault_dir(fault_dir)
     recorder = None
     if args.record:
