@@ -534,7 +534,9 @@ def node_trace_arrays(node) -> dict[str, np.ndarray]:
 def merge_traces(controller: dict, plant: dict, joints: dict[int, dict], period_s: float) -> Trace:
     """One Trace (closed_loop signals) from the nodes' records, aligned by cycle.
 
-    Only cycles that every record has are kept.
+    Only cycles that every record has are kept.  An axis whose joint left no record
+    keeps what the controller and the plant saw of it (set-point, motion, torques);
+    its joint's own signals (q1d, the derivative estimates) are NaN, its flags 0.
     """
     cycles = set(np.asarray(controller["cycle"]).tolist()) & set(np.asarray(plant["cycle"]).tolist())
     for j in joints.values():
@@ -559,6 +561,10 @@ def merge_traces(controller: dict, plant: dict, joints: dict[int, dict], period_
         for key in ("q1d_rad", "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s"):
             s[key][:, a] = rows(rec, key)
         s["flags"][:, a] = rows(rec, "flags")
+    for axis in p.JOINT_NODE_IDS:
+        if axis not in joints:
+            for key in ("q1d_rad", "q1_dot_est_rad_per_s", "tau_dot_est_nm_per_s"):
+                s[key][:, axis - 1] = np.nan
     s["gain_index"][:] = -1
     return trace
 
@@ -578,11 +584,13 @@ def save_node_trace(node, trace_dir: str | Path) -> Path:
 
 
 def load_node_traces(trace_dir: str | Path) -> tuple[dict, dict, dict]:
-    """(controller, plant, {axis: joint}) records saved by the node processes."""
+    """(controller, plant, {axis: joint}) records saved by the node processes; a joint
+    that saved none (a node of your own, not started by the launch) is left out."""
     d = Path(trace_dir)
 
     def load(name):
         with np.load(d / f"{name}.npz") as f:
             return {k: f[k] for k in f.files}
     return (load("robot-controller"), load("plant"),
-            {a: load(f"joint-{a}") for a in p.JOINT_NODE_IDS})
+            {a: load(f"joint-{a}") for a in p.JOINT_NODE_IDS
+             if (d / f"joint-{a}.npz").exists()})

@@ -313,6 +313,45 @@ def test_a_node_started_by_hand_takes_the_place_of_one_left_out(tmp_path):
     assert_traces_identical(trace, reference_trace(cfg))
 
 
+def test_a_launch_with_a_joint_of_your_own_writes_the_table_and_trace_of_every_axis(tmp_path):
+    """`launch --without joint-3` beside a joint 3 that records nothing (a board, a node of
+    your own): the per-axis table and trace.npz still cover all seven axes, from what the
+    controller and the plant saw; the foreign joint's own signals are NaN."""
+    import json
+    port = random_udp_port()
+    out = tmp_path / "run"
+    launch = subprocess.Popen([sys.executable, "-m", "robot_emu", "launch", "--without", "joint-3",
+                               "--duration-s", "0.3", "--port", str(port), "--timeout-ms", "2000",
+                               "--out", str(out)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    run_config = out / "logs" / "run_config.json"
+    deadline = time.monotonic() + 120
+    while not run_config.exists() and launch.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    doc = json.loads(run_config.read_text())
+    doc.update(trace_dir=None, fault_dir=None)        # a node that records nothing
+    own_config = tmp_path / "own.json"
+    own_config.write_text(json.dumps(doc))
+    own = subprocess.Popen([sys.executable, "-m", "robot_emu", "node", "joint-3", "--run-config",
+                            str(own_config)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                           text=True)
+    stdout, stderr = launch.communicate(timeout=300)
+    own.communicate(timeout=60)
+    assert launch.returncode == 0, stderr[-3000:]
+    assert "waiting for joint-3 (node 0x03, not started here)" in stderr
+    rows = [line.split() for line in stdout.splitlines() if line.split()[:1] in
+            [[str(a)] for a in range(1, 8)]]
+    assert [int(r[0]) for r in rows] == list(range(1, 8))
+    assert not (out / "nodes" / "joint-3.npz").exists()
+    from robot_emu.closed_loop import Trace
+    trace = Trace.load(out / "trace.npz")
+    assert trace.n_cycles == 300
+    assert np.all(np.isnan(trace["q1d_rad"][:, 2]))
+    assert np.all(np.isfinite(np.delete(trace["q1d_rad"], 2, axis=1)))
+    moved = np.abs(trace["q2_rad"][-1] - trace["q2_rad"][0])
+    assert moved[2] > 1e-4 and np.all(np.isfinite(trace["tau_m_nm"]))   # axis 3 was driven
+
+
 def test_bus_config_takes_python_cans_environment_and_says_why():
     cfg = bus_config(environ={"CAN_INTERFACE": "virtual", "CAN_CHANNEL": "mybus"})
     assert cfg.robot.interface == "virtual" and cfg.robot.channel == "mybus"

@@ -286,7 +286,8 @@ def _launch(args, stop) -> int:
         print(f"robot bus load {controller['bus_load'] * 100:.1f} % of the {config.period_s * 1e3:g} ms "
               f"cycle (frames seen by the controller, worst-case stuffing)")
     summary_text = ""
-    if config.trace_dir is not None and all(n in result.reports for n in NODE_NAMES):
+    # every axis the controller and the plant saw, also one whose joint is your own
+    if config.trace_dir is not None and {"robot-controller", "plant"} <= set(result.reports):
         try:
             from robot_emu.closed_loop import format_summary, summarize
             from robot_emu.wiring import Built, merge_traces, load_node_traces
@@ -296,6 +297,10 @@ def _launch(args, stop) -> int:
             summary_text = format_summary(summarize(trace, built.trajectory))
             print(summary_text)
             print(f"trace: {out / 'trace.npz'}")
+            outside = [n for n in NODE_NAMES if n.startswith("joint-") and n not in names]
+            if outside:
+                print(f"({', '.join(outside)}: not started here, so its own signals (q1d, "
+                      f"derivative estimates) are NaN in the trace)")
         except (OSError, KeyError, ValueError) as exc:
             print(f"(no merged trace: {exc})", file=sys.stderr)
     (out / "summary.txt").write_text("\n".join([table, *faults, summary_text]) + "\n")
