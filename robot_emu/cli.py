@@ -9,12 +9,13 @@ import argparse
 import sys
 
 from robot_emu import __version__
-from robot_emu.commands import (ArgumentParser, capture, convert, gains, launch, monitor, node,
-                                record, replay, simulate, test)
+from robot_emu.commands import (ArgumentParser, capture, conformance, convert, gains, launch,
+                                monitor, node, record, replay, simulate, test)
 from robot_emu.errors import UsageError
 from robot_errors import RobotEmuError
 
-COMMANDS = (simulate, gains, launch, node, monitor, record, replay, convert, capture, test)
+COMMANDS = (simulate, gains, launch, node, monitor, record, replay, convert, capture, test,
+            conformance)
 EXPECTED_ERRORS = (RobotEmuError, OSError)     # one clean line; anything else is a bug
 
 

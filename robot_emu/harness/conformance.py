@@ -1,0 +1,413 @@
+"""Conformance of a joint DSP on the bus that the harness did not start.
+
+The bench plays the robot controller and the plant toward one joint (a board,
+or a node of your own) through a standard suite, frame by frame, in lockstep:
+reset and boot-up, heartbeat, the object dictionary over SDO (reads, writes and the
+abort codes of refusals), NMT, one STATUS and MOTOR_TORQUE per cycle with the
+right cycle counter, the control response against the reference fixed-point
+kernel, and the reactions docs/protocol.md promises to stale, duplicated,
+missing and malformed frames and to a silent bus.
+
+The control response is checked open loop: the joint gets the COMMANDs and
+SENSORS of a closed-loop run of the reference (``ClosedLoop(through_wire=True)``
+on the shipped arm) and must answer each cycle with that run's motor torque,
+within ``tolerance_nm`` (0: bit for bit, as a fixed-point kernel answers).
+"""
+from __future__ import annotations
+
+import queue
+import time
+from dataclasses import dataclass, replace
+from typing import Callable
+
+import can
+
+from robot_bus import protocol as p
+from robot_bus.frames import node_name
+from robot_bus.transport import BusConfig, open_bus
+from robot_emu.closed_loop import ClosedLoop
+from robot_emu.config import default_scenario
+from robot_emu.errors import ConfigError
+from robot_emu.wiring import Built, RunConfig
+
+ANSWER_TIMEOUT_S = 2.0        # an SDO answer, a cycle's answers (lockstep: no hurry)
+QUIET_S = 0.05                # how long "no answer" is listened for
+SCENARIO_CYCLES = 300
+O = p.JOINT_OBJECT_BY_NAME
+
+
+@dataclass
+class Check:
+    name: str
+    passed: bool
+    detail: str = ""
+
+    def line(self) -> str:
+        return f"{'pass' if self.passed else 'FAIL'}: {self.name}" + (
+            f" ({self.detail})" if self.detail else "")
+
+
+class _Failed(Exception):
+    """A check that cannot go on: the rest of the suite is not run."""
+
+
+class Bench:
+    """The robot controller's and the plant's side of the bus, toward joint ``axis``."""
+
+    def __init__(self, bus: BusConfig, axis: int):
+        self.axis = axis
+        self.bus_config = bus
+        self.robot = open_bus(bus.robot, fd=bus.fd)
+        self.plant = self.robot if bus.plant.same_bus(bus.robot) else open_bus(bus.plant, fd=bus.fd)
+        self.inbox: queue.Queue = queue.Queue()
+        own = {p.EMCY_BASE + axis, p.HEARTBEAT_BASE + axis, p.SDO_RESPONSE_BASE + axis,
+               p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis}
+        self._own = own
+        listener = _Collect(self.inbox, own)
+        self.notifier = can.Notifier([b for b in {id(self.robot): self.robot,
+                                                  id(self.plant): self.plant}.values()],
+                                     [listener], timeout=0.01)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        for b in {id(self.robot): self.robot, id(self.plant): self.plant}.values():
+            b.shutdown()
+
+    # --- frames -----------------------------------------------------------------------
+    def send(self, role: str, cob: int, data: bytes, fd: bool | None = None) -> None:
+        fd = (len(data) > 8 or cob in (p.SYNC_ID, p.COMMAND_ID)
+              or (cob & ~0x7F) in (p.STATUS_BASE, p.SENSORS_BASE, p.MOTOR_TORQUE_BASE)) \
+            if fd is None else fd
+        msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=fd,
+                          bitrate_switch=fd)
+        (self.robot if role == "robot" else self.plant).send(msg)
+
+    def expect(self, want: Callable[[can.Message], bool], timeout_s: float = ANSWER_TIMEOUT_S,
+               keep: list | None = None) -> can.Message | None:
+        """The first frame of the joint's for which ``want`` holds, within ``timeout_s``;
+        others go to ``keep``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            try:
+                msg = self.inbox.get(timeout=left)
+            except queue.Empty:
+                return None
+            if want(msg):
+                return msg
+            if keep is not None:
+                keep.append(msg)
+
+    def drain(self, seconds: float) -> list[can.Message]:
+        out = []
+        self.expect(lambda _m: False, seconds, out)
+        return out
+
+    def sdo(self, request: bytes) -> p.SdoFrame | None:
+        self.send("robot", p.SDO_REQUEST_BASE + self.axis, request, fd=False)
+        msg = self.expect(lambda m: m.arbitration_id == p.SDO_RESPONSE_BASE + self.axis)
+        return None if msg is None else p.decode_sdo(bytes(msg.data))
+
+    def read(self, obj: p.SdoObject):
+        answer = self.sdo(p.encode_sdo_upload_request(obj))
+        if answer is None:
+            raise _Failed(f"no SDO answer to a read of {obj.name} within {ANSWER_TIMEOUT_S:g} s")
+        return answer
+
+    def heartbeat(self, timeout_s: float) -> p.NmtState | None:
+        msg = self.expect(lambda m: m.arbitration_id == p.HEARTBEAT_BASE + self.axis, timeout_s)
+        return None if msg is None else p.decode_heartbeat(bytes(msg.data))
+
+    def emcy(self, timeout_s: float) -> p.Emergency | None:
+        msg = self.expect(lambda m: m.arbitration_id == p.EMCY_BASE + self.axis, timeout_s)
+        return None if msg is None else p.decode_emcy(bytes(msg.data))
+
+    def cycle_answers(self, k: int, timeout_s: float = ANSWER_TIMEOUT_S):
+        """(MOTOR_TORQUE, STATUS) the joint sent for cycle k, and the other frames seen."""
+        torque = status = None
+        others: list = []
+        deadline = time.monotonic() + timeout_s
+        while torque is None or status is None:
+            msg = self.expect(lambda m: m.arbitration_id in (p.MOTOR_TORQUE_BASE + self.axis,
+                                                             p.STATUS_BASE + self.axis),
+                              max(0.0, deadline - time.monotonic()), others)
+            if msg is None:
+                break
+            data = bytes(msg.data)
+            if msg.arbitration_id == p.STATUS_BASE + self.axis:
+                frame = p.decode_status(data)
+                if frame.cycle16 == k & 0xFFFF and status is None:
+                    status = frame
+                    continue
+            else:
+                frame = p.decode_motor_torque(data)
+                if frame.cycle16 == k & 0xFFFF and torque is None:
+                    torque = frame
+                    continue
+            others.append(msg)
+        return torque, status, others
+
+
+class _Collect(can.Listener):
+    def __init__(self, inbox: queue.Queue, own: set):
+        self.inbox = inbox
+        self.own = own
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if not msg.is_error_frame and msg.arbitration_id in self.own:
+            self.inbox.put(msg)
+
+
+# --- the reference ----------------------------------------------------------------------
+
+def reference_run(config: RunConfig):
+    """COMMAND and SENSORS inputs of every cycle and the reference kernel's motor torques,
+    from a closed-loop run of the shipped arm over the codec."""
+    built = Built(config)
+    loop = ClosedLoop(built.model, built.plant(), built.gains, built.trajectory,
+                      variant="fixed", friction_compensation=built.scenario.friction_compensation,
+                      through_wire=True)
+    return built, loop.run(config.scenario.duration_s)
+
+
+def bench_config(bus: BusConfig) -> RunConfig:
+    """The default move, cut to SCENARIO_CYCLES, the joints in lockstep on ``bus``."""
+    s = default_scenario(p.N_AXES)
+    scenario = replace(s, duration_s=SCENARIO_CYCLES * p.CYCLE_PERIOD_S,
+                       moves=[replace(s.moves[0], start_s=0.02, duration_s=1.5)])
+    return RunConfig(scenario=scenario, bus=bus, pacing="lockstep", timeout_s=1.0)
+
+
+# --- the suite --------------------------------------------------------------------------
+
+def run_joint_suite(bus: BusConfig, axis: int, *, tolerance_nm: float = 0.0,
+                    startup_timeout_s: float = 30.0,
+                    on_check: Callable[[Check], None] | None = None) -> list[Check]:
+    """Every check of the joint suite against joint ``axis`` on ``bus``, in order."""
+    if axis not in p.JOINT_NODE_IDS:
+        raise ConfigError(f"joint-{axis}: expected a joint 1..{p.N_AXES}")
+    config = bench_config(bus)
+    built, ref = reference_run(config)
+    checks: list[Check] = []
+
+    def check(name: str, passed: bool, detail: str = "") -> bool:
+        c = Check(name, bool(passed), detail)
+        checks.append(c)
+        if on_check:
+            on_check(c)
+        return c.passed
+
+    bench = Bench(bus, axis)
+    try:
+        _suite(bench, built, ref, axis, tolerance_nm, startup_timeout_s, check)
+    except _Failed as exc:
+        check("the suite ran to its end", False, str(exc))
+    finally:
+        bench.close()
+    return checks
+
+
+def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_timeout_s: float,
+           check) -> None:
+    a = axis - 1
+    if bench.heartbeat(startup_timeout_s) is None:
+        check("heartbeat", False, f"none on 0x{p.HEARTBEAT_BASE + axis:03X} within "
+                                  f"{startup_timeout_s:g} s")
+        raise _Failed(f"joint-{axis} is not on the bus")
+    # whatever it did before: back to its power-on parameters (CiA 301 reset node)
+    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.RESET_NODE, axis), fd=False)
+    state = bench.expect(lambda m: m.arbitration_id == p.HEARTBEAT_BASE + axis
+                         and p.decode_heartbeat(bytes(m.data)) == p.NmtState.BOOT_UP)
+    if not check("NMT RESET NODE: boot-up heartbeat", state is not None,
+                 "" if state is not None else f"none within {ANSWER_TIMEOUT_S:g} s"):
+        raise _Failed("the joint did not reset")
+
+    # --- the object dictionary -----------------------------------------------------------
+    answer = bench.read(O["heartbeat_period_ms"])
+    period_ms = None if answer.is_abort else p.unpack_value(O["heartbeat_period_ms"], answer.data)
+    check("SDO read of heartbeat_period_ms (0x1017)", bool(period_ms),
+          f"{period_ms} ms" if period_ms else "refused")
+    unknown = bench.sdo(bytes([p.SDO_UPLOAD_REQUEST, 0xFF, 0x2F, 0, 0, 0, 0, 0]))
+    _abort_check(check, "SDO read of an object that does not exist", unknown, p.SdoAbort.NO_OBJECT)
+    gain = bench.read(O["kp_nm_per_rad"])
+    _abort_check(check, "SDO read of a gain before any was written", gain, p.SdoAbort.NO_DATA)
+    ro = bench.sdo(p.encode_sdo_download(O["cycles_run"], 5))
+    _abort_check(check, "SDO write of a read-only object (cycles_run)", ro, p.SdoAbort.READ_ONLY)
+    short = bench.sdo(bytes([p.SDO_DOWNLOAD[2], O["kp_nm_per_rad"].index & 0xFF,
+                             O["kp_nm_per_rad"].index >> 8, O["kp_nm_per_rad"].subindex,
+                             0, 0, 0, 0]))
+    _abort_check(check, "SDO write of the wrong size (2 bytes to a float32)", short,
+                 p.SdoAbort.LENGTH_MISMATCH)
+    drive = built.model.drives[a]
+    want = {"stiffness_nm_per_rad": drive.stiffness_nm_per_rad,
+            "derivative_filter_s": built.config.derivative_filter_s,
+            "period_us": round(built.config.period_s * 1e6),
+            "friction_coulomb_nm": drive.coulomb_friction_nm,
+            "friction_torque_dependent": drive.torque_dependent_friction,
+            "friction_viscous_nms_per_rad": drive.viscous_friction_nms_per_rad}
+    differ = []
+    for name, value in want.items():
+        got = bench.read(O[name])
+        have = None if got.is_abort else p.unpack_value(O[name], got.data)
+        expected = value if O[name].kind != "f" else p.float32(value)
+        if have != expected:
+            differ.append(f"{name} {have} (expected {expected})")
+    check("SDO read of the law's parameters (0x2030, 0x2031) as the drive's", not differ,
+          "; ".join(differ))
+    refused = []
+    for obj, value in built.setups()[a].sdo_writes():
+        got = bench.sdo(p.encode_sdo_download(obj, value))
+        if got is None or got.is_abort:
+            refused.append(f"{obj.name}: {'no answer' if got is None else hex(got.abort_code)}")
+    if not check("SDO writes of limits, mode and gains, then commit_gains", not refused,
+                 "; ".join(refused)):
+        raise _Failed("the joint took no gains")
+
+    # --- NMT ------------------------------------------------------------------------------
+    period_s = (period_ms or 100) / 1e3
+    state = bench.heartbeat(3 * period_s)
+    check("heartbeat while PRE_OPERATIONAL", state == p.NmtState.PRE_OPERATIONAL,
+          f"{getattr(state, 'name', 'none')} within {3 * period_s:g} s")
+    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.START, axis), fd=False)
+    seen = [bench.heartbeat(3 * period_s) for _ in range(2)]
+    check("NMT START: heartbeat OPERATIONAL", p.NmtState.OPERATIONAL in seen,
+          f"heard {[getattr(s, 'name', None) for s in seen]}")
+
+    # --- the cycles, against the reference -----------------------------------------------
+    n = ref.n_cycles
+    last_normal = n - 12
+    missing, wrong, errors = [], [], []
+    worst = 0.0
+    for k in range(last_normal):
+        _send_cycle(bench, ref, k, axis)
+        torque, status, _others = bench.cycle_answers(k)
+        if torque is None or status is None:
+            missing.append(k)
+            if len(missing) >= 3:
+                break
+            continue
+        if status.state != p.JointState.OPERATIONAL:
+            wrong.append(f"cycle {k}: STATUS state {status.state.name}")
+        err = abs(torque.tau_m_nm - ref["tau_m_nm"][k, a])
+        worst = max(worst, err)
+        if err > tolerance_nm and len(errors) < 3:
+            errors.append(f"cycle {k}: tau_m {torque.tau_m_nm:.6g} N m, reference "
+                          f"{ref['tau_m_nm'][k, a]:.6g}")
+    extra = [m for m in bench.drain(QUIET_S)
+             if m.arbitration_id in (p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis)]
+    check("one STATUS and one MOTOR_TORQUE per cycle, with its cycle counter",
+          not missing and not extra,
+          (f"none for cycles {missing}" if missing else "") +
+          (f"{len(extra)} extra frames" if extra else ""))
+    if missing:
+        raise _Failed("the joint stopped answering cycles")
+    check("STATUS state OPERATIONAL while tracking", not wrong, "; ".join(wrong[:3]))
+    check(f"motor torque as the reference kernel's, within {tolerance_nm:g} N m", not errors,
+          f"largest difference {worst:.3g} N m" + (f": {'; '.join(errors)}" if errors else ""))
+
+    # --- stale, duplicated, missing, malformed --------------------------------------------
+    k = last_normal
+    before = _counter(bench, "rejected_frames")
+    bench.send("robot", p.COMMAND_ID, _command(ref, k - 3))
+    answered = [m for m in bench.drain(QUIET_S) if m.arbitration_id == p.STATUS_BASE + axis]
+    after = _counter(bench, "rejected_frames")
+    check("a stale COMMAND (3 cycles old) is refused and counted (rejected_frames)",
+          not answered and after == before + 1,
+          f"rejected_frames {before} -> {after}" + (", answered it" if answered else ""))
+    _send_cycle(bench, ref, k, axis)
+    torque, status, _ = bench.cycle_answers(k)
+    check("the cycle after a stale COMMAND runs as usual", torque is not None and status is not None)
+    bench.send("plant", p.SENSORS_BASE + axis, _sensors(ref, k, axis))
+    again = [m for m in bench.drain(QUIET_S) if m.arbitration_id in
+             (p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis)]
+    check("a repeated SENSORS is not answered again", not again, f"{len(again)} answers")
+
+    k += 1
+    bench.send("plant", p.SENSORS_BASE + axis, _sensors(ref, k, axis))    # no COMMAND(k)
+    started = time.monotonic()
+    torque, status, _ = bench.cycle_answers(k, 10.0)
+    late_s = time.monotonic() - started
+    check("SENSORS without COMMAND: the cycle runs late, on the held set-point",
+          torque is not None and status is not None and status.state == p.JointState.OPERATIONAL,
+          f"answered after {late_s:.2f} s" if torque is not None else "no answer within 10 s")
+
+    k += 1
+    bench.send("robot", p.COMMAND_ID, _command(ref, k) + bytes(4))        # 52 bytes: malformed
+    emcy = bench.emcy(1.0)
+    check("a COMMAND of the wrong length: EMCY FRAME_LENGTH",
+          emcy is not None and emcy.code == p.EmcyCode.FRAME_LENGTH,
+          f"EMCY {emcy.code.name if emcy else 'none'}")
+    _send_cycle(bench, ref, k, axis)
+    torque, status, _ = bench.cycle_answers(k)
+    check("the cycle after a malformed COMMAND runs as usual",
+          torque is not None and status is not None)
+
+    # --- silence, then NMT STOP -----------------------------------------------------------
+    emcy = bench.emcy(10.0)
+    check("the master falls silent: EMCY COMMUNICATION_TIMEOUT",
+          emcy is not None and emcy.code == p.EmcyCode.COMMUNICATION_TIMEOUT,
+          f"EMCY {emcy.code.name if emcy else 'none within 10 s'}")
+    bench.drain(QUIET_S)
+    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP, axis), fd=False)
+    brake = state = None
+    deadline = time.monotonic() + ANSWER_TIMEOUT_S
+    while (brake is None or state is None) and time.monotonic() < deadline:
+        msg = bench.expect(lambda m: m.arbitration_id in (p.MOTOR_TORQUE_BASE + axis,
+                                                          p.HEARTBEAT_BASE + axis),
+                           max(0.0, deadline - time.monotonic()))
+        if msg is None:
+            break
+        if msg.arbitration_id == p.HEARTBEAT_BASE + axis:
+            state = p.decode_heartbeat(bytes(msg.data))
+        elif p.decode_motor_torque(bytes(msg.data)).brake:
+            brake = msg
+    check("NMT STOP: a braking MOTOR_TORQUE and heartbeat STOPPED",
+          brake is not None and state == p.NmtState.STOPPED,
+          f"brake {'seen' if brake else 'not seen'}, heartbeat {getattr(state, 'name', 'none')}")
+
+
+def _abort_check(check, name: str, answer, code: p.SdoAbort) -> None:
+    if answer is None:
+        check(name, False, "no answer")
+    elif not answer.is_abort:
+        check(name, False, f"accepted; expected abort {code.name} 0x{int(code):08X}")
+    else:
+        got = answer.abort_code
+        check(name, got == code, "" if got == code else
+              f"abort 0x{got:08X}; expected {code.name} 0x{int(code):08X}")
+
+
+def _counter(bench: Bench, name: str) -> int | None:
+    answer = bench.read(O[name])
+    return None if answer.is_abort else p.unpack_value(O[name], answer.data)
+
+
+def _command(ref, k: int) -> bytes:
+    return p.encode_command(k, p.CommandMode.TRACK, p.ENABLE_MASK_ALL,
+                            ref["q2d_rad"][k].tolist(), ref["gravity_nm"][k].tolist())
+
+
+def _sensors(ref, k: int, axis: int) -> bytes:
+    a = axis - 1
+    return p.encode_sensors(k, 0, float(ref["q1_meas_rad"][k, a]), float(ref["q2_meas_rad"][k, a]),
+                            float(ref["tau_meas_nm"][k, a]))
+
+
+def _send_cycle(bench: Bench, ref, k: int, axis: int) -> None:
+    bench.send("robot", p.COMMAND_ID, _command(ref, k))
+    bench.send("plant", p.SENSORS_BASE + axis, _sensors(ref, k, axis))
+
+
+def checks_passed(checks: list[Check]) -> bool:
+    return bool(checks) and all(c.passed for c in checks)
+
+
+def joint_axis(name: str) -> int:
+    """'joint-3' -> 3; ConfigError naming what is allowed."""
+    names = {node_name(a): a for a in p.JOINT_NODE_IDS}
+    if name not in names:
+        raise ConfigError(f"{name!r}: expected a joint node: {', '.join(names)}")
+    return names[name]
+
