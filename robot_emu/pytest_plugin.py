@@ -5,7 +5,8 @@ items, so ``pytest examples/scenarios/`` runs them: one item a scenario, its
 failure lists each failed criterion with axis, measured value and limit.
 Each run's record and PNG (and a failed run's MCAP capture) go to
 ``--robot-emu-out``; the session ends with the results table.  JUnit XML is
-pytest's own ``--junitxml``.
+pytest's own ``--junitxml``.  The ``robot`` fixture puts a run together in Python
+(robot_emu.harness.fixture).
 """
 from __future__ import annotations
 
@@ -23,6 +24,9 @@ def pytest_addoption(parser) -> None:
                          "test-results)")
     group.addoption("--robot-emu-no-capture", action="store_true",
                     help="do not write the MCAP capture of failed scenario runs")
+    group.addoption("--robot-emu-pacing", choices=("lockstep", "realtime"),
+                    help="pacing of the robot fixture's runs (default: lockstep, realtime "
+                         "with faults; realtime: the simulated CAN FD buses)")
 
 
 def pytest_configure(config) -> None:
@@ -35,6 +39,14 @@ def pytest_collect_file(parent, file_path: Path):
     if is_test_scenario(file_path):
         return ScenarioFile.from_parent(parent, path=file_path)
     return None
+
+
+@pytest.fixture
+def robot(request):
+    """The emulated robot, in this process: state moves, gain changes and faults, then
+    ``run(duration_s)`` and assert with ``expect(...)`` (robot_emu.harness.fixture)."""
+    from robot_emu.harness.fixture import Robot
+    return Robot(pacing=request.config.getoption("robot_emu_pacing"))
 
 
 class ScenarioFile(pytest.File):

@@ -183,18 +183,23 @@ def test_pytest_collects_scenario_files_with_junit_and_the_results_table(tmp_pat
                                          "  max_tracking_error_rad: {limit: 1.0e-6, axes: [3]}\n")
     for name in ("default_move.yaml", "joint_killed.yaml"):
         (tmp_path / name).write_text((SCENARIOS / name).read_text())
+    (tmp_path / "test_with_the_fixture.py").write_text(
+        "def test_axis_2(robot):\n"
+        "    robot.move(axes=[2], by_deg=1, at_s=0.02, duration_s=0.2)\n"
+        "    robot.run(duration_s=0.3).expect(emcy='none', run_completes=True)\n")
     r = subprocess.run([sys.executable, "-m", "pytest", str(tmp_path), "-p", "no:cacheprovider",
                         "--junitxml", str(tmp_path / "junit.xml"), "--robot-emu-out",
                         str(tmp_path / "out"), "-q"], capture_output=True, text=True,
                        timeout=600, cwd=tmp_path)
     assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-2000:]
-    assert "1 failed, 2 passed" in r.stdout
+    assert "1 failed, 3 passed" in r.stdout
     assert "FAILED tight.yaml::too tight - FAIL: max_tracking_error_rad of axis 3" in r.stdout
     assert "FAIL: max_tracking_error_rad of axis 3: measured" in r.stdout
     assert "robot-emu scenarios" in r.stdout                  # the results table
     suite = next(iter(JUnitXml.fromfile(str(tmp_path / "junit.xml"))))
     verdicts = {c.name: c.is_passed for c in suite}
-    assert verdicts == {"default move": True, "joint 4 killed": True, "too tight": False}
+    assert verdicts == {"default move": True, "joint 4 killed": True, "too tight": False,
+                        "test_axis_2": True}
     assert (tmp_path / "out" / "too_tight" / "capture.mcap").exists()
 
 
@@ -202,3 +207,27 @@ def test_the_shipped_scenarios_parse_with_their_criteria():
     for path in sorted(SCENARIOS.glob("*.yaml")):
         spec = load_spec(path)
         assert spec.criteria and spec.path == path
+
+
+def test_the_robot_fixture_runs_a_move_and_asserts_with_the_criteria(robot):
+    robot.move(axes=[2], by_deg=2, at_s=0.02, duration_s=0.2)
+    run = robot.run(duration_s=0.4)
+    run.expect(max_tracking_error_rad={"limit": 0.05, "axes": [2]}, emcy="none",
+               run_completes=True)
+    import math
+    q2, q2d = run.trace["q2_rad"][:, 1], run.trace["q2d_rad"][:, 1]
+    assert q2d[-1] - q2d[0] == pytest.approx(math.radians(2), abs=1e-6)     # moved by 2 deg
+    assert abs(q2[-1] - q2d[-1]) < 5e-3 and abs(q2[-1] - q2[0]) > math.radians(1.5)
+    with pytest.raises(AssertionError, match=r"FAIL: max_tracking_error_rad of axis 2: measured "
+                                             r"[0-9.e-]+ rad, limit <= 1e-09"):
+        run.expect(max_tracking_error_rad={"limit": 1e-9, "axes": [2]})
+
+
+def test_the_robot_fixture_injects_faults_in_the_bus_layer(robot):
+    robot.move(axes=range(1, 8), by_deg=2, at_s=0.02, duration_s=0.2)
+    robot.fault(kill="joint-4", at_cycle=80)
+    run = robot.run(duration_s=0.3)
+    run.expect(controller_blames="joint-4", final_state={"joints": "HOLD", "joint-4": "OPERATIONAL"},
+               run_completes=False)
+    with pytest.raises(ConfigError, match=r"faults\[1\]\.kill: 'joint-9'; expected a node name"):
+        robot.fault(kill="joint-9", at_cycle=10).run(duration_s=0.3)

@@ -148,12 +148,22 @@ def parse_spec(text: str, source: str, base_dir: Path | None = None,
         lines = _key_lines(yaml.compose(text, Loader=Loader))
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {yaml_error_text(exc)}") from exc
+    return parse_spec_doc(doc, source, base_dir, default_name, lines)
+
+
+def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
+                   default_name: str = "scenario", lines: dict | None = None,
+                   criteria_required: bool = True) -> TestSpec:
+    """A test scenario from its parsed mapping (what a file holds); ``lines``: where each
+    key stands in the file, for the messages.  Without ``criteria_required`` (the robot
+    fixture, which asserts afterwards) ``expect`` may be left out."""
+    lines = lines or {}
     where = _Where(source, lines)
     if not isinstance(doc, dict):
         raise ConfigError(f"{source}: a test scenario is a mapping with the keys "
                           f"{', '.join(SPEC_KEYS)} ({value_text(doc)} is not)")
     _known_keys(doc, SPEC_KEYS, (), where)
-    if "expect" not in doc:
+    if "expect" not in doc and criteria_required:
         raise ConfigError(f"{source}: no 'expect' (the criteria); a test scenario states what "
                           f"it must show, e.g. expect: {{max_tracking_error_rad: 0.01}}; "
                           f"criteria: {', '.join(CRITERIA)}")
@@ -195,8 +205,8 @@ def parse_spec(text: str, source: str, base_dir: Path | None = None,
     if "timeout_ms" in setup:
         timeout_s = _number(setup["timeout_ms"], ("setup", "timeout_ms"), where, 1.0,
                             86_400_000.0, "milliseconds") / 1e3
-    expect = _mapping(doc["expect"], ("expect",), where)
-    if not expect:
+    expect = _mapping(doc.get("expect"), ("expect",), where)
+    if not expect and criteria_required:
         raise where.error(("expect",), f"no criteria; expected some of {', '.join(CRITERIA)}")
     criteria = []
     for key, value in expect.items():
