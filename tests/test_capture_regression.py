@@ -593,3 +593,26 @@ def test_cli_bad_input_is_exit_status_2(recorded, tmp_path):
     r = cli(bare, "--check")
     assert r.returncode == 2
     assert "error:" in r.stderr and "run_config.json" in r.stderr and "--run-config" in r.stderr
+
+
+def test_a_float_joint_passes_a_fixed_point_capture_within_a_stated_tolerance(tmp_path, capsys):
+    """--tolerance-nm / --tolerance-rad: a float (or foreign) joint's answers to a fixed-
+    point capture differ in the last bits; within the tolerance they count as equal, and the
+    report says by how much they differed, field by field; beyond it they do not."""
+    fixed = prepare(short_config(0.1))
+    path = record(tmp_path / "fixed.mcap", fixed)
+    float_config = tmp_path / "float.json"
+    float_config.write_text(prepare(with_scenario(fixed, variant="float")).to_json())
+    code, out, rep = check(capsys, path, "--check", "--run-config", float_config)
+    assert code == 1 and rep["total_differences"] > 0, out
+    code, out, rep = check(capsys, path, "--check", "--run-config", float_config,
+                           "--tolerance-nm", "0.5", "--tolerance-rad", "1e-4")
+    assert code == 0, out
+    assert "result: within tolerance (0.5 N m, 0.0001 rad): " in out
+    tolerated = rep["tolerated"]
+    assert {"tau_m_nm"} <= set(tolerated) and all(
+        0 < t["largest"] <= (0.5 if t["unit"] == "N m" else 1e-4) for t in tolerated.values())
+    worst_nm = max(t["largest"] for t in tolerated.values() if t["unit"] == "N m")
+    code, out, rep = check(capsys, path, "--check", "--run-config", float_config,
+                           "--tolerance-nm", f"{worst_nm / 2!r}", "--tolerance-rad", "1e-4")
+    assert code == 1 and "differing frame" in out

@@ -59,6 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="differences listed in detail (all are counted)")
     g.add_argument("--report-json", metavar="PATH",
                    help="write the check's report as JSON to PATH")
+    g.add_argument("--tolerance-nm", type=float, metavar="NM", action=_ImpliesCheck,
+                   help="torques (tau, tau_m, gravity) that differ by at most NM count as "
+                        "equal: for a float or foreign joint (implies --check)")
+    g.add_argument("--tolerance-rad", type=float, metavar="RAD", action=_ImpliesCheck,
+                   help="positions (q1, q2, q2d) that differ by at most RAD count as equal "
+                        "(implies --check)")
 
 
 def parse_roles(as_roles: str | None, joint: int | None) -> tuple[frozenset, list[int]]:
@@ -124,11 +130,19 @@ def run(args) -> int:
         raise ConfigError(f"--max-differences {args.max_differences}: must be >= 0")
     if args.answer_timeout_s is not None and not args.answer_timeout_s > 0:
         raise ConfigError(f"--answer-timeout-s {args.answer_timeout_s}: must be > 0 s")
+    tolerance = {}
+    for flag, unit, value in (("--tolerance-nm", "N m", args.tolerance_nm),
+                              ("--tolerance-rad", "rad", args.tolerance_rad)):
+        if value is not None:
+            if not value >= 0 or value == float("inf"):
+                raise ConfigError(f"{flag} {value}: expected a finite number >= 0")
+            tolerance[unit] = value
     report = check_capture(args.capture, roles=roles, joints=joints, run_config=run_config,
                            bus=bus, launch=not args.no_launch,
                            answer_timeout_s=args.answer_timeout_s,
                            max_listed=args.max_differences,
-                           progress=lambda text: print(text, file=sys.stderr, flush=True))
+                           progress=lambda text: print(text, file=sys.stderr, flush=True),
+                           tolerance=tolerance)
     print(report.text())
     if args.report_json:
         Path(args.report_json).write_text(json.dumps(report.to_dict(), indent=1) + "\n")

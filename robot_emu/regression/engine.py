@@ -46,6 +46,8 @@ class CheckReport:
     not_compared: Counter = field(default_factory=Counter)   # what was left out, and why
     notes: list = field(default_factory=list)
     wall_s: float = 0.0
+    tolerance: dict = field(default_factory=dict)            # unit -> accepted |difference|
+    tolerated: dict = field(default_factory=dict)            # field -> [frames, largest, unit]
 
     @property
     def first(self) -> Difference | None:
@@ -65,6 +67,12 @@ class CheckReport:
         for what, n in sorted(self.not_compared.items()):
             lines.append(f"not compared: {n} {what}")
         lines += [f"note: {n}" for n in self.notes]
+        if self.identical and self.tolerated:
+            within = "; ".join(f"{name} in {n} frames, at most {largest:.3g} {unit}"
+                               for name, (n, largest, unit) in sorted(self.tolerated.items()))
+            limits = ", ".join(f"{v:g} {u}" for u, v in sorted(self.tolerance.items()))
+            lines.append(f"result: within tolerance ({limits}): {within}")
+            return "\n".join(lines)
         if self.identical:
             lines.append("result: bit-identical" + (
                 "" if self.variant == "fixed" else
@@ -93,6 +101,9 @@ class CheckReport:
                 "first_difference": None if self.first is None else self.first.to_dict(),
                 "listed": [d.to_dict() for d in self.listed],
                 "not_compared": dict(self.not_compared), "notes": list(self.notes),
+                "tolerance": dict(self.tolerance),
+                "tolerated": {k: {"frames": n, "largest": m, "unit": u}
+                              for k, (n, m, u) in self.tolerated.items()},
                 "wall_s": self.wall_s}
 
 
@@ -188,7 +199,7 @@ class _Check:
     def _compare(self, position: int, rec: CapturedFrame, kind: p.FrameKind,
                  cycle: int | None, live: CapturedFrame) -> None:
         self.report.compared[kind.name] += 1
-        fields = field_differences(rec, live)
+        fields = field_differences(rec, live, self.report.tolerance, self.report.tolerated)
         if fields:
             self._differ(Difference("differs", cycle, kind.name, rec.arbitration_id, kind.node_id,
                                     position, tuple(fields), rec.describe(), live.describe()))
@@ -319,11 +330,13 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER_NAME,)
                   joints: Sequence[int] | None = None, run_config: RunConfig | None = None,
                   bus: BusConfig | None = None, launch: bool = True,
                   answer_timeout_s: float | None = None, max_listed: int = DEFAULT_MAX_LISTED,
-                  progress=None) -> CheckReport:
+                  progress=None, tolerance: dict[str, float] | None = None) -> CheckReport:
     """Replay ``path``'s recorded controller (and plant) frames into live nodes; compare.
 
     ``bus`` None: live nodes in this process over virtual buses.  Otherwise they
     are started as processes on ``bus`` (``launch``) or expected there.
+    ``tolerance`` (unit -> largest |difference|, e.g. {"N m": 0.05, "rad": 1e-5}): a
+    float or foreign joint's quantities within it count as equal.
     Raises CaptureError / ConfigError for bad input.
     """
     t0 = time.monotonic()
@@ -341,7 +354,8 @@ def check_capture(path: str | Path, *, roles: Iterable[str] = (CONTROLLER_NAME,)
     live = InProcessLive(config, plan.live_names) if bus is None else \
         BusLive(config, plan.live_names, bus, launch)
     report = CheckReport(str(path), f"{plan.describe()}, {live.where}; run configuration "
-                                    f"from {config_source}", variant, config.pacing)
+                                    f"from {config_source}", variant, config.pacing,
+                         tolerance=dict(tolerance or {}))
     if channel_roles is None:
         report.notes.append("no robot_emu.capture metadata: frames assigned to the robot and "
                             "plant bus by COB-ID")

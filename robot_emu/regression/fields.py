@@ -89,6 +89,22 @@ def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, st
     raise AssertionError(n)   # every kind of protocol.classify is listed above
 
 
+def frame_quantities(arbitration_id: int, data: bytes) -> dict[str, tuple[float, str]]:
+    """The fields of a frame that are physical quantities: name -> (value, unit)."""
+    kind, v = p.decode(arbitration_id, data)
+    n = kind.name
+    if n in p.COMPILED_FRAMES:
+        return {p.si_name(f): (getattr(v, p.si_name(f)), f.unit)
+                for f in p.LAYOUTS[n].fields if f.role}
+    if n == "COMMAND":
+        out = {}
+        for a in range(p.N_AXES):
+            out[f"q2d_rad[{a + 1}]"] = (v.q2d_rad[a], "rad")
+            out[f"gravity_nm[{a + 1}]"] = (v.gravity_nm[a], "N m")
+        return out
+    return {}
+
+
 def frame_decodes(frame: CapturedFrame) -> bool:
     try:
         p.decode(frame.arbitration_id, frame.data)
@@ -97,8 +113,14 @@ def frame_decodes(frame: CapturedFrame) -> bool:
     return True
 
 
-def field_differences(recorded: CapturedFrame, live: CapturedFrame) -> list[FieldDifference]:
-    """What differs between two frames of one COB-ID, field by field ([] if identical)."""
+def field_differences(recorded: CapturedFrame, live: CapturedFrame,
+                      tolerance: dict[str, float] | None = None,
+                      tolerated: dict | None = None) -> list[FieldDifference]:
+    """What differs between two frames of one COB-ID, field by field ([] if identical).
+
+    ``tolerance``: unit -> largest difference accepted ({"N m": 0.05, "rad": 1e-5}); a
+    quantity within it is no difference, and goes to ``tolerated`` (field -> [frames,
+    largest |difference|, unit])."""
     out = []
     if recorded.is_fd != live.is_fd:
         fmt = {True: "CAN FD", False: "classic CAN"}
@@ -112,11 +134,27 @@ def field_differences(recorded: CapturedFrame, live: CapturedFrame) -> list[Fiel
     except p.ProtocolError as exc:
         return out + [FieldDifference("data bytes", recorded.data.hex(), f"{len(recorded.data)} B",
                                       live.data.hex(), f"{len(live.data)} B; {exc}")]
+    quantities = None
+    within = 0
     for name, (raw_a, text_a) in a.items():
         raw_b, text_b = b[name]
-        if raw_a != raw_b:
-            out.append(FieldDifference(name, raw_a, text_a, raw_b, text_b))
-    if len(out) == 0 or all(d.field == "frame format" for d in out):
+        if raw_a == raw_b:
+            continue
+        if tolerance:
+            if quantities is None:
+                qa = frame_quantities(recorded.arbitration_id, recorded.data)
+                qb = frame_quantities(live.arbitration_id, live.data)
+                quantities = {k: (qa[k][0], qb[k][0], qa[k][1]) for k in qa}
+            q = quantities.get(name)
+            if q is not None and q[2] in tolerance and abs(q[0] - q[1]) <= tolerance[q[2]]:
+                within += 1
+                if tolerated is not None:
+                    entry = tolerated.setdefault(name, [0, 0.0, q[2]])
+                    entry[0] += 1
+                    entry[1] = max(entry[1], abs(q[0] - q[1]))
+                continue
+        out.append(FieldDifference(name, raw_a, text_a, raw_b, text_b))
+    if (len(out) == 0 and not within) or (out and all(d.field == "frame format" for d in out)):
         # equal fields, unequal bytes: bits the decoder does not look at
         out.append(FieldDifference("data bytes", recorded.data.hex(), "undecoded bits",
                                    live.data.hex(), "undecoded bits"))
