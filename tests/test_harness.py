@@ -150,6 +150,13 @@ def test_a_dropped_command_is_run_late_by_every_joint_once():
     ("scenario: {duration_s: 0.3}\nfaults:\n  - {at_s: 0.1, drop: [0x900]}\n"
      "expect: {run_completes: true}\n", r"s.yaml:3: faults\[0\].drop: 2304; expected 11-bit"),
     ("scenario: {duration_s: 0.3}\n", r"s.yaml: no 'expect'"),
+    ("setup:\n  external: [joint-3]\nexpect: {run_completes: true}\n",
+     r"s.yaml:2: setup.external: needs setup.interface"),
+    ("setup: {interface: udp_multicast}\nscenario: {duration_s: 0.3}\nfaults:\n"
+     "  - {at_s: 0.1, kill: joint-4}\nexpect: {run_completes: false}\n",
+     r"s.yaml:3: faults: faults are injected between the nodes on the simulated buses"),
+    ("setup: {interface: pcan}\nexpect: {run_completes: true}\n",
+     r"s.yaml:1: setup.interface: 'pcan'; expected socketcan or udp_multicast"),
 ])
 def test_a_bad_scenario_file_is_one_line_with_file_line_and_key(text, message):
     with pytest.raises(ConfigError, match=message) as info:
@@ -231,3 +238,46 @@ def test_the_robot_fixture_injects_faults_in_the_bus_layer(robot):
                run_completes=False)
     with pytest.raises(ConfigError, match=r"faults\[1\]\.kill: 'joint-9'; expected a node name"):
         robot.fault(kill="joint-9", at_cycle=10).run(duration_s=0.3)
+
+
+def test_a_scenario_on_a_real_bus_with_a_joint_of_your_own(tmp_path, capsys):
+    """setup.interface and setup.external: the harness starts eight nodes as processes on
+    udp_multicast, says what it waits for, and judges the run with the joint it did not
+    start (here the project's node, recording nothing, as a board would)."""
+    import threading
+    import time as _time
+    from conftest import random_udp_port
+    port = random_udp_port()
+    scenario = tmp_path / "hil.yaml"
+    scenario.write_text(f"name: hil joint 3\nsetup: {{interface: udp_multicast, port: {port}, "
+                        f"external: [joint-3]}}\n" + SHORT_MOVE + "expect:\n"
+                        "  run_completes: true\n  emcy: none\n"
+                        "  max_tracking_error_rad: {limit: 0.05, axes: [3]}\n"
+                        "  final_state: {joints: OPERATIONAL}\n")
+    out = tmp_path / "out"
+    run_config = out / "hil_joint_3" / "logs" / "run_config.json"
+    own = {}
+
+    def start_own_joint():
+        deadline = _time.monotonic() + 120
+        while not run_config.exists() and _time.monotonic() < deadline:
+            _time.sleep(0.1)
+        doc = json.loads(run_config.read_text())
+        doc.update(trace_dir=None, fault_dir=None)
+        (tmp_path / "own.json").write_text(json.dumps(doc))
+        own["proc"] = subprocess.Popen([sys.executable, "-m", "robot_emu", "node", "joint-3",
+                                        "--run-config", str(tmp_path / "own.json")],
+                                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    starter = threading.Thread(target=start_own_joint)
+    starter.start()
+    code = main(["test", str(scenario), "--out", str(out), "--jobs", "1"])
+    starter.join()
+    own["proc"].communicate(timeout=60)
+    captured = capsys.readouterr()
+    assert "hil joint 3: waiting for joint-3 (node 0x03, not started here)" in captured.err
+    assert code == 0, captured.out + captured.err
+    record = json.loads((out / "hil_joint_3" / "record.json").read_text())
+    # the joint of your own: its state as the robot controller saw it in STATUS
+    assert record["final_states"]["joint-3"] == "OPERATIONAL"
+    assert record["run_config"]["bus"]["robot"]["port"] == port
+    assert not (out / "hil_joint_3" / "nodes" / "joint-3.npz").exists()

@@ -73,16 +73,19 @@ def collect(paths: Iterable[str | Path]) -> list[TestSpec]:
 def run_and_record(spec: TestSpec, out_dir: Path | None, capture_failed: bool = True) -> RunResult:
     """Run one scenario and write its record, PNG and (failed) MCAP under
     ``out_dir/<name>/``."""
-    result = run_spec(spec)
-    if out_dir is None:
+    here = None if out_dir is None else Path(out_dir) / slug(spec.name)
+    if here is not None:
+        here.mkdir(parents=True, exist_ok=True)
+    result = run_spec(spec, here)
+    if here is None:
         return result
-    here = Path(out_dir) / slug(spec.name)
-    here.mkdir(parents=True, exist_ok=True)
     png = write_plot(result, here / "trace.png")
     if png is not None:
         result.artifacts["png"] = png
     if capture_failed and not result.passed and result.error is None:
-        result.artifacts["mcap"] = capture_run(result, here / "capture.mcap")
+        mcap = capture_run(result, here / "capture.mcap")
+        if mcap is not None:
+            result.artifacts["mcap"] = mcap
     result.artifacts["json"] = here / "record.json"
     write_record(result, here / "record.json")
     return result

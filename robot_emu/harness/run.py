@@ -9,8 +9,13 @@ bus layer, never in the nodes.
 """
 from __future__ import annotations
 
+import os
+import random
+import shutil
+import sys
+import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -22,6 +27,7 @@ from robot_bus.node import Outgoing
 from robot_bus.simulation import SimulatedBus
 from robot_emu.closed_loop import summarize
 from robot_emu.errors import ConfigError
+from robot_bus.transport import bus_config
 from robot_emu.wiring import (Built, RunConfig, build_node, bus_time_function, run_in_process,
                               trace_from_nodes)
 
@@ -55,8 +61,16 @@ class RunResult:
 
 def run_config(spec: TestSpec) -> RunConfig:
     timeout_s = spec.timeout_s if spec.timeout_s is not None else DEFAULT_TIMEOUT_S[spec.pacing]
-    return RunConfig(scenario=spec.scenario, pacing=spec.pacing, gains=spec.gains,
-                     timeout_s=timeout_s, progress_interval_s=3600.0)
+    config = RunConfig(scenario=spec.scenario, pacing=spec.pacing, gains=spec.gains,
+                       timeout_s=timeout_s, progress_interval_s=3600.0)
+    if spec.bus is None:
+        return config
+    b = spec.bus
+    port = b.get("port")
+    if b["interface"] == "udp_multicast" and port is None:
+        port = random.Random(os.getpid() ^ time.time_ns()).randrange(40000, 60000, 2)
+    return replace(config, bus=bus_config(b["interface"], b.get("channel"), b.get("plant_channel"),
+                                          robot_port=port))
 
 
 def check_spec(spec: TestSpec) -> None:
@@ -203,13 +217,61 @@ def _emcy_name(code: int) -> str:
         return f"0x{code:04X}"
 
 
-def run_spec(spec: TestSpec) -> RunResult:
+def _emcy_of_report(text: str) -> tuple[str, int]:
+    code, detail = text.split("/")
+    return _emcy_name(int(code, 16)), int(detail)
+
+
+def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunConfig, Outcome]:
+    """The nodes as processes on the spec's bus (robot_emu.launcher), but for the external
+    ones, which must be there (a board, your own node): what they saw and reported."""
+    from robot_emu.launcher import Launcher, external_nodes
+    from robot_emu.wiring import load_node_traces, merge_traces, prepare
+    shutil.rmtree(run_dir / "nodes", ignore_errors=True)     # no record of an earlier run
+    config = prepare(replace(config, trace_dir=str(run_dir / "nodes"),
+                             fault_dir=str(run_dir / "faults")))
+    names = [n for n in NODE_NAMES if n not in spec.external]
+    for line in external_nodes(config.bus, names, config.startup_timeout_s):
+        print(f"{spec.name}: {line}", file=sys.stderr, flush=True)
+    launcher = Launcher(config, names, run_dir=run_dir / "logs")
+    launcher.start()
+    result = launcher.wait(max_wall_s=config.startup_timeout_s
+                           + 50 * config.scenario.duration_s + 120.0)
+    controller, plant, joints = load_node_traces(run_dir / "nodes")
+    trace = merge_traces(controller, plant, joints, config.period_s)
+    states = {node_name(a): p.JointState(int(j["state"][-1])).name
+              for a, j in joints.items() if len(j["state"])}
+    seen = np.asarray(controller["status_state"])        # what the master saw of each joint
+    for a in p.JOINT_NODE_IDS:
+        if node_name(a) not in states and len(seen):
+            try:
+                states[node_name(a)] = p.JointState(int(seen[-1, a - 1])).name
+            except ValueError:
+                states[node_name(a)] = f"state {int(seen[-1, a - 1])}"
+    emcys = [(name, *_emcy_of_report(text)) for name, report in result.reports.items()
+             for text in report.get("emcy_sent", [])]
+    reports = dict(result.reports)
+    for name, code in result.exit_codes.items():
+        reports.setdefault(name, {"node": name, "exit_code": code,
+                                  "failure": "no report (the process died)"})
+    outcome = Outcome(trace, summarize(trace, Built(config).trajectory), reports, states, emcys,
+                      config.n_cycles)
+    return config, outcome
+
+
+def run_spec(spec: TestSpec, run_dir: Path | None = None) -> RunResult:
     """Run one test scenario and evaluate every criterion (never raises for a bad run:
-    what went wrong is the result's error)."""
+    what went wrong is the result's error).  A run on a real bus keeps its node logs
+    and traces in ``run_dir`` (default: a temporary folder)."""
     started = time.perf_counter()
     config = None
     try:
         config = run_config(spec)
+        if spec.bus is not None:
+            here = Path(run_dir) if run_dir is not None else \
+                Path(tempfile.mkdtemp(prefix="robot-emu-test-"))
+            config, outcome = run_on_bus(spec, config, here)
+            return _judged(spec, config, outcome, started)
         if spec.pacing == "lockstep" and not spec.faults:
             nodes, states = run_in_process(config)[1], None
         else:
@@ -221,6 +283,10 @@ def run_spec(spec: TestSpec) -> RunResult:
         outcome = outcome_of(config, nodes, states, reference)
     except ConfigError as exc:
         return RunResult(spec, config, [], None, time.perf_counter() - started, str(exc))
+    return _judged(spec, config, outcome, started)
+
+
+def _judged(spec: TestSpec, config: RunConfig, outcome: Outcome, started: float) -> RunResult:
     measurements = [m for c in spec.criteria for m in evaluate(c, outcome)]
     internal = [(n, r["internal_errors"]) for n, r in outcome.reports.items()
                 if r.get("internal_errors")]
@@ -230,7 +296,7 @@ def run_spec(spec: TestSpec) -> RunResult:
     return RunResult(spec, config, measurements, outcome, time.perf_counter() - started)
 
 
-def capture_run(result: RunResult, path: Path) -> Path:
+def capture_run(result: RunResult, path: Path) -> Path | None:
     """The run again, both buses captured into an MCAP file (the runs are deterministic,
     so this is the run that was judged)."""
     from robot_bus.capture import CapturedFrame, capture_channel_name
@@ -238,6 +304,8 @@ def capture_run(result: RunResult, path: Path) -> Path:
     from robot_bus.capture.writer import CaptureWriter
     from robot_emu.capture_run import record_in_process, setup_attachments
     config = result.config
+    if result.spec.bus is not None:
+        return None             # the run had nodes of its own: it cannot be made again
     if config.pacing == "lockstep" and not result.spec.faults:
         return record_in_process(config, path)[0]
     bus = config.bus

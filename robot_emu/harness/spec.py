@@ -32,7 +32,9 @@ from robot_model.yaml_loader import Loader, load_yaml, yaml_error_text
 from .criteria import CRITERIA, Criterion, parse_criterion
 
 SPEC_KEYS = ("name", "description", "setup", "scenario", "faults", "expect")
-SETUP_KEYS = ("pacing", "gains", "timeout_ms")
+SETUP_KEYS = ("pacing", "gains", "timeout_ms", "interface", "channel", "plant_channel", "port",
+              "external")
+BUS_INTERFACES = ("socketcan", "udp_multicast")   # a run as processes on a real bus
 PACINGS = ("lockstep", "realtime")
 BUS_ROLES = ("robot", "plant")
 # fault kind -> (what its value names, the keys it takes besides at_s / at_cycle)
@@ -84,6 +86,8 @@ class TestSpec:
     gains: str | None = None
     timeout_s: float | None = None     # None: the launch command's default for the pacing
     description: str = ""
+    bus: dict | None = None            # None: in this process; else interface, channel, port
+    external: tuple[str, ...] = ()     # nodes on the bus that the harness does not start
     lines: dict = field(default_factory=dict, compare=False, repr=False)  # key path -> line
 
     def line_of(self, *path) -> int | None:
@@ -183,7 +187,41 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
         raise ConfigError(_with_scenario_line(str(exc), scenario_doc, where)) from exc
     faults = tuple(_fault(f, i, scenario.duration_s, where)
                    for i, f in enumerate(_sequence(doc.get("faults", []), ("faults",), where)))
-    pacing = setup.get("pacing", "realtime" if faults else "lockstep")
+    bus = None
+    if "interface" in setup:
+        if setup["interface"] not in BUS_INTERFACES:
+            raise where.error(("setup", "interface"), f"{value_text(setup['interface'])}; "
+                              f"expected {' or '.join(BUS_INTERFACES)} (or no interface: the "
+                              f"run is made in this process)")
+        bus = {"interface": setup["interface"]}
+        for key in ("channel", "plant_channel"):
+            if key in setup:
+                if not isinstance(setup[key], str) or not setup[key]:
+                    raise where.error(("setup", key), f"{value_text(setup[key])}; expected a "
+                                      "channel name (vcan0; udp_multicast: a multicast group)")
+                bus[key] = setup[key]
+        if "port" in setup:
+            port = setup["port"]
+            if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65534:
+                raise where.error(("setup", "port"), f"{value_text(port)}; expected a UDP port "
+                                  "1..65534 (the plant bus takes port + 1)")
+            bus["port"] = port
+    else:
+        for key in ("channel", "plant_channel", "port", "external"):
+            if key in setup:
+                raise where.error(("setup", key), "needs setup.interface (socketcan or "
+                                  "udp_multicast): without one the run is made in this process")
+    external = setup.get("external", [])
+    external = [external] if isinstance(external, str) else external
+    if not isinstance(external, list) or any(n not in NODE_NAMES for n in external):
+        raise where.error(("setup", "external"), f"{value_text(external)}; expected a list of "
+                          f"nodes: {', '.join(NODE_NAMES)}")
+    if bus is not None and faults:
+        raise where.error(("faults",), "faults are injected between the nodes on the simulated "
+                          "buses (no setup.interface); a run on a real bus cannot take them")
+    default_pacing = "realtime" if faults or (bus or {}).get("interface") == "socketcan" \
+        else "lockstep"
+    pacing = setup.get("pacing", default_pacing)
     if pacing not in PACINGS:
         raise where.error(("setup", "pacing"), f"{value_text(pacing)}; expected one of "
                           f"{', '.join(PACINGS)}")
@@ -219,7 +257,8 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
             raise where.error(("expect", key), str(exc)) from exc
     return TestSpec(name=name.strip(), path=None if base_dir is None else Path(source),
                     scenario=scenario, pacing=pacing, criteria=tuple(criteria), faults=faults,
-                    gains=gains, timeout_s=timeout_s, description=description, lines=lines)
+                    gains=gains, timeout_s=timeout_s, description=description, lines=lines,
+                    bus=bus, external=tuple(external))
 
 
 def _with_scenario_line(message: str, doc: dict, where: _Where) -> str:
