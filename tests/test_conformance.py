@@ -16,15 +16,15 @@ from robot_emu.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _suite(tmp_path, joint_command, capsys):
+def _suite(tmp_path, joint_command, capsys, node="joint-3"):
     port = random_udp_port()
-    run_config = tmp_path / "joint.json"
+    run_config = tmp_path / "node.json"
     bus = ["--interface", "udp_multicast", "--port", str(port)]
-    assert main(["conformance", "joint-3", *bus, "--write-run-config", str(run_config)]) == 0
+    assert main(["conformance", node, *bus, "--write-run-config", str(run_config)]) == 0
     dut = subprocess.Popen([*joint_command, str(run_config)], stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True, cwd=ROOT)
     try:
-        code = main(["conformance", "joint-3", *bus, "--junit", str(tmp_path / "j.xml"),
+        code = main(["conformance", node, *bus, "--junit", str(tmp_path / "j.xml"),
                      "--json", str(tmp_path / "j.json")])
     finally:
         dut.terminate()
@@ -55,8 +55,28 @@ def test_a_joint_that_takes_a_stale_command_fails_the_check_that_names_it(tmp_pa
     assert suite.failures == len(failed) >= 1
 
 
+def test_the_projects_own_robot_controller_passes_every_check(tmp_path, capsys):
+    code, out, doc = _suite(tmp_path, [sys.executable, "-m", "robot_emu", "node",
+                                       "robot-controller", "--run-config"], capsys,
+                            node="robot-controller")
+    assert code == 0, out
+    names = [c["name"] for c in doc["checks"]]
+    assert len(names) >= 6 and all(c["passed"] for c in doc["checks"])
+    assert any("falls silent: COMMAND mode HOLD" in n for n in names)
+
+
+def test_a_controller_that_stamps_commands_late_fails_the_cycle_check(tmp_path, capsys):
+    code, out, doc = _suite(tmp_path, [sys.executable, str(ROOT / "tests" / "nodes" /
+                                                          "late_stamp_controller.py")], capsys,
+                            node="robot-controller")
+    assert code == 1
+    failed = [c for c in doc["checks"] if not c["passed"]]
+    assert failed[0]["name"].startswith("100 cycles: SYNC k, k+1, ... each with its COMMAND(k)")
+    assert "cycle 0: COMMAND stamped 65535" in failed[0]["detail"]
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["conformance", "joint-9"], "'joint-9': expected a joint node: joint-1"),
+    (["conformance", "joint-9"], "'joint-9': expected the node under test: joint-1"),
     (["conformance", "joint-3", "--interface", "virtual"], "the virtual interface lives inside"),
 ])
 def test_bad_input_is_one_line(argv, message, capsys):

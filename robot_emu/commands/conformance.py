@@ -14,8 +14,12 @@ from robot_emu.commands.launch import add_bus_arguments
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser(
-        "conformance", help="check a joint DSP of your own (or a board) on the bus",
-        description="Play the robot controller and the plant toward one joint DSP that is on "
+        "conformance", help="check a joint DSP or robot controller of your own on the bus",
+        description="A robot controller of your own (robot-controller): play the plant and "
+                    "the seven joints toward it and check its start-up (SDO configuration, "
+                    "NMT START), its cycles (SYNC k, COMMAND(k), set-points within limits and "
+                    "peak velocity) and its reaction to a joint that falls silent. A joint DSP "
+                    "(joint-N): play the robot controller and the plant toward it that is on "
                     "the bus but not started by robot-emu, and run the standard suite: "
                     "boot-up and heartbeat, the object dictionary over SDO (reads, writes, "
                     "abort codes), NMT, one STATUS and MOTOR_TORQUE per cycle with its cycle "
@@ -28,7 +32,8 @@ def add_parser(subparsers) -> None:
                "(the project's own joint: robot-emu conformance joint-3 --write-run-config "
                "j3.json, then robot-emu node joint-3 --run-config j3.json)",
         formatter_class=HelpFormatter)
-    p.add_argument("node", metavar="NODE", help="the joint under test: joint-1 .. joint-7")
+    p.add_argument("node", metavar="NODE",
+                   help="the node under test: joint-1 .. joint-7 or robot-controller")
     add_bus_arguments(p.add_argument_group("bus"))
     p.add_argument("--tolerance-nm", type=float, default=0.0,
                    help="largest |tau_m - reference| accepted, N m (0: bit for bit, as a "
@@ -38,7 +43,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--junit", metavar="FILE", help="also write the checks as JUnit XML")
     p.add_argument("--json", metavar="FILE", help="also write the checks as JSON")
     p.add_argument("--write-run-config", metavar="FILE",
-                   help="write the run configuration the project's own joint runs the suite "
+                   help="write the run configuration the project's own node runs the suite "
                         "with, and exit")
     p.set_defaults(run=run)
 
@@ -46,10 +51,10 @@ def add_parser(subparsers) -> None:
 def run(args) -> int:
     from robot_bus.transport import bus_config
     from robot_emu.config import ConfigError
-    from robot_emu.harness.conformance import bench_config, checks_passed, joint_axis, \
-        run_joint_suite
+    from robot_emu.harness.conformance import CONTROLLER, bench_config, checks_passed, \
+        node_under_test, run_controller_suite, run_joint_suite
     from robot_emu.wiring import prepare
-    axis = joint_axis(args.node)
+    axis = node_under_test(args.node)
     bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
     if bus.robot.interface == "virtual":
         raise ConfigError("the virtual interface lives inside one process; the joint under "
@@ -62,9 +67,13 @@ def run(args) -> int:
               f"{args.node} --run-config {args.write_run_config}`", file=sys.stderr)
         return 0
     print(f"conformance of {args.node} on {bus.describe()}", file=sys.stderr, flush=True)
-    checks = run_joint_suite(bus, axis, tolerance_nm=args.tolerance_nm,
-                             startup_timeout_s=args.startup_timeout_s,
-                             on_check=lambda c: print(c.line(), flush=True))
+    show = lambda c: print(c.line(), flush=True)     # noqa: E731
+    if axis == CONTROLLER:
+        checks = run_controller_suite(bus, startup_timeout_s=args.startup_timeout_s,
+                                      on_check=show)
+    else:
+        checks = run_joint_suite(bus, axis, tolerance_nm=args.tolerance_nm,
+                                 startup_timeout_s=args.startup_timeout_s, on_check=show)
     failed = [c for c in checks if not c.passed]
     print(f"\n{len(checks) - len(failed)} of {len(checks)} checks passed")
     if args.json:

@@ -15,6 +15,7 @@ within ``tolerance_nm`` (0: bit for bit, as a fixed-point kernel answers).
 """
 from __future__ import annotations
 
+import math
 import queue
 import time
 from dataclasses import dataclass, replace
@@ -23,7 +24,7 @@ from typing import Callable
 import can
 
 from robot_bus import protocol as p
-from robot_bus.frames import node_name
+from robot_bus.frames import cob_ids_sent_by, node_name
 from robot_bus.transport import BusConfig, open_bus
 from robot_emu.closed_loop import ClosedLoop
 from robot_emu.config import default_scenario
@@ -34,6 +35,7 @@ ANSWER_TIMEOUT_S = 2.0        # an SDO answer, a cycle's answers (lockstep: no h
 QUIET_S = 0.05                # how long "no answer" is listened for
 SCENARIO_CYCLES = 300
 O = p.JOINT_OBJECT_BY_NAME
+CONTROLLER = 0           # Bench(axis=CONTROLLER): the robot controller is under test
 
 
 @dataclass
@@ -60,10 +62,9 @@ class Bench:
         self.robot = open_bus(bus.robot, fd=bus.fd)
         self.plant = self.robot if bus.plant.same_bus(bus.robot) else open_bus(bus.plant, fd=bus.fd)
         self.inbox: queue.Queue = queue.Queue()
-        own = {p.EMCY_BASE + axis, p.HEARTBEAT_BASE + axis, p.SDO_RESPONSE_BASE + axis,
-               p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis}
-        self._own = own
-        listener = _Collect(self.inbox, own)
+        # only the frames of the node under test (our own loop back on udp_multicast)
+        node = p.CONTROLLER_NODE_ID if axis == CONTROLLER else axis
+        listener = _Collect(self.inbox, cob_ids_sent_by(node, p.JOINT_NODE_IDS))
         self.notifier = can.Notifier([b for b in {id(self.robot): self.robot,
                                                   id(self.plant): self.plant}.values()],
                                      [listener], timeout=0.01)
@@ -404,10 +405,176 @@ def checks_passed(checks: list[Check]) -> bool:
     return bool(checks) and all(c.passed for c in checks)
 
 
-def joint_axis(name: str) -> int:
-    """'joint-3' -> 3; ConfigError naming what is allowed."""
+def node_under_test(name: str) -> int:
+    """'joint-3' -> 3, 'robot-controller' -> CONTROLLER; ConfigError naming what is allowed."""
     names = {node_name(a): a for a in p.JOINT_NODE_IDS}
+    names[node_name(p.CONTROLLER_NODE_ID)] = CONTROLLER
     if name not in names:
-        raise ConfigError(f"{name!r}: expected a joint node: {', '.join(names)}")
+        raise ConfigError(f"{name!r}: expected the node under test: {', '.join(names)}")
     return names[name]
 
+
+
+# --- the robot controller under test ------------------------------------------------------
+
+CONTROLLER_NORMAL_CYCLES = 100
+SILENT_AXIS = 4
+
+
+def run_controller_suite(bus: BusConfig, *, startup_timeout_s: float = 30.0,
+                         on_check: Callable[[Check], None] | None = None) -> list[Check]:
+    """Every check of the robot-controller suite: the bench plays the plant and the seven
+    joints (heartbeats, SDO answers, STATUS that tracks perfectly)."""
+    config = bench_config(bus)
+    built = Built(config)
+    checks: list[Check] = []
+
+    def check(name: str, passed: bool, detail: str = "") -> bool:
+        c = Check(name, bool(passed), detail)
+        checks.append(c)
+        if on_check:
+            on_check(c)
+        return c.passed
+
+    bench = Bench(bus, CONTROLLER)
+    try:
+        _controller_suite(bench, built, startup_timeout_s, check)
+    except _Failed as exc:
+        check("the suite ran to its end", False, str(exc))
+    finally:
+        bench.close()
+    return checks
+
+
+def _heartbeats(bench: Bench, state: p.NmtState) -> None:
+    for node in (*p.JOINT_NODE_IDS, p.PLANT_NODE_ID):
+        bench.send("robot", p.HEARTBEAT_BASE + node, p.encode_heartbeat(state), fd=False)
+
+
+def _controller_suite(bench: Bench, built, startup_timeout_s: float, check) -> None:
+    _heartbeats(bench, p.NmtState.BOOT_UP)
+    # --- configuration over SDO, then NMT START ---------------------------------------
+    written: dict[int, dict[str, object]] = {a: {} for a in p.JOINT_NODE_IDS}
+    started = None
+    deadline = time.monotonic() + startup_timeout_s
+    next_heartbeat = time.monotonic() + 0.1
+    while started is None and time.monotonic() < deadline:
+        msg = bench.expect(lambda m: True, 0.05)
+        if time.monotonic() >= next_heartbeat:
+            _heartbeats(bench, p.NmtState.PRE_OPERATIONAL)
+            next_heartbeat += 0.1
+        if msg is None:
+            continue
+        cob, data = msg.arbitration_id, bytes(msg.data)
+        if p.SDO_REQUEST_BASE < cob <= p.SDO_REQUEST_BASE + p.N_AXES:
+            axis = cob - p.SDO_REQUEST_BASE
+            sdo = p.decode_sdo(data)
+            obj = p.JOINT_OBJECT_BY_KEY.get((sdo.index, sdo.subindex))
+            if obj is not None and sdo.size is not None:
+                written[axis][obj.name] = p.unpack_value(obj, sdo.data)
+            bench.send("robot", p.SDO_RESPONSE_BASE + axis,
+                       p.encode_sdo_download_response(sdo.index, sdo.subindex), fd=False)
+        elif cob == p.NMT_ID:
+            command, node = p.decode_nmt(data)
+            if command == p.NmtCommand.START:
+                started = node
+    if not check("NMT START after the boot-ups", started is not None,
+                 "" if started is not None else f"none within {startup_timeout_s:g} s"):
+        raise _Failed("the controller did not start the nodes")
+    gains = ("kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad", "ks_nms_per_rad")
+    unconfigured = [f"joint-{a}" for a, w in written.items()
+                    if not all(g in w and math.isfinite(w[g]) for g in gains)
+                    or w.get("commit_gains") != 1]
+    check("every joint's gains written and committed over SDO before NMT START",
+          not unconfigured, f"not: {', '.join(unconfigured)}" if unconfigured else "")
+
+    # --- the cycles -----------------------------------------------------------------------
+    drives = built.model.drives
+    step_max = [d.max_velocity_rad_per_s * built.config.period_s for d in drives]
+    problems: list[str] = []
+    last_q2d = None
+    k_expected = 0
+    seen: list = []                   # the controller's other frames (EMCY, NMT, SDO)
+    next_beat = time.monotonic()
+
+    def next_cycle(answer_axes) -> tuple[int, p.Command] | None:
+        """SYNC(k) and COMMAND(k) of the controller; STATUS(k) of ``answer_axes`` back."""
+        nonlocal next_beat
+        if time.monotonic() >= next_beat:           # the nodes stay alive: heartbeats
+            _heartbeats(bench, p.NmtState.OPERATIONAL)
+            next_beat = time.monotonic() + 0.1
+        sync = bench.expect(lambda m: m.arbitration_id == p.SYNC_ID, 10.0, seen)
+        if sync is None:
+            return None
+        k = p.decode_sync(bytes(sync.data))
+        msg = bench.expect(lambda m: m.arbitration_id == p.COMMAND_ID, ANSWER_TIMEOUT_S, seen)
+        if msg is None:
+            problems.append(f"cycle {k}: SYNC without COMMAND")
+            return None
+        command = p.decode_command(bytes(msg.data))
+        if command.cycle16 != k & 0xFFFF:
+            problems.append(f"cycle {k}: COMMAND stamped {command.cycle16}")
+        for a in answer_axes:
+            q2d, g = command.q2d_rad[a - 1], command.gravity_nm[a - 1]
+            bench.send("robot", p.STATUS_BASE + a,
+                       p.encode_status(k, p.JointState.OPERATIONAL, 0, q2d, g, g))
+        return k, command
+
+    for _ in range(CONTROLLER_NORMAL_CYCLES):
+        got = next_cycle(p.JOINT_NODE_IDS)
+        if got is None:
+            break
+        k, command = got
+        if k != k_expected:
+            problems.append(f"SYNC {k}, expected {k_expected}")
+        k_expected = k + 1
+        if command.mode != p.CommandMode.TRACK or command.enable_mask != p.ENABLE_MASK_ALL:
+            problems.append(f"cycle {k}: mode {command.mode.name}, enable 0x{command.enable_mask:02x}")
+        for a, d in enumerate(drives):
+            lo, hi = d.position_limits_rad
+            q = command.q2d_rad[a]
+            if not lo <= q <= hi:
+                problems.append(f"cycle {k}: axis {a + 1} set-point {q:.4f} rad outside its limits")
+            if last_q2d is not None and abs(q - last_q2d[a]) > step_max[a] + 1e-9:
+                problems.append(f"cycle {k}: axis {a + 1} set-point step "
+                                f"{abs(q - last_q2d[a]) * 1e3:.3g} mrad, faster than the drive")
+        last_q2d = command.q2d_rad
+    check(f"{CONTROLLER_NORMAL_CYCLES} cycles: SYNC k, k+1, ... each with its COMMAND(k), TRACK, "
+          "every axis enabled, set-points within limits and peak velocity",
+          k_expected == CONTROLLER_NORMAL_CYCLES and not problems,
+          "; ".join(problems[:3]) or ("" if k_expected == CONTROLLER_NORMAL_CYCLES
+                                      else f"stopped after {k_expected} cycles"))
+    if k_expected < CONTROLLER_NORMAL_CYCLES:
+        raise _Failed("the controller stopped cycling")
+
+    # --- a joint falls silent ---------------------------------------------------------------
+    others = [a for a in p.JOINT_NODE_IDS if a != SILENT_AXIS]
+    emcys, hold_at, stop_at, k = [], None, None, None
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline and stop_at is None:
+        got = next_cycle(others)
+        if got is not None:
+            k, command = got
+            if hold_at is None and command.mode == p.CommandMode.HOLD:
+                hold_at = k
+        while seen:
+            m = seen.pop(0)
+            if m.arbitration_id == p.EMCY_BASE + p.CONTROLLER_NODE_ID:
+                emcys.append(p.decode_emcy(bytes(m.data)))
+            elif m.arbitration_id == p.NMT_ID and \
+                    p.decode_nmt(bytes(m.data))[0] == p.NmtCommand.STOP:
+                stop_at = k
+        if got is None:
+            break
+    if stop_at is None:
+        msg = bench.expect(lambda m: m.arbitration_id == p.NMT_ID
+                           and p.decode_nmt(bytes(m.data))[0] == p.NmtCommand.STOP, 5.0)
+        stop_at = k if msg is not None else None
+    check(f"joint-{SILENT_AXIS} falls silent: COMMAND mode HOLD to every joint",
+          hold_at is not None, f"from cycle {hold_at}" if hold_at is not None else "never")
+    blamed = [e for e in emcys if e.code == p.EmcyCode.COMMUNICATION_TIMEOUT]
+    check(f"... an EMCY COMMUNICATION_TIMEOUT of the controller naming joint-{SILENT_AXIS}",
+          any(e.detail == SILENT_AXIS for e in blamed),
+          ", ".join(f"{e.code.name} detail {e.detail}" for e in emcys) or "no EMCY")
+    check("... then NMT STOP", stop_at is not None,
+          f"at cycle {stop_at}" if stop_at is not None else "no NMT STOP")
