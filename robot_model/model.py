@@ -63,6 +63,9 @@ def joint_vector(value, n: int, name: str, error: type[Exception] = RobotModelEr
     return arr
 
 
+_EXTREMA_BY_TEXTS: dict[tuple[str, str], dict] = {}
+
+
 class RobotModel:
     """Pinocchio-backed M, C, g of one arm plus its per-joint drives.
 
@@ -118,7 +121,11 @@ class RobotModel:
         names = _check_revolute_chain(pin_model, urdf_source)
         _check_body_inertias(pin_model, urdf_source)
         drives = parse_drives_yaml(drives_text, drives_source, names)
-        return cls(pin_model, drives, source=urdf_source)
+        model = cls(pin_model, drives, source=urdf_source)
+        # the extrema over the joint ranges (minutes of optimizer time in a slow guest) are
+        # functions of the two texts alone: models loaded from the same texts share them
+        model._cache = _EXTREMA_BY_TEXTS.setdefault((urdf_text, drives_text), model._cache)
+        return model
 
     def with_drives(self, drives: Sequence[JointDrive]) -> "RobotModel":
         """A new model with the same links and other drives (e.g. zero damping for tests)."""

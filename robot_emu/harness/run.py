@@ -28,8 +28,9 @@ from robot_bus.simulation import SimulatedBus
 from robot_emu.closed_loop import summarize
 from robot_emu.errors import ConfigError
 from robot_bus.transport import bus_config
-from robot_emu.wiring import (Built, RunConfig, build_node, bus_time_function, run_in_process,
-                              trace_from_nodes)
+from robot_emu.config import Scenario
+from robot_emu.wiring import (Built, RunConfig, build_node, bus_time_function, prepare,
+                              run_in_process, trace_from_nodes)
 
 from .criteria import NEEDS_REFERENCE, Measurement, Outcome, evaluate
 from .spec import Fault, TestSpec
@@ -73,12 +74,28 @@ def run_config(spec: TestSpec) -> RunConfig:
                                           robot_port=port))
 
 
+_DERIVED: dict[str, object] = {}     # what prepare() computes, by what it depends on
+
+
+def prepared(config: RunConfig) -> RunConfig:
+    """``config`` with what ``prepare`` computes once (the joints' validated configuration,
+    the plant's sub-steps), shared by every scenario with the same model, gains, kernel and
+    pacing: the gains are validated once, not once a run."""
+    s = config.scenario
+    neutral = replace(config, scenario=Scenario(initial_q2_rad=(0.0,) * p.N_AXES, moves=(),
+                                                variant=s.variant,
+                                                friction_compensation=s.friction_compensation))
+    key = neutral.to_json()
+    if key not in _DERIVED:
+        _DERIVED[key] = prepare(neutral).derived
+    return replace(config, derived=_DERIVED[key])
+
+
 def check_spec(spec: TestSpec) -> None:
     """What a run would refuse (set-points too fast for the drives, gains the stability
     conditions refuse), as a ConfigError naming the file, before anything runs."""
     try:
-        built = Built(run_config(spec))
-        built.trajectory, built.gains
+        Built(prepared(run_config(spec))).trajectory
     except ConfigError as exc:
         raise ConfigError(f"{spec.path or spec.name}: {exc}") from exc
 
@@ -194,6 +211,22 @@ def deviation_rad(nodes: dict, reference: dict) -> np.ndarray:
     return np.max(np.abs(q_run[i_run] - q_ref[i_ref]), axis=0)
 
 
+_REFERENCES: dict[str, dict] = {}      # run configuration -> nodes of its run without faults
+_MAX_REFERENCES = 8
+
+
+def _reference(config: RunConfig) -> dict:
+    """The nodes of ``config``'s run without faults (runs are deterministic: scenarios that
+    differ only in their faults share one)."""
+    key = config.to_json()
+    if key not in _REFERENCES:
+        while len(_REFERENCES) >= _MAX_REFERENCES:
+            del _REFERENCES[next(iter(_REFERENCES))]
+        _REFERENCES[key] = (run_in_process(config)[1] if config.pacing == "lockstep"
+                            else simulate(config)[0])
+    return _REFERENCES[key]
+
+
 def outcome_of(config: RunConfig, nodes: dict, states: dict | None = None,
                reference: dict | None = None) -> Outcome:
     trace = trace_from_nodes(nodes, config.period_s)
@@ -226,7 +259,7 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunCon
     """The nodes as processes on the spec's bus (robot_emu.launcher), but for the external
     ones, which must be there (a board, your own node): what they saw and reported."""
     from robot_emu.launcher import Launcher, external_nodes
-    from robot_emu.wiring import load_node_traces, merge_traces, prepare
+    from robot_emu.wiring import load_node_traces, merge_traces
     shutil.rmtree(run_dir / "nodes", ignore_errors=True)     # no record of an earlier run
     config = prepare(replace(config, trace_dir=str(run_dir / "nodes"),
                              fault_dir=str(run_dir / "faults")))
@@ -272,14 +305,14 @@ def run_spec(spec: TestSpec, run_dir: Path | None = None) -> RunResult:
                 Path(tempfile.mkdtemp(prefix="robot-emu-test-"))
             config, outcome = run_on_bus(spec, config, here)
             return _judged(spec, config, outcome, started)
+        config = prepared(config)
         if spec.pacing == "lockstep" and not spec.faults:
             nodes, states = run_in_process(config)[1], None
         else:
             nodes, states = simulate(config, spec.faults)
         reference = None
         if any(c.name in NEEDS_REFERENCE for c in spec.criteria):
-            reference = (run_in_process(config)[1] if spec.pacing == "lockstep"
-                         else simulate(config)[0])
+            reference = _reference(config)
         outcome = outcome_of(config, nodes, states, reference)
     except ConfigError as exc:
         return RunResult(spec, config, [], None, time.perf_counter() - started, str(exc))
