@@ -19,7 +19,7 @@ from robot_emu.errors import ConfigError
 
 from .criteria import CRITERIA, Measurement
 from .report import junit_xml, results_table, slug, write_plot, write_record
-from .run import RunResult, capture_run, check_spec, run_spec
+from .run import RunResult, cache_snapshot, capture_run, check_spec, run_spec, seed_caches
 from .spec import FAULT_KINDS, TestSpec, load_spec
 
 SCENARIO_SUFFIXES = (".yaml", ".yml")
@@ -105,7 +105,9 @@ def run_all(specs: Sequence[TestSpec], out_dir: Path | None = None, jobs: int | 
                 on_result(results[i])
     else:
         # spawn: a fresh interpreter a worker (no forked locks, no inherited BLAS threads)
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        # the workers start from what collect() computed (validated gains, model extrema)
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=seed_caches, initargs=(cache_snapshot(),)) as pool:
             futures = {pool.submit(run_and_record, spec, out_dir, capture_failed): i
                        for i, spec in enumerate(specs)}
             for future in as_completed(futures):

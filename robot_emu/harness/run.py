@@ -91,6 +91,21 @@ def prepared(config: RunConfig) -> RunConfig:
     return replace(config, derived=_DERIVED[key])
 
 
+def cache_snapshot() -> tuple:
+    """What this process computed once (validated configurations, model extrema), for a
+    worker process to start from (``seed_caches``)."""
+    from robot_model import model
+    return dict(_DERIVED), dict(model._EXTREMA_BY_TEXTS)
+
+
+def seed_caches(snapshot: tuple) -> None:
+    from robot_model import model
+    derived, extrema = snapshot
+    _DERIVED.update(derived)
+    for key, values in extrema.items():
+        model._EXTREMA_BY_TEXTS.setdefault(key, {}).update(values)
+
+
 def check_spec(spec: TestSpec) -> None:
     """What a run would refuse (set-points too fast for the drives, gains the stability
     conditions refuse), as a ConfigError naming the file, before anything runs."""
