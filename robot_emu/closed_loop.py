@@ -230,6 +230,9 @@ def summarize(trace: Trace, trajectory: Trajectory, settle_band: float = 0.02) -
     t = trace.t_s
     q2 = trace["q2_rad"]
     q2d = trace["q2d_rad"]
+    if t.size == 0:                      # no cycle recorded: nothing settled, nothing known
+        return [AxisSummary(a + 1, 0.0, 0.0, math.inf, math.nan, math.inf)
+                for a in range(q2.shape[1])]
     tail = max(1, t.size // 10)
     rows = []
     for axis in range(q2.shape[1]):

@@ -545,6 +545,8 @@ def merge_traces(controller: dict, plant: dict, joints: dict[int, dict], period_
     n, n_ax = cycles.size, p.N_AXES
     trace = Trace.allocate(n, n_ax, period_s)
     trace.t_s = cycles * period_s
+    if n == 0:
+        return trace                     # a run that stopped before its first cycle
     s = trace.signals
 
     def rows(rec, key):

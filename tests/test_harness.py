@@ -157,11 +157,34 @@ def test_a_dropped_command_is_run_late_by_every_joint_once():
      r"s.yaml:3: faults: faults are injected between the nodes on the simulated buses"),
     ("setup: {interface: pcan}\nexpect: {run_completes: true}\n",
      r"s.yaml:1: setup.interface: 'pcan'; expected socketcan or udp_multicast"),
+    ("expect: {emcy: [{node: joint-4, code: [1]}]}\n", r"s.yaml:1: expect.emcy: .* as text"),
+    ("expect: {final_state: {joint-4: []}}\n", r"expected a state or a list of states"),
+    ("expect: {max_tracking_error_rad: {limit: 1, axes: [1.0]}}\n",
+     r"axes = \[1.0\]; expected a list of axes 1..7"),
+    ("scenario: {duration_s: 0.05}\nfaults: [{at_cycle: 50, kill: joint-4}]\n"
+     "expect: {run_completes: true}\n", r"s.yaml:2: faults\[0\].at_cycle: 50; expected a cycle 0..49"),
+    ("setup: {interface: udp_multicast, external: [plant]}\nexpect: {run_completes: true}\n",
+     r"setup.external: \['plant'\]; expected a list of joints"),
+    ("setup: {interface: udp_multicast}\nexpect: {max_deviation_rad: 0.1}\n",
+     r"expect.max_deviation_rad: needs the same run without its faults"),
+    ("scenario:\n  friction: true\n  seed: 1\n  friction_compensation: 7\nexpect: {run_completes: true}\n",
+     r"s.yaml:4: scenario.friction_compensation = 7"),
 ])
+
 def test_a_bad_scenario_file_is_one_line_with_file_line_and_key(text, message):
     with pytest.raises(ConfigError, match=message) as info:
         parse_spec(text, "s.yaml")
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("fault", ["{at_cycle: 0, kill: robot-controller}",
+                                   "{at_cycle: 0, silence: plant}"])
+def test_a_run_that_stops_before_or_at_its_first_cycle_is_judged_not_crashed(fault):
+    spec = parse_spec(f"scenario: {{duration_s: 0.05}}\nfaults: [{fault}]\n"
+                      "expect: {run_completes: false, max_tracking_error_rad: 1.0}\n", "s.yaml")
+    result = run_spec(spec)
+    assert result.error is None
+    assert [m.passed for m in result.measurements if m.criterion == "run_completes"] == [True]
 
 
 def test_the_cli_refuses_a_bad_file_with_exit_2_before_running_anything(tmp_path, capsys):

@@ -61,10 +61,11 @@ def collect(paths: Iterable[str | Path]) -> list[TestSpec]:
     seen = {}
     for f in files:
         spec = load_spec(f)
-        if spec.name in seen:
-            raise ConfigError(f"{f}: the name {spec.name!r} is also {seen[spec.name]}'s; "
-                              "expected one name a scenario (its results are filed by it)")
-        seen[spec.name] = f
+        if slug(spec.name) in seen:
+            raise ConfigError(f"{f}: the name {spec.name!r} files its results where "
+                              f"{seen[slug(spec.name)]}'s go ({slug(spec.name)}/); expected one "
+                              f"name a scenario")
+        seen[slug(spec.name)] = f
         check_spec(spec)
         specs.append(spec)
     return specs

@@ -60,7 +60,12 @@ class Bench:
         self.axis = axis
         self.bus_config = bus
         self.robot = open_bus(bus.robot, fd=bus.fd)
-        self.plant = self.robot if bus.plant.same_bus(bus.robot) else open_bus(bus.plant, fd=bus.fd)
+        try:
+            self.plant = (self.robot if bus.plant.same_bus(bus.robot)
+                          else open_bus(bus.plant, fd=bus.fd))
+        except BaseException:
+            self.robot.shutdown()
+            raise
         self.inbox: queue.Queue = queue.Queue()
         # only the frames of the node under test (our own loop back on udp_multicast)
         node = p.CONTROLLER_NODE_ID if axis == CONTROLLER else axis
@@ -205,6 +210,8 @@ def run_joint_suite(bus: BusConfig, axis: int, *, tolerance_nm: float = 0.0,
         _suite(bench, built, ref, axis, tolerance_nm, startup_timeout_s, check)
     except _Failed as exc:
         check("the suite ran to its end", False, str(exc))
+    except p.ProtocolError as exc:
+        check("every frame of the node under test decodes", False, str(exc))
     finally:
         bench.close()
     return checks
@@ -281,9 +288,12 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
     last_normal = n - 12
     missing, wrong, errors = [], [], []
     worst = 0.0
+    extra = []
     for k in range(last_normal):
         _send_cycle(bench, ref, k, axis)
-        torque, status, _others = bench.cycle_answers(k)
+        torque, status, others = bench.cycle_answers(k)
+        extra += [m for m in others
+                  if m.arbitration_id in (p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis)]
         if torque is None or status is None:
             missing.append(k)
             if len(missing) >= 3:
@@ -296,8 +306,8 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
         if err > tolerance_nm and len(errors) < 3:
             errors.append(f"cycle {k}: tau_m {torque.tau_m_nm:.6g} N m, reference "
                           f"{ref['tau_m_nm'][k, a]:.6g}")
-    extra = [m for m in bench.drain(QUIET_S)
-             if m.arbitration_id in (p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis)]
+    extra += [m for m in bench.drain(QUIET_S)
+              if m.arbitration_id in (p.STATUS_BASE + axis, p.MOTOR_TORQUE_BASE + axis)]
     check("one STATUS and one MOTOR_TORQUE per cycle, with its cycle counter",
           not missing and not extra,
           (f"none for cycles {missing}" if missing else "") +
@@ -441,14 +451,17 @@ def run_controller_suite(bus: BusConfig, *, startup_timeout_s: float = 30.0,
         _controller_suite(bench, built, startup_timeout_s, check)
     except _Failed as exc:
         check("the suite ran to its end", False, str(exc))
+    except p.ProtocolError as exc:
+        check("every frame of the node under test decodes", False, str(exc))
     finally:
         bench.close()
     return checks
 
 
-def _heartbeats(bench: Bench, state: p.NmtState) -> None:
+def _heartbeats(bench: Bench, state: p.NmtState, silent: int | None = None) -> None:
     for node in (*p.JOINT_NODE_IDS, p.PLANT_NODE_ID):
-        bench.send("robot", p.HEARTBEAT_BASE + node, p.encode_heartbeat(state), fd=False)
+        if node != silent:
+            bench.send("robot", p.HEARTBEAT_BASE + node, p.encode_heartbeat(state), fd=False)
 
 
 def _controller_suite(bench: Bench, built, startup_timeout_s: float, check) -> None:
@@ -498,10 +511,12 @@ def _controller_suite(bench: Bench, built, startup_timeout_s: float, check) -> N
     next_beat = time.monotonic()
 
     def next_cycle(answer_axes) -> tuple[int, p.Command] | None:
-        """SYNC(k) and COMMAND(k) of the controller; STATUS(k) of ``answer_axes`` back."""
+        """SYNC(k) and COMMAND(k) of the controller; STATUS(k) of ``answer_axes`` back
+        (and the heartbeats of those and the plant: a silent joint is silent)."""
         nonlocal next_beat
-        if time.monotonic() >= next_beat:           # the nodes stay alive: heartbeats
-            _heartbeats(bench, p.NmtState.OPERATIONAL)
+        if time.monotonic() >= next_beat:
+            silent = next((a for a in p.JOINT_NODE_IDS if a not in answer_axes), None)
+            _heartbeats(bench, p.NmtState.OPERATIONAL, silent)
             next_beat = time.monotonic() + 0.1
         sync = bench.expect(lambda m: m.arbitration_id == p.SYNC_ID, 10.0, seen)
         if sync is None:

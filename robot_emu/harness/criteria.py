@@ -105,6 +105,8 @@ def _tracking(o: Outcome, axis: int):
 
 
 def _deviation(o: Outcome, axis: int):
+    if o.deviation_rad is None:          # a caller that made no reference run
+        raise ValueError("max_deviation_rad needs the run without its faults, which was not made")
     return float(o.deviation_rad[axis - 1]), "from the same run without its faults"
 
 
@@ -246,7 +248,7 @@ def parse_criterion(name: str, value) -> Criterion:
             if isinstance(axes, int) and not isinstance(axes, bool):
                 axes = [axes]
             if not isinstance(axes, list) or not axes or any(
-                    isinstance(a, bool) or a not in JOINT_NODE_IDS for a in axes):
+                    type(a) is not int or a not in JOINT_NODE_IDS for a in axes):
                 raise ValueError(f"axes = {axes!r}; expected a list of axes 1..{len(JOINT_NODE_IDS)}")
             value = value["limit"]
             axes = tuple(axes)
@@ -264,6 +266,9 @@ def parse_criterion(name: str, value) -> Criterion:
         for entry in value:
             if not isinstance(entry, dict) or set(entry) != {"node", "code"}:
                 raise ValueError(f"{entry!r}; expected {{node: <name>, code: <EmcyCode name>}}")
+            if not isinstance(entry["node"], str) or not isinstance(entry["code"], str):
+                raise ValueError(f"{entry!r}; expected {{node: <name>, code: <EmcyCode name>}} "
+                                 "as text")
             if entry["node"] not in NODE_NAMES and entry["node"] != "joints":
                 raise ValueError(f"node {entry['node']!r}; expected one of {', '.join(NODE_NAMES)}"
                                  f" or joints (every joint)")
@@ -284,8 +289,10 @@ def parse_criterion(name: str, value) -> Criterion:
             if node != "joints" and node not in joints:
                 raise ValueError(f"{node!r}; expected a joint ({', '.join(joints)}) or 'joints'")
             allowed = state if isinstance(state, list) else [state]
+            if not allowed:
+                raise ValueError(f"{node}: []; expected a state or a list of states")
             for s in allowed:
-                if s not in JOINT_STATES:
+                if not isinstance(s, str) or s not in JOINT_STATES:
                     raise ValueError(f"{node}: {s!r}; expected one of {', '.join(JOINT_STATES)} "
                                      f"(or a list of them)")
             states[node] = tuple(allowed) if len(allowed) > 1 else allowed[0]

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from .criteria import CRITERIA, Measurement, evaluate, parse_criterion
+from .criteria import CRITERIA, NEEDS_REFERENCE, Measurement, evaluate, parse_criterion
 from .run import RunResult, run_spec
 from .spec import FAULT_KINDS, parse_spec_doc
 
@@ -29,6 +29,7 @@ class RobotRun:
 
     def __init__(self, result: RunResult):
         self.result = result
+        self._with_reference = False
         outcome = result.outcome
         self.trace = outcome.trace
         self.reports = outcome.reports
@@ -41,8 +42,25 @@ class RobotRun:
         for name, value in criteria.items():
             if name not in CRITERIA:
                 raise ValueError(f"{name}: unknown criterion; known: {', '.join(CRITERIA)}")
+            if name in NEEDS_REFERENCE and not self._with_reference:
+                self._add_reference()
             out += evaluate(parse_criterion(name, value), self.result.outcome)
         return out
+
+    def _add_reference(self) -> None:
+        """The same run without its faults, for max_deviation_rad (made once, on demand)."""
+        import numpy as np
+        from robot_emu.wiring import trace_from_nodes
+        from .run import _reference, prepared
+        config = prepared(self.result.config)
+        ref = trace_from_nodes(_reference(config), config.period_s)
+        k_run = np.rint(self.trace.t_s / config.period_s).astype(np.int64)
+        k_ref = np.rint(ref.t_s / config.period_s).astype(np.int64)
+        _common, i_run, i_ref = np.intersect1d(k_run, k_ref, return_indices=True)
+        q_run, q_ref = self.trace["q2_rad"][i_run], ref["q2_rad"][i_ref]
+        self.result.outcome.deviation_rad = (np.max(np.abs(q_run - q_ref), axis=0) if i_run.size
+                                             else np.full(q_run.shape[1], np.inf))
+        self._with_reference = True
 
     def expect(self, **criteria) -> list[Measurement]:
         """Assert every criterion; the AssertionError lists each failed one."""

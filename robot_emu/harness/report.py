@@ -14,8 +14,9 @@ RECORD_VERSION = 1
 
 
 def slug(name: str) -> str:
-    """A file name for a scenario name."""
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "scenario"
+    """A folder name for a scenario name (never '.', '..' or empty)."""
+    s = re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_.")
+    return s or "scenario"
 
 
 def results_table(results: Sequence[RunResult]) -> str:

@@ -161,8 +161,8 @@ class FaultTimeline:
         now = self.controller.cycle
         if now < first or (n is not None and now > first + n):
             return False
-        if fault.kind == "silence":
-            return out.role == fault.target
+        if fault.kind == "silence":             # while the controller is in those cycles
+            return out.role == fault.target and (n is None or now < first + n)
         if out.arbitration_id not in fault.target:
             return False
         c16 = cycle16_of(out.arbitration_id, out.data)
@@ -282,9 +282,13 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunCon
     for line in external_nodes(config.bus, names, config.startup_timeout_s):
         print(f"{spec.name}: {line}", file=sys.stderr, flush=True)
     launcher = Launcher(config, names, run_dir=run_dir / "logs")
-    launcher.start()
-    result = launcher.wait(max_wall_s=config.startup_timeout_s
-                           + 50 * config.scenario.duration_s + 120.0)
+    try:
+        launcher.start()
+        result = launcher.wait(max_wall_s=config.startup_timeout_s
+                               + 50 * config.scenario.duration_s + 120.0)
+    except BaseException:
+        launcher.terminate()                 # none of its nodes outlives a failed start
+        raise
     controller, plant, joints = load_node_traces(run_dir / "nodes")
     trace = merge_traces(controller, plant, joints, config.period_s)
     states = {node_name(a): p.JointState(int(j["state"][-1])).name
@@ -319,7 +323,10 @@ def run_spec(spec: TestSpec, run_dir: Path | None = None) -> RunResult:
             here = Path(run_dir) if run_dir is not None else \
                 Path(tempfile.mkdtemp(prefix="robot-emu-test-"))
             config, outcome = run_on_bus(spec, config, here)
-            return _judged(spec, config, outcome, started)
+            result = _judged(spec, config, outcome, started)
+            if run_dir is None and result.passed:
+                shutil.rmtree(here, ignore_errors=True)     # a failed run keeps its logs
+            return result
         config = prepared(config)
         if spec.pacing == "lockstep" and not spec.faults:
             nodes, states = run_in_process(config)[1], None
@@ -331,6 +338,9 @@ def run_spec(spec: TestSpec, run_dir: Path | None = None) -> RunResult:
         outcome = outcome_of(config, nodes, states, reference)
     except ConfigError as exc:
         return RunResult(spec, config, [], None, time.perf_counter() - started, str(exc))
+    except Exception as exc:            # a run that could not be judged: said, not raised
+        return RunResult(spec, config, [], None, time.perf_counter() - started,
+                         f"the run could not be judged: {type(exc).__name__}: {exc}")
     return _judged(spec, config, outcome, started)
 
 

@@ -213,9 +213,11 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
                                   "udp_multicast): without one the run is made in this process")
     external = setup.get("external", [])
     external = [external] if isinstance(external, str) else external
-    if not isinstance(external, list) or any(n not in NODE_NAMES for n in external):
+    joint_names = [n for n in NODE_NAMES if n.startswith("joint-")]
+    if not isinstance(external, list) or any(n not in joint_names for n in external):
         raise where.error(("setup", "external"), f"{value_text(external)}; expected a list of "
-                          f"nodes: {', '.join(NODE_NAMES)}")
+                          f"joints ({', '.join(joint_names)}): the run is judged from what the "
+                          f"robot controller and the plant saw, so those two are started here")
     if bus is not None and faults:
         raise where.error(("faults",), "faults are injected between the nodes on the simulated "
                           "buses (no setup.interface); a run on a real bus cannot take them")
@@ -244,6 +246,9 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
         timeout_s = _number(setup["timeout_ms"], ("setup", "timeout_ms"), where, 1.0,
                             86_400_000.0, "milliseconds") / 1e3
     expect = _mapping(doc.get("expect"), ("expect",), where)
+    if bus is not None and "max_deviation_rad" in expect:
+        raise where.error(("expect", "max_deviation_rad"), "needs the same run without its "
+                          "faults, made in this process; a run on a real bus has no faults")
     if not expect and criteria_required:
         raise where.error(("expect",), f"no criteria; expected some of {', '.join(CRITERIA)}")
     criteria = []
@@ -265,8 +270,8 @@ def _with_scenario_line(message: str, doc: dict, where: _Where) -> str:
     """The scenario parser's message with the line of the first key it names."""
     prefix = where("scenario") + ": "
     rest = message[len(prefix):] if message.startswith(prefix) else message
-    for key in doc:
-        if isinstance(key, str) and rest.startswith(key):
+    for key in sorted((k for k in doc if isinstance(k, str)), key=len, reverse=True):
+        if rest.startswith(key) and rest[len(key):len(key) + 1] in (" ", ".", "[", ":", "="):
             return f"{where('scenario', key)}{rest[len(key):]}"
     return message
 
@@ -325,11 +330,12 @@ def _fault(doc, i: int, duration_s: float, where: _Where) -> Fault:
     _known_keys(doc, (kind, "at_s", "at_cycle") + extra, here, where)
     if ("at_s" in doc) == ("at_cycle" in doc):
         raise where.error(here, "give the time as at_s or at_cycle (one of them)")
+    last = int(round(duration_s / p.CYCLE_PERIOD_S)) - 1     # the run's last cycle
     if "at_s" in doc:
-        at_s = _number(doc["at_s"], here + ("at_s",), where, 0.0, duration_s, "seconds")
+        at_s = _number(doc["at_s"], here + ("at_s",), where, 0.0, last * p.CYCLE_PERIOD_S,
+                       "seconds (a cycle of the run)")
     else:
         cycle = doc["at_cycle"]
-        last = int(round(duration_s / p.CYCLE_PERIOD_S))
         if isinstance(cycle, bool) or not isinstance(cycle, int) or not 0 <= cycle <= last:
             raise where.error(here + ("at_cycle",), f"{value_text(cycle)}; expected a cycle "
                               f"0..{last}")
