@@ -196,6 +196,13 @@ def run_joint_suite(bus: BusConfig, axis: int, *, tolerance_nm: float = 0.0,
         raise ConfigError(f"joint-{axis}: expected a joint 1..{p.N_AXES}")
     config = bench_config(bus)
     built, ref = reference_run(config)
+    return _run_suite(Bench(bus, axis), on_check, lambda bench, check: _suite(
+        bench, built, ref, axis, tolerance_nm, startup_timeout_s, check))
+
+
+def _run_suite(bench: Bench, on_check, suite: Callable) -> list[Check]:
+    """``suite(bench, check)`` with its checks collected in order; a suite that cannot go
+    on, or a frame of the node under test that does not decode, is its last, failed check."""
     checks: list[Check] = []
 
     def check(name: str, passed: bool, detail: str = "") -> bool:
@@ -205,9 +212,8 @@ def run_joint_suite(bus: BusConfig, axis: int, *, tolerance_nm: float = 0.0,
             on_check(c)
         return c.passed
 
-    bench = Bench(bus, axis)
     try:
-        _suite(bench, built, ref, axis, tolerance_nm, startup_timeout_s, check)
+        suite(bench, check)
     except _Failed as exc:
         check("the suite ran to its end", False, str(exc))
     except p.ProtocolError as exc:
@@ -437,25 +443,8 @@ def run_controller_suite(bus: BusConfig, *, startup_timeout_s: float = 30.0,
     joints (heartbeats, SDO answers, STATUS that tracks perfectly)."""
     config = bench_config(bus)
     built = Built(config)
-    checks: list[Check] = []
-
-    def check(name: str, passed: bool, detail: str = "") -> bool:
-        c = Check(name, bool(passed), detail)
-        checks.append(c)
-        if on_check:
-            on_check(c)
-        return c.passed
-
-    bench = Bench(bus, CONTROLLER)
-    try:
-        _controller_suite(bench, built, startup_timeout_s, check)
-    except _Failed as exc:
-        check("the suite ran to its end", False, str(exc))
-    except p.ProtocolError as exc:
-        check("every frame of the node under test decodes", False, str(exc))
-    finally:
-        bench.close()
-    return checks
+    return _run_suite(Bench(bus, CONTROLLER), on_check, lambda bench, check: _controller_suite(
+        bench, built, startup_timeout_s, check))
 
 
 def _heartbeats(bench: Bench, state: p.NmtState, silent: int | None = None) -> None:
