@@ -196,8 +196,7 @@ def preflight(bus: BusConfig, names: Sequence[str] = NODE_NAMES, *,
 def external_nodes(bus: BusConfig, names: Sequence[str], startup_timeout_s: float) -> list[str]:
     """For each node a partial launch does not start: what it must send, where, and how
     long the robot controller waits (from the frame table)."""
-    from robot_bus.frames import LAYOUTS, NODE_NAME_BY_ID, bus_of, cob_ids_sent_by
-    kind_of = {cob: layout.kind for layout in LAYOUTS.values() for cob in layout.cob_ids()}
+    from robot_bus.frames import FRAMES, NODE_NAME_BY_ID, bus_of, cob_ids_sent_by
     id_of = {n: i for i, n in NODE_NAME_BY_ID.items()}
     lines = []
     for name in NODE_NAMES:
@@ -205,7 +204,7 @@ def external_nodes(bus: BusConfig, names: Sequence[str], startup_timeout_s: floa
             continue
         by_bus: dict[str, list[str]] = {}
         for cob in sorted(cob_ids_sent_by(id_of[name], p.JOINT_NODE_IDS)):
-            by_bus.setdefault(bus_of(cob), []).append(f"{kind_of[cob]} 0x{cob:03X}")
+            by_bus.setdefault(bus_of(cob), []).append(f"{FRAMES[cob][0].kind} 0x{cob:03X}")
         where = "; ".join(f"on {_where(bus.endpoint(role), f'{role} bus', bus)}: "
                           f"{', '.join(frames)}" for role, frames in by_bus.items())
         wait = (f"the robot controller waits {startup_timeout_s:g} s for its boot-up heartbeat"

@@ -24,7 +24,7 @@ from typing import Callable
 import can
 
 from robot_bus import protocol as p
-from robot_bus.frames import cob_ids_sent_by, node_name
+from robot_bus.frames import FRAMES, cob_ids_sent_by, node_name
 from robot_bus.transport import BusConfig, open_bus
 from robot_emu.closed_loop import ClosedLoop
 from robot_emu.config import default_scenario
@@ -80,10 +80,8 @@ class Bench:
             b.shutdown()
 
     # --- frames -----------------------------------------------------------------------
-    def send(self, role: str, cob: int, data: bytes, fd: bool | None = None) -> None:
-        fd = (len(data) > 8 or cob in (p.SYNC_ID, p.COMMAND_ID)
-              or (cob & ~0x7F) in (p.STATUS_BASE, p.SENSORS_BASE, p.MOTOR_TORQUE_BASE)) \
-            if fd is None else fd
+    def send(self, role: str, cob: int, data: bytes) -> None:
+        fd = FRAMES[cob][0].fd or len(data) > 8       # as the table says (a longer one: FD)
         msg = can.Message(arbitration_id=cob, data=data, is_extended_id=False, is_fd=fd,
                           bitrate_switch=fd)
         (self.robot if role == "robot" else self.plant).send(msg)
@@ -112,7 +110,7 @@ class Bench:
         return out
 
     def sdo(self, request: bytes) -> p.SdoFrame | None:
-        self.send("robot", p.SDO_REQUEST_BASE + self.axis, request, fd=False)
+        self.send("robot", p.SDO_REQUEST_BASE + self.axis, request)
         msg = self.expect(lambda m: m.arbitration_id == p.SDO_RESPONSE_BASE + self.axis)
         return None if msg is None else p.decode_sdo(bytes(msg.data))
 
@@ -231,7 +229,7 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
                                   f"{startup_timeout_s:g} s")
         raise _Failed(f"joint-{axis} is not on the bus")
     # whatever it did before: back to its power-on parameters (CiA 301 reset node)
-    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.RESET_NODE, axis), fd=False)
+    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.RESET_NODE, axis))
     state = bench.expect(lambda m: m.arbitration_id == p.HEARTBEAT_BASE + axis
                          and p.decode_heartbeat(bytes(m.data)) == p.NmtState.BOOT_UP)
     if not check("NMT RESET NODE: boot-up heartbeat", state is not None,
@@ -284,7 +282,7 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
     state = bench.heartbeat(3 * period_s)
     check("heartbeat while PRE_OPERATIONAL", state == p.NmtState.PRE_OPERATIONAL,
           f"{getattr(state, 'name', 'none')} within {3 * period_s:g} s")
-    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.START, axis), fd=False)
+    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.START, axis))
     seen = [bench.heartbeat(3 * period_s) for _ in range(2)]
     check("NMT START: heartbeat OPERATIONAL", p.NmtState.OPERATIONAL in seen,
           f"heard {[getattr(s, 'name', None) for s in seen]}")
@@ -367,7 +365,7 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
           emcy is not None and emcy.code == p.EmcyCode.COMMUNICATION_TIMEOUT,
           f"EMCY {emcy.code.name if emcy else 'none within 10 s'}")
     bench.drain(QUIET_S)
-    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP, axis), fd=False)
+    bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP, axis))
     brake = state = None
     deadline = time.monotonic() + ANSWER_TIMEOUT_S
     while (brake is None or state is None) and time.monotonic() < deadline:
@@ -450,7 +448,7 @@ def run_controller_suite(bus: BusConfig, *, startup_timeout_s: float = 30.0,
 def _heartbeats(bench: Bench, state: p.NmtState, silent: int | None = None) -> None:
     for node in (*p.JOINT_NODE_IDS, p.PLANT_NODE_ID):
         if node != silent:
-            bench.send("robot", p.HEARTBEAT_BASE + node, p.encode_heartbeat(state), fd=False)
+            bench.send("robot", p.HEARTBEAT_BASE + node, p.encode_heartbeat(state))
 
 
 def _controller_suite(bench: Bench, built, startup_timeout_s: float, check) -> None:
@@ -475,7 +473,7 @@ def _controller_suite(bench: Bench, built, startup_timeout_s: float, check) -> N
             if obj is not None and sdo.size is not None:
                 written[axis][obj.name] = p.unpack_value(obj, sdo.data)
             bench.send("robot", p.SDO_RESPONSE_BASE + axis,
-                       p.encode_sdo_download_response(sdo.index, sdo.subindex), fd=False)
+                       p.encode_sdo_download_response(sdo.index, sdo.subindex))
         elif cob == p.NMT_ID:
             command, node = p.decode_nmt(data)
             if command == p.NmtCommand.START:
