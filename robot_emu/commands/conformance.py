@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import sys
-import xml.etree.ElementTree as ET
 from pathlib import Path
 
 from robot_emu.commands import HelpFormatter
@@ -86,13 +85,8 @@ def run(args) -> int:
 
 
 def _junit(node: str, checks) -> str:
-    root = ET.Element("testsuites")
-    suite = ET.SubElement(root, "testsuite", name=f"conformance {node}", tests=str(len(checks)),
-                          failures=str(sum(not c.passed for c in checks)), errors="0",
-                          skipped="0")
-    for c in checks:
-        case = ET.SubElement(suite, "testcase", classname=f"conformance.{node}", name=c.name)
-        if not c.passed:
-            ET.SubElement(case, "failure", message=c.line()).text = c.detail
-    ET.indent(root)
-    return '<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+    from robot_emu.harness.report import JUnitCase, junit_document
+    return junit_document(f"conformance {node}", [
+        JUnitCase(f"conformance.{node}", c.name, failure=None if c.passed else c.line(),
+                  failure_text=c.detail)
+        for c in checks])

@@ -5,6 +5,7 @@ import json
 import platform
 import re
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -76,27 +77,48 @@ def write_plot(r: RunResult, path: Path) -> Path | None:
     return plot_trace(r.outcome.trace, path, title=f"{r.spec.name}: {verdict}")
 
 
-def junit_xml(results: Sequence[RunResult], suite: str = "robot-emu") -> str:
-    """One testcase a scenario; each failed criterion a <failure> line (JUnit XML as
-    pytest's --junitxml writes it, which CI tools read)."""
-    failures = sum(1 for r in results if r.error is None and not r.passed)
-    errors = sum(1 for r in results if r.error is not None)
+@dataclass(frozen=True)
+class JUnitCase:
+    classname: str
+    name: str
+    time_s: float = 0.0
+    failure: str | None = None        # the <failure> message (None: passed)
+    failure_text: str = ""
+    error: str | None = None          # the case could not be run
+    out: str = ""
+
+
+def junit_document(suite: str, cases: Sequence[JUnitCase]) -> str:
+    """JUnit XML as pytest's --junitxml writes it (which CI tools read): one testsuite."""
     root = ET.Element("testsuites")
-    ts = ET.SubElement(root, "testsuite", name=suite, tests=str(len(results)),
-                       failures=str(failures), errors=str(errors), skipped="0",
-                       time=f"{sum(r.wall_s for r in results):.3f}")
-    for r in results:
-        classname = "scenarios" if r.spec.path is None else \
-            ".".join(Path(r.spec.path).with_suffix("").parts[-2:])
-        tc = ET.SubElement(ts, "testcase", classname=classname, name=r.spec.name,
-                           time=f"{r.wall_s:.3f}")
-        if r.error is not None:
-            ET.SubElement(tc, "error", message=r.error).text = r.error
-        elif not r.passed:
-            lines = [m.line() for m in r.failures]
-            ET.SubElement(tc, "failure", message=lines[0]).text = "\n".join(lines)
-        out = "\n".join(m.line() for m in r.measurements)
-        if out:
-            ET.SubElement(tc, "system-out").text = out
+    ts = ET.SubElement(root, "testsuite", name=suite, tests=str(len(cases)),
+                       failures=str(sum(1 for c in cases
+                                        if c.error is None and c.failure is not None)),
+                       errors=str(sum(1 for c in cases if c.error is not None)), skipped="0",
+                       time=f"{sum(c.time_s for c in cases):.3f}")
+    for c in cases:
+        tc = ET.SubElement(ts, "testcase", classname=c.classname, name=c.name,
+                           time=f"{c.time_s:.3f}")
+        if c.error is not None:
+            ET.SubElement(tc, "error", message=c.error).text = c.error
+        elif c.failure is not None:
+            ET.SubElement(tc, "failure", message=c.failure).text = c.failure_text
+        if c.out:
+            ET.SubElement(tc, "system-out").text = c.out
     ET.indent(root)
     return '<?xml version="1.0" encoding="utf-8"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def junit_xml(results: Sequence[RunResult], suite: str = "robot-emu") -> str:
+    """One testcase a scenario; each failed criterion a <failure> line."""
+    cases = []
+    for r in results:
+        lines = [m.line() for m in r.failures]
+        failed = r.error is None and bool(lines)
+        cases.append(JUnitCase(
+            "scenarios" if r.spec.path is None else
+            ".".join(Path(r.spec.path).with_suffix("").parts[-2:]),
+            r.spec.name, r.wall_s, lines[0] if failed else None,
+            "\n".join(lines) if failed else "", r.error,
+            "\n".join(m.line() for m in r.measurements)))
+    return junit_document(suite, cases)
