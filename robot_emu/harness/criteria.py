@@ -69,6 +69,7 @@ class Outcome:
     states: dict                     # node name -> final state name
     emcys: list                      # [(node name, EmcyCode name, detail)]
     cycles_expected: int
+    link_q2: Any = None              # (cycles, q2 rad) the plant recorded: every cycle it ran
     deviation_rad: Any = None        # per axis: largest |q2 - q2 of the run without faults|
 
 

@@ -49,17 +49,11 @@ class RobotRun:
 
     def _add_reference(self) -> None:
         """The same run without its faults, for max_deviation_rad (made once, on demand)."""
-        import numpy as np
-        from robot_emu.wiring import trace_from_nodes
-        from .run import _reference, prepared
-        config = prepared(self.result.config)
-        ref = trace_from_nodes(_reference(config), config.period_s)
-        k_run = np.rint(self.trace.t_s / config.period_s).astype(np.int64)
-        k_ref = np.rint(ref.t_s / config.period_s).astype(np.int64)
-        _common, i_run, i_ref = np.intersect1d(k_run, k_ref, return_indices=True)
-        q_run, q_ref = self.trace["q2_rad"][i_run], ref["q2_rad"][i_ref]
-        self.result.outcome.deviation_rad = (np.max(np.abs(q_run - q_ref), axis=0) if i_run.size
-                                             else np.full(q_run.shape[1], np.inf))
+        from .run import _reference, deviation_rad, link_positions, prepared
+        reference = _reference(prepared(self.result.config))
+        outcome = self.result.outcome
+        outcome.deviation_rad = deviation_rad(outcome.link_q2,
+                                              link_positions(reference["plant"].trace))
         self._with_reference = True
 
     def expect(self, **criteria) -> list[Measurement]:

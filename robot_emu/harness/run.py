@@ -212,14 +212,15 @@ def simulate(config: RunConfig, faults: Sequence[Fault] = (),
     return nodes, timeline.states
 
 
-def _link_positions(nodes: dict):
-    trace = nodes["plant"].trace
-    return np.asarray(trace["cycle"]), np.asarray(trace["q2_rad"])
+def link_positions(plant_trace) -> tuple[np.ndarray, np.ndarray]:
+    """(cycles, q2 rad) of a plant's record (its node's trace, or the .npz it saved)."""
+    return np.asarray(plant_trace["cycle"]), np.asarray(plant_trace["q2_rad"])
 
 
-def deviation_rad(nodes: dict, reference: dict) -> np.ndarray:
-    """Per axis, the largest |q2 - q2 of the reference run| over the cycles both have."""
-    (c_ref, q_ref), (c_run, q_run) = _link_positions(reference), _link_positions(nodes)
+def deviation_rad(run: tuple, reference: tuple) -> np.ndarray:
+    """Per axis, the largest |q2 - q2 of the reference run| over the cycles both have
+    (each a ``link_positions``)."""
+    (c_ref, q_ref), (c_run, q_run) = reference, run
     common, i_ref, i_run = np.intersect1d(c_ref, c_run, return_indices=True)
     if common.size == 0:
         return np.full(p.N_AXES, np.inf)
@@ -251,23 +252,24 @@ def outcome_of(config: RunConfig, nodes: dict, states: dict | None = None,
         states = {name: p.JointState(node.trace["state"][-1]).name
                   if len(node.trace["state"]) else node.state.name
                   for name, node in nodes.items() if hasattr(node, "state")}
-    emcys = [(name, _emcy_name(code), detail) for name, node in nodes.items()
-             for code, detail in node.emcy_sent]
-    return Outcome(trace, summary, {n: node.report() for n, node in nodes.items()}, states,
-                   emcys, config.n_cycles,
-                   None if reference is None else deviation_rad(nodes, reference))
+    reports = {n: node.report() for n, node in nodes.items()}
+    link = link_positions(nodes["plant"].trace)
+    return Outcome(trace, summary, reports, states, emcys_of(reports), config.n_cycles, link,
+                   None if reference is None else
+                   deviation_rad(link, link_positions(reference["plant"].trace)))
 
 
-def _emcy_name(code: int) -> str:
-    try:
-        return p.EmcyCode(code).name
-    except ValueError:
-        return f"0x{code:04X}"
-
-
-def _emcy_of_report(text: str) -> tuple[str, int]:
-    code, detail = text.split("/")
-    return _emcy_name(int(code, 16)), int(detail)
+def emcys_of(reports: dict) -> list[tuple[str, str, int]]:
+    """(node, EmcyCode name, detail) of every EMCY in the nodes' reports ("0x8130/16")."""
+    out = []
+    for name, report in reports.items():
+        for text in report.get("emcy_sent", []):
+            code, detail = (int(x, 16 if i == 0 else 10) for i, x in enumerate(text.split("/")))
+            try:
+                out.append((name, p.EmcyCode(code).name, detail))
+            except ValueError:
+                out.append((name, f"0x{code:04X}", detail))
+    return out
 
 
 def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunConfig, Outcome]:
@@ -300,14 +302,13 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunCon
                 states[node_name(a)] = p.JointState(int(seen[-1, a - 1])).name
             except ValueError:
                 states[node_name(a)] = f"state {int(seen[-1, a - 1])}"
-    emcys = [(name, *_emcy_of_report(text)) for name, report in result.reports.items()
-             for text in report.get("emcy_sent", [])]
     reports = dict(result.reports)
+    emcys = emcys_of(reports)
     for name, code in result.exit_codes.items():
         reports.setdefault(name, {"node": name, "exit_code": code,
                                   "failure": "no report (the process died)"})
     outcome = Outcome(trace, summarize(trace, Built(config).trajectory), reports, states, emcys,
-                      config.n_cycles)
+                      config.n_cycles, link_positions(plant))
     return config, outcome
 
 
