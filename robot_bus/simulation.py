@@ -26,10 +26,11 @@ from .node import Node, Outgoing
 # tamper(sender name, frame, time sent) -> [(frame, extra delay ns), ...]: [] drops it
 Tamper = Callable[[str, Outgoing, int], Iterable[tuple[Outgoing, int]]]
 FOREIGN = "foreign sender"
+DSP_COST_NS = 20_000          # simulated CPU per frame or timer: a joint DSP that keeps up
 
 
 class SimulatedBus:
-    def __init__(self, nodes: Sequence[Node], *, cost_ns: Callable[[str], int] = lambda n: 20_000,
+    def __init__(self, nodes: Sequence[Node], *, cost_ns: Callable[[str], int] = lambda n: DSP_COST_NS,
                  bus_time_s: Callable[[int, bool], float] | None = None, start_ns: int = 0,
                  tamper: Tamper | None = None,
                  observe: Callable[["SimulatedBus"], None] | None = None,

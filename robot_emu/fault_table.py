@@ -31,12 +31,11 @@ from robot_bus.simulation import SimulatedBus
 from robot_bus.simulation import Tamper
 from robot_controller import CentralTerms
 from robot_emu.config import default_scenario
-from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, bus_time_function
+from robot_emu.wiring import Built, RunConfig, build_simulation
 
 PERIOD_NS = 1_000_000
 FAULT_CYCLE = 80                  # the fault comes mid-move, at t = 80 ms
 DURATION_S = 0.16
-NODE_COST_NS = 20_000             # CPU per frame: a DSP that keeps up
 SAFE_STATES = {p.JointState.HOLD, p.JointState.BRAKED, p.JointState.STOPPED}
 
 
@@ -269,10 +268,7 @@ class _Observer:
 
 
 def _run(case: FaultCase | None, config: RunConfig) -> tuple[dict, dict, _Observer | None]:
-    built = Built(config)
-    nodes = {n: build_node(n, built, record=True) for n in NODE_NAMES}
-    sim = SimulatedBus(list(nodes.values()), cost_ns=lambda name: NODE_COST_NS,
-                       bus_time_s=bus_time_function())
+    built, nodes, sim = build_simulation(config)
     observer = None
     if case is not None:
         observer = _Observer(nodes, case, built)

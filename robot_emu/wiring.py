@@ -516,13 +516,21 @@ def run_in_process(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
     return {n: node.report() for n, node in nodes.items()}, nodes
 
 
-def simulate_realtime(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
-                      cost_ns=lambda name: 20_000, max_sim_s: float = 60.0) -> tuple[dict, dict]:
-    """All nodes on simulated CAN FD buses in simulated time (robot_bus.simulation)."""
+def build_simulation(config: RunConfig, names: Sequence[str] = NODE_NAMES, **options):
+    """(built, name -> node, SimulatedBus): the nodes, recording, on simulated CAN FD buses
+    with the default bus timing; ``options`` go to SimulatedBus (cost_ns, tamper, observe,
+    tap), and the caller runs it."""
     from robot_bus.simulation import SimulatedBus
     built = Built(config)
     nodes = {n: build_node(n, built, record=True) for n in names}
-    sim = SimulatedBus(list(nodes.values()), cost_ns=cost_ns, bus_time_s=bus_time_function())
+    return built, nodes, SimulatedBus(list(nodes.values()), bus_time_s=bus_time_function(),
+                                      **options)
+
+
+def simulate_realtime(config: RunConfig, names: Sequence[str] = NODE_NAMES, *,
+                      max_sim_s: float = 60.0, **options) -> tuple[dict, dict]:
+    """All nodes on simulated CAN FD buses in simulated time (robot_bus.simulation)."""
+    _built, nodes, sim = build_simulation(config, names, **options)
     sim.run(max_sim_s)
     return {n: node.report() for n, node in nodes.items()}, nodes
 

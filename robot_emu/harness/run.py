@@ -29,15 +29,14 @@ from robot_emu.closed_loop import summarize
 from robot_emu.errors import ConfigError
 from robot_bus.transport import bus_config
 from robot_emu.config import Scenario
-from robot_emu.wiring import (Built, RunConfig, build_node, bus_time_function, prepare,
-                              run_in_process, trace_from_nodes)
+from robot_emu.wiring import (Built, RunConfig, build_simulation, prepare, run_in_process,
+                              trace_from_nodes)
 
 from .criteria import NEEDS_REFERENCE, Measurement, Outcome, evaluate
 from .spec import Fault, TestSpec
 
 # the launch command's node timeouts: 20 ms in real time, 1 s in lockstep
 DEFAULT_TIMEOUT_S = {"realtime": 0.02, "lockstep": 1.0}
-NODE_COST_NS = 20_000            # simulated CPU per frame: a DSP that keeps up
 DUPLICATE_AFTER_NS = 50_000      # a duplicated frame's second copy, 50 us later
 
 
@@ -201,12 +200,10 @@ def simulate(config: RunConfig, faults: Sequence[Fault] = (),
              tap: Callable[[str, Outgoing, int], None] | None = None) -> tuple[dict, dict]:
     """The nine nodes on the simulated buses, with ``faults``: (name -> node, joint ->
     its last state before the run's end)."""
-    built = Built(config)
-    nodes = {n: build_node(n, built, record=True) for n in NODE_NAMES}
+    _built, nodes, sim = build_simulation(config, tap=tap)
     timeline = FaultTimeline(faults, nodes)
-    sim = SimulatedBus(list(nodes.values()), cost_ns=lambda _name: NODE_COST_NS,
-                       bus_time_s=bus_time_function(), tap=tap, observe=timeline.observe,
-                       tamper=timeline.tamper if faults else None)
+    sim.observe = timeline.observe
+    sim.tamper = timeline.tamper if faults else None
     # after a lost master nobody ends the run: long enough for every timeout to act
     sim.run(max_sim_s=config.scenario.duration_s + max(0.5, 20 * config.timeout_s))
     return nodes, timeline.states
