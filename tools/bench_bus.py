@@ -260,10 +260,10 @@ def udp_socket_drops(ports) -> dict[int, tuple[int, int]]:
 
 
 class ListenerProcess:
-    def __init__(self, bus: dict, out: Path, max_s: float, env: dict):
+    def __init__(self, bus, out: Path, max_s: float, env: dict):
         self.out = out
         spec = out.with_suffix(".spec.json")
-        spec.write_text(json.dumps({"bus": bus, "out": str(out), "max_s": max_s}))
+        spec.write_text(json.dumps({"bus": bus.to_dict(), "out": str(out), "max_s": max_s}))
         self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--listen",
                                       str(spec)], stdout=subprocess.PIPE, text=True, env=env,
                                      cwd=str(REPO))

@@ -52,7 +52,7 @@ from typing import Callable
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-SECTIONS: dict[str, Callable[[argparse.Namespace], None]] = {}
+SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {}   # name -> its --json part
 
 
 def section(name: str):
@@ -142,7 +142,7 @@ REPLAY_RATIOS = (("MessageSync", "robot-emu replay, no RT", "both SCHED_OTHER"),
 
 
 @section("replay")
-def bench_replay(args) -> None:
+def bench_replay(args) -> dict:
     from robot_bus.capture import replay as rp
     from robot_bus.transport import bus_config, open_bus
     n, reps = (1000, 1) if args.quick else (args.frames, args.reps)
@@ -193,6 +193,8 @@ def bench_replay(args) -> None:
     print()
     print(f"{'transport':<14} {'scheduler':<26} {'p50_us':>8} {'p99_us':>8} {'max_us':>9} "
           f"{'send_us':>8} {'steal_ms':>8} {'received':>10}")
+    record = {"frames": n, "repetitions": reps, "rt_priority": args.rt_priority,
+              "rt_refused": sorted(refused), "transports": {}}
     for name in transports:
         med = {}
         for label, _, _ in REPLAY_ROWS:
@@ -202,6 +204,9 @@ def bench_replay(args) -> None:
             print(f"{name:<14} {label:<26} {med[label][0] / 1e3:8.1f} {med[label][1] / 1e3:8.1f} "
                   f"{med[label][2] / 1e3:9.1f} {med[label][3] / 1e3:8.1f} "
                   f"{med[label][4] / 1e6:8.0f} {received:>5}/{n}")
+            record["transports"].setdefault(name, {})[label] = dict(
+                zip(("error_p50_ns", "error_p99_ns", "error_max_ns", "send_p50_ns", "steal_ns"),
+                    med[label]), received_min=received)
         for num, den, what in REPLAY_RATIOS:
             ratio = [med[num][c] / med[den][c] if med[den][c] else float("inf") for c in range(3)]
             print(f"{name:<14} {'ratio, ' + what:<26} {ratio[0]:7.0f}x {ratio[1]:7.1f}x "
@@ -212,10 +217,11 @@ def bench_replay(args) -> None:
           "process, RT or not); received = fewest frames a listener got in one run")
     if refused:
         print(f"note: {sorted(refused)[0]}: the RT rows ran without real-time priority")
-    dense_replay(args, rp, transports["udp_multicast"], open_bus)
+    record["dense"] = dense_replay(args, rp, transports["udp_multicast"], open_bus)
+    return record
 
 
-def dense_replay(args, rp, cfg, open_bus) -> None:
+def dense_replay(args, rp, cfg, open_bus) -> list[dict]:
     """A dense capture under SCHED_FIFO, with and without the replay's spin budget.
 
     Spinning through 50 us gaps keeps the CPU busy all the time; the kernel's
@@ -232,6 +238,7 @@ def dense_replay(args, rp, cfg, open_bus) -> None:
     print(f"dense replay: {n} frames at 20 kHz onto udp_multicast, SCHED_FIFO {args.rt_priority}")
     print(f"{'spin budget':<32} {'p50_us':>8} {'p99_us':>8} {'max_us':>9} {'cpu_%':>6} {'steal_ms':>8}")
     bus = open_bus(cfg.robot, fd=True)
+    rows = []
     try:
         for label, fraction in ((f"{rp.RT_BUSY_FRACTION:.0%} awake per 100 ms (default)", None),
                                 ("none (spin through)", 1.0)):
@@ -243,8 +250,11 @@ def dense_replay(args, rp, cfg, open_bus) -> None:
             t = report.timing
             print(f"{label:<32} {t.p50_ns / 1e3:8.1f} {t.p99_ns / 1e3:8.1f} {t.max_ns / 1e3:9.1f} "
                   f"{cpu * 100:6.0f} {((rp.host_steal_ns() or 0) - steal0) / 1e6:8.0f}", flush=True)
+            rows.append({"spin_budget": label, "frames": n, "p50_ns": t.p50_ns, "p99_ns": t.p99_ns,
+                         "max_ns": t.max_ns, "cpu_fraction": cpu})
     finally:
         bus.shutdown()
+    return rows
 
 
 # ---------------------------------------------------------------- recording throughput
@@ -381,7 +391,7 @@ def bench_udp_recorder(n_frames: int, decode: bool, tmp: Path, rate_per_s: float
 
 
 @section("record")
-def section_record(args) -> None:
+def section_record(args) -> dict:
     with tempfile.TemporaryDirectory(prefix="bench_capture_") as d:
         tmp = Path(d)
         n_cycles = 500 if args.quick else 3000
@@ -401,6 +411,8 @@ def section_record(args) -> None:
               f"{r.get('sender_frames_per_s', float('nan')):9.0f}")
     print("goal: >= 50,000 frames/s on one core (the full emulator makes ~16,000); "
           "socketcan: run in the QEMU guest (tools/vcan_guest.py)")
+    return {"cycles": n_cycles, "repetitions": reps, "udp_frames": n_udp, "rows": rows,
+            "goal_frames_per_s": 50_000}
 
 
 def main(argv=None) -> int:
@@ -416,11 +428,21 @@ def main(argv=None) -> int:
     ap.add_argument("--rt-priority", type=int, default=10, metavar="P",
                     help="replay: SCHED_FIFO priority of the RT rows (ours and MessageSync "
                          "alike), where permitted")
+    ap.add_argument("--json", metavar="FILE", help="also write every measurement as JSON")
     args = ap.parse_args(argv)
+    record = {"meta": {"quick": args.quick, "cpus": os.cpu_count(),
+                       "python": sys.version.split()[0]}}
     for name in args.only or list(SECTIONS):
         print(f"## {name}")
-        SECTIONS[name](args)
+        record[name] = SECTIONS[name](args)
         print()
+    if args.json:
+        try:
+            Path(args.json).write_text(json.dumps(record, indent=1, default=str) + "\n")
+        except OSError as exc:
+            print(f"error: --json {args.json}: cannot write it ({exc.strerror}); the tables "
+                  f"above are the whole result", file=sys.stderr)
+            return 2
     return 0
 
 

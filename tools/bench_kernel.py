@@ -15,10 +15,14 @@ fails on a timing: it always exits 0 and states whether the goal was met.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import platform
 import statistics
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -30,7 +34,7 @@ from robot_emu.closed_loop import ClosedLoop
 from robot_model import RobotModel
 
 PERIOD_S = 1e-3
-REAL_TIME_GOAL = 2.0          # the single-process loop must run >= 2x real time
+REAL_TIME_GOAL = 10.0         # the single-process loop runs >= 10x real time (both kernels)
 BENCH_AXIS = 1                # 0-based: the paper's axis 2 (Table 1)
 FALLBACK_BANDWIDTHS_HZ = (3, 3, 4, 4, 10, 10, 20)
 # a realistic operating point: arm at [0, 30, 0, -60, 0, 45, 0] deg
@@ -112,6 +116,7 @@ def main(argv=None) -> int:
     ap.add_argument("--cycles", type=int, default=None,
                     help="closed-loop cycles per repeat (default 2000 = 2 s simulated, quick 300)")
     ap.add_argument("--quick", action="store_true", help="small counts for a smoke run (< 60 s)")
+    ap.add_argument("--json", metavar="FILE", help="also write every row as JSON")
     args = ap.parse_args(argv)
     repeats = args.repeats or (3 if args.quick else 7)
     cycles = args.cycles or (300 if args.quick else 2000)
@@ -247,6 +252,21 @@ def main(argv=None) -> int:
           f"(median {rtf['float'].median:.2f}x float, {rtf['fixed'].median:.2f}x fixed; "
           f"budget {PERIOD_S * 1e6 / REAL_TIME_GOAL:.0f} us/cycle)")
     print(f"(benchmark wall time {time.perf_counter() - wall0:.1f} s)")
+    if args.json:
+        record = {"meta": {"model": model.name, "period_s": PERIOD_S, "gains": gains_source,
+                           "repeats": repeats, "cycles": cycles, "cpus": os.cpu_count(),
+                           "python": platform.python_version()},
+                  "rows": [{"section": sec, "name": name.strip(), "median": med, "min": mn,
+                            "unit": unit, "note": note}
+                           for sec, name, med, mn, unit, note in rows if med is not None],
+                  "goal": {"real_time_factor": REAL_TIME_GOAL, "met": worst >= REAL_TIME_GOAL,
+                           "float_x": rtf["float"].median, "fixed_x": rtf["fixed"].median}}
+        try:
+            Path(args.json).write_text(json.dumps(record, indent=1) + "\n")
+        except OSError as exc:
+            print(f"error: --json {args.json}: cannot write it ({exc.strerror}); the table "
+                  f"above is the whole result", file=sys.stderr)
+            return 2
     return 0
 
 
