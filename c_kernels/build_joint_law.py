@@ -4,8 +4,8 @@ The one law source is compiled twice, as static libraries with the strict
 flags (the fixed-point one also with -mgeneral-regs-only, so no floating
 point can hide in it): ``jl_float`` and ``jl_fixed``; the fixed one also holds
 the joint's cycle on wire payloads (joint_wire.c, integer only as well).  They are linked into
-the private module ``c_kernels._joint_law`` together with the host-only timing
-helpers; the cffi glue itself is built with the compiler's default flags,
+the private module ``c_kernels._joint_law`` together with the host's SI <-> Q
+conversions (``jl_host``) and the host-only timing helpers; the cffi glue itself is built with the compiler's default flags,
 since generated code is not -pedantic clean.  The cdef is read from
 joint_law.h and joint_wire.h between their CDEF markers, so the headers are the
 single declaration of the C interface.
@@ -30,6 +30,9 @@ C_LIBRARIES = [
     ("jl_fixed", {"sources": ["c_kernels/joint_law_fixed.c", "c_kernels/joint_wire.c"],
                   "include_dirs": ["c_kernels"],
                   "cflags": STRICT_FLAGS + GENERAL_REGS_ONLY}),
+    # the host's SI <-> Q conversions (floating point: not in the DSP kernel)
+    ("jl_host", {"sources": ["c_kernels/joint_host.c"],
+                 "include_dirs": ["c_kernels"], "cflags": STRICT_FLAGS}),
 ]
 
 
@@ -39,7 +42,7 @@ def read_cdef(header: Path) -> str:
     return text[text.index(begin) + len(begin):text.index(end)]
 
 
-HEADERS = ("joint_law.h", "joint_wire.h")
+HEADERS = ("joint_law.h", "joint_wire.h", "joint_host.h")
 PREAMBLE = "".join(f'#include "{h}"\n' for h in HEADERS)
 
 
@@ -54,6 +57,6 @@ ffibuilder.set_source(
     PREAMBLE,
     sources=["c_kernels/joint_law_bench.c"],
     include_dirs=[str(HERE)],
-    libraries=[name for name, _ in C_LIBRARIES],
+    libraries=[name for name, _ in C_LIBRARIES] + ["m"],
 )
 

@@ -183,20 +183,15 @@ def to_fixed_param(name: str, value: float) -> int:
 def quantize_signal(name: str, values) -> tuple[np.ndarray, np.ndarray]:
     """SI signal values -> (int32 Q-format array, clipped mask).
 
-    Rounds to nearest, saturates to +-INT32_MAX (never wraps) and maps
-    non-finite values to JLQ_INVALID.
+    Rounds to nearest (ties to even), saturates to +-INT32_MAX (never wraps) and
+    maps non-finite values to JLQ_INVALID (jlh_quantize, the bank's quantizer).
     """
-    return _quantize_scaled(np.asarray(values, dtype=np.float64) * _SCALE[name])
-
-
-def _quantize_scaled(scaled: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Values already multiplied by 2**frac -> (int32 raw, clipped): quantize_signal's
-    rounding, saturation and invalid marker, for an array of any shape."""
-    finite = np.isfinite(scaled)
-    clipped = finite & (np.abs(scaled) > INT32_MAX)
-    raw = np.where(finite, np.clip(np.rint(scaled), -INT32_MAX, INT32_MAX), 0.0).astype(np.int32)
-    raw[~finite] = JLQ_INVALID
-    return raw, clipped
+    si = np.ascontiguousarray(values, dtype=np.float64)
+    raw = np.empty(si.shape, dtype=np.int32)
+    clipped = np.empty(si.shape, dtype=np.uint32)
+    lib.jlh_quantize(si.size, ffi.from_buffer("double[]", si), _SCALE[name],
+                     ffi.from_buffer("int32_t[]", raw), ffi.from_buffer("uint32_t[]", clipped))
+    return raw, clipped != 0
 
 
 def _struct_dtype(ctype_name: str) -> np.dtype:
@@ -275,6 +270,10 @@ class JointLawBank:
         self.raw_outputs = np.frombuffer(ffi.buffer(self._outputs), dtype=_struct_dtype(f"{prefix}_output_t"))
         self._signals = np.zeros((len(INPUT_FIELDS), self.n))
         self._scales = np.array([[_SCALE[name]] for name in INPUT_FIELDS])
+        # the fixed cycle's conversions in C (jlh_*), on buffers made once
+        self._signals_c = ffi.from_buffer("double[]", self._signals)
+        self._scales_c = ffi.new("double[]", [_SCALE[name] for name in INPUT_FIELDS])
+        self._lsbs_c = ffi.new("double[]", [_LSB[name] for name in OUTPUT_FIELDS])
         self._configs: list[LawConfig] = [None] * self.n  # type: ignore[list-item]
         for i, config in enumerate(configs):
             self.set_config(i, config)
@@ -316,29 +315,26 @@ class JointLawBank:
             if np.shape(values) not in ((self.n,), ()):
                 raise ParameterError(f"{name}: expected {self.n} values, got shape {np.shape(values)}")
         if self.variant == "fixed":
-            # the five signals at once: quantize_signal on a (5, n) block
+            # quantize_signal's rounding for the five signals, then raw * LSB back, in C
             x = self._signals
             for i, values in enumerate(signals):
                 x[i] = values
-            raw, clip = _quantize_scaled(x * self._scales)
-            for i, name in enumerate(INPUT_FIELDS):
-                inputs[name] = raw[i]
-            clipped = clip.any(axis=0)
-        else:
-            for name, values in zip(INPUT_FIELDS, signals):
-                inputs[name] = values
-            clipped = np.zeros(self.n, dtype=bool)
+            flags = np.empty(self.n, dtype=np.uint32)
+            flags_c = ffi.from_buffer("uint32_t[]", flags)
+            lib.jlh_quantize_inputs(self.n, self._signals_c, self._scales_c, self._inputs, flags_c)
+            self._step_n(self.n, self._params, self._states, self._inputs, self._outputs)
+            si = np.empty((len(OUTPUT_FIELDS), self.n))
+            lib.jlh_outputs_to_si(self.n, self._outputs, self._lsbs_c,
+                                  ffi.from_buffer("double[]", si), flags_c)
+            result = dict(zip(OUTPUT_FIELDS, si))
+            result["flags"] = flags
+            return result
+        for name, values in zip(INPUT_FIELDS, signals):
+            inputs[name] = values
         out = self.step_raw()
-        result = {name: self._to_si(name, out[name]) for name in OUTPUT_FIELDS}
-        flags = out["flags"].copy()
-        flags[clipped] |= FLAG_INPUT_CLIPPED
-        result["flags"] = flags
+        result = {name: out[name].copy() for name in OUTPUT_FIELDS}
+        result["flags"] = out["flags"].copy()
         return result
-
-    def _to_si(self, name: str, raw: np.ndarray) -> np.ndarray:
-        if self.variant == "fixed":
-            return raw.astype(np.float64) * lsb(name)
-        return raw.copy()
 
 
 class JointLaw:

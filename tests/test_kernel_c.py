@@ -40,7 +40,8 @@ def symbols(obj: Path) -> list[tuple[str, str]]:
     return rows
 
 
-@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c", "joint_wire.c"])
+@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c", "joint_wire.c",
+                                    "joint_host.c"])
 @pytest.mark.parametrize("opt", ["-O0", "-O2", "-O3"])
 def test_both_variants_compile_strict(tmp_path, source, opt):
     compile_object(tmp_path, source, [opt])
@@ -77,7 +78,8 @@ def test_general_regs_only_really_rejects_floating_point(tmp_path):
     assert result.returncode != 0
 
 
-@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c", "joint_wire.c"])
+@pytest.mark.parametrize("source", ["joint_law_float.c", "joint_law_fixed.c", "joint_wire.c",
+                                    "joint_host.c"])
 def test_kernel_has_no_globals(tmp_path, source):
     obj = compile_object(tmp_path, source, ["-O2"])
     data = [(kind, name) for kind, name in symbols(obj) if kind in "DdBbCcGgSs"]
