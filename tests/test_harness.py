@@ -304,3 +304,35 @@ def test_a_scenario_on_a_real_bus_with_a_joint_of_your_own(tmp_path, capsys):
     assert record["final_states"]["joint-3"] == "OPERATIONAL"
     assert record["run_config"]["bus"]["robot"]["port"] == port
     assert not (out / "hil_joint_3" / "nodes" / "joint-3.npz").exists()
+    assert not (out / "hil_joint_3" / "capture.mcap").exists()     # only failed runs keep one
+
+
+def test_a_failed_run_on_a_real_bus_keeps_the_capture_recorded_while_it_ran(tmp_path, capsys):
+    """A run on udp_multicast cannot be made again: what the recorder saw is its capture,
+    read back by mcap's own reader, with the frames every node sent."""
+    from conftest import random_udp_port
+    from mcap.reader import make_reader
+    from robot_bus.capture.reader import Capture
+    from robot_bus.frames import LAYOUTS
+    scenario = tmp_path / "tight.yaml"
+    scenario.write_text(f"name: tight on udp\nsetup: {{interface: udp_multicast, "
+                        f"port: {random_udp_port()}}}\n" + SHORT_MOVE +
+                        "expect:\n  max_tracking_error_rad: 1e-9\n")
+    out = tmp_path / "out"
+    code = main(["test", str(scenario), "--out", str(out), "--jobs", "1"])
+    captured = capsys.readouterr()
+    assert code == 1, captured.out + captured.err
+    record = json.loads((out / "tight_on_udp" / "record.json").read_text())
+    assert record["artifacts"]["mcap"].endswith("capture.mcap")
+    ids = {}
+    with open(out / "tight_on_udp" / "capture.mcap", "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            ids[channel.topic] = ids.get(channel.topic, 0) + 1
+    assert len(ids) >= 2, ids                             # both buses
+    status_ids = set(LAYOUTS["STATUS"].cob_ids())
+    per_joint = {}
+    for frame in Capture(out / "tight_on_udp" / "capture.mcap").frames():
+        if frame.arbitration_id in status_ids:
+            per_joint[frame.arbitration_id] = per_joint.get(frame.arbitration_id, 0) + 1
+    cycles = record["run_config"]["scenario"]["duration_s"] / record["run_config"]["period_s"]
+    assert set(per_joint) == status_ids and min(per_joint.values()) >= cycles - 1, per_joint

@@ -77,7 +77,7 @@ def run_and_record(spec: TestSpec, out_dir: Path | None, capture_failed: bool = 
     here = None if out_dir is None else Path(out_dir) / slug(spec.name)
     if here is not None:
         here.mkdir(parents=True, exist_ok=True)
-    result = run_spec(spec, here)
+    result = run_spec(spec, here, capture=capture_failed)
     if here is None:
         return result
     png = write_plot(result, here / "trace.png")

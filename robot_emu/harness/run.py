@@ -269,15 +269,30 @@ def emcys_of(reports: dict) -> list[tuple[str, str, int]]:
     return out
 
 
-def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunConfig, Outcome]:
+BUS_CAPTURE = "capture.mcap"     # a bus run's recording, in its run folder
+
+
+def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path,
+               record: bool = True) -> tuple[RunConfig, Outcome]:
     """The nodes as processes on the spec's bus (robot_emu.launcher), but for the external
-    ones, which must be there (a board, your own node): what they saw and reported."""
-    from robot_emu.launcher import Launcher, external_nodes
+    ones, which must be there (a board, your own node): what they saw and reported.
+    With ``record``, a recorder process captures both buses into ``run_dir/capture.mcap``
+    from before the first node starts (such a run cannot be made again afterwards)."""
+    from robot_emu.launcher import Launcher, RecorderProcess, external_nodes
     from robot_emu.wiring import load_node_traces, merge_traces
     shutil.rmtree(run_dir / "nodes", ignore_errors=True)     # no record of an earlier run
+    (run_dir / BUS_CAPTURE).unlink(missing_ok=True)
     config = prepare(replace(config, trace_dir=str(run_dir / "nodes"),
                              fault_dir=str(run_dir / "faults")))
     names = [n for n in NODE_NAMES if n not in spec.external]
+    recorder = None
+    if record:
+        try:
+            recorder = RecorderProcess(config, run_dir / BUS_CAPTURE, run_dir / "logs",
+                                       attach_dir=run_dir / "faults")
+        except RuntimeError as exc:
+            raise RuntimeError(f"cannot record the run's buses ({exc}); --no-capture runs it "
+                               f"without") from None
     for line in external_nodes(config.bus, names, config.startup_timeout_s):
         print(f"{spec.name}: {line}", file=sys.stderr, flush=True)
     launcher = Launcher(config, names, run_dir=run_dir / "logs")
@@ -288,6 +303,11 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunCon
     except BaseException:
         launcher.terminate()                 # none of its nodes outlives a failed start
         raise
+    finally:
+        if recorder is not None:
+            said = recorder.stop()
+            if recorder.report is None:
+                print(f"{spec.name}: {said}", file=sys.stderr, flush=True)
     controller, plant, joints = load_node_traces(run_dir / "nodes")
     trace = merge_traces(controller, plant, joints, config.period_s)
     states = {node_name(a): p.JointState(int(j["state"][-1])).name
@@ -309,10 +329,11 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path) -> tuple[RunCon
     return config, outcome
 
 
-def run_spec(spec: TestSpec, run_dir: Path | None = None) -> RunResult:
+def run_spec(spec: TestSpec, run_dir: Path | None = None, capture: bool = True) -> RunResult:
     """Run one test scenario and evaluate every criterion (never raises for a bad run:
     what went wrong is the result's error).  A run on a real bus keeps its node logs
-    and traces in ``run_dir`` (default: a temporary folder)."""
+    and traces in ``run_dir`` (default: a temporary folder), and with ``capture`` the
+    MCAP capture of both buses where it failed."""
     started = time.perf_counter()
     config = None
     try:
@@ -320,10 +341,14 @@ def run_spec(spec: TestSpec, run_dir: Path | None = None) -> RunResult:
         if spec.bus is not None:
             here = Path(run_dir) if run_dir is not None else \
                 Path(tempfile.mkdtemp(prefix="robot-emu-test-"))
-            config, outcome = run_on_bus(spec, config, here)
+            config, outcome = run_on_bus(spec, config, here, record=capture)
             result = _judged(spec, config, outcome, started)
-            if run_dir is None and result.passed:
-                shutil.rmtree(here, ignore_errors=True)     # a failed run keeps its logs
+            if result.passed:
+                (here / BUS_CAPTURE).unlink(missing_ok=True)
+                if run_dir is None:
+                    shutil.rmtree(here, ignore_errors=True)     # a failed run keeps its logs
+            elif (here / BUS_CAPTURE).exists():
+                result.artifacts["mcap"] = here / BUS_CAPTURE
             return result
         config = prepared(config)
         if spec.pacing == "lockstep" and not spec.faults:
@@ -361,7 +386,8 @@ def capture_run(result: RunResult, path: Path) -> Path | None:
     from robot_emu.capture_run import record_in_process, setup_attachments
     config = result.config
     if result.spec.bus is not None:
-        return None             # the run had nodes of its own: it cannot be made again
+        # nodes of its own: the run cannot be made again; what was recorded while it ran
+        return result.artifacts.get("mcap")
     if config.pacing == "lockstep" and not result.spec.faults:
         return record_in_process(config, path)[0]
     bus = config.bus
