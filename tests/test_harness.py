@@ -233,6 +233,38 @@ def test_pytest_collects_scenario_files_with_junit_and_the_results_table(tmp_pat
     assert (tmp_path / "out" / "too_tight" / "capture.mcap").exists()
 
 
+def test_the_robot_fixture_runs_the_nodes_as_processes_on_the_bus_it_is_given(tmp_path):
+    """--robot-emu-interface/--robot-emu-port: the fixture's run is a launch on that bus
+    (its nodes' logs in their folder); a fault there, or a bad interface, is refused
+    with the setup key that says why."""
+    from conftest import random_udp_port
+    port = random_udp_port()
+    (tmp_path / "test_on_the_bus.py").write_text(
+        "import pytest\n"
+        "def test_move(robot):\n"
+        "    robot.move(axes=[2], by_deg=1, at_s=0.02, duration_s=0.2)\n"
+        "    run = robot.run(duration_s=0.3)\n"
+        "    run.expect(emcy='none', run_completes=True,\n"
+        "               max_tracking_error_rad={'limit': 0.05, 'axes': [2]})\n"
+        "    bus = run.result.config.bus.robot\n"
+        f"    assert (bus.interface, bus.port) == ('udp_multicast', {port})\n"
+        "    assert run.reports['joint-2']['cycles'] >= 299\n"
+        "def test_no_faults_on_a_real_bus(robot):\n"
+        "    with pytest.raises(Exception, match='a run on a real bus cannot take them'):\n"
+        "        robot.fault(kill='joint-4', at_cycle=80).run(duration_s=0.3)\n")
+    r = subprocess.run([sys.executable, "-m", "pytest", str(tmp_path), "-p", "no:cacheprovider",
+                        "--robot-emu-interface", "udp_multicast", "--robot-emu-port", str(port),
+                        "-q"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
+    assert "2 passed" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "pytest", str(tmp_path / "test_on_the_bus.py"),
+                        "-p", "no:cacheprovider", "--robot-emu-interface", "pcan", "-q",
+                        "-k", "test_move"], capture_output=True, text=True, timeout=600,
+                       cwd=tmp_path)
+    assert r.returncode == 1
+    assert "setup.interface: 'pcan'; expected socketcan or udp_multicast" in r.stdout
+
+
 def test_the_shipped_scenarios_parse_with_their_criteria():
     for path in sorted(SCENARIOS.glob("*.yaml")):
         spec = load_spec(path)

@@ -68,12 +68,15 @@ class RobotRun:
 class Robot:
     """The run being put together: start, moves, gain changes, faults, pacing."""
 
-    def __init__(self, pacing: str | None = None):
+    def __init__(self, pacing: str | None = None, setup: dict | None = None):
+        """``setup``: keys of a scenario file's setup (interface, channel, port,
+        external, ...): with an interface the nodes run as processes on that bus."""
         self.initial_deg = list(HOME_DEG)
         self.moves: list[dict] = []
         self.gain_changes: list[dict] = []
         self.faults: list[dict] = []
         self.pacing = pacing
+        self.setup = dict(setup or {})
         self.options: dict[str, Any] = {}
 
     def start_at(self, degrees) -> "Robot":
@@ -133,13 +136,16 @@ class Robot:
         scenario = {"initial_q2_deg": self.initial_deg, "duration_s": duration_s,
                     "moves": self.moves, "gain_changes": self.gain_changes, **self.options}
         doc = {"name": "robot fixture", "scenario": scenario, "faults": self.faults}
+        setup = dict(self.setup)
         if self.pacing is not None:
-            doc["setup"] = {"pacing": "realtime" if self.faults else self.pacing}
+            setup["pacing"] = "realtime" if self.faults else self.pacing
+        if setup:
+            doc["setup"] = setup
         return doc
 
     def run(self, duration_s: float) -> RobotRun:
-        """Run it (in this process) and return the result; a run that could not be made
-        raises the error that says why."""
+        """Run it (in this process, or as processes on the setup's interface) and return
+        the result; a run that could not be made raises the error that says why."""
         if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s)):
             raise ValueError(f"duration_s = {duration_s!r}; expected seconds")
         spec = parse_spec_doc(self.document(float(duration_s)), "robot fixture",
