@@ -76,9 +76,9 @@ class PlantNode(Node):
         self._before_step: tuple | None = None  # (plant snapshot, tau, torques) of the step
         self._held_before_step = np.zeros(n)   # each motor's torque of the cycle before
         self.tau_m_held = np.zeros(n)
-        self.dead = np.zeros(n, dtype=bool)    # axes that fell silent
+        self.dead = [False] * n    # axes that fell silent (lists: read every cycle, no numpy)
         self.brakes = np.zeros(n, dtype=bool)
-        self._missing_in_a_row = np.zeros(n, dtype=int)
+        self._missing_in_a_row = [0] * n
         self._pending_sync: int | None = None
         self._sensors_sent_ns = 0
         self._last_sync_ns: int | None = None
@@ -277,7 +277,7 @@ class PlantNode(Node):
                 self._torque[a] = early
         self._early = [None] * p.N_AXES
         sensors = self.plant.read_sensors()
-        held = int(p.SensorStatus.TORQUE_HELD) if self._missing_in_a_row.any() else 0
+        held = int(p.SensorStatus.TORQUE_HELD) if any(self._missing_in_a_row) else 0
         braked = int(p.SensorStatus.BRAKE_ENGAGED) | held
         row = None
         if self.record:
@@ -298,7 +298,7 @@ class PlantNode(Node):
                 row["tau_meas_nm"].append(tau_w)
         self._row = row
         self._sensors_sent_ns = now_ns
-        if self.dead.all() or self.stopped:    # no torque to wait for: the brakes hold
+        if all(self.dead) or self.stopped:    # no torque to wait for: the brakes hold
             self._integrate(now_ns)
 
     def _on_torque(self, a: int, data: bytes, now_ns: int) -> None:
@@ -346,7 +346,7 @@ class PlantNode(Node):
         self._torque[a] = torque
         if self.dead[a]:       # it is back
             self.dead[a] = False
-        if None not in self._torque or (self.dead.any() and all(
+        if None not in self._torque or (True in self.dead and all(
                 self._torque[i] is not None or self.dead[i] for i in range(p.N_AXES))):
             self._integrate(now_ns)
 
