@@ -197,6 +197,25 @@ def test_the_cli_refuses_a_bad_file_with_exit_2_before_running_anything(tmp_path
     assert not (tmp_path / "out" / "good").exists()
 
 
+def test_the_command_line_s_bus_replaces_each_file_s_setup(tmp_path, capsys):
+    """--interface/--external/--pacing/--timeout-ms are the files' setup keys, validated as
+    such: a fault scenario cannot run on a real bus, a bad interface is named."""
+    from robot_emu.harness import collect
+    (tmp_path / "a.yaml").write_text("setup: {pacing: lockstep, timeout_ms: 500}\n" + SHORT_MOVE
+                                     + "expect: {run_completes: true}\n")
+    (spec,) = collect([tmp_path / "a.yaml"], {"interface": "udp_multicast", "port": 47010,
+                                              "external": ["joint-3"], "timeout_ms": 2000})
+    assert spec.bus == {"interface": "udp_multicast", "port": 47010}
+    assert spec.external == ("joint-3",) or list(spec.external) == ["joint-3"]
+    assert spec.pacing == "lockstep" and spec.timeout_s == 2.0      # the file's pacing stays
+    assert main(["test", str(tmp_path / "a.yaml"), "--interface", "pcan"]) == 2
+    assert ("a.yaml: setup.interface (given on the command line): 'pcan'; expected socketcan "
+            "or udp_multicast") in capsys.readouterr().err
+    assert main(["test", str(SCENARIOS / "joint_killed.yaml"), "--interface", "udp_multicast",
+                 "--external", "joint-3", "--out", str(tmp_path / "out")]) == 2
+    assert "a run on a real bus cannot take them" in capsys.readouterr().err
+
+
 def test_set_points_the_drives_refuse_are_bad_input(tmp_path):
     path = tmp_path / "fast.yaml"
     path.write_text(SHORT_MOVE.replace("[2, 32, 2, -58, 2, 47, 2]", "[60, 32, 2, -58, 2, 47, 2]")

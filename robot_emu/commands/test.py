@@ -38,7 +38,34 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-capture", action="store_true",
                    help="do not write the MCAP capture of failed runs")
     p.add_argument("--quiet", "-q", action="store_true", help="no line per run")
+    bus = p.add_argument_group(
+        "bus", "replace each file's setup: run the nodes as processes on a real bus, with "
+               "some joints your own (such runs take no faults)")
+    bus.add_argument("--interface", metavar="NAME",
+                     help="socketcan or udp_multicast (setup.interface)")
+    bus.add_argument("--channel", metavar="NAME", help="robot bus channel (setup.channel)")
+    bus.add_argument("--plant-channel", metavar="NAME",
+                     help="plant bus channel (setup.plant_channel)")
+    bus.add_argument("--port", type=int, metavar="PORT",
+                     help="udp_multicast: UDP port of the robot bus (setup.port)")
+    bus.add_argument("--external", metavar="NODES",
+                     help="comma list of joints not started here (setup.external), e.g. "
+                          "joint-3: your board or node joins the bus")
+    bus.add_argument("--pacing", metavar="PACING",
+                     help="lockstep or realtime (setup.pacing)")
+    bus.add_argument("--timeout-ms", type=float, metavar="MS",
+                     help="node timeout (setup.timeout_ms)")
     p.set_defaults(run=run)
+
+
+def setup_overrides(args) -> dict:
+    """The command line's setup keys, as a scenario file writes them."""
+    setup = {key: getattr(args, key) for key in ("interface", "channel", "plant_channel",
+                                                 "port", "pacing", "timeout_ms")
+             if getattr(args, key) is not None}
+    if args.external is not None:
+        setup["external"] = [n.strip() for n in args.external.split(",") if n.strip()]
+    return setup
 
 
 def run(args) -> int:
@@ -46,7 +73,7 @@ def run(args) -> int:
     from robot_emu.harness import collect, junit_xml, results_table, run_all
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: expected at least 1")
-    specs = collect(args.paths)
+    specs = collect(args.paths, setup_overrides(args))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

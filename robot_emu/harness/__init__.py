@@ -41,9 +41,10 @@ def is_test_scenario(path: Path) -> bool:
     return any(line.startswith("expect:") for line in text.splitlines())
 
 
-def collect(paths: Iterable[str | Path]) -> list[TestSpec]:
+def collect(paths: Iterable[str | Path], setup: dict | None = None) -> list[TestSpec]:
     """The test scenarios named (files) or found (directories, recursively, sorted),
-    all parsed before anything runs: ConfigError for the first bad one."""
+    all parsed before anything runs: ConfigError for the first bad one.  ``setup``:
+    keys that replace each file's own (a bus, external nodes, pacing)."""
     specs, files = [], []
     for raw in paths:
         path = Path(raw)
@@ -60,7 +61,7 @@ def collect(paths: Iterable[str | Path]) -> list[TestSpec]:
                               "files (YAML) or directories of them")
     seen = {}
     for f in files:
-        spec = load_spec(f)
+        spec = load_spec(f, setup)
         if slug(spec.name) in seen:
             raise ConfigError(f"{f}: the name {spec.name!r} files its results where "
                               f"{seen[slug(spec.name)]}'s go ({slug(spec.name)}/); expected one "

@@ -111,7 +111,10 @@ def _key_lines(node, prefix=()) -> dict:
     return out
 
 
-def _line_of(lines: dict, path: tuple) -> int | None:
+FROM_COMMAND_LINE = "command line"      # the line of a setup key the command line gave
+
+
+def _line_of(lines: dict, path: tuple) -> int | str | None:
     while path:
         if path in lines:
             return lines[path]
@@ -130,6 +133,8 @@ class _Where:
         line = _line_of(self.lines, path)
         key = "".join(f"[{k}]" if isinstance(k, int) else (f".{k}" if i else str(k))
                       for i, k in enumerate(path))
+        if line == FROM_COMMAND_LINE:
+            return f"{self.source}: {key} (given on the command line)"
         return f"{self.source}{f':{line}' if line else ''}: {key}" if key else self.source
 
     def error(self, path: tuple, problem: str) -> ConfigError:
@@ -138,20 +143,25 @@ class _Where:
 
 # --- parsing ----------------------------------------------------------------------------
 
-def load_spec(path: str | Path) -> TestSpec:
-    """The test scenario in ``path``; ConfigError naming file, line and key if it is bad."""
+def load_spec(path: str | Path, setup: dict | None = None) -> TestSpec:
+    """The test scenario in ``path``; ConfigError naming file, line and key if it is bad.
+    ``setup``: keys that replace the file's own setup keys (the command line's)."""
     path = Path(path)
     return parse_spec(read_text(path, "test scenario"), str(path), base_dir=path.parent,
-                      default_name=path.stem)
+                      default_name=path.stem, setup=setup)
 
 
 def parse_spec(text: str, source: str, base_dir: Path | None = None,
-               default_name: str = "scenario") -> TestSpec:
+               default_name: str = "scenario", setup: dict | None = None) -> TestSpec:
     try:
         doc = load_yaml(text)
         lines = _key_lines(yaml.compose(text, Loader=Loader))
     except yaml.YAMLError as exc:
         raise ConfigError(f"{source}: not valid YAML: {yaml_error_text(exc)}") from exc
+    if setup and isinstance(doc, dict):
+        own = doc.get("setup")
+        doc = {**doc, "setup": {**(own if isinstance(own, dict) else {}), **setup}}
+        lines.update({("setup", key): FROM_COMMAND_LINE for key in setup})
     return parse_spec_doc(doc, source, base_dir, default_name, lines)
 
 

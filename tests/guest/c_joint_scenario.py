@@ -1,0 +1,78 @@
+"""Runs INSIDE the QEMU guest (tools/vcan_guest.py): the example C joint
+(examples/c_joint) as joint-3 on vcan0/vcan1, raw SocketCAN.
+
+1. the joint suite of `robot-emu conformance joint-3` against it;
+2. the shipped default move (examples/scenarios/default_move.yaml) with
+   `robot-emu test --interface socketcan --external joint-3`: the other eight
+   nodes started by the harness, the C joint in joint-3's place.
+
+Environment: GUEST_C_JOINT (the binary, built on the host), GUEST_CONFORMANCE_CONF
+and GUEST_SCENARIO_CONF (its config files), GUEST_SCENARIO_TIMEOUT_MS.  What the
+host checks is copied into $GUEST_OUT.  Exit status: 0 (the host judges).
+"""
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+OUT = Path(os.environ.get("GUEST_OUT", "/run/guest-results"))
+SCRATCH = Path(os.environ.get("TMPDIR", "/tmp"))
+
+
+def start_joint(conf: str, log: str) -> subprocess.Popen:
+    proc = subprocess.Popen([os.environ["GUEST_C_JOINT"], "--config", conf],
+                            stdout=subprocess.DEVNULL, stderr=open(OUT / log, "w"))
+    t_end = time.monotonic() + 30
+    while time.monotonic() < t_end:       # its sockets are bound: it is on the bus
+        text = "".join(p.read_text() for p in Path("/proc/net/can").glob("rcvlist_*"))
+        if "vcan1" in text and proc.poll() is None:
+            return proc
+        time.sleep(0.05)
+    raise SystemExit(f"the C joint did not come up: {(OUT / log).read_text()}")
+
+
+def stop_joint(proc: subprocess.Popen) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
+def main() -> int:
+    OUT.mkdir(parents=True, exist_ok=True)
+    joint = start_joint(os.environ["GUEST_CONFORMANCE_CONF"], "c_joint.conformance.stderr")
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "conformance", "joint-3",
+                        "--interface", "socketcan", "--startup-timeout-s", "120",
+                        "--junit", str(OUT / "conformance.xml"),
+                        "--json", str(OUT / "conformance.json")],
+                       capture_output=True, text=True, cwd=ROOT)
+    (OUT / "conformance.stdout").write_text(r.stdout + r.stderr)
+    (OUT / "conformance.exit").write_text(str(r.returncode))
+    stop_joint(joint)
+
+    joint = start_joint(os.environ["GUEST_SCENARIO_CONF"], "c_joint.scenario.stderr")
+    results = SCRATCH / "scenario"
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "test",
+                        str(ROOT / "examples" / "scenarios" / "default_move.yaml"),
+                        "--interface", "socketcan", "--external", "joint-3",
+                        "--pacing", "lockstep",
+                        "--timeout-ms", os.environ["GUEST_SCENARIO_TIMEOUT_MS"],
+                        "--out", str(results), "--jobs", "1", "--no-capture"],
+                       capture_output=True, text=True, cwd=ROOT)
+    (OUT / "scenario.stdout").write_text(r.stdout + r.stderr)
+    (OUT / "scenario.exit").write_text(str(r.returncode))
+    stop_joint(joint)
+    for name, target in (("junit.xml", "scenario.junit.xml"),
+                         ("default_move/record.json", "scenario.record.json")):
+        if (results / name).exists():
+            shutil.copy(results / name, OUT / target)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
