@@ -154,7 +154,16 @@ def test_a_dropped_command_is_run_late_by_every_joint_once():
      r"s.yaml:2: setup.external: needs setup.interface"),
     ("setup: {interface: udp_multicast}\nscenario: {duration_s: 0.3}\nfaults:\n"
      "  - {at_s: 0.1, kill: joint-4}\nexpect: {run_completes: false}\n",
-     r"s.yaml:3: faults: faults are injected between the nodes on the simulated buses"),
+     r"s.yaml:4: faults\[0\]: faults are injected between the nodes on the simulated buses"),
+    ("scenario: {duration_s: 0.3}\nfaults:\n  - {at_s: 0.1, error_frames: robot}\n"
+     "expect: {run_completes: true}\n",
+     r"s.yaml:3: faults\[0\]: error frames exist on SocketCAN only \(setup.interface: socketcan\)"),
+    ("setup: {interface: socketcan}\nscenario: {duration_s: 0.3}\nfaults:\n"
+     "  - {at_s: 0.1, error_frames: robot, count: 0}\nexpect: {run_completes: true}\n",
+     r"s.yaml:4: faults\[0\].count: 0; expected a number of frames 1..1000"),
+    ("setup: {interface: socketcan}\nscenario: {duration_s: 0.3}\nfaults:\n"
+     "  - {at_s: 0.1, error_frames: can0}\nexpect: {run_completes: true}\n",
+     r"s.yaml:4: faults\[0\].error_frames: 'can0'; expected a bus: robot or plant"),
     ("setup: {interface: pcan}\nexpect: {run_completes: true}\n",
      r"s.yaml:1: setup.interface: 'pcan'; expected socketcan or udp_multicast"),
     ("expect: {emcy: [{node: joint-4, code: [1]}]}\n", r"s.yaml:1: expect.emcy: .* as text"),
@@ -208,6 +217,12 @@ def test_the_command_line_s_bus_replaces_each_file_s_setup(tmp_path, capsys):
     assert spec.bus == {"interface": "udp_multicast", "port": 47010}
     assert spec.external == ("joint-3",) or list(spec.external) == ["joint-3"]
     assert spec.pacing == "lockstep" and spec.timeout_s == 2.0      # the file's pacing stays
+    # a node the harness did not start runs in real time unless the file says otherwise;
+    # on udp_multicast without one, lockstep
+    (tmp_path / "b.yaml").write_text(SHORT_MOVE + "expect: {run_completes: true}\n")
+    assert [collect([tmp_path / "b.yaml"], setup)[0].pacing for setup in (
+        {"interface": "udp_multicast", "external": ["joint-3"]}, {"interface": "udp_multicast"},
+        {"interface": "socketcan"}, {})] == ["realtime", "lockstep", "realtime", "lockstep"]
     assert main(["test", str(tmp_path / "a.yaml"), "--interface", "pcan"]) == 2
     assert ("a.yaml: setup.interface (given on the command line): 'pcan'; expected socketcan "
             "or udp_multicast") in capsys.readouterr().err
@@ -304,6 +319,26 @@ def test_the_robot_fixture_runs_a_move_and_asserts_with_the_criteria(robot):
         run.expect(max_tracking_error_rad={"limit": 1e-9, "axes": [2]})
 
 
+def test_the_robot_fixture_steps_follow_each_other_without_times(robot):
+    """A step without at_s starts where the last one ended: wait, move, wait, hold, and a
+    fault at that moment; run() lasts until the last step's end."""
+    import math
+    robot.wait(0.02).move(axes=[3], by_deg=2, duration_s=0.1).wait(0.05)
+    robot.move(axes=[3], by_deg=-1, duration_s=0.08).wait(0.05)
+    doc = robot.document(robot.now_s)
+    assert [(m["start_s"], m["duration_s"]) for m in doc["scenario"]["moves"]] == [
+        (0.02, 0.1), (pytest.approx(0.17), 0.08)]
+    run = robot.run()
+    assert run.trace.n_cycles == round(0.3 / 1e-3)
+    q2d = run.trace["q2d_rad"][:, 2]
+    t = run.trace.t_s
+    at = lambda s: q2d[abs(t - s).argmin()]                           # noqa: E731
+    assert at(0.15) - q2d[0] == pytest.approx(math.radians(2), abs=1e-6)   # first move done
+    assert at(0.29) - q2d[0] == pytest.approx(math.radians(1), abs=1e-6)   # second too
+    with pytest.raises(ValueError, match=r"wait: duration_s = -1; expected seconds >= 0"):
+        robot.wait(-1)
+
+
 def test_the_robot_fixture_injects_faults_in_the_bus_layer(robot):
     robot.move(axes=range(1, 8), by_deg=2, at_s=0.02, duration_s=0.2)
     robot.fault(kill="joint-4", at_cycle=80)
@@ -324,7 +359,7 @@ def test_a_scenario_on_a_real_bus_with_a_joint_of_your_own(tmp_path, capsys):
     port = random_udp_port()
     scenario = tmp_path / "hil.yaml"
     scenario.write_text(f"name: hil joint 3\nsetup: {{interface: udp_multicast, port: {port}, "
-                        f"external: [joint-3]}}\n" + SHORT_MOVE + "expect:\n"
+                        f"external: [joint-3], pacing: lockstep}}\n" + SHORT_MOVE + "expect:\n"
                         "  run_completes: true\n  emcy: none\n"
                         "  max_tracking_error_rad: {limit: 0.05, axes: [3]}\n"
                         "  final_state: {joints: OPERATIONAL}\n")

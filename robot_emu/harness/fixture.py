@@ -3,8 +3,8 @@
 A test states the run step by step, then runs it and asserts on the result:
 
     def test_axis_2_settles(robot):
-        robot.move(axes=[2], by_deg=5, at_s=0.05, duration_s=0.3)
-        run = robot.run(duration_s=0.6)
+        robot.wait(0.05).move(axes=[2], by_deg=5, duration_s=0.3).wait(0.25)
+        run = robot.run()                      # 0.6 s: to where the last step ended
         run.expect(settling_time_s={"limit": 0.5, "axes": [2]}, emcy="none")
         assert run.trace["q2_rad"][-1, 1] > run.trace["q2_rad"][0, 1]
 
@@ -78,6 +78,10 @@ class Robot:
         self.pacing = pacing
         self.setup = dict(setup or {})
         self.options: dict[str, Any] = {}
+        self.now_s = 0.0        # where a step without at_s starts: the end of the last one
+
+    def _at(self, at_s: float | None) -> float:
+        return self.now_s if at_s is None else float(at_s)
 
     def start_at(self, degrees) -> "Robot":
         self.initial_deg = [float(d) for d in degrees]
@@ -90,10 +94,11 @@ class Robot:
                 deg = m["target_deg"][m["axes"].index(axis)]
         return deg
 
-    def move(self, axes, *, to_deg=None, by_deg=None, at_s: float = 0.0,
+    def move(self, axes, *, to_deg=None, by_deg=None, at_s: float | None = None,
              duration_s: float = 0.5, kind: str = "quintic") -> "Robot":
         """A move of ``axes`` (1-based) to ``to_deg`` or by ``by_deg`` (one value or one
-        per axis), starting ``at_s``."""
+        per axis), starting ``at_s`` (default: where the last step ended)."""
+        at_s = self._at(at_s)
         axes = [axes] if isinstance(axes, int) else list(axes)
         if (to_deg is None) == (by_deg is None):
             raise ValueError("move: give to_deg or by_deg (one of them)")
@@ -103,17 +108,28 @@ class Robot:
             values = [self._position_after(a) + v for a, v in zip(axes, values)]
         self.moves.append({"kind": kind, "axes": axes, "target_deg": values, "start_s": at_s,
                            "duration_s": duration_s})
+        self.now_s = max(self.now_s, at_s + duration_s)
         return self
 
-    def hold(self, axes, *, at_s: float, duration_s: float = 0.0) -> "Robot":
+    def hold(self, axes, *, at_s: float | None = None, duration_s: float = 0.0) -> "Robot":
         """Keep ``axes`` where they are from ``at_s`` (a move to the present target)."""
         axes = [axes] if isinstance(axes, int) else list(axes)
         return self.move(axes, to_deg=[self._position_after(a) for a in axes], at_s=at_s,
                          duration_s=duration_s, kind="step" if duration_s == 0 else "quintic")
 
-    def change_gains(self, axis: int, *, at_s: float, kp_nm_per_rad: float,
+    def wait(self, duration_s: float) -> "Robot":
+        """Let ``duration_s`` pass before the next step without an at_s."""
+        if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s)
+                and duration_s >= 0):
+            raise ValueError(f"wait: duration_s = {duration_s!r}; expected seconds >= 0")
+        self.now_s += float(duration_s)
+        return self
+
+    def change_gains(self, axis: int, *, at_s: float | None = None, kp_nm_per_rad: float,
                      kd_nms_per_rad: float, kt_nm_per_rad: float, ks_nms_per_rad: float) -> "Robot":
-        """New gains for one axis, uploaded by the robot controller over SDO at ``at_s``."""
+        """New gains for one axis, uploaded by the robot controller over SDO at ``at_s``
+        (default: where the last step ended)."""
+        at_s = self._at(at_s)
         self.gain_changes.append({"at_s": at_s, "axis": axis, "kp_nm_per_rad": kp_nm_per_rad,
                                   "kd_nms_per_rad": kd_nms_per_rad,
                                   "kt_nm_per_rad": kt_nm_per_rad, "ks_nms_per_rad": ks_nms_per_rad})
@@ -121,9 +137,12 @@ class Robot:
 
     def fault(self, **fault) -> "Robot":
         """A fault as in a file's faults: list, e.g. ``fault(kill="joint-4", at_cycle=80)``
-        (kinds: kill, stall, drop, delay, duplicate, corrupt, silence)."""
+        (kinds: kill, stall, drop, delay, duplicate, corrupt, silence; error_frames on
+        socketcan)."""
         if not any(k in fault for k in FAULT_KINDS):
             raise ValueError(f"fault: name one of {', '.join(FAULT_KINDS)}")
+        if "at_s" not in fault and "at_cycle" not in fault:
+            fault["at_s"] = self.now_s          # where the last step ended
         self.faults.append(dict(fault))
         return self
 
@@ -143,9 +162,12 @@ class Robot:
             doc["setup"] = setup
         return doc
 
-    def run(self, duration_s: float) -> RobotRun:
+    def run(self, duration_s: float | None = None) -> RobotRun:
         """Run it (in this process, or as processes on the setup's interface) and return
-        the result; a run that could not be made raises the error that says why."""
+        the result; a run that could not be made raises the error that says why.
+        ``duration_s`` defaults to where the last step ended (moves and waits)."""
+        if duration_s is None:
+            duration_s = self.now_s
         if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s)):
             raise ValueError(f"duration_s = {duration_s!r}; expected seconds")
         spec = parse_spec_doc(self.document(float(duration_s)), "robot fixture",

@@ -59,6 +59,8 @@ def run_record(r: RunResult) -> dict:
            "versions": versions(), "artifacts": {k: str(v) for k, v in r.artifacts.items()}}
     if r.outcome is not None:
         out["exit_codes"] = {n: rep.get("exit_code") for n, rep in r.outcome.reports.items()}
+        out["rejected_by_reason"] = {n: rep.get("rejected_by_reason", {})
+                                     for n, rep in r.outcome.reports.items()}
         out["final_states"] = r.outcome.states
         out["emcy"] = [{"node": n, "code": c, "detail": d} for n, c, d in r.outcome.emcys]
     return out

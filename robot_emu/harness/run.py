@@ -27,7 +27,7 @@ from robot_bus.node import Outgoing
 from robot_bus.simulation import SimulatedBus
 from robot_emu.closed_loop import summarize
 from robot_emu.errors import ConfigError
-from robot_bus.transport import bus_config
+from robot_bus.transport import BusConfig, bus_config
 from robot_emu.config import Scenario
 from robot_emu.wiring import (Built, RunConfig, build_simulation, prepare, run_in_process,
                               trace_from_nodes)
@@ -270,6 +270,55 @@ def emcys_of(reports: dict) -> list[tuple[str, str, int]]:
 
 
 BUS_CAPTURE = "capture.mcap"     # a bus run's recording, in its run folder
+# what an error_frames fault sends: a controller-problem error frame (linux/can/error.h:
+# CAN_ERR_CRTL in the ID, data[1] CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING)
+ERROR_FRAME_ID = 0x004
+ERROR_FRAME_DATA = bytes([0x00, 0x0C, 0, 0, 0, 0, 0, 0])
+
+
+class ErrorFrameInjector:
+    """The error_frames faults of a SocketCAN run, sent by the harness onto their bus at
+    their cycle: the cycle is the one of the robot controller's SYNCs seen on vcan0, so
+    it holds whatever the pacing and however slow the host."""
+
+    def __init__(self, bus: BusConfig, faults: Sequence[Fault]):
+        import threading
+        from robot_bus.transport import open_bus
+        self.pending = sorted(faults, key=lambda f: f.at_s)
+        self.sent: list[tuple[int, str, int]] = []          # (cycle, bus, frames)
+        self.error: str | None = None
+        self._stop = threading.Event()
+        self._buses = {"robot": open_bus(bus.robot, filters=[p.SYNC_ID])}
+        for f in self.pending:
+            if f.target not in self._buses:
+                self._buses[f.target] = open_bus(bus.endpoint(f.target), filters=[p.SYNC_ID])
+        self._thread = threading.Thread(target=self._run, name="error frames", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import can
+        robot = self._buses["robot"]
+        try:
+            while self.pending and not self._stop.is_set():
+                msg = robot.recv(0.1)
+                if msg is None or msg.is_error_frame or msg.arbitration_id != p.SYNC_ID:
+                    continue
+                k = p.decode_sync(bytes(msg.data))
+                while self.pending and k >= round(self.pending[0].at_s / p.CYCLE_PERIOD_S):
+                    f = self.pending.pop(0)
+                    frame = can.Message(arbitration_id=ERROR_FRAME_ID, is_error_frame=True,
+                                        is_extended_id=False, data=ERROR_FRAME_DATA)
+                    for _ in range(f.count):
+                        self._buses[f.target].send(frame)
+                    self.sent.append((k, f.target, f.count))
+        except (can.CanError, OSError, ValueError) as exc:
+            self.error = f"error frames could not be sent: {exc}"
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        for bus in self._buses.values():
+            bus.shutdown()
 
 
 def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path,
@@ -295,6 +344,7 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path,
                                f"without") from None
     for line in external_nodes(config.bus, names, config.startup_timeout_s):
         print(f"{spec.name}: {line}", file=sys.stderr, flush=True)
+    injector = ErrorFrameInjector(config.bus, spec.faults) if spec.faults else None
     launcher = Launcher(config, names, run_dir=run_dir / "logs")
     try:
         launcher.start()
@@ -304,10 +354,21 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path,
         launcher.terminate()                 # none of its nodes outlives a failed start
         raise
     finally:
+        if injector is not None:
+            injector.stop()
         if recorder is not None:
             said = recorder.stop()
             if recorder.report is None:
                 print(f"{spec.name}: {said}", file=sys.stderr, flush=True)
+    if injector is not None:
+        if injector.error is not None:
+            raise RuntimeError(injector.error)
+        if injector.pending:
+            raise RuntimeError(f"{injector.pending[0].describe()} was never sent: the run "
+                               f"ended before cycle {round(injector.pending[0].at_s / p.CYCLE_PERIOD_S)}")
+        for k, role, count in injector.sent:
+            print(f"{spec.name}: cycle {k}: {count} error frames sent on the {role} bus",
+                  file=sys.stderr, flush=True)
     controller, plant, joints = load_node_traces(run_dir / "nodes")
     trace = merge_traces(controller, plant, joints, config.period_s)
     states = {node_name(a): p.JointState(int(j["state"][-1])).name

@@ -46,7 +46,11 @@ FAULT_KINDS = {
     "duplicate": ("a list of COB-IDs", ("duration_s",)),
     "corrupt": ("a list of COB-IDs", ("duration_s", "byte", "xor")),
     "silence": ("a bus: robot or plant", ("duration_s",)),
+    "error_frames": ("a bus: robot or plant", ("count",)),     # SocketCAN runs only
 }
+# faults that are frames a real bus can carry, sent onto it by the harness; the others
+# are made between the nodes on the simulated buses
+REAL_BUS_FAULTS = ("error_frames",)
 
 
 @dataclass(frozen=True)
@@ -60,10 +64,13 @@ class Fault:
     by_ms: float = 0.0                 # delay
     byte: int = 0                      # corrupt: which payload byte, XORed with xor
     xor: int = 0xFF
+    count: int = 0                     # error_frames: how many
 
     def describe(self) -> str:
         what = {"kill": f"{self.target} killed", "stall": f"{self.target} stopped (SIGSTOP)",
-                "silence": f"the {self.target} bus silent"}.get(self.kind)
+                "silence": f"the {self.target} bus silent",
+                "error_frames": f"{self.count} error frames on the {self.target} bus"
+                }.get(self.kind)
         if what is None:
             ids = ", ".join(f"0x{i:03X}" for i in self.target)
             what = {"drop": f"{ids} dropped", "delay": f"{ids} {self.by_ms:g} ms late",
@@ -228,16 +235,24 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
         raise where.error(("setup", "external"), f"{value_text(external)}; expected a list of "
                           f"joints ({', '.join(joint_names)}): the run is judged from what the "
                           f"robot controller and the plant saw, so those two are started here")
-    if bus is not None and faults:
-        raise where.error(("faults",), "faults are injected between the nodes on the simulated "
-                          "buses (no setup.interface); a run on a real bus cannot take them")
-    default_pacing = "realtime" if faults or (bus or {}).get("interface") == "socketcan" \
-        else "lockstep"
+    for i, f in enumerate(faults):
+        if f.kind in REAL_BUS_FAULTS and (bus or {}).get("interface") != "socketcan":
+            raise where.error(("faults", i), "error frames exist on SocketCAN only (setup."
+                              "interface: socketcan); the simulated buses and udp_multicast "
+                              "carry data frames")
+        if f.kind not in REAL_BUS_FAULTS and bus is not None:
+            raise where.error(("faults", i), "faults are injected between the nodes on the "
+                              "simulated buses (no setup.interface); a run on a real bus "
+                              "cannot take them (but error_frames on socketcan)")
+    # real time where a deadline is the point: faults on the simulated buses, SocketCAN,
+    # and a node the harness did not start (a board cannot be held in lockstep)
+    default_pacing = "realtime" if (faults and bus is None) or external \
+        or (bus or {}).get("interface") == "socketcan" else "lockstep"
     pacing = setup.get("pacing", default_pacing)
     if pacing not in PACINGS:
         raise where.error(("setup", "pacing"), f"{value_text(pacing)}; expected one of "
                           f"{', '.join(PACINGS)}")
-    if faults and pacing == "lockstep":
+    if any(f.kind not in REAL_BUS_FAULTS for f in faults) and pacing == "lockstep":
         raise where.error(("setup", "pacing"), "lockstep with faults: a lockstep cycle waits "
                           "for every frame, so a lost one stalls the run instead of testing "
                           "the reaction; use pacing: realtime (the simulated CAN FD buses)")
@@ -356,7 +371,7 @@ def _fault(doc, i: int, duration_s: float, where: _Where) -> Fault:
             raise where.error(here + (kind,), f"{value_text(value)}; expected {what}: "
                               f"{', '.join(NODE_NAMES)}")
         target = value
-    elif kind == "silence":
+    elif kind in ("silence", "error_frames"):
         if value not in BUS_ROLES:
             raise where.error(here + (kind,), f"{value_text(value)}; expected {what}")
         target = value
@@ -380,4 +395,9 @@ def _fault(doc, i: int, duration_s: float, where: _Where) -> Fault:
     xor = doc.get("xor", 0xFF)
     if isinstance(xor, bool) or not isinstance(xor, int) or not 1 <= xor <= 0xFF:
         raise where.error(here + ("xor",), f"{value_text(xor)}; expected a mask 1..255")
-    return Fault(kind, at_s, target, duration, by_ms, byte, xor)
+    count = doc.get("count", 10)
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 1000:
+        raise where.error(here + ("count",), f"{value_text(count)}; expected a number of "
+                          "frames 1..1000")
+    return Fault(kind, at_s, target, duration, by_ms, byte, xor,
+                 count if kind == "error_frames" else 0)

@@ -1,12 +1,15 @@
-"""A foreign joint on real SocketCAN: examples/c_joint, a C program written from
-docs/protocol.md that links the shipped kernel, as joint-3 in a QEMU guest
-(tests/guest/c_joint_scenario.py).
+"""The harness on real SocketCAN, in a QEMU guest (tests/guest/harness_scenario.py).
 
-It must pass the conformance suite bit for bit against the reference kernel, and
-the shipped default move with `robot-emu test --external joint-3` must pass with it
-in joint-3's place.  The C program is built here, on the host, by its Makefile
-with -Werror, and the guest runs that binary.  In CI this runs (conftest.require
-fails instead of skipping).
+A foreign joint: examples/c_joint, a C program written from docs/protocol.md that
+links the shipped kernel, as joint-3.  It must pass the conformance suite bit for
+bit against the reference kernel, and the shipped default move with `robot-emu test
+--external joint-3` must pass with it in joint-3's place.  The C program is built
+here, on the host, by its Makefile with -Werror, and the guest runs that binary.
+
+Error frames, the fault only SocketCAN has: sent onto both buses mid-move, every
+node counts them and the run is the one without them.
+
+In CI this runs (conftest.require fails instead of skipping).
 """
 import json
 import os
@@ -69,7 +72,7 @@ def guest_results(tmp_path_factory):
     conformance, scenario = board_configs(tmp)
     out = tmp / "guest"
     t0 = time.monotonic()
-    result = vg.run_in_guest([sys.executable, str(ROOT / "tests" / "guest" / "c_joint_scenario.py")],
+    result = vg.run_in_guest([sys.executable, str(ROOT / "tests" / "guest" / "harness_scenario.py")],
                              timeout_s=1800, cwd=str(ROOT), keep_logs=out,
                              env={"GUEST_C_JOINT": str(binary),
                                   "GUEST_CONFORMANCE_CONF": str(conformance),
@@ -112,3 +115,26 @@ def test_the_shipped_default_move_passes_with_the_c_joint_as_joint_3(guest_resul
     numeric = [k for k, v in ours.items() if isinstance(v, float)]
     assert len(numeric) >= 30
     assert {k: theirs[k] for k in numeric} == {k: ours[k] for k in numeric}
+
+
+def test_error_frames_on_both_buses_are_counted_by_every_node_and_change_nothing(guest_results):
+    said = (guest_results / "error_frames.stdout").read_text()
+    assert (guest_results / "error_frames.exit").read_text() == "0", said[-4000:]
+    assert "cycle 150: 20 error frames sent on the robot bus" in said
+    assert "cycle 200: 20 error frames sent on the plant bus" in said
+    record = json.loads((guest_results / "error_frames.record.json").read_text())
+    counted = {node: reasons.get("not a standard data frame", 0)
+               for node, reasons in record["rejected_by_reason"].items()}
+    assert len(counted) == 9 and min(counted.values()) >= 20, counted
+    # the same file without its bus and faults, in process: every number the same
+    import yaml
+    from robot_emu.harness import run_spec
+    from robot_emu.harness.spec import parse_spec_doc
+    doc = yaml.safe_load((ROOT / "examples" / "scenarios_socketcan" / "error_frames.yaml").read_text())
+    doc.pop("setup")
+    doc.pop("faults")
+    here = run_spec(parse_spec_doc(doc, "error_frames.yaml"))
+    assert here.passed
+    ours = {(m.criterion, m.subject): m.measured for m in here.measurements}
+    theirs = {(m["criterion"], m["subject"]): m["measured"] for m in record["measurements"]}
+    assert theirs == {k: v for k, v in ours.items()}

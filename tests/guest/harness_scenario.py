@@ -1,10 +1,12 @@
-"""Runs INSIDE the QEMU guest (tools/vcan_guest.py): the example C joint
-(examples/c_joint) as joint-3 on vcan0/vcan1, raw SocketCAN.
+"""Runs INSIDE the QEMU guest (tools/vcan_guest.py): the harness on real SocketCAN.
 
-1. the joint suite of `robot-emu conformance joint-3` against it;
+1. the example C joint (examples/c_joint) as joint-3 on vcan0/vcan1: the joint
+   suite of `robot-emu conformance joint-3` against it;
 2. the shipped default move (examples/scenarios/default_move.yaml) with
    `robot-emu test --interface socketcan --external joint-3`: the other eight
-   nodes started by the harness, the C joint in joint-3's place.
+   nodes started by the harness, the C joint in joint-3's place;
+3. examples/scenarios_socketcan/error_frames.yaml: the nine nodes of the project
+   with error frames sent onto both buses mid-move.
 
 Environment: GUEST_C_JOINT (the binary, built on the host), GUEST_CONFORMANCE_CONF
 and GUEST_SCENARIO_CONF (its config files), GUEST_SCENARIO_TIMEOUT_MS.  What the
@@ -71,6 +73,18 @@ def main() -> int:
                          ("default_move/record.json", "scenario.record.json")):
         if (results / name).exists():
             shutil.copy(results / name, OUT / target)
+
+    results = SCRATCH / "error_frames"
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "test",
+                        str(ROOT / "examples" / "scenarios_socketcan" / "error_frames.yaml"),
+                        "--pacing", "lockstep",
+                        "--timeout-ms", os.environ["GUEST_SCENARIO_TIMEOUT_MS"],
+                        "--out", str(results), "--jobs", "1"],
+                       capture_output=True, text=True, cwd=ROOT)
+    (OUT / "error_frames.stdout").write_text(r.stdout + r.stderr)
+    (OUT / "error_frames.exit").write_text(str(r.returncode))
+    if (results / "error_frames" / "record.json").exists():
+        shutil.copy(results / "error_frames" / "record.json", OUT / "error_frames.record.json")
     return 0
 
 
