@@ -59,9 +59,15 @@ def test_every_shipped_scenario_passes_with_junit_records_and_plots(shipped_run)
 
 
 def test_every_fault_class_ships_with_a_scenario():
+    """examples/scenarios/ (in process, runs anywhere) and examples/scenarios_socketcan/
+    (error frames, which only SocketCAN has) hold one per fault kind."""
     kinds = {f.kind for spec in collect([SCENARIOS]) for f in spec.faults}
+    socketcan = {f.kind for spec in collect([SCENARIOS.parent / "scenarios_socketcan"])
+                 for f in spec.faults}
     from robot_emu.harness import FAULT_KINDS
-    assert kinds == set(FAULT_KINDS)
+    from robot_emu.harness.spec import REAL_BUS_FAULTS
+    assert kinds == set(FAULT_KINDS) - set(REAL_BUS_FAULTS)
+    assert socketcan == set(REAL_BUS_FAULTS)
 
 
 def test_a_failed_criterion_names_axis_measured_and_limit_and_keeps_the_capture(tmp_path, capsys):
