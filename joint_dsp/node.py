@@ -695,8 +695,8 @@ class JointDspNode(Node):
             self.nmt_state = p.NmtState.OPERATIONAL
         elif command == p.NmtCommand.STOP:
             self._enter_stopped(now_ns)
-            if self.config.exit_on_stop:
-                self.done = True
+            if self.config.exit_on_stop and data[1] == 0:
+                self.done = True   # the master ends the run for all; stopped alone, it waits
         elif command in (p.NmtCommand.PRE_OPERATIONAL, p.NmtCommand.RESET_NODE):
             if command == p.NmtCommand.PRE_OPERATIONAL and self.state == p.JointState.STOPPED:
                 return        # a stop is final: only NMT START (or a reset) ends it

@@ -104,10 +104,16 @@ class ControllerNode(Node):
                  setups: Sequence[JointSetup], config: ControllerConfig = ControllerConfig(),
                  progress: Callable[[dict], None] | None = None, record: bool = False,
                  bus_time_of: Callable[[int, bool], float] | None = None,
-                 gain_changes: Sequence[tuple[float, int, JointGains]] = ()):
+                 gain_changes: Sequence[tuple[float, int, JointGains]] = (),
+                 commands: Sequence = ()):
         super().__init__()
         # (time_s, axis, gains): uploads requested while running
         self._gain_changes = sorted(gain_changes, key=lambda c: c[0])
+        # the scenario's mode changes and NMT commands (robot_emu.config.TimelineCommand)
+        self._commands = sorted(commands, key=lambda c: c.at_s)
+        self._mode = p.CommandMode.TRACK
+        self._hold_commanded = False           # HOLD is latched: from then on it is expected
+        self._nmt_released: set[int] = set()   # joints an NMT command took out of OPERATIONAL
         self.gain_requests: list[dict] = []
         self._sdo_ready: set[int] = set()
         self._sdo_retried: dict[int, tuple[int, int]] = {}   # node -> object asked again
@@ -269,14 +275,17 @@ class ControllerNode(Node):
                and self._gain_changes[0][0] <= k * c.period_s + 1e-12):
             _, axis, gains = self._gain_changes.pop(0)
             self.request_gains(axis, gains, now_ns)
+        while (self.phase == "run" and self._commands
+               and self._commands[0].at_s <= k * c.period_s + 1e-12):
+            self._timeline_command(self._commands.pop(0))
         for axis in sorted(self._sdo_ready):
             obj, value = self._sdo_queue[axis][0]
             self.send("robot", p.SDO_REQUEST_BASE + axis, p.encode_sdo_download(obj, value))
         self._sdo_ready.clear()
-        if self.phase == "run":
+        if self.phase == "run" and self._mode == p.CommandMode.TRACK:
             mode = p.CommandMode.TRACK
             self._q2d = self.trajectory.sample(k * c.period_s)
-        else:
+        else:                       # holding: the set-points stay where they were
             mode = p.CommandMode.HOLD
         q2d = self._q2d.tolist()
         g = self.central.gravity_nm(self._q2d).tolist()
@@ -302,6 +311,22 @@ class ControllerNode(Node):
         self._cycle_wall_ns.append(now_ns)
         if self.record:
             self._row = {"cycle": k, "q2d_rad": list(q2d_wire), "gravity_nm": list(g_wire)}
+
+    def _timeline_command(self, command) -> None:
+        """A mode change (every joint) or an NMT command (one joint) the scenario asks for
+        at this cycle; what the joint then does is expected, not a fault."""
+        if command.mode is not None:
+            self._mode = p.CommandMode.HOLD if command.mode == "hold" else p.CommandMode.TRACK
+            self._hold_commanded |= self._mode == p.CommandMode.HOLD
+            return
+        nmt = {"start": p.NmtCommand.START, "stop": p.NmtCommand.STOP,
+               "pre_operational": p.NmtCommand.PRE_OPERATIONAL}[command.nmt]
+        self.send("robot", p.NMT_ID, p.encode_nmt(nmt, command.axis))
+        self._nmt_released.add(command.axis)
+        if nmt == p.NmtCommand.STOP:
+            self._expected.discard(command.axis)       # a stopped joint sends no STATUS
+        else:
+            self._expected.add(command.axis)
 
     def _account(self, length: int, fd: bool) -> None:
         if self.bus_time_of is not None:
@@ -349,7 +374,12 @@ class ControllerNode(Node):
                 for a, s in self.status.items():
                     if a in self._untrusted:
                         continue           # two STATUS disagreed: this cycle says nothing
-                    if s.state == p.JointState.OPERATIONAL:
+                    if a in self._nmt_released:
+                        if s.state == p.JointState.OPERATIONAL:
+                            self._nmt_released.discard(a)      # back, after an NMT START
+                        continue
+                    if s.state == p.JointState.OPERATIONAL or (
+                            self._hold_commanded and s.state == p.JointState.HOLD):
                         self._seen_operational.add(a)
                         self._left_operational[a - 1] = 0
                     elif a in self._seen_operational or self.cycle >= 100:

@@ -266,6 +266,26 @@ class GainChange:
     gains: JointGains
 
 
+COMMAND_MODES = ("track", "hold")                          # COMMAND's mode byte
+NMT_COMMANDS = ("start", "stop", "pre_operational")       # to one joint, while running
+
+
+@dataclass(frozen=True)
+class TimelineCommand:
+    """What the robot controller does at ``at_s`` besides its set-points: COMMAND's
+    mode from then on (``mode``), or an NMT command to one joint (``nmt`` and ``axis``)."""
+
+    at_s: float
+    mode: str | None = None          # COMMAND_MODES
+    nmt: str | None = None           # NMT_COMMANDS
+    axis: int | None = None          # 1-based: the joint the NMT command is for
+
+    def to_doc(self) -> dict:
+        if self.mode is not None:
+            return {"at_s": self.at_s, "mode": self.mode}
+        return {"at_s": self.at_s, "nmt": self.nmt, "node": f"joint-{self.axis}"}
+
+
 @dataclass(frozen=True)
 class Scenario:
     """What a run does: set-points, duration and loop options.
@@ -282,12 +302,14 @@ class Scenario:
     sensor_noise: bool = False
     seed: int = 0
     gain_changes: tuple[GainChange, ...] = ()
+    commands: tuple[TimelineCommand, ...] = ()
     source: str = field(default="", compare=False)   # the file it came from, for messages
 
     def __post_init__(self):
         object.__setattr__(self, "initial_q2_rad", tuple(float(v) for v in self.initial_q2_rad))
         object.__setattr__(self, "moves", tuple(self.moves))
         object.__setattr__(self, "gain_changes", tuple(self.gain_changes))
+        object.__setattr__(self, "commands", tuple(self.commands))
 
     def trajectory(self, model: RobotModel) -> Trajectory:
         try:
@@ -305,11 +327,12 @@ class Scenario:
                 "friction_compensation": self.friction_compensation,
                 "sensor_noise": self.sensor_noise, "seed": self.seed,
                 "gain_changes": [{"at_s": ch.at_s, "axis": ch.axis, **asdict(ch.gains)}
-                                 for ch in self.gain_changes]}
+                                 for ch in self.gain_changes],
+                "commands": [c.to_doc() for c in self.commands]}
 
 
 SCENARIO_KEYS = {"initial_q2_deg", "moves", "duration_s", "variant", "friction",
-                 "friction_compensation", "sensor_noise", "seed", "gain_changes"}
+                 "friction_compensation", "sensor_noise", "seed", "gain_changes", "commands"}
 GAIN_CHANGE_KEYS = {"at_s", "axis", "kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad",
                     "ks_nms_per_rad"}
 MOVE_KEYS = {"kind", "axes", "target_deg", "start_s", "duration_s"}
@@ -385,12 +408,40 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
             _time(ch["at_s"], f"{where}: at_s"), axis + 1,
             JointGains(**{k: _gain(ch[k], f"{where}: {k}") for k in sorted(GAIN_CHANGE_KEYS)
                           if k.endswith("_per_rad")})))
+    commands = [_timeline_command(c, f"{source}: commands[{i}]", n_axes)
+                for i, c in enumerate(_list(doc, "commands", source, "commands ({at_s, mode} "
+                                            "or {at_s, nmt, node})"))]
     duration = doc.get("duration_s", 3.0)
     seed = doc.get("seed", 0)
     return Scenario(initial_q2_rad=initial_rad, moves=moves, gain_changes=changes,
+                    commands=sorted(commands, key=lambda c: c.at_s),
                     duration_s=check_duration(duration, f"{source}: duration_s = {value_text(duration)}"),
                     variant=variant, seed=check_seed(seed, f"{source}: seed = {value_text(seed)}"),
                     source=source, **flags)
+
+
+def _timeline_command(doc: Any, where: str, n_axes: int) -> TimelineCommand:
+    """{at_s, mode: track|hold} or {at_s, nmt: start|stop|pre_operational, node: joint-N}."""
+    if not isinstance(doc, dict) or ("mode" in doc) == ("nmt" in doc) \
+            or set(doc) - {"at_s", "mode", "nmt", "node"} or "at_s" not in doc:
+        raise ConfigError(f"{where}: a command is {{at_s, mode: {' | '.join(COMMAND_MODES)}}} "
+                          f"or {{at_s, nmt: {' | '.join(NMT_COMMANDS)}, node: joint-N}}")
+    at_s = _time(doc["at_s"], f"{where}: at_s")
+    if "mode" in doc:
+        if doc["mode"] not in COMMAND_MODES or "node" in doc:
+            raise ConfigError(f"{where}: mode = {value_text(doc['mode'])}: must be one of "
+                              f"{', '.join(COMMAND_MODES)} (for every joint, no node)")
+        return TimelineCommand(at_s, mode=doc["mode"])
+    if doc["nmt"] not in NMT_COMMANDS:
+        raise ConfigError(f"{where}: nmt = {value_text(doc['nmt'])}: must be one of "
+                          f"{', '.join(NMT_COMMANDS)} (a reset would lose the joint's gains "
+                          f"mid-run)")
+    node = doc.get("node")
+    names = [f"joint-{a}" for a in range(1, n_axes + 1)]
+    if node not in names:
+        raise ConfigError(f"{where}: node = {value_text(node)}: must be one of "
+                          f"{', '.join(names)} (NMT to the plant or the controller ends the run)")
+    return TimelineCommand(at_s, nmt=doc["nmt"], axis=int(node.split("-")[1]))
 
 
 def check_seed(value: Any, where: str) -> int:

@@ -466,7 +466,7 @@ def _build_node(name: str, built: Built, record: bool, progress):
         changes = [(ch.at_s, ch.axis, ch.gains) for ch in built.scenario.gain_changes]
         return ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
                               progress=progress, record=record, bus_time_of=bus_time_function(),
-                              gain_changes=changes)
+                              gain_changes=changes, commands=built.scenario.commands)
     if name == "plant":
         return PlantNode(built.plant(), PlantNodeConfig(period_s=c.period_s, pacing=c.pacing,
                                                         timeout_s=c.timeout_s), record=record)

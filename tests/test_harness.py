@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from junitparser import Failure, JUnitXml
 
@@ -343,6 +344,36 @@ def test_the_robot_fixture_steps_follow_each_other_without_times(robot):
     assert at(0.29) - q2d[0] == pytest.approx(math.radians(1), abs=1e-6)   # second too
     with pytest.raises(ValueError, match=r"wait: duration_s = -1; expected seconds >= 0"):
         robot.wait(-1)
+
+
+def test_mode_changes_and_nmt_commands_on_the_timeline(robot):
+    """The scenario's commands: joint 3 stopped by NMT mid-run (braked, no STATUS, its
+    process stays on the bus), started again (PRE_OPERATIONAL, then OPERATIONAL on the
+    next reachable set-point), then COMMAND mode HOLD for all (latched); the controller
+    expects all of it, so nothing is a fault."""
+    robot.wait(0.02).move(axes=range(1, 8), by_deg=2, duration_s=0.15).wait(0.05)
+    robot.nmt("stop", "joint-3").wait(0.08).nmt("start", "joint-3").wait(0.08)
+    robot.command_mode("hold").wait(0.07)
+    run = robot.run()
+    run.expect(run_completes=True, controller_blames="nothing", emcy="none",
+               final_state={"joints": "HOLD"})
+    assert run.emcys == [] and run.reports["joint-3"]["exit_code"] == 0
+    # joint 3's own record: law cycles up to the STOP (0.22 s), none while stopped, from
+    # the START (0.30 s) on again, OPERATIONAL at once (the set-point was reachable),
+    # HOLD from the mode change (0.38 s) to the end (0.45 s)
+    from robot_emu.harness.run import prepared
+    from robot_emu.wiring import run_in_process
+    _, nodes = run_in_process(prepared(run.result.config))
+    trace = nodes["joint-3"].trace
+    cycles, states = np.array(trace["cycle"]), np.array(trace["state"])
+    assert cycles.tolist() == list(range(0, 220)) + list(range(300, 450))
+    assert set(states[cycles < 380].tolist()) == {int(p.JointState.OPERATIONAL)}
+    assert set(states[cycles >= 380].tolist()) == {int(p.JointState.HOLD)}
+    q2d, t = run.trace["q2d_rad"], run.trace.t_s
+    assert np.all(q2d[t >= 0.38] == q2d[abs(t - 0.38).argmin()])     # the set-points froze
+    with pytest.raises(ConfigError, match=r"scenario.commands\[3\]: nmt = 'reset_node': must be one of "
+                                          r"start, stop, pre_operational"):
+        robot.nmt("reset_node", "joint-3").run(duration_s=0.5)
 
 
 def test_the_robot_fixture_injects_faults_in_the_bus_layer(robot):

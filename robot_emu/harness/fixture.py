@@ -74,6 +74,7 @@ class Robot:
         self.initial_deg = list(HOME_DEG)
         self.moves: list[dict] = []
         self.gain_changes: list[dict] = []
+        self.commands: list[dict] = []
         self.faults: list[dict] = []
         self.pacing = pacing
         self.setup = dict(setup or {})
@@ -117,6 +118,18 @@ class Robot:
         return self.move(axes, to_deg=[self._position_after(a) for a in axes], at_s=at_s,
                          duration_s=duration_s, kind="step" if duration_s == 0 else "quintic")
 
+    def command_mode(self, mode: str, *, at_s: float | None = None) -> "Robot":
+        """COMMAND's mode for every joint from ``at_s`` on: 'hold' (latched by the joints)
+        or 'track'."""
+        self.commands.append({"at_s": self._at(at_s), "mode": mode})
+        return self
+
+    def nmt(self, command: str, node: str, *, at_s: float | None = None) -> "Robot":
+        """The robot controller sends NMT ``command`` (start, stop, pre_operational) to
+        ``node`` (joint-N) at ``at_s``."""
+        self.commands.append({"at_s": self._at(at_s), "nmt": command, "node": node})
+        return self
+
     def wait(self, duration_s: float) -> "Robot":
         """Let ``duration_s`` pass before the next step without an at_s."""
         if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s)
@@ -153,7 +166,8 @@ class Robot:
 
     def document(self, duration_s: float) -> dict:
         scenario = {"initial_q2_deg": self.initial_deg, "duration_s": duration_s,
-                    "moves": self.moves, "gain_changes": self.gain_changes, **self.options}
+                    "moves": self.moves, "gain_changes": self.gain_changes,
+                    "commands": self.commands, **self.options}
         doc = {"name": "robot fixture", "scenario": scenario, "faults": self.faults}
         setup = dict(self.setup)
         if self.pacing is not None:
