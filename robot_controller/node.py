@@ -114,6 +114,7 @@ class ControllerNode(Node):
         self._mode = p.CommandMode.TRACK
         self._hold_commanded = False           # HOLD is latched: from then on it is expected
         self._nmt_released: set[int] = set()   # joints an NMT command took out of OPERATIONAL
+        self.cycle_latency_us: list[float] = []   # SYNC(k) sent -> last STATUS(k), a cycle
         self.gain_requests: list[dict] = []
         self._sdo_ready: set[int] = set()
         self._sdo_retried: dict[int, tuple[int, int]] = {}   # node -> object asked again
@@ -516,6 +517,8 @@ class ControllerNode(Node):
                 self._untrusted.add(axis)
             return
         self.status[axis] = status
+        if self._expected <= self.status.keys():     # the cycle's last STATUS: its latency
+            self.cycle_latency_us.append(round((now_ns - self._cycle_sent_ns) / 1e3, 1))
         e = abs(self._q2d_wire[axis - 1] - status.q2_rad)
         if e > self._err_max[axis - 1]:
             self._err_max[axis - 1] = e
@@ -616,5 +619,6 @@ class ControllerNode(Node):
                  emcy_received=self.emcy_received, emcy_dropped=self.emcy_dropped,
                  foreign_master_frames=self.foreign_master_frames,
                  bus_load=self.bus_load,
-                 cycle_wall_us_median=float(np.median(walls)) if walls.size else None)
+                 cycle_wall_us_median=float(np.median(walls)) if walls.size else None,
+                 cycle_latency_us=self.cycle_latency_us)
         return r

@@ -213,6 +213,28 @@ def test_the_cli_refuses_a_bad_file_with_exit_2_before_running_anything(tmp_path
     assert not (tmp_path / "out" / "good").exists()
 
 
+def test_the_cycle_latency_is_the_controller_s_and_never_beats_the_robot_bus():
+    """In real time on the simulated CAN FD buses: SYNC, COMMAND and seven STATUS share
+    the robot bus, so no cycle completes before their bit times (the bus budget, 638 us)
+    have passed, and within the 1 ms cycle; the criterion is the percentile of the
+    controller's own per-cycle record."""
+    from robot_bus.bustime import BusTiming, robot_bus_budget
+    spec = parse_spec("setup: {pacing: realtime}\n" + SHORT_MOVE + "expect:\n"
+                      "  cycle_latency_us: {limit: 1000, percentile: 99}\n", "s.yaml")
+    result = run_spec(spec)
+    latencies = np.array(result.outcome.reports["robot-controller"]["cycle_latency_us"])
+    assert latencies.size == result.config.n_cycles
+    bus_us = robot_bus_budget(BusTiming(1_000_000, 5_000_000), period_s=1e-3).bus_time_s * 1e6
+    assert bus_us == pytest.approx(638.4, abs=0.1)
+    assert latencies.min() >= bus_us and latencies.max() < 1000
+    (m,) = result.measurements
+    assert m.passed and m.measured == pytest.approx(np.percentile(latencies, 99))
+    tight = parse_spec("setup: {pacing: realtime}\n" + SHORT_MOVE + "expect:\n"
+                       f"  cycle_latency_us: {latencies.max() - 1:.1f}\n", "s.yaml")
+    (m,) = run_spec(tight).measurements
+    assert not m.passed and m.measured == latencies.max()
+
+
 def test_the_command_line_s_bus_replaces_each_file_s_setup(tmp_path, capsys):
     """--interface/--external/--pacing/--timeout-ms are the files' setup keys, validated as
     such: a fault scenario cannot run on a real bus, a bad interface is named."""

@@ -139,6 +139,22 @@ def _success_rate(c: Criterion, o: Outcome) -> list[Measurement]:
     return out
 
 
+def _cycle_latency(c: Criterion, o: Outcome) -> list[Measurement]:
+    """From SYNC(k) leaving the robot controller to the last STATUS(k) reaching it, over
+    the cycles that came complete; the limit holds for the given percentile."""
+    limit, percentile = c.limit
+    values = o.reports.get("robot-controller", {}).get("cycle_latency_us") or []
+    shown = f"<= {limit:g} us" + ("" if percentile == 100 else f" at p{percentile:g}")
+    if not values:
+        return [Measurement(c.name, "run", float("nan"), shown, False, "us",
+                            "no cycle came complete")]
+    a = np.asarray(values, dtype=float)
+    measured = float(np.percentile(a, percentile))
+    ok = measured <= limit
+    return [Measurement(c.name, "run", measured, shown, ok, "us",
+                        "" if ok else f"{a.size} complete cycles, the slowest {a.max():.0f} us")]
+
+
 def _emcy(c: Criterion, o: Outcome) -> list[Measurement]:
     seen = sorted({(node, code) for node, code, _detail in o.emcys})
     shown = ", ".join(f"{node} {code}" for node, code in seen) or "none"
@@ -209,6 +225,9 @@ CRITERIA: dict[str, tuple[Callable, str, str]] = {
                           "largest |q2 - q2 of the same run without its faults|"),
     "success_rate": (_success_rate, "", "a joint's cycles on time with the law running, "
                                          "at least"),
+    "cycle_latency_us": (_cycle_latency, "us", "from SYNC(k) sent to the last STATUS(k) "
+                                               "received by the robot controller, at most "
+                                               "(the largest, or {limit, percentile})"),
     "emcy": (_emcy, "", "none, or the list of {node, code} that must come and no other "
                         "(node 'joints': every joint)"),
     "final_state": (_final_state, "", "{node: state}; 'joints' stands for every joint "
@@ -257,6 +276,18 @@ def parse_criterion(name: str, value) -> Criterion:
         if name == "success_rate" and limit > 1:
             raise ValueError(f"{value!r}; expected a fraction 0..1")
         return Criterion(name, limit, axes)
+    if name == "cycle_latency_us":
+        what = "a limit >= 0 in us, or {limit: x, percentile: 99.9}"
+        percentile = 100.0
+        if isinstance(value, dict):
+            if set(value) - {"limit", "percentile"} or "limit" not in value:
+                raise ValueError(f"{value!r}; expected {what}")
+            percentile = value.get("percentile", 100.0)
+            if isinstance(percentile, bool) or not isinstance(percentile, (int, float)) \
+                    or not 0 < percentile <= 100:
+                raise ValueError(f"percentile = {percentile!r}; expected 0 < p <= 100")
+            value = value["limit"]
+        return Criterion(name, (_limit(value, what), float(percentile)))
     if name == "emcy":
         if value == "none" or value == []:
             return Criterion(name, "none")
