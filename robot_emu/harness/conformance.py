@@ -364,6 +364,30 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
     check("the master falls silent: EMCY COMMUNICATION_TIMEOUT",
           emcy is not None and emcy.code == p.EmcyCode.COMMUNICATION_TIMEOUT,
           f"EMCY {emcy.code.name if emcy else 'none within 10 s'}")
+    # the master is back (the joint holds) and the plant is not: COMMANDs keep coming,
+    # SENSORS do not (after 0.2 s: one EMCY per code per 0.1 s, and the last was this code)
+    bench.drain(0.2)
+    braked = emcy = None
+    deadline = time.monotonic() + 10.0
+    k += 1
+    while time.monotonic() < deadline and (braked is None or emcy is None):
+        bench.send("robot", p.COMMAND_ID, p.encode_command(
+            k, p.CommandMode.TRACK, p.ENABLE_MASK_ALL, ref["q2d_rad"][-1].tolist(),
+            ref["gravity_nm"][-1].tolist()))
+        k += 1
+        for msg in bench.drain(0.05):
+            if msg.arbitration_id == p.EMCY_BASE + axis and emcy is None:
+                frame = p.decode_emcy(bytes(msg.data))
+                if frame.code == p.EmcyCode.COMMUNICATION_TIMEOUT:
+                    emcy = frame
+            elif msg.arbitration_id == p.MOTOR_TORQUE_BASE + axis:
+                if p.decode_motor_torque(bytes(msg.data)).brake:
+                    braked = msg
+    check("the plant falls silent while COMMANDs come: EMCY COMMUNICATION_TIMEOUT naming "
+          "the plant, and the brake",
+          emcy is not None and emcy.detail == p.PLANT_NODE_ID and braked is not None,
+          f"EMCY {'detail 0x%02X' % emcy.detail if emcy else 'none'}, brake "
+          f"{'seen' if braked else 'not seen'} within 10 s")
     bench.drain(QUIET_S)
     bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP, axis))
     brake = state = None
