@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from robot_emu.bus_setup import BUS_SETUP_OPTIONS, option_name, setup_from
+
 _RESULTS_KEY = pytest.StashKey[list]()
-# the robot fixture's bus options, each a key of a scenario file's setup:
-BUS_SETUP_KEYS = ("interface", "channel", "plant_channel", "port", "external")
 
 
 def pytest_addoption(parser) -> None:
@@ -30,21 +30,9 @@ def pytest_addoption(parser) -> None:
                     help="pacing of the robot fixture's runs (default: lockstep, realtime "
                          "with faults or on socketcan; in this process realtime runs on the "
                          "simulated CAN FD buses)")
-    group.addoption("--robot-emu-interface", metavar="NAME",
-                    help="socketcan or udp_multicast: the robot fixture runs the nodes as "
-                         "processes on this bus, as `robot-emu launch` does (default: in "
-                         "this process)")
-    group.addoption("--robot-emu-channel", metavar="NAME",
-                    help="robot bus channel of --robot-emu-interface (vcan0; udp_multicast: "
-                         "a multicast group)")
-    group.addoption("--robot-emu-plant-channel", metavar="NAME",
-                    help="plant bus channel of --robot-emu-interface (vcan1)")
-    group.addoption("--robot-emu-port", type=int, metavar="PORT",
-                    help="udp_multicast: UDP port of the robot bus, the plant bus takes "
-                         "PORT + 1 (default: a random one per run)")
-    group.addoption("--robot-emu-external", metavar="NODES",
-                    help="comma list of joints the robot fixture does not start (your board "
-                         "or node joins the bus instead); needs --robot-emu-interface")
+    for key, kind, metavar, text in BUS_SETUP_OPTIONS:
+        group.addoption(option_name(key, "robot-emu-"), type=kind, metavar=metavar,
+                        help=f"the robot fixture's runs: {text}")
 
 
 def pytest_configure(config) -> None:
@@ -66,12 +54,8 @@ def robot(request):
     ``expect(...)`` (robot_emu.harness.fixture)."""
     from robot_emu.harness.fixture import Robot
     option = request.config.getoption
-    setup = {key: option(f"robot_emu_{key}") for key in BUS_SETUP_KEYS}
-    external = setup.pop("external")
-    if external is not None:
-        setup["external"] = [n.strip() for n in external.split(",") if n.strip()]
-    return Robot(pacing=option("robot_emu_pacing"),
-                 setup={k: v for k, v in setup.items() if v is not None})
+    return Robot(pacing=option("robot_emu_pacing"), setup=setup_from(
+        {key: option(f"robot_emu_{key}") for key, *_ in BUS_SETUP_OPTIONS}))
 
 
 class ScenarioFile(pytest.File):

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from robot_emu.bus_setup import BUS_SETUP_OPTIONS, option_name, setup_from
 from robot_emu.commands import HelpFormatter
 
 EXIT_PASSED, EXIT_FAILED = 0, 1
@@ -40,17 +41,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--quiet", "-q", action="store_true", help="no line per run")
     bus = p.add_argument_group(
         "bus", "replace each file's setup: run the nodes as processes on a real bus, with "
-               "some joints your own (such runs take no faults)")
-    bus.add_argument("--interface", metavar="NAME",
-                     help="socketcan or udp_multicast (setup.interface)")
-    bus.add_argument("--channel", metavar="NAME", help="robot bus channel (setup.channel)")
-    bus.add_argument("--plant-channel", metavar="NAME",
-                     help="plant bus channel (setup.plant_channel)")
-    bus.add_argument("--port", type=int, metavar="PORT",
-                     help="udp_multicast: UDP port of the robot bus (setup.port)")
-    bus.add_argument("--external", metavar="NODES",
-                     help="comma list of joints not started here (setup.external), e.g. "
-                          "joint-3: your board or node joins the bus")
+               "some joints your own (such runs take no faults but error frames)")
+    for key, kind, metavar, text in BUS_SETUP_OPTIONS:
+        bus.add_argument(option_name(key), type=kind, metavar=metavar,
+                         help=f"{text} (setup.{key})")
     bus.add_argument("--pacing", metavar="PACING",
                      help="lockstep or realtime (setup.pacing)")
     bus.add_argument("--timeout-ms", type=float, metavar="MS",
@@ -60,12 +54,8 @@ def add_parser(subparsers) -> None:
 
 def setup_overrides(args) -> dict:
     """The command line's setup keys, as a scenario file writes them."""
-    setup = {key: getattr(args, key) for key in ("interface", "channel", "plant_channel",
-                                                 "port", "pacing", "timeout_ms")
-             if getattr(args, key) is not None}
-    if args.external is not None:
-        setup["external"] = [n.strip() for n in args.external.split(",") if n.strip()]
-    return setup
+    keys = [key for key, *_ in BUS_SETUP_OPTIONS] + ["pacing", "timeout_ms"]
+    return setup_from({key: getattr(args, key) for key in keys})
 
 
 def run(args) -> int:
