@@ -14,6 +14,8 @@ BUS_SETUP_OPTIONS = (
                           "PORT + 1 (default: a random one per run)"),
     ("external", str, "NODES", "comma list of joints not started here, e.g. joint-3: your "
                                "board or node joins the bus"),
+    ("startup_timeout_s", float, "S", "how long the robot controller waits for every node's "
+                                      "boot-up heartbeat (default 30 s)"),
 )
 
 

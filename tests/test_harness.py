@@ -246,6 +246,9 @@ def test_the_command_line_s_bus_replaces_each_file_s_setup(tmp_path, capsys):
     assert spec.bus == {"interface": "udp_multicast", "port": 47010}
     assert spec.external == ("joint-3",) or list(spec.external) == ["joint-3"]
     assert spec.pacing == "lockstep" and spec.timeout_s == 2.0      # the file's pacing stays
+    from robot_emu.harness.run import run_config
+    (slow,) = collect([tmp_path / "a.yaml"], {"interface": "socketcan", "startup_timeout_s": 900})
+    assert run_config(slow).startup_timeout_s == 900.0
     # a node the harness did not start runs in real time unless the file says otherwise;
     # on udp_multicast without one, lockstep
     (tmp_path / "b.yaml").write_text(SHORT_MOVE + "expect: {run_completes: true}\n")

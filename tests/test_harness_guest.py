@@ -95,9 +95,16 @@ def test_the_c_joint_passes_the_conformance_suite_bit_for_bit(guest_results):
     assert all(case.is_passed for case in suite) and len(list(suite)) == len(checks)
 
 
+def node_logs(guest_results: Path, run: str) -> str:
+    """The tails of a failed run's node logs (the guest keeps them only then)."""
+    return "".join(f"\n--- {log.name}\n" + log.read_text()[-1500:]
+                   for log in sorted(guest_results.glob(f"{run}.*.log")))
+
+
 def test_the_shipped_default_move_passes_with_the_c_joint_as_joint_3(guest_results):
     said = (guest_results / "scenario.stdout").read_text()
-    joint_log = (guest_results / "c_joint.scenario.stderr").read_text()
+    joint_log = (guest_results / "c_joint.scenario.stderr").read_text() + \
+        node_logs(guest_results, "scenario")
     assert (guest_results / "scenario.exit").read_text() == "0", said[-4000:] + joint_log
     record = json.loads((guest_results / "scenario.record.json").read_text())
     assert record["passed"] and record["run_config"]["bus"]["interface"] == "socketcan"
@@ -119,7 +126,8 @@ def test_the_shipped_default_move_passes_with_the_c_joint_as_joint_3(guest_resul
 
 def test_error_frames_on_both_buses_are_counted_by_every_node_and_change_nothing(guest_results):
     said = (guest_results / "error_frames.stdout").read_text()
-    assert (guest_results / "error_frames.exit").read_text() == "0", said[-4000:]
+    assert (guest_results / "error_frames.exit").read_text() == "0", \
+        said[-4000:] + node_logs(guest_results, "error_frames")
     assert "cycle 150: 20 error frames sent on the robot bus" in said
     assert "cycle 200: 20 error frames sent on the plant bus" in said
     record = json.loads((guest_results / "error_frames.record.json").read_text())

@@ -63,6 +63,8 @@ def run_config(spec: TestSpec) -> RunConfig:
     timeout_s = spec.timeout_s if spec.timeout_s is not None else DEFAULT_TIMEOUT_S[spec.pacing]
     config = RunConfig(scenario=spec.scenario, pacing=spec.pacing, gains=spec.gains,
                        timeout_s=timeout_s, progress_interval_s=3600.0)
+    if spec.startup_timeout_s is not None:
+        config = replace(config, startup_timeout_s=spec.startup_timeout_s)
     if spec.bus is None:
         return config
     b = spec.bus
@@ -369,6 +371,11 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path,
         for k, role, count in injector.sent:
             print(f"{spec.name}: cycle {k}: {count} error frames sent on the {role} bus",
                   file=sys.stderr, flush=True)
+    if not (run_dir / "nodes" / "robot-controller.npz").exists():
+        why = "; ".join(result.failures) or ", ".join(
+            f"{n} exit {c}" for n, c in result.exit_codes.items())
+        raise RuntimeError(f"the robot controller left no trace ({why}); the node logs are in "
+                           f"{run_dir / 'logs'}")
     controller, plant, joints = load_node_traces(run_dir / "nodes")
     trace = merge_traces(controller, plant, joints, config.period_s)
     states = {node_name(a): p.JointState(int(j["state"][-1])).name

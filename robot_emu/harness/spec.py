@@ -33,7 +33,7 @@ from .criteria import CRITERIA, Criterion, parse_criterion
 
 SPEC_KEYS = ("name", "description", "setup", "scenario", "faults", "expect")
 SETUP_KEYS = ("pacing", "gains", "timeout_ms", "interface", "channel", "plant_channel", "port",
-              "external")
+              "external", "startup_timeout_s")
 BUS_INTERFACES = ("socketcan", "udp_multicast")   # a run as processes on a real bus
 PACINGS = ("lockstep", "realtime")
 BUS_ROLES = ("robot", "plant")
@@ -92,6 +92,7 @@ class TestSpec:
     faults: tuple[Fault, ...] = ()
     gains: str | None = None
     timeout_s: float | None = None     # None: the launch command's default for the pacing
+    startup_timeout_s: float | None = None   # None: the launch command's default
     description: str = ""
     bus: dict | None = None            # None: in this process; else interface, channel, port
     external: tuple[str, ...] = ()     # nodes on the bus that the harness does not start
@@ -270,6 +271,11 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
     if "timeout_ms" in setup:
         timeout_s = _number(setup["timeout_ms"], ("setup", "timeout_ms"), where, 1.0,
                             86_400_000.0, "milliseconds") / 1e3
+    startup_timeout_s = None
+    if "startup_timeout_s" in setup:
+        startup_timeout_s = _number(setup["startup_timeout_s"], ("setup", "startup_timeout_s"),
+                                    where, 1.0, 86_400.0, "seconds the robot controller waits "
+                                    "for every node's boot-up")
     expect = _mapping(doc.get("expect"), ("expect",), where)
     if bus is not None and "max_deviation_rad" in expect:
         raise where.error(("expect", "max_deviation_rad"), "needs the same run without its "
@@ -287,7 +293,8 @@ def parse_spec_doc(doc, source: str, base_dir: Path | None = None,
             raise where.error(("expect", key), str(exc)) from exc
     return TestSpec(name=name.strip(), path=None if base_dir is None else Path(source),
                     scenario=scenario, pacing=pacing, criteria=tuple(criteria), faults=faults,
-                    gains=gains, timeout_s=timeout_s, description=description, lines=lines,
+                    gains=gains, timeout_s=timeout_s, startup_timeout_s=startup_timeout_s,
+                    description=description, lines=lines,
                     bus=bus, external=tuple(external))
 
 

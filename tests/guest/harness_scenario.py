@@ -45,6 +45,12 @@ def stop_joint(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
+def keep_logs(results: Path, name: str) -> None:
+    """A failed run's node logs, flat, for the host's message."""
+    for log in sorted(results.glob("*/logs/*.log")):
+        shutil.copy(log, OUT / f"{name}.{log.name}")
+
+
 def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     joint = start_joint(os.environ["GUEST_CONFORMANCE_CONF"], "c_joint.conformance.stderr")
@@ -62,13 +68,15 @@ def main() -> int:
     r = subprocess.run([sys.executable, "-m", "robot_emu", "test",
                         str(ROOT / "examples" / "scenarios" / "default_move.yaml"),
                         "--interface", "socketcan", "--external", "joint-3",
-                        "--pacing", "lockstep",
+                        "--pacing", "lockstep", "--startup-timeout-s", "900",
                         "--timeout-ms", os.environ["GUEST_SCENARIO_TIMEOUT_MS"],
                         "--out", str(results), "--jobs", "1", "--no-capture"],
                        capture_output=True, text=True, cwd=ROOT)
     (OUT / "scenario.stdout").write_text(r.stdout + r.stderr)
     (OUT / "scenario.exit").write_text(str(r.returncode))
     stop_joint(joint)
+    if r.returncode != 0:
+        keep_logs(results, "scenario")
     for name, target in (("junit.xml", "scenario.junit.xml"),
                          ("default_move/record.json", "scenario.record.json")):
         if (results / name).exists():
@@ -77,12 +85,14 @@ def main() -> int:
     results = SCRATCH / "error_frames"
     r = subprocess.run([sys.executable, "-m", "robot_emu", "test",
                         str(ROOT / "examples" / "scenarios_socketcan" / "error_frames.yaml"),
-                        "--pacing", "lockstep",
+                        "--pacing", "lockstep", "--startup-timeout-s", "900",
                         "--timeout-ms", os.environ["GUEST_SCENARIO_TIMEOUT_MS"],
                         "--out", str(results), "--jobs", "1"],
                        capture_output=True, text=True, cwd=ROOT)
     (OUT / "error_frames.stdout").write_text(r.stdout + r.stderr)
     (OUT / "error_frames.exit").write_text(str(r.returncode))
+    if r.returncode != 0:
+        keep_logs(results, "error_frames")
     if (results / "error_frames" / "record.json").exists():
         shutil.copy(results / "error_frames" / "record.json", OUT / "error_frames.record.json")
     return 0
