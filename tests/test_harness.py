@@ -235,6 +235,39 @@ def test_the_cycle_latency_is_the_controller_s_and_never_beats_the_robot_bus():
     assert not m.passed and m.measured == latencies.max()
 
 
+def test_a_slow_target_starts_from_what_a_fast_host_prepared(tmp_path, capsys):
+    """--write-prepared validates and writes the caches; --prepared in a fresh process
+    starts from them and validates nothing again (the run is the same); a file that is
+    not one is one error line."""
+    (tmp_path / "a.yaml").write_text("name: a\n" + SHORT_MOVE + "expect: {run_completes: true}\n")
+    cache = tmp_path / "a.prepared"
+    assert main(["test", str(tmp_path / "a.yaml"), "--write-prepared", str(cache)]) == 0
+    assert cache.stat().st_size > 1000
+    probe = ("import sys, time\n"
+             "from robot_emu.harness.run import load_prepared, prepared, run_config, _DERIVED\n"
+             "from robot_emu.harness import collect\n"
+             "if len(sys.argv) > 2: load_prepared(sys.argv[2])\n"
+             "n = len(_DERIVED)\n"
+             "import robot_emu.wiring as w\n"
+             "calls = []\n"
+             "real = w.prepare\n"
+             "import robot_emu.harness.run as r\n"
+             "r.prepare = lambda c: calls.append(1) or real(c)\n"
+             "collect([sys.argv[1]])\n"
+             "print(n, len(calls))\n")
+    seeded = subprocess.run([sys.executable, "-c", probe, str(tmp_path / "a.yaml"), str(cache)],
+                            capture_output=True, text=True, cwd=tmp_path)
+    fresh = subprocess.run([sys.executable, "-c", probe, str(tmp_path / "a.yaml")],
+                           capture_output=True, text=True, cwd=tmp_path)
+    assert seeded.stdout.split() == ["1", "0"], seeded.stderr     # nothing validated again
+    assert fresh.stdout.split() == ["0", "1"], fresh.stderr
+    (tmp_path / "junk").write_bytes(b"not a pickle")
+    assert main(["test", str(tmp_path / "a.yaml"), "--prepared", str(tmp_path / "junk")]) == 2
+    assert capsys.readouterr().err.strip().endswith(
+        "--prepared " + str(tmp_path / "junk") + ": not a file `robot-emu test "
+        "--write-prepared` wrote")
+
+
 def test_the_command_line_s_bus_replaces_each_file_s_setup(tmp_path, capsys):
     """--interface/--external/--pacing/--timeout-ms are the files' setup keys, validated as
     such: a fault scenario cannot run on a real bus, a bad interface is named."""

@@ -62,6 +62,25 @@ def board_configs(tmp_path: Path) -> tuple[Path, Path]:
     return conformance, scenario
 
 
+def prepare_runs(tmp_path: Path) -> dict:
+    """The guest's two `robot-emu test` runs prepared here, with their own arguments."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("harness_scenario",
+                                                  ROOT / "tests" / "guest" / "harness_scenario.py")
+    guest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(guest)
+    env = {}
+    for name, args in (("DEFAULT_MOVE", guest.default_move_args(str(SCENARIO_TIMEOUT_MS))),
+                       ("ERROR_FRAMES", guest.error_frames_args(str(SCENARIO_TIMEOUT_MS)))):
+        path = tmp_path / f"{name.lower()}.prepared"
+        r = subprocess.run([sys.executable, "-m", "robot_emu", "test", *args,
+                            "--write-prepared", str(path)], capture_output=True, text=True,
+                           cwd=ROOT)
+        assert r.returncode == 0 and path.exists(), r.stderr
+        env[f"GUEST_PREPARED_{name}"] = str(path)
+    return env
+
+
 @pytest.fixture(scope="module")
 def guest_results(tmp_path_factory):
     from robot_emu import guest as vg
@@ -70,6 +89,7 @@ def guest_results(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("c_joint")
     binary = build(tmp)
     conformance, scenario = board_configs(tmp)
+    prepared = prepare_runs(tmp)
     out = tmp / "guest"
     t0 = time.monotonic()
     result = vg.run_in_guest([sys.executable, str(ROOT / "tests" / "guest" / "harness_scenario.py")],
@@ -77,7 +97,8 @@ def guest_results(tmp_path_factory):
                              env={"GUEST_C_JOINT": str(binary),
                                   "GUEST_CONFORMANCE_CONF": str(conformance),
                                   "GUEST_SCENARIO_CONF": str(scenario),
-                                  "GUEST_SCENARIO_TIMEOUT_MS": str(SCENARIO_TIMEOUT_MS)})
+                                  "GUEST_SCENARIO_TIMEOUT_MS": str(SCENARIO_TIMEOUT_MS),
+                                  **prepared})
     print(f"guest run: {time.monotonic() - t0:.0f} s (boot {result.boot_s:.1f} s)")
     assert result.returncode == 0, result.stderr[-3000:]
     return out

@@ -39,6 +39,12 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-capture", action="store_true",
                    help="do not write the MCAP capture of failed runs")
     p.add_argument("--quiet", "-q", action="store_true", help="no line per run")
+    p.add_argument("--write-prepared", metavar="FILE",
+                   help="validate every file (gains, model extrema) and write what that "
+                        "computed to FILE, then exit: for a slow target (a QEMU guest, a "
+                        "small board's CPU), prepare on a fast host with the same arguments")
+    p.add_argument("--prepared", metavar="FILE",
+                   help="start from what --write-prepared wrote (same robot-emu version)")
     bus = p.add_argument_group(
         "bus", "replace each file's setup: run the nodes as processes on a real bus, with "
                "some joints your own (such runs take no faults but error frames)")
@@ -63,7 +69,15 @@ def run(args) -> int:
     from robot_emu.harness import collect, junit_xml, results_table, run_all
     if args.jobs is not None and args.jobs < 1:
         raise ConfigError(f"--jobs {args.jobs}: expected at least 1")
+    from robot_emu.harness.run import load_prepared, write_prepared
+    if args.prepared:
+        load_prepared(args.prepared)
     specs = collect(args.paths, setup_overrides(args))
+    if args.write_prepared:
+        write_prepared(args.write_prepared)
+        print(f"prepared {len(specs)} test scenario{'s' if len(specs) != 1 else ''}: "
+              f"{args.write_prepared}", file=sys.stderr)
+        return EXIT_PASSED
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()

@@ -107,6 +107,42 @@ def seed_caches(snapshot: tuple) -> None:
         model._EXTREMA_BY_TEXTS.setdefault(key, {}).update(values)
 
 
+PREPARED_VERSION = 1
+
+
+def write_prepared(path: str | Path) -> None:
+    """``cache_snapshot`` into a file (pickle, with the package version it is for)."""
+    import pickle
+    from importlib.metadata import version
+    try:
+        Path(path).write_bytes(pickle.dumps({"format": PREPARED_VERSION,
+                                             "robot-emu": version("robot-emu"),
+                                             "caches": cache_snapshot()}))
+    except OSError as exc:
+        raise ConfigError(f"--write-prepared {path}: cannot write it ({exc.strerror})") from None
+
+
+def load_prepared(path: str | Path) -> None:
+    """``seed_caches`` from a file ``write_prepared`` wrote; ConfigError for another
+    version's file or one that is not such a file."""
+    import pickle
+    from importlib.metadata import version
+    try:
+        doc = pickle.loads(Path(path).read_bytes())
+    except OSError as exc:
+        raise ConfigError(f"--prepared {path}: cannot read it ({exc.strerror})") from None
+    except Exception:          # noqa: BLE001 - anything unpickling can raise
+        raise ConfigError(f"--prepared {path}: not a file `robot-emu test --write-prepared` "
+                          f"wrote") from None
+    if not isinstance(doc, dict) or doc.get("format") != PREPARED_VERSION:
+        raise ConfigError(f"--prepared {path}: not a file `robot-emu test --write-prepared` "
+                          f"wrote")
+    if doc.get("robot-emu") != version("robot-emu"):
+        raise ConfigError(f"--prepared {path}: written by robot-emu {doc.get('robot-emu')}, "
+                          f"this is {version('robot-emu')}; write it again with this one")
+    seed_caches(doc["caches"])
+
+
 def check_spec(spec: TestSpec) -> None:
     """What a run would refuse (set-points too fast for the drives, gains the stability
     conditions refuse), as a ConfigError naming the file, before anything runs."""
@@ -333,8 +369,9 @@ def run_on_bus(spec: TestSpec, config: RunConfig, run_dir: Path,
     from robot_emu.wiring import load_node_traces, merge_traces
     shutil.rmtree(run_dir / "nodes", ignore_errors=True)     # no record of an earlier run
     (run_dir / BUS_CAPTURE).unlink(missing_ok=True)
-    config = prepare(replace(config, trace_dir=str(run_dir / "nodes"),
-                             fault_dir=str(run_dir / "faults")))
+    # validated once (prepared: shared, or seeded by --prepared); the folders change nothing
+    config = replace(prepared(config), trace_dir=str(run_dir / "nodes"),
+                     fault_dir=str(run_dir / "faults"))
     names = [n for n in NODE_NAMES if n not in spec.external]
     recorder = None
     if record:

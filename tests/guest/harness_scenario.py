@@ -9,7 +9,9 @@
    with error frames sent onto both buses mid-move.
 
 Environment: GUEST_C_JOINT (the binary, built on the host), GUEST_CONFORMANCE_CONF
-and GUEST_SCENARIO_CONF (its config files), GUEST_SCENARIO_TIMEOUT_MS.  What the
+and GUEST_SCENARIO_CONF (its config files), GUEST_SCENARIO_TIMEOUT_MS, and
+GUEST_PREPARED_DEFAULT_MOVE / GUEST_PREPARED_ERROR_FRAMES (`robot-emu test
+--write-prepared` on the host: validating the gains takes minutes under TCG).  What the
 host checks is copied into $GUEST_OUT.  Exit status: 0 (the host judges).
 """
 import os
@@ -45,6 +47,19 @@ def stop_joint(proc: subprocess.Popen) -> None:
         proc.wait()
 
 
+def default_move_args(timeout_ms: str) -> list[str]:
+    """`robot-emu test` arguments of the default move with the C joint as joint-3 (the
+    host prepares with the same ones: --write-prepared)."""
+    return [str(ROOT / "examples" / "scenarios" / "default_move.yaml"),
+            "--interface", "socketcan", "--external", "joint-3", "--pacing", "lockstep",
+            "--startup-timeout-s", "900", "--timeout-ms", timeout_ms]
+
+
+def error_frames_args(timeout_ms: str) -> list[str]:
+    return [str(ROOT / "examples" / "scenarios_socketcan" / "error_frames.yaml"),
+            "--pacing", "lockstep", "--startup-timeout-s", "900", "--timeout-ms", timeout_ms]
+
+
 def keep_logs(results: Path, name: str) -> None:
     """A failed run's node logs, flat, for the host's message."""
     for log in sorted(results.glob("*/logs/*.log")):
@@ -65,11 +80,10 @@ def main() -> int:
 
     joint = start_joint(os.environ["GUEST_SCENARIO_CONF"], "c_joint.scenario.stderr")
     results = SCRATCH / "scenario"
+    timeout_ms = os.environ["GUEST_SCENARIO_TIMEOUT_MS"]
     r = subprocess.run([sys.executable, "-m", "robot_emu", "test",
-                        str(ROOT / "examples" / "scenarios" / "default_move.yaml"),
-                        "--interface", "socketcan", "--external", "joint-3",
-                        "--pacing", "lockstep", "--startup-timeout-s", "900",
-                        "--timeout-ms", os.environ["GUEST_SCENARIO_TIMEOUT_MS"],
+                        *default_move_args(timeout_ms),
+                        "--prepared", os.environ["GUEST_PREPARED_DEFAULT_MOVE"],
                         "--out", str(results), "--jobs", "1", "--no-capture"],
                        capture_output=True, text=True, cwd=ROOT)
     (OUT / "scenario.stdout").write_text(r.stdout + r.stderr)
@@ -84,10 +98,9 @@ def main() -> int:
 
     results = SCRATCH / "error_frames"
     r = subprocess.run([sys.executable, "-m", "robot_emu", "test",
-                        str(ROOT / "examples" / "scenarios_socketcan" / "error_frames.yaml"),
-                        "--pacing", "lockstep", "--startup-timeout-s", "900",
-                        "--timeout-ms", os.environ["GUEST_SCENARIO_TIMEOUT_MS"],
-                        "--out", str(results), "--jobs", "1"],
+                        *error_frames_args(timeout_ms),
+                        "--prepared", os.environ["GUEST_PREPARED_ERROR_FRAMES"],
+                        "--out", str(results), "--jobs", "1", "--no-capture"],
                        capture_output=True, text=True, cwd=ROOT)
     (OUT / "error_frames.stdout").write_text(r.stdout + r.stderr)
     (OUT / "error_frames.exit").write_text(str(r.returncode))
