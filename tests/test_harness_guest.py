@@ -2,17 +2,18 @@
 
 A foreign joint: examples/c_joint, a C program written from docs/protocol.md that
 links the shipped kernel, as joint-3.  It must pass the conformance suite bit for
-bit against the reference kernel, and the shipped default move with `robot-emu test
---external joint-3` must pass with it in joint-3's place.  The C program is built
-here, on the host, by its Makefile with -Werror, and the guest runs that binary.
+bit against the reference kernel, and a move of every axis with `robot-emu test
+--external joint-3` must give the very numbers of the in-process run with it in
+joint-3's place.  The C program is built here, on the host, by its Makefile with
+-Werror, and the guest runs that binary.
 
-Error frames, the fault only SocketCAN has: sent onto both buses mid-move, every
-node counts them and the run is the one without them.
+In the same run, error frames, the fault only SocketCAN has: sent onto both buses
+mid-move, every node of the project counts them and the run is the one without
+them.  One short move holds both (a lockstep cycle costs some 200 ms under TCG).
 
 In CI this runs (conftest.require fails instead of skipping).
 """
 import json
-import os
 import shutil
 import subprocess
 import sys
@@ -62,23 +63,23 @@ def board_configs(tmp_path: Path) -> tuple[Path, Path]:
     return conformance, scenario
 
 
-def prepare_runs(tmp_path: Path) -> dict:
-    """The guest's two `robot-emu test` runs prepared here, with their own arguments."""
+def load_guest_script():
     import importlib.util
     spec = importlib.util.spec_from_file_location("harness_scenario",
                                                   ROOT / "tests" / "guest" / "harness_scenario.py")
     guest = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(guest)
-    env = {}
-    for name, args in (("DEFAULT_MOVE", guest.default_move_args(str(SCENARIO_TIMEOUT_MS))),
-                       ("ERROR_FRAMES", guest.error_frames_args(str(SCENARIO_TIMEOUT_MS)))):
-        path = tmp_path / f"{name.lower()}.prepared"
-        r = subprocess.run([sys.executable, "-m", "robot_emu", "test", *args,
-                            "--write-prepared", str(path)], capture_output=True, text=True,
-                           cwd=ROOT)
-        assert r.returncode == 0 and path.exists(), r.stderr
-        env[f"GUEST_PREPARED_{name}"] = str(path)
-    return env
+    return guest
+
+
+def prepare_run(tmp_path: Path) -> Path:
+    """The guest's `robot-emu test` run prepared here, with its own arguments."""
+    path = tmp_path / "scenario.prepared"
+    args = load_guest_script().scenario_args(str(SCENARIO_TIMEOUT_MS))
+    r = subprocess.run([sys.executable, "-m", "robot_emu", "test", *args,
+                        "--write-prepared", str(path)], capture_output=True, text=True, cwd=ROOT)
+    assert r.returncode == 0 and path.exists(), r.stderr
+    return path
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +90,7 @@ def guest_results(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("c_joint")
     binary = build(tmp)
     conformance, scenario = board_configs(tmp)
-    prepared = prepare_runs(tmp)
+    prepared = prepare_run(tmp)
     out = tmp / "guest"
     t0 = time.monotonic()
     result = vg.run_in_guest([sys.executable, str(ROOT / "tests" / "guest" / "harness_scenario.py")],
@@ -98,7 +99,7 @@ def guest_results(tmp_path_factory):
                                   "GUEST_CONFORMANCE_CONF": str(conformance),
                                   "GUEST_SCENARIO_CONF": str(scenario),
                                   "GUEST_SCENARIO_TIMEOUT_MS": str(SCENARIO_TIMEOUT_MS),
-                                  **prepared})
+                                  "GUEST_PREPARED": str(prepared)})
     print(f"guest run: {time.monotonic() - t0:.0f} s (boot {result.boot_s:.1f} s)")
     assert result.returncode == 0, result.stderr[-3000:]
     return out
@@ -116,54 +117,45 @@ def test_the_c_joint_passes_the_conformance_suite_bit_for_bit(guest_results):
     assert all(case.is_passed for case in suite) and len(list(suite)) == len(checks)
 
 
-def node_logs(guest_results: Path, run: str) -> str:
-    """The tails of a failed run's node logs (the guest keeps them only then)."""
-    return "".join(f"\n--- {log.name}\n" + log.read_text()[-1500:]
-                   for log in sorted(guest_results.glob(f"{run}.*.log")))
-
-
-def test_the_shipped_default_move_passes_with_the_c_joint_as_joint_3(guest_results):
+def scenario_record(guest_results: Path) -> dict:
     said = (guest_results / "scenario.stdout").read_text()
-    joint_log = (guest_results / "c_joint.scenario.stderr").read_text() + \
-        node_logs(guest_results, "scenario")
-    assert (guest_results / "scenario.exit").read_text() == "0", said[-4000:] + joint_log
-    record = json.loads((guest_results / "scenario.record.json").read_text())
+    logs = "".join(f"\n--- {log.name}\n" + log.read_text()[-1500:]   # kept only on failure
+                   for log in sorted(guest_results.glob("scenario.*.log")))
+    joint_log = (guest_results / "c_joint.scenario.stderr").read_text()
+    assert (guest_results / "scenario.exit").read_text() == "0", said[-4000:] + joint_log + logs
+    assert "waiting for joint-3 (node 0x03, not started here)" in said
+    return json.loads((guest_results / "scenario.record.json").read_text())
+
+
+def test_a_move_with_the_c_joint_as_joint_3_is_the_in_process_run_number_for_number(guest_results):
+    record = scenario_record(guest_results)
     assert record["passed"] and record["run_config"]["bus"]["interface"] == "socketcan"
     assert record["final_states"]["joint-3"] == "OPERATIONAL"
-    assert "waiting for joint-3 (node 0x03, not started here)" in said
-    # lockstep is bit for bit the in-process run of the project's own nodes: with the C
-    # joint in joint-3's place every measurement (tracking, settling, torques of all seven
-    # axes) is the same number
-    from robot_emu.harness import load_spec, run_spec
-    here = run_spec(load_spec(ROOT / "examples" / "scenarios" / "default_move.yaml"))
-    assert here.passed
-    ours = {(m.criterion, m.subject): m.measured for m in here.measurements}
-    theirs = {(m["criterion"], m["subject"]): m["measured"] for m in record["measurements"]}
-    assert theirs.keys() == ours.keys()
-    numeric = [k for k, v in ours.items() if isinstance(v, float)]
-    assert len(numeric) >= 30
-    assert {k: theirs[k] for k in numeric} == {k: ours[k] for k in numeric}
-
-
-def test_error_frames_on_both_buses_are_counted_by_every_node_and_change_nothing(guest_results):
-    said = (guest_results / "error_frames.stdout").read_text()
-    assert (guest_results / "error_frames.exit").read_text() == "0", \
-        said[-4000:] + node_logs(guest_results, "error_frames")
-    assert "cycle 150: 20 error frames sent on the robot bus" in said
-    assert "cycle 200: 20 error frames sent on the plant bus" in said
-    record = json.loads((guest_results / "error_frames.record.json").read_text())
-    counted = {node: reasons.get("not a standard data frame", 0)
-               for node, reasons in record["rejected_by_reason"].items()}
-    assert len(counted) == 9 and min(counted.values()) >= 20, counted
-    # the same file without its bus and faults, in process: every number the same
+    # lockstep is bit for bit the in-process run of the project's own nine nodes, the
+    # same file without its bus and faults: with the C joint in joint-3's place every
+    # measurement (tracking error and motor torque of all seven axes) is the same number
     import yaml
     from robot_emu.harness import run_spec
     from robot_emu.harness.spec import parse_spec_doc
-    doc = yaml.safe_load((ROOT / "examples" / "scenarios_socketcan" / "error_frames.yaml").read_text())
+    doc = yaml.safe_load(load_guest_script().SCENARIO.read_text())
     doc.pop("setup")
     doc.pop("faults")
     here = run_spec(parse_spec_doc(doc, "error_frames.yaml"))
     assert here.passed
     ours = {(m.criterion, m.subject): m.measured for m in here.measurements}
     theirs = {(m["criterion"], m["subject"]): m["measured"] for m in record["measurements"]}
-    assert theirs == {k: v for k, v in ours.items()}
+    assert len([v for v in ours.values() if isinstance(v, float)]) == 14
+    assert theirs == ours
+
+
+def test_error_frames_on_both_buses_are_counted_by_every_python_node(guest_results):
+    said = (guest_results / "scenario.stdout").read_text()
+    assert "cycle 150: 20 error frames sent on the robot bus" in said
+    assert "cycle 200: 20 error frames sent on the plant bus" in said
+    record = scenario_record(guest_results)
+    counted = {node: reasons.get("not a standard data frame", 0)
+               for node, reasons in record["rejected_by_reason"].items()}
+    # the eight nodes the harness started; the C joint's sockets have no error mask,
+    # so its kernel drops them before they reach it, as on a board
+    assert "joint-3" not in counted
+    assert len(counted) == 8 and min(counted.values()) >= 20, counted

@@ -21,3 +21,4 @@ expect:
   final_state: {joints: OPERATIONAL}
   controller_blames: nothing
   max_tracking_error_rad: 0.05
+  max_motor_torque_nm: 200

@@ -52,7 +52,7 @@ from __future__ import annotations
 
 from .cache import (GUEST_RESULTS, GUEST_SCRATCH, GuestError, PrerequisiteError, cache_dir,
                     guest_available, prepare)
-from .qemu import GuestResult, guest_env, run_in_guest
+from .qemu import GuestResult, guest_env, run_in_guest, stop_process
 
 __all__ = ["GUEST_RESULTS", "GUEST_SCRATCH", "GuestError", "GuestResult", "PrerequisiteError",
-           "cache_dir", "guest_available", "guest_env", "prepare", "run_in_guest"]
+           "cache_dir", "guest_available", "guest_env", "prepare", "run_in_guest", "stop_process"]

@@ -73,12 +73,13 @@ def _pdeathsig() -> None:  # runs in the child between fork and exec
     die_with_parent(signal.SIGKILL)
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def stop_process(proc: subprocess.Popen, grace_s: float = 3.0) -> None:
+    """SIGTERM, then SIGKILL after grace_s: QEMU here, a foreign node in a guest run."""
     if proc.poll() is not None:
         return
     proc.terminate()
     try:
-        proc.wait(timeout=3)
+        proc.wait(timeout=grace_s)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
@@ -179,7 +180,7 @@ def run_in_guest(argv: list[str], *, timeout_s: float, cwd: str | None = None,
             pump()
             if time.monotonic() >= deadline:
                 timed_out = True
-                _stop(proc)
+                stop_process(proc)
                 break
             time.sleep(POLL_S)
         if boot_s != boot_s and (results / "booted").exists():
@@ -215,5 +216,5 @@ def run_in_guest(argv: list[str], *, timeout_s: float, cwd: str | None = None,
         return GuestResult(int(status), read("stdout"), read("stderr"), boot_s, wall_s)
     finally:
         if proc is not None:
-            _stop(proc)
+            stop_process(proc)
         shutil.rmtree(results, ignore_errors=True)
