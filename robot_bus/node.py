@@ -466,21 +466,24 @@ def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-
     echoes = {role: echo_by_fd[b.fileno()] for role, b in buses.items() if b.fileno() in echo_by_fd}
     clock = time.monotonic_ns
     undo_realtime = None
+    from .realtime import freeze_gc, node_priority, realtime_setup
     if realtime:
-        from .realtime import freeze_gc, node_priority, realtime_setup
         node.runtime_notes, undo_realtime = realtime_setup(priority=node_priority(node.name),
                                                            lock_memory=True)
     node.start(clock())
     _flush(node, buses, send_ports, echoes)
+    # in every pacing: a cycle makes no cyclic garbage, so a collection inside one only
+    # costs (some 3 % of an in-process lockstep run)
+    frozen = freeze_gc()
     if realtime:
-        node.runtime_notes.append(freeze_gc())
+        node.runtime_notes.append(frozen)
     try:
         _serve(node, buses, by_fd, fds, spin_s, max_frames_per_wake, ports, send_ports,
                echoes, echo_by_fd)
     finally:
         if undo_realtime is not None:
             undo_realtime()
-            gc.enable()
+        gc.enable()
     _flush(node, buses, send_ports, echoes)
     return node.exit_code
 
@@ -688,22 +691,46 @@ def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: fl
                 receivers[role].append((inbox[node.name], node,
                                         None if ids is None else frozenset(ids)))
 
+    # (sender, role sent on, COB-ID) -> (role received on, the inboxes): the filter runs
+    # once per kind of frame, not per frame
+    routes: dict[tuple, tuple[str, list]] = {}
+
+    def route_of(sender: Node, sent_role: str, cob: int) -> tuple[str, list]:
+        role = _role_by_id(sent_role, cob, shared_bus)
+        boxes = [box for box, node, ids in receivers[role]
+                 if node is not sender and (ids is None or cob in ids)]
+        routes[(sender.name, sent_role, cob)] = role, boxes
+        return role, boxes
+
     def route(sender: Node) -> None:
         out = sender.outbox
         if not out:
             return
+        name = sender.name
         for o in out:
             cob = o.arbitration_id
-            role = _role_by_id(o.role, cob, shared_bus)
-            for box, node, ids in receivers[role]:
-                if node is not sender and (ids is None or cob in ids):
-                    box.append((role, cob, o.data))
+            found = routes.get((name, o.role, cob))
+            role, boxes = found if found is not None else route_of(sender, o.role, cob)
+            frame = (role, cob, o.data)
+            for box in boxes:
+                box.append(frame)
         sender.counters.frames_sent += len(out)
         out.clear()
 
     for node in nodes:
         node.start(clock())
         route(node)
+    collecting = gc.isenabled()
+    gc.disable()             # the cycles make no cyclic garbage (as in serve)
+    try:
+        _run_direct_cycles(nodes, inbox, route, clock, t_end, timeout_s, idle)
+    finally:
+        if collecting:
+            gc.enable()
+    return {n.name: n.exit_code for n in nodes}
+
+
+def _run_direct_cycles(nodes, inbox, route, clock, t_end, timeout_s, idle) -> None:
     live = list(nodes)
     while live:
         progressed = False
@@ -725,4 +752,3 @@ def run_direct(nodes: Sequence[Node], *, shared_bus: bool = False, timeout_s: fl
         live = [n for n in live if not n.done]
         if not progressed:
             _nothing_moved(live, t_end, timeout_s, idle)
-    return {n.name: n.exit_code for n in nodes}
