@@ -17,8 +17,10 @@ Transports (columns of the table):
 
       python tools/vcan_guest.py -- python tools/bench_bus.py --transport socketcan --quick
 
-What is measured (every run is repeated ``--repeats`` times, default 3; the
-table shows medians over the repeats, latencies pooled over all of them):
+What is measured (every run is repeated ``--repeats`` times, default 3, the
+transports' i-th runs one after another, so a shared host's drift shifts every
+column alike; the table shows medians over the repeats, latencies pooled over
+all of them):
 
 1. lockstep (``pacing='lockstep'``: the next SYNC as soon as the cycle is
    complete): cycles per second = 1 / the median cycle wall time the robot
@@ -108,7 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma list of virtual, udp_multicast, socketcan, or 'all' (default: "
                         "all; socketcan is reported 'not available' where vcan0 is missing)")
     p.add_argument("--repeats", type=int, default=3, metavar="N",
-                   help="repeats of every run; medians are shown (default 3)")
+                   help="repeats of every run, interleaved across the transports; medians "
+                        "are shown (default 3)")
     p.add_argument("--quick", action="store_true",
                    help="short runs: 300 lockstep cycles, 1 s of real time (default: 2000 "
                         "cycles, 60 s)")
@@ -837,14 +840,17 @@ def main(argv=None) -> int:
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH")
                                      else "")
+    # repeat-major: every transport's i-th run next to the others' i-th, so a host whose
+    # speed drifts over minutes (a shared one) shifts every column alike and the ratios hold
     plan = []
-    for t in transports:
-        if not args.no_lockstep:
-            plan += [(t, "lockstep", args.lockstep_cycles, i) for i in range(args.repeats)]
-            if t in IN_PROCESS:
-                plan.append((t, "lockstep-split", args.lockstep_cycles, 0))
-        if not args.no_realtime and t != "direct":    # direct: nothing to listen on
-            plan += [(t, "realtime", args.realtime_cycles, i) for i in range(args.repeats)]
+    if not args.no_lockstep:
+        plan += [(t, "lockstep", args.lockstep_cycles, i)
+                 for i in range(args.repeats) for t in transports]
+        plan += [(t, "lockstep-split", args.lockstep_cycles, 0)
+                 for t in transports if t in IN_PROCESS]
+    if not args.no_realtime:                        # direct: nothing to listen on
+        plan += [(t, "realtime", args.realtime_cycles, i)
+                 for i in range(args.repeats) for t in transports if t != "direct"]
     raw: dict = {t: {"lockstep": [], "realtime": [], "split": None} for t in transports}
     t_start = time.perf_counter()
     for step, (t, pacing, n, i) in enumerate(plan, 1):
