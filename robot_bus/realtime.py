@@ -12,9 +12,14 @@ same command runs as root on a tuned box, in a container, or as a user:
 - the garbage collector frozen (``freeze_gc``): what start-up built is never
   scanned again and no automatic collection runs inside a cycle.
 
-Priorities of the robot's nodes: the controller above the joints above the
-plant (``NODE_PRIORITIES``): the controller's SYNC starts every cycle, a joint
-answers within it, the plant's integration may take the rest of the period.
+Priorities of the robot's nodes (``NODE_PRIORITIES``): the controller, whose SYNC
+starts every cycle, above the plant above the joints.  SENSORS head every
+cycle's critical path: with the plant below the joints, its SENSORS waited for
+all seven joints to take their COMMAND and then went out one by one, each
+preempted by the joint it woke (first SENSORS ~260 us after SYNC, the last
+STATUS ~800 us, on a 2-core host); above them it sends all seven at once (the
+first ~100 us after SYNC), and its integration, which needs every joint's
+MOTOR_TORQUE, never holds up a joint that still has to answer.
 """
 from __future__ import annotations
 
@@ -28,7 +33,7 @@ PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 # SCHED_FIFO priority of each kind of node (1..99); below the kernel's own threads (99, 50)
-NODE_PRIORITIES = {"robot-controller": 45, "joint": 40, "plant": 35}
+NODE_PRIORITIES = {"robot-controller": 45, "joint": 40, "plant": 42}
 
 
 def node_priority(node_name: str) -> int:

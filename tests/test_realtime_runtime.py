@@ -11,11 +11,11 @@ from robot_bus.realtime import NODE_PRIORITIES, node_priority
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_the_controller_runs_above_the_joints_above_the_plant():
+def test_the_controller_runs_above_the_plant_above_the_joints():
     controller, plant = node_priority("robot-controller"), node_priority("plant")
     joints = {node_priority(f"joint-{a}") for a in range(1, 8)}
     assert len(joints) == 1
-    assert controller > joints.pop() > plant >= 1
+    assert controller > plant > joints.pop() >= 1
     assert max(NODE_PRIORITIES.values()) < 50      # below the kernel's threaded IRQs
 
 
