@@ -43,7 +43,7 @@ from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, FLAG_INVALID_INPUT, WIRE_REFUS
                               LawConfig, quantize_scalar)
 from robot_bus import protocol as p
 from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node,
-                            Outgoing, Trace)
+                            Outgoing, PeerArming, Trace)
 
 INVALID_INPUT_CYCLES_TO_BRAKE = 3
 # COMMAND(k) normally arrives one cycle ahead of SENSORS(k); more lead than that (plus the
@@ -162,6 +162,7 @@ class JointDspNode(Node):
         self._invalid_inputs = 0
         self._last_reading: tuple[float, float, int] | None = None   # q1, q2, cycle
         self._commands_since_sensors = 0
+        self._plant_arming = PeerArming(1)             # the plant's SENSORS, real time
         self._refused_run: tuple[int, int] | None = None   # (cycle16, count) of refused SENSORS
         self._last_answers: tuple = ()                      # MOTOR_TORQUE, STATUS last sent
         self._answered: tuple | None = None        # (cycle, state) they answered in
@@ -380,6 +381,7 @@ class JointDspNode(Node):
             self._commands_since_sensors += 1
             if (self.config.pacing == "realtime"
                     and self._commands_since_sensors > MISSING_CYCLES_TO_FAULT
+                    and self._plant_arming.armed(0, self._commands_since_sensors)
                     and self.state in (p.JointState.OPERATIONAL, p.JointState.HOLD)):
                 # the master's cycles go on, the plant's SENSORS do not come
                 self._enter(p.JointState.BRAKED, p.EmcyCode.COMMUNICATION_TIMEOUT,
@@ -416,6 +418,7 @@ class JointDspNode(Node):
         self._refused_run = None
         self._last_sensors_ns = now_ns
         self._commands_since_sensors = 0
+        self._plant_arming.kept(0, True)
         self._pending[c16] = (sensors, bytes(data), now_ns)
         while len(self._pending) > MAX_PENDING_COMMANDS:          # bounded: drop the oldest
             del self._pending[next(iter(self._pending))]

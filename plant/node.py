@@ -8,7 +8,7 @@ integrates at once with the missing axes' last torque held (real time).
 
 Safe state: an axis whose joint asks for it (MOTOR_TORQUE control BRAKE) or
 falls silent (lockstep: ``timeout_s``; real time: ``missing_cycles_to_brake``
-cycles in a row) gets its brake engaged: motor locked, tau_m ignored.  If SYNC
+cycles in a row, counted once it has kept the cycle, ``PeerArming``) gets its brake engaged: motor locked, tau_m ignored.  If SYNC
 falls silent every brake engages and plant time stops (it only advances with
 SYNC).  NMT STOP (or a stop from outside) engages every brake until NMT START.
 
@@ -29,7 +29,8 @@ import numpy as np
 from plant.dynamics import FlexibleJointPlant
 from robot_bus import protocol as p
 from robot_bus.frames import CYCLE_PERIOD_S
-from robot_bus.node import DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node, Trace
+from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, MISSING_CYCLES_TO_FAULT, Node,
+                            PeerArming, Trace)
 
 
 # real time: a SYNC may lead the cycle the clock started at by the clock's run, plus this
@@ -79,6 +80,7 @@ class PlantNode(Node):
         self.dead = [False] * n    # axes that fell silent (lists: read every cycle, no numpy)
         self.brakes = np.zeros(n, dtype=bool)
         self._missing_in_a_row = [0] * n
+        self._arming = PeerArming(n)
         self._pending_sync: int | None = None
         self._sensors_sent_ns = 0
         self._last_sync_ns: int | None = None
@@ -355,10 +357,12 @@ class PlantNode(Node):
         self._held_before_step[:] = self.tau_m_held
         for a in range(p.N_AXES):
             t = self._torque[a]
+            self._arming.kept(a, t is not None)
             if t is None:
                 self._missing_in_a_row[a] += 1
                 if (self.config.pacing == "realtime" and not self.dead[a]
-                        and self._missing_in_a_row[a] >= self.config.missing_cycles_to_brake):
+                        and self._missing_in_a_row[a] >= self.config.missing_cycles_to_brake
+                        and self._arming.armed(a, self.counters.cycles)):
                     self._axis_dead(a, now_ns)
                 if self.dead[a]:
                     self.brakes[a] = True

@@ -39,6 +39,14 @@ PACINGS = ("lockstep", "realtime")
 DEFAULT_HEARTBEAT_PERIOD_S = 0.1
 # real time: a peer whose cyclic frames are missing this many cycles in a row has failed
 MISSING_CYCLES_TO_FAULT = 3
+# real time: that count starts once the peer has kept the cycle IN_STEP_CYCLES times in a
+# row (as a CiA 301 heartbeat consumer starts guarding with the first heartbeat), or
+# ARMING_CYCLES after the first SYNC for one that never does (a peer dead from the start
+# is found at cycle ARMING_CYCLES instead of MISSING_CYCLES_TO_FAULT): nine processes that
+# idled through start-up take some cycles to come into step (cold caches, first runs of
+# every code path), and a first answer in time can still be followed by a stall
+IN_STEP_CYCLES = 10
+ARMING_CYCLES = 25
 # cycles a node keeps for its fault record (libfranka keeps the last 50 states too)
 FAULT_RECORD_CYCLES = 50
 # EMCYs wait for their node's slot (protocol.EMCY_SLOTS) while cycles run; with no cycle
@@ -86,6 +94,23 @@ class Trace(Mapping):
 
     def __len__(self) -> int:
         return len(self.columns)
+
+
+class PeerArming:
+    """Real time: whether each of ``n`` peers' missing cycles count yet (IN_STEP_CYCLES,
+    ARMING_CYCLES).  ``kept(i, in_time)`` once per cycle and peer."""
+
+    def __init__(self, n: int):
+        self._run = [0] * n
+        self._armed = [False] * n
+
+    def kept(self, i: int, in_time: bool) -> None:
+        if not self._armed[i]:
+            self._run[i] = self._run[i] + 1 if in_time else 0
+            self._armed[i] = self._run[i] >= IN_STEP_CYCLES
+
+    def armed(self, i: int, cycles_run: int) -> bool:
+        return self._armed[i] or cycles_run >= ARMING_CYCLES
 
 
 class CycleWindow:

@@ -11,7 +11,8 @@ g(q2d) (eq. 6 feed-forward), then collect STATUS(k) of every joint.
   cycle's deadline is late, one that never comes is missed.
 
 Faults: a joint that stops answering (lockstep: ``timeout_s``; real time:
-``missing_cycles_to_fault`` cycles in a row), or a joint whose STATUS shows
+``missing_cycles_to_fault`` cycles in a row, counted once it has kept the cycle,
+``robot_bus.node.PeerArming``), or a joint whose STATUS shows
 it left OPERATIONAL on two cycles in a row.  Then every joint is commanded
 to HOLD for ``hold_after_fault_s``, NMT STOP follows and the node exits with
 ``EXIT_FAULT`` naming the failed node: the joint, or the plant when no joint
@@ -33,7 +34,7 @@ import numpy as np
 from joint_dsp.gains import DEFAULT_PERIOD_S, JointGains
 from robot_bus import protocol as p
 from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, EMCY_LOG_LENGTH,
-                            MISSING_CYCLES_TO_FAULT, Node, Trace)
+                            MISSING_CYCLES_TO_FAULT, Node, PeerArming, Trace)
 from robot_controller.central import CentralTerms
 from robot_controller.trajectory import Trajectory
 
@@ -138,6 +139,7 @@ class ControllerNode(Node):
         self._previous_status: dict[int, p.Status] = {}
         self._untrusted: set[int] = set()          # axes whose STATUS came twice, differing
         self._missing_in_a_row = np.zeros(p.N_AXES, dtype=int)
+        self._arming = PeerArming(p.N_AXES)
         self._q2d = np.zeros(p.N_AXES)
         self._q2d_wire = np.zeros(p.N_AXES)
         self._hold_until_cycle: int | None = None
@@ -342,6 +344,7 @@ class ControllerNode(Node):
             self.counters.missed_cycles += 1
         for a in p.JOINT_NODE_IDS:
             self._missing_in_a_row[a - 1] = self._missing_in_a_row[a - 1] + 1 if a in missing else 0
+            self._arming.kept(a - 1, a not in missing)
         nan = math.nan
         self.record_cycle((self.cycle, now_ns, self.phase, sum(1 << (a - 1) for a in missing),
                            *self._q2d_wire.tolist(),
@@ -365,7 +368,8 @@ class ControllerNode(Node):
             self._next_progress_ns = now_ns + int(self.config.progress_interval_s * 1e9)
         if self.phase == "run":
             silent = [a for a in p.JOINT_NODE_IDS
-                      if self._missing_in_a_row[a - 1] >= self.config.missing_cycles_to_fault]
+                      if self._missing_in_a_row[a - 1] >= self.config.missing_cycles_to_fault
+                      and self._arming.armed(a - 1, self.cycle)]
             if silent:
                 self._expected -= set(silent)
                 self._fault(f"{self._who_is_silent(silent, now_ns)} "

@@ -89,3 +89,50 @@ def test_a_joint_that_falls_silent_is_detected_within_three_cycles():
     held = status[-20:, [0, 1, 2, 3, 5, 6]]
     assert np.all(held == int(p.JointState.HOLD))          # the others hold
     assert reports["plant"]["brakes"][4] == 1              # joint 5's brake is engaged
+
+
+def _stalled_run(axis: int, at_cycle: int, stall_ns: int, duration_s: float = 0.15):
+    """Real time on the simulated buses; joint ``axis`` stalls for ``stall_ns`` at its
+    first frame of cycle ``at_cycle`` (a stall longer than a minute: it is dead)."""
+    from robot_emu.wiring import build_simulation
+    box, stalled = {}, []
+
+    def cost(name):
+        ctrl = box.get("ctrl")
+        if (name == f"joint-{axis}" and not stalled and ctrl is not None
+                and ctrl.phase == "run" and ctrl.cycle >= at_cycle):
+            stalled.append(ctrl.cycle)
+            return stall_ns
+        return FAST_NS
+    _built, nodes, sim = build_simulation(config(duration_s), cost_ns=cost)
+    box["ctrl"] = nodes["robot-controller"]
+    sim.run(5.0)
+    return {n: node.report() for n, node in nodes.items()}, nodes
+
+
+def test_a_stall_before_a_joint_has_kept_the_cycle_is_start_up_not_a_fault():
+    """Nine processes come into step over their first cycles: a joint that stalls for
+    3.5 ms at cycle 1 is not yet watched (robot_bus.node.PeerArming); the same stall
+    once it has kept IN_STEP_CYCLES cycles is a fault after 3 cycles without STATUS."""
+    from robot_bus.node import IN_STEP_CYCLES
+    reports, _nodes = _stalled_run(3, 1, 3_500_000)
+    ctrl = reports["robot-controller"]
+    assert ctrl["exit_code"] == 0, ctrl["failure"]
+    assert ctrl["missed_cycles"] >= 3                      # it did miss them
+    assert all(r["exit_code"] == 0 and r["fault"] is None for r in reports.values())
+    assert reports["plant"]["dead_axes"] == []
+    reports, _nodes = _stalled_run(3, 2 * IN_STEP_CYCLES, 3_500_000)
+    ctrl = reports["robot-controller"]
+    assert ctrl["exit_code"] == 3
+    assert ctrl["failure"] == "joint-3 stopped answering (3 cycles without STATUS)"
+
+
+def test_a_joint_dead_from_the_first_cycle_is_found_at_the_arming_cycle():
+    from robot_bus.node import ARMING_CYCLES
+    reports, nodes = _stalled_run(5, 0, 60_000_000_000)
+    ctrl = reports["robot-controller"]
+    assert ctrl["exit_code"] == 3 and "joint-5" in ctrl["failure"], ctrl
+    trace = nodes["robot-controller"].trace
+    fault_cycle = len(trace["cycle"]) - 1 - round(0.1 / 1e-3)     # then 0.1 s of HOLD
+    assert fault_cycle == ARMING_CYCLES
+    assert reports["plant"]["brakes"][4] == 1              # and the plant braked it
