@@ -55,9 +55,12 @@ all of them):
      MOTOR_TORQUE expected per SYNC seen; frames a node never sent (it
      braked, stopped, or the run ended while it was behind) count as
      missing too;
-   - UDP drops: datagrams the kernel dropped because a socket's receive
-     buffer was full (/proc/net/udp, sampled while the run lives), on the
-     nodes' sockets / on the listener's;
+   - UDP drops: datagrams the kernel dropped because a receive buffer was
+     full, on the nodes' sockets / on the listener's.  The listener's are its
+     sockets' own counters (/proc/net/udp); a node's socket counts there too
+     every frame its socket filter drops on purpose, so the nodes' figure is
+     the host's RcvbufErrors over the run (/proc/net/snmp) less the
+     listener's;
    - the nodes' own counters per repeat (late / missed / rejected frames)
      and the failure that ended a run.  A run that faults ends early (the
      controller holds for 0.1 s, then NMT STOP): its numbers cover what ran.
@@ -178,11 +181,8 @@ def listen(spec_path: str) -> int:
     ports = {e.port for e in (cfg.robot, cfg.plant) if e.port}
     own_inodes = {os.fstat(fd).st_ino for fd in sockets}
     drops: dict[int, tuple[int, int]] = {}
-    next_drops = 0.0
+    rcvbuf_errors_before = udp_rcvbuf_errors()
     while not stop["now"] and time.monotonic() < end:
-        if raw_udp and time.monotonic() >= next_drops:   # the nodes' sockets, while they live
-            drops.update(udp_socket_drops(ports))
-            next_drops = time.monotonic() + 0.2
         try:
             ready = select.select(list(sockets), [], [], 0.1)[0]
         except InterruptedError:
@@ -212,15 +212,27 @@ def listen(spec_path: str) -> int:
                 records.append((msg.timestamp, r, msg))
     if raw_udp:
         drops.update(udp_socket_drops(ports))
+        rcvbuf_errors = udp_rcvbuf_errors() - rcvbuf_errors_before
     for _, b in buses:
         b.shutdown()
     _save_records(records, spec["out"])
     if raw_udp:
+        listener = sum(d for i, (_, d) in drops.items() if i in own_inodes)
         Path(spec["out"] + ".drops.json").write_text(json.dumps({
-            "listener": sum(d for i, (_, d) in drops.items() if i in own_inodes),
-            "nodes": sum(d for i, (_, d) in drops.items() if i not in own_inodes),
-            "node_sockets": sum(1 for i in drops if i not in own_inodes)}))
+            "listener": listener, "nodes": max(0, rcvbuf_errors - listener)}))
     return 0
+
+
+def udp_rcvbuf_errors() -> int:
+    """The host's UDP datagrams dropped for a full receive buffer so far (/proc/net/snmp
+    RcvbufErrors; 0 where unreadable).  Unlike a socket's own drop counter it leaves out
+    what a socket filter drops."""
+    try:
+        rows = [line.split() for line in Path("/proc/net/snmp").read_text().splitlines()
+                if line.startswith("Udp:")]
+        return int(dict(zip(rows[0][1:], rows[1][1:]))["RcvbufErrors"])
+    except (OSError, IndexError, KeyError, ValueError):
+        return 0
 
 
 def _save_records(records, out) -> None:
@@ -244,7 +256,7 @@ def _save_records(records, out) -> None:
 
 def udp_socket_drops(ports) -> dict[int, tuple[int, int]]:
     """inode -> (local port, datagrams the kernel dropped) of the UDP sockets on ``ports``
-    (/proc/net/udp's last column: a full receive buffer)."""
+    (/proc/net/udp's last column: a full receive buffer, or the socket's filter)."""
     out = {}
     for path in ("/proc/net/udp", "/proc/net/udp6"):
         try:
