@@ -33,6 +33,7 @@ import can
 
 from . import protocol as p
 from .frames import bus_of
+from .realtime import SYNC_SPIN_S
 
 PACINGS = ("lockstep", "realtime")
 # every node's heartbeat producer time (CiA 301 object 0x1017)
@@ -220,6 +221,12 @@ class Node:
 
     def next_deadline_ns(self) -> int | None:
         return self._next_heartbeat_ns if self.heartbeat_period_ns else None
+
+    def frames_wait_for_deadline(self) -> bool:
+        """Whether the frames that come before this node's next deadline can wait for it
+        (run_node then wakes once, at the deadline, and hands each over with its arrival
+        time) instead of waking the node one by one."""
+        return False
 
     def current_cycle(self) -> int | None:
         """The bus cycle this node is in (None: none runs); times its EMCY slot."""
@@ -460,7 +467,7 @@ def _receive(node: Node, bus: can.BusABC) -> can.Message | None:
         return _UNDECODABLE
 
 
-def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = 2e-4,
+def run_node(node: Node, buses: Mapping[str, can.BusABC], *, spin_s: float = SYNC_SPIN_S,
              handle_signals: bool = True, max_frames_per_wake: int = 256,
              realtime: bool = False) -> int:
     """Run one node until it is done; returns its exit code.
@@ -553,22 +560,35 @@ def _own_echoes(node: Node, by_fd, buses) -> dict:
 
 def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: int,
            ports: Mapping, send_ports: Mapping, echoes: Mapping, echo_by_fd: Mapping) -> None:
-    """The loop of run_node: wait for a frame or the node's deadline, hand it over."""
+    """The loop of run_node: wait for a frame or the node's deadline, hand it over.
+
+    A node whose frames can wait for its deadline (``frames_wait_for_deadline``) sleeps
+    until the spin before it and then reads what came, each frame handed over with the
+    time it arrived (the kernel's receive stamp): one wake per cycle instead of one per
+    frame, and no preempting the peers that are still answering."""
     spin_ns = int(spin_s * 1e9)
     clock = time.monotonic_ns
     shared = buses.get("robot") is buses.get("plant")
+    polled_ns = clock()             # when the sockets were last read empty
     while not node.done:
         now = clock()
         deadline = node.deadline_ns(now)
+        wait_fds = fds
         if deadline is None:
             timeout = 0.1
         else:
             remaining = deadline - now
             timeout = 0.0 if remaining <= spin_ns else (remaining - spin_ns) / 1e9
+            if timeout and node.frames_wait_for_deadline():
+                wait_fds = []
         try:
-            ready, _, _ = select.select(fds, [], [], timeout)
+            ready, _, _ = select.select(wait_fds, [], [], timeout)
         except InterruptedError:
             ready = []
+        if wait_fds is not fds:
+            continue                 # slept to the spin; now the frames that came
+        stamped = node.frames_wait_for_deadline()
+        wall_minus_clock = time.time_ns() - clock() if stamped else 0
         if len(ready) > 1:   # robot bus first: NMT/COMMAND were sent before the SYNC that
             ready.sort(key=lambda f: by_fd[f][0] != "robot")   # made these SENSORS
         for fd in ready:
@@ -577,9 +597,12 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
             echo = echo_by_fd.get(fd)
             if port is not None:
                 before = port.undecodable
-                for can_id, data, standard in port.receive():
+                for frame in port.receive(stamped):
+                    can_id, data, standard = frame[0], frame[1], frame[2]
+                    at = clock() if not stamped else _arrival_ns(
+                        frame[3], wall_minus_clock, polled_ns, clock())
                     _hand_over(node, _role_by_id(role, can_id, shared), can_id, data,
-                               bool(standard), clock(), echo)
+                               bool(standard), at, echo)
                     _flush(node, buses, send_ports, echoes)
                 for _ in range(port.undecodable - before):
                     node.counters.reject("undecodable datagram")
@@ -594,12 +617,24 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
                     break
                 if msg is _UNDECODABLE:
                     continue
-                _deliver(node, _role_of(role, msg, buses), msg, clock(), echo)
+                at = clock() if not stamped else _arrival_ns(
+                    round(msg.timestamp * 1e9), wall_minus_clock, polled_ns, clock())
+                _deliver(node, _role_of(role, msg, buses), msg, at, echo)
                 _flush(node, buses, send_ports, echoes)
         now = clock()
+        polled_ns = now
         if deadline is not None and now >= deadline:
             node.handle_timer(now)
             _flush(node, buses, send_ports, echoes)
+
+
+def _arrival_ns(stamp_wall_ns: int | None, wall_minus_clock: int, earliest: int,
+                now: int) -> int:
+    """A frame's receive stamp (CLOCK_REALTIME ns) on the monotonic clock, never before
+    the sockets were last read empty nor after now (no stamp: now)."""
+    if stamp_wall_ns is None:
+        return now
+    return min(now, max(earliest, stamp_wall_ns - wall_minus_clock))
 
 
 def _role_of(role: str, msg: can.Message, buses: Mapping[str, can.BusABC]) -> str:

@@ -219,6 +219,20 @@ def _send_destination(bus):
         raise FilterUnavailable(str(exc)) from None
 
 
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")
+_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
+
+
+def _stamp_ns(ancillary) -> int | None:
+    """The SO_TIMESTAMPNS arrival time in recvmsg's ancillary data, CLOCK_REALTIME ns."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return None
+
+
 # what pack_message puts in every datagram, in its order
 PACKED_KEYS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame",
                "is_error_frame", "channel", "dlc", "data", "is_fd", "bitrate_switch",
@@ -289,7 +303,9 @@ class FastUdpPort:
     """One udp_multicast bus of a node, read and written on python-can's socket.
 
     ``receive()`` returns ``[(arbitration_id, data, is_standard_data_frame)]`` for every
-    datagram queued (never blocks): frames outside ``ids`` (None: all) are dropped as
+    datagram queued (never blocks); ``receive(stamped=True)`` adds each one's arrival
+    time, CLOCK_REALTIME ns from the kernel (python-can sets SO_TIMESTAMPNS on the
+    socket; None where no stamp came).  Frames outside ``ids`` (None: all) are dropped as
     python-can's software filter drops them, FD frames on a classic bus as python-can
     drops them, and a datagram python-can cannot unpack counts in ``undecodable``.
     ``send(arbitration_id, data, fd)`` sends what ``bus.send(can.Message(...,
@@ -353,12 +369,16 @@ class FastUdpPort:
         if sent != len(packed):
             raise can.CanOperationError("not all data was sent")
 
-    def receive(self) -> list:
+    def receive(self, stamped: bool = False) -> list:
         out = []
-        recv, unpackb, ids = self.sock.recv, self._unpackb, self.ids
+        recv, recvmsg, unpackb, ids = self.sock.recv, self.sock.recvmsg, self._unpackb, self.ids
         while True:
             try:
-                raw = recv(65536, socket.MSG_DONTWAIT)
+                if stamped:
+                    raw, ancillary, _flags, _address = recvmsg(65536, _STAMP_SPACE,
+                                                               socket.MSG_DONTWAIT)
+                else:
+                    raw = recv(65536, socket.MSG_DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 return out
             frame = _canonical(raw)
@@ -377,7 +397,10 @@ class FastUdpPort:
                 continue                           # python-can drops it on a classic bus
             if ids is not None and not (standard is not None and can_id in ids):
                 continue                           # python-can's software filter
-            out.append((can_id, data, standard))
+            if stamped:
+                out.append((can_id, data, standard, _stamp_ns(ancillary)))
+            else:
+                out.append((can_id, data, standard))
 
     @staticmethod
     def _plain(d: dict):

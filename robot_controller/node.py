@@ -185,6 +185,12 @@ class ControllerNode(Node):
     def current_cycle(self) -> int | None:
         return self.cycle if self.phase in ("run", "hold") else None
 
+    def frames_wait_for_deadline(self) -> bool:
+        # real time: a cycle's STATUS are judged at its deadline, the next SYNC; reading
+        # them then (each stamped with its arrival) spares a wake per frame, and the
+        # highest-priority node no longer preempts the joints that are still answering
+        return self.config.pacing == "realtime" and self.phase in ("run", "hold")
+
     # --- phases ----------------------------------------------------------------------
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)

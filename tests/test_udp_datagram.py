@@ -341,3 +341,72 @@ def test_a_node_on_udp_multicast_never_sees_its_own_frames_but_sees_a_peers(cfg)
         peer.shutdown()
         for b in set(buses.values()):
             b.shutdown()
+
+
+@pytest.mark.parametrize("path", ["fast", "python-can"])
+def test_frames_that_can_wait_for_the_deadline_are_read_there_with_their_arrival_time(
+        cfg, path, monkeypatch):
+    """A node whose frames wait for its deadline (the real-time controller) is not woken
+    by each one: it reads them in the spin before the deadline, and each is handed over
+    with the kernel's receive stamp on the monotonic clock, not the time it was read;
+    through python-can (as on socketcan) the stamp is its Message.timestamp."""
+    import threading
+
+    import robot_bus.node
+    from robot_bus.node import Node, run_node
+    if path == "python-can":
+        monkeypatch.setattr(robot_bus.node, "_fast_ports", lambda *a: {})
+
+    class Waiter(Node):
+        name = "waiter"
+
+        def __init__(self):
+            super().__init__(heartbeat_period_s=0)
+            self.seen = []
+            self.deadline = None
+
+        def subscriptions(self):
+            return {"robot": [p.SYNC_ID], "plant": []}
+
+        def start(self, now_ns):
+            self.deadline = now_ns + 400_000_000
+
+        def next_deadline_ns(self):
+            return self.deadline
+
+        def frames_wait_for_deadline(self):
+            return True
+
+        def on_frame(self, role, arbitration_id, data, now_ns):
+            self.seen.append((p.decode_sync(data), now_ns, time.monotonic_ns()))
+
+        def on_timer(self, now_ns):
+            self.done = True
+
+    node = Waiter()
+    buses = open_node_buses(node, cfg)
+    peer = can.Bus(interface="udp_multicast", channel=cfg.robot.channel, port=cfg.robot.port,
+                   hop_limit=0, fd=True)
+    sent = []
+    try:
+        runner = threading.Thread(target=run_node, args=(node, buses),
+                                  kwargs={"handle_signals": False, "spin_s": 0.002},
+                                  daemon=True)
+        runner.start()
+        time.sleep(0.1)
+        for k in (1, 2):
+            peer.send(can.Message(arbitration_id=p.SYNC_ID, data=p.encode_sync(k),
+                                  is_extended_id=False, is_fd=True, bitrate_switch=True))
+            sent.append(time.monotonic_ns())
+            time.sleep(0.05)
+        runner.join(5.0)
+        assert not runner.is_alive()
+        assert [k for k, _at, _read in node.seen] == [1, 2]
+        for (_k, at, read), sent_ns in zip(node.seen, sent):
+            assert read >= node.deadline - 2_000_000 - 1_000_000     # read in the spin
+            assert sent_ns - 5_000_000 <= at <= sent_ns + 5_000_000  # stamped on arrival
+            assert read - at > 100_000_000                           # long before it was read
+    finally:
+        peer.shutdown()
+        for bus in set(buses.values()):
+            bus.shutdown()
