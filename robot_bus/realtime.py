@@ -32,6 +32,10 @@ PR_SET_PDEATHSIG = 1                           # linux/prctl.h
 PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
+# the controller spins this long before each SYNC deadline instead of sleeping: on a
+# 2-core host 200 us kept the SYNC period's p99 within 30 us of 1 ms but missed more
+# cycles (the spin is CPU the joints' answers need), and 0 missed more too
+SYNC_SPIN_S = 50e-6
 # SCHED_FIFO priority of each kind of node (1..99); below the kernel's own threads (99, 50)
 NODE_PRIORITIES = {"robot-controller": 45, "joint": 40, "plant": 42}
 

@@ -14,6 +14,7 @@ import sys
 from robot_emu.commands import HelpFormatter
 from robot_emu.commands.launch import add_run_arguments, run_config_from_args
 from robot_emu.config import read_text
+from robot_bus.realtime import SYNC_SPIN_S
 from robot_bus.transport import BusConfig
 from robot_emu.wiring import NODE_NAMES, Built, RunConfig, build_node, open_node_buses, \
     save_node_trace
@@ -147,7 +148,7 @@ def run(args) -> int:
             realtime = config.pacing == "realtime"
             # only the controller's deadline (the next SYNC) is worth a spin; the others
             # wait for frames and would take the CPU from their peers
-            spin_s = 2e-4 if args.name == "robot-controller" or not realtime else 0.0
+            spin_s = SYNC_SPIN_S if args.name == "robot-controller" or not realtime else 0.0
             code = run_node(node, buses, realtime=realtime, spin_s=spin_s)
             if node.runtime_notes:
                 print(f"{args.name}: {', '.join(node.runtime_notes)}", file=sys.stderr)
