@@ -46,6 +46,11 @@ class PlantNodeConfig:
     pacing: str = "lockstep"
     timeout_s: float = 0.25
     missing_cycles_to_brake: int = MISSING_CYCLES_TO_FAULT
+    # real time: the joints' MOTOR_TORQUE wait this long after SENSORS went out and are
+    # then read together (later ones one by one, until the next SYNC): woken by each, the
+    # plant preempted a joint still answering seven times a cycle; 0.5 ms after SENSORS
+    # leaves its integration (~0.1 ms) well inside the cycle
+    torque_gather_s: float = 0.5e-3
     heartbeat_period_s: float = DEFAULT_HEARTBEAT_PERIOD_S
     exit_on_stop: bool = True
 
@@ -83,6 +88,8 @@ class PlantNode(Node):
         self._arming = PeerArming(n)
         self._pending_sync: int | None = None
         self._sensors_sent_ns = 0
+        self._torques_gathered = True          # no MOTOR_TORQUE waits (real time, gathering)
+        self._torque_gather_ns = int(config.torque_gather_s * 1e9)
         self._last_sync_ns: int | None = None
         self._tau_buffer = np.zeros(n)
         self.sync_lost = False
@@ -106,8 +113,13 @@ class PlantNode(Node):
                 "plant": [p.MOTOR_TORQUE_BASE + a for a in p.JOINT_NODE_IDS]}
 
     # --- timers ----------------------------------------------------------------------
+    def frames_wait_for_deadline(self) -> bool:
+        return not (self._torques_gathered or self.integrated)   # PlantNodeConfig.torque_gather_s
+
     def next_deadline_ns(self):
         deadlines = [super().next_deadline_ns()]
+        if not self._torques_gathered:
+            deadlines.append(self._sensors_sent_ns + self._torque_gather_ns)
         if not self.integrated and self.config.pacing == "lockstep":
             deadlines.append(self._sensors_sent_ns + self._torque_timeout_ns())
         if self._last_sync_ns is not None and not self.sync_lost:
@@ -129,6 +141,8 @@ class PlantNode(Node):
 
     def on_timer(self, now_ns: int) -> None:
         super().on_timer(now_ns)
+        if not self._torques_gathered and now_ns >= self._sensors_sent_ns + self._torque_gather_ns:
+            self._torques_gathered = True
         if (not self.integrated and self.config.pacing == "lockstep"
                 and now_ns >= self._sensors_sent_ns + self._torque_timeout_ns()):
             for a in range(p.N_AXES):
@@ -300,6 +314,7 @@ class PlantNode(Node):
                 row["tau_meas_nm"].append(tau_w)
         self._row = row
         self._sensors_sent_ns = now_ns
+        self._torques_gathered = not (self.config.pacing == "realtime" and self._torque_gather_ns)
         if all(self.dead) or self.stopped:    # no torque to wait for: the brakes hold
             self._integrate(now_ns)
 

@@ -488,3 +488,33 @@ def test_the_laws_parameters_are_readable_over_sdo_and_not_writable(built):
         assert got == (value if obj.kind != "f" else p.float32(value)), name
         refused = ask(p.encode_sdo_download(obj, got))
         assert refused.is_abort and refused.abort_code == p.SdoAbort.READ_ONLY, name
+
+
+def test_in_real_time_the_plants_motor_torques_wait_until_half_a_millisecond_after_sensors(built):
+    """run_node then reads a cycle's MOTOR_TORQUE together instead of being woken (and
+    preempting a joint) by each: the wait ends torque_gather_s after SENSORS went out,
+    or when the cycle is integrated; SYNC never waits for it.  Lockstep never waits."""
+    rig = PlantRig(built, pacing="realtime")
+    node, t0 = rig.node, 5 * NS
+    gather_ns = round(node.config.torque_gather_s * 1e9)
+    assert gather_ns == 500_000
+    assert not node.frames_wait_for_deadline()              # before any cycle
+    node.on_frame("robot", p.SYNC_ID, p.encode_sync(0), t0)
+    assert node.frames_wait_for_deadline()
+    assert node.deadline_ns(t0) == t0 + gather_ns
+    node.handle_timer(t0 + gather_ns - 1)
+    assert node.frames_wait_for_deadline()
+    node.handle_timer(t0 + gather_ns)
+    assert not node.frames_wait_for_deadline()              # later torques wake it
+    for a in p.JOINT_NODE_IDS:
+        node.on_frame("plant", p.MOTOR_TORQUE_BASE + a, p.encode_motor_torque(0, 0, 0, 1.0),
+                      t0 + gather_ns + a)
+    assert node.integrated and node.counters.cycles == 1 and node.counters.late_frames == 0
+    node.on_frame("robot", p.SYNC_ID, p.encode_sync(1), t0 + NS)
+    for a in p.JOINT_NODE_IDS:                               # all in before the wait ended
+        node.on_frame("plant", p.MOTOR_TORQUE_BASE + a, p.encode_motor_torque(1, 0, 0, 1.0),
+                      t0 + NS + 100_000)
+    assert node.integrated and not node.frames_wait_for_deadline()
+    lockstep = PlantRig(built)
+    lockstep.node.on_frame("robot", p.SYNC_ID, p.encode_sync(0), t0)
+    assert not lockstep.node.frames_wait_for_deadline()
