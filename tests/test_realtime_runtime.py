@@ -64,3 +64,23 @@ def test_the_launcher_prints_one_line_per_distinct_grant():
         "([Errno 1] Operation not permitted); runs at normal priority",
         "real time: joint-1..7: timer slack 1 ns (was 50000 ns), SCHED_FIFO priority 40, "
         "memory locked"]
+
+
+def test_the_architecture_doc_states_the_runtime_as_the_code_does():
+    """docs/architecture.md's table of who wakes when repeats the constants: they agree."""
+    from plant.node import PlantNodeConfig
+    from robot_bus.node import ARMING_CYCLES, IN_STEP_CYCLES
+    from robot_bus.realtime import SYNC_SPIN_S
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines()
+            if line.startswith("| ") and line.count("|") == 5}
+    assert f"| {node_priority('robot-controller')} |" in rows["robot controller"]
+    assert f"| {node_priority('plant')} |" in rows["plant"]
+    assert f"| {node_priority('joint-1')} |" in rows["joint DSP"]
+    assert f"spinning its last {SYNC_SPIN_S * 1e6:.0f} µs" in rows["robot controller"]
+    assert f"{PlantNodeConfig().torque_gather_s * 1e3:g} ms after its SENSORS" in rows["plant"]
+    assert (f"kept the cycle {IN_STEP_CYCLES} times\nin a row, or from cycle {ARMING_CYCLES} on"
+            in text)
+    protocol = " ".join((ROOT / "docs" / "protocol.md").read_text().split())
+    assert f"{IN_STEP_CYCLES} times in a row (`IN_STEP_CYCLES`)" in protocol
+    assert f"from cycle {ARMING_CYCLES} on (`ARMING_CYCLES`)" in protocol
