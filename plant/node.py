@@ -8,7 +8,8 @@ integrates at once with the missing axes' last torque held (real time).
 
 Safe state: an axis whose joint asks for it (MOTOR_TORQUE control BRAKE) or
 falls silent (lockstep: ``timeout_s``; real time: ``missing_cycles_to_brake``
-cycles in a row, counted once it has kept the cycle, ``PeerArming``) gets its brake engaged: motor locked, tau_m ignored.  If SYNC
+cycles in a row, counted once it has kept the cycle, ``PeerArming``) gets its
+brake engaged: motor locked, tau_m ignored.  If SYNC
 falls silent every brake engages and plant time stops (it only advances with
 SYNC).  NMT STOP (or a stop from outside) engages every brake until NMT START.
 

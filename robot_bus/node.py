@@ -573,13 +573,14 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
     while not node.done:
         now = clock()
         deadline = node.deadline_ns(now)
+        stamped = node.frames_wait_for_deadline()    # frames wait: read them stamped
         wait_fds = fds
         if deadline is None:
             timeout = 0.1
         else:
             remaining = deadline - now
             timeout = 0.0 if remaining <= spin_ns else (remaining - spin_ns) / 1e9
-            if timeout and node.frames_wait_for_deadline():
+            if timeout and stamped:
                 wait_fds = []
         try:
             ready, _, _ = select.select(wait_fds, [], [], timeout)
@@ -587,7 +588,6 @@ def _serve(node: Node, buses, by_fd, fds, spin_s: float, max_frames_per_wake: in
             ready = []
         if wait_fds is not fds:
             continue                 # slept to the spin; now the frames that came
-        stamped = node.frames_wait_for_deadline()
         wall_minus_clock = time.time_ns() - clock() if stamped else 0
         if len(ready) > 1:   # robot bus first: NMT/COMMAND were sent before the SYNC that
             ready.sort(key=lambda f: by_fd[f][0] != "robot")   # made these SENSORS

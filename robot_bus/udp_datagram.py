@@ -221,10 +221,10 @@ def _send_destination(bus):
 
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@ll")
-_STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)
+STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)    # recvmsg ancillary room for one stamp
 
 
-def _stamp_ns(ancillary) -> int | None:
+def stamp_ns(ancillary) -> int | None:
     """The SO_TIMESTAMPNS arrival time in recvmsg's ancillary data, CLOCK_REALTIME ns."""
     for level, kind, data in ancillary:
         if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
@@ -375,7 +375,7 @@ class FastUdpPort:
         while True:
             try:
                 if stamped:
-                    raw, ancillary, _flags, _address = recvmsg(65536, _STAMP_SPACE,
+                    raw, ancillary, _flags, _address = recvmsg(65536, STAMP_SPACE,
                                                                socket.MSG_DONTWAIT)
                 else:
                     raw = recv(65536, socket.MSG_DONTWAIT)
@@ -398,7 +398,7 @@ class FastUdpPort:
             if ids is not None and not (standard is not None and can_id in ids):
                 continue                           # python-can's software filter
             if stamped:
-                out.append((can_id, data, standard, _stamp_ns(ancillary)))
+                out.append((can_id, data, standard, stamp_ns(ancillary)))
             else:
                 out.append((can_id, data, standard))
 

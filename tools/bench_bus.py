@@ -152,10 +152,9 @@ def listen(spec_path: str) -> int:
     listener costs a few microseconds per frame instead of competing with the
     nodes for the CPU.  Ends on SIGTERM (the bench sends it LISTENER_LINGER_S
     after the last node exited) or after spec['max_s']; writes spec['out'] (npz)."""
-    import struct
-
     from robot_bus import compat
     from robot_bus.transport import BusConfig, enlarge_receive_buffer, open_bus
+    from robot_bus.udp_datagram import STAMP_SPACE, stamp_ns
     spec = json.loads(Path(spec_path).read_text())
     cfg = BusConfig.from_dict(spec["bus"])
     buses = [(0, open_bus(cfg.robot, fd=cfg.fd))]
@@ -174,13 +173,10 @@ def listen(spec_path: str) -> int:
     sockets = {}
     for r, b in buses:
         sockets[b.fileno()] = (r, b, compat.udp_multicast_socket(b) if raw_udp else None)
-    anc_size = socket.CMSG_SPACE(struct.calcsize("@ll"))
-    so_timestampns = 35
     print("ready", flush=True)
     end = time.monotonic() + spec["max_s"]
     ports = {e.port for e in (cfg.robot, cfg.plant) if e.port}
     own_inodes = {os.fstat(fd).st_ino for fd in sockets}
-    drops: dict[int, tuple[int, int]] = {}
     rcvbuf_errors_before = udp_rcvbuf_errors()
     while not stop["now"] and time.monotonic() < end:
         try:
@@ -192,16 +188,12 @@ def listen(spec_path: str) -> int:
             while True:
                 if sock is not None:
                     try:
-                        data, anc, _flags, _addr = sock.recvmsg(4096, anc_size,
+                        data, anc, _flags, _addr = sock.recvmsg(4096, STAMP_SPACE,
                                                                 socket.MSG_DONTWAIT)
                     except (BlockingIOError, InterruptedError):
                         break
-                    ts = time.time()
-                    for level, kind, cdata in anc:
-                        if level == socket.SOL_SOCKET and kind == so_timestampns:
-                            sec, nsec = struct.unpack("@ll", cdata[:struct.calcsize("@ll")])
-                            ts = sec + nsec * 1e-9
-                    records.append((ts, r, data))
+                    stamp = stamp_ns(anc)
+                    records.append((time.time() if stamp is None else stamp * 1e-9, r, data))
                     continue
                 try:
                     msg = bus.recv(0.0)
@@ -211,7 +203,7 @@ def listen(spec_path: str) -> int:
                     break
                 records.append((msg.timestamp, r, msg))
     if raw_udp:
-        drops.update(udp_socket_drops(ports))
+        drops = udp_socket_drops(ports)
         rcvbuf_errors = udp_rcvbuf_errors() - rcvbuf_errors_before
     for _, b in buses:
         b.shutdown()
