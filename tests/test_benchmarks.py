@@ -55,6 +55,11 @@ def test_bench_bus_measures_every_node_in_process_and_over_udp_multicast(tmp_pat
         assert all(positive(v) for v in lockstep["cpu_s_per_cycle"].values()), lockstep
     realtime = record["results"]["udp_multicast"]["realtime"]
     assert 0.0 <= realtime["miss_rate"] <= 1.0, realtime
+    probe = realtime["host_probe"]           # one pinned probe per CPU, woken every 1 ms
+    import os
+    assert probe["cpus"] == len(os.sched_getaffinity(0)), probe
+    assert probe["late"]["n"] >= probe["cpus"] * 100 and probe["late"]["p50"] >= 0, probe
+    assert 0 <= probe["misses_in_stalls"][0] <= realtime["slots"][0] - realtime["on_time"][0]
     assert positive(record["results"]["_single_process_loop"]["cycles_per_s"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -65,3 +70,19 @@ def test_bench_capture_writes_its_recording_and_replay_rows(tmp_path):
     record = json.loads(out.read_text())["record"]
     assert record["rows"] and all(positive(r["frames_per_s"]) for r in record["rows"])
     assert all(r["drops"] >= 0 for r in record["rows"])
+
+
+def test_bench_bus_counts_a_deadline_miss_in_a_host_stall_only_when_they_overlap():
+    import importlib.util
+    import numpy as np
+    spec = importlib.util.spec_from_file_location("bench_bus", ROOT / "tools" / "bench_bus.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    # the probe woke 3 ms late at t = 10.005 s (it slept through 10.002 .. 10.005), on time else
+    probe = {"wall_s": np.array([10.001, 10.005, 10.006]), "late_s": np.array([2e-5, 3e-3, 1e-5])}
+    stalls = bench.host_stalls(probe)
+    assert stalls == [(10.005 - 3e-3, 10.005)]
+    analysis = {"missed_sync_t": [10.0015, 10.0040, 10.0200],    # in, in, out of the stall
+                "sync_gaps": [(10.0030, 10.0070),                 # 3 slots skipped, overlaps
+                              (10.0300, 10.0340)]}                # 3 skipped, does not
+    assert bench.misses_in_stalls(analysis, stalls) == 2 + 3

@@ -61,6 +61,13 @@ all of them):
      every frame its socket filter drops on purpose, so the nodes' figure is
      the host's RcvbufErrors over the run (/proc/net/snmp) less the
      listener's;
+   - host probe (nine-process runs): one process per CPU, pinned to it, at a
+     SCHED_FIFO priority above every node, wakes on a 1 ms grid and records how
+     late it woke (cyclictest's idea).  A wake-up a whole period late is a
+     stall of that CPU that no node could have escaped (the kernel or the
+     hypervisor held it); "deadline misses in a stall" counts the robot's
+     misses whose 1 ms after SYNC overlaps one.  Misses outside stalls are the
+     nodes' own: the CPU was there, but not soon enough for them;
    - the nodes' own counters per repeat (late / missed / rejected frames)
      and the failure that ended a run.  A run that faults ends early (the
      controller holds for 0.1 s, then NMT STOP): its numbers cover what ran.
@@ -101,6 +108,7 @@ IN_PROCESS = ("direct", "virtual")
 LATENCY_ROWS = ("COMMAND", "SENSORS", "MOTOR_TORQUE", "STATUS", "cycle done")
 from robot_bus.frames import CYCLE_PERIOD_S as PERIOD_S  # noqa: E402
 from robot_bus.frames import NODE_NAMES as NODE_ORDER  # noqa: E402 - controller, plant, joints
+from robot_bus.realtime import NODE_PRIORITIES  # noqa: E402
 
 LISTENER_LINGER_S = 0.3
 
@@ -134,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="histogram of the real-time runs' cycle-done latency")
     p.add_argument("--keep", metavar="DIR", help="keep the node logs and listener records here")
     p.add_argument("--listen", metavar="SPEC.json", help=argparse.SUPPRESS)  # internal
+    p.add_argument("--probe", metavar="OUT.npz:CPU", help=argparse.SUPPRESS)  # internal
     return p
 
 
@@ -213,6 +222,90 @@ def listen(spec_path: str) -> int:
         Path(spec["out"] + ".drops.json").write_text(json.dumps({
             "listener": listener, "nodes": max(0, rcvbuf_errors - listener)}))
     return 0
+
+
+# --- the host probe ---------------------------------------------------------------------
+
+# above every node of the robot, so only the kernel or the hypervisor can hold it up
+PROBE_PRIORITY = max(NODE_PRIORITIES.values()) + 1
+HOST_STALL_S = PERIOD_S             # a probe wake-up this late: the host lost a whole cycle
+
+
+def probe(out: str, cpu: int) -> int:
+    """Host probe process (cyclictest's idea), pinned to ``cpu``: wake on a 1 ms grid at
+    SCHED_FIFO PROBE_PRIORITY and record how late each wake-up was, with its wall-clock
+    time, until SIGTERM; writes ``out`` (npz: wall_s, late_s).  A wake-up a whole period
+    late means nothing of ours could have run on that CPU either: the host (the kernel
+    or the hypervisor) held it."""
+    import array
+
+    import numpy as np
+    from robot_bus.realtime import freeze_gc, realtime_setup
+    notes, _undo = realtime_setup(priority=PROBE_PRIORITY, cpu=cpu, lock_memory=True)
+    freeze_gc()
+    stop = {"now": False}
+
+    def on_term(_signum, _frame):
+        stop["now"] = True
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    period_ns = int(PERIOD_S * 1e9)
+    wall_ns, late_ns = array.array("q"), array.array("q")
+    print("ready " + "; ".join(notes), flush=True)
+    deadline = time.monotonic_ns() + period_ns
+    while not stop["now"]:
+        wait = deadline - time.monotonic_ns()
+        if wait > 0:
+            time.sleep(wait * 1e-9)
+        now = time.monotonic_ns()
+        wall_ns.append(time.time_ns())
+        late_ns.append(now - deadline)
+        deadline += period_ns * (1 + max(0, now - deadline) // period_ns)   # skip lost slots
+    np.savez(out, wall_s=np.array(wall_ns, dtype=np.float64) * 1e-9,
+             late_s=np.array(late_ns, dtype=np.float64) * 1e-9)
+    return 0
+
+
+class ProbeProcess:
+    def __init__(self, out: Path, cpu: int, env: dict):
+        self.out = out
+        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--probe",
+                                      f"{out}:{cpu}"], stdout=subprocess.PIPE, text=True,
+                                     env=env, cwd=str(REPO))
+        line = self.proc.stdout.readline()
+        if not line.startswith("ready"):
+            self.proc.kill()
+            raise RuntimeError(f"the host probe did not start (said {line!r})")
+        self.notes = line[len("ready"):].strip()
+
+    def finish(self, timeout_s: float = 30.0) -> dict:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        import numpy as np
+        with np.load(self.out) as f:
+            return {k: f[k] for k in f.files}
+
+
+def host_stalls(probe_rec: dict, min_s: float = HOST_STALL_S) -> list[tuple[float, float]]:
+    """(start, end) wall times of the probe's wake-ups at least ``min_s`` late."""
+    return [(w - late, w) for w, late in zip(probe_rec["wall_s"].tolist(),
+                                             probe_rec["late_s"].tolist()) if late >= min_s]
+
+
+def misses_in_stalls(analysis: dict, stalls, period_s: float = PERIOD_S) -> int:
+    """How many of a run's deadline misses fall in a host stall: missed cycles whose
+    1 ms after SYNC overlaps a stall, and skipped slots in a SYNC gap that does."""
+    def overlaps(a, b):
+        return any(s < b and a < e for s, e in stalls)
+    n = sum(1 for t in analysis.get("missed_sync_t", []) if overlaps(t, t + period_s))
+    for a, b in analysis.get("sync_gaps", []):
+        if overlaps(a, b):
+            n += int((b - a) / period_s + 0.5) - 1
+    return n
 
 
 def udp_rcvbuf_errors() -> int:
@@ -371,24 +464,31 @@ def analyze(rec: dict, period_s: float = PERIOD_S) -> dict:
     slots = max(last - first + 1, int((t_last - t_first) / period_s + 0.5) + 1)
     done = []
     on_time = 0
+    missed_sync_t = []
     for k in range(first, last + 1):
-        st = status_t.get(k, {})
-        if k not in sync_t or len(st) < p.N_AXES:
+        if k not in sync_t:
             continue
-        d = max(st.values()) - sync_t[k]
-        done.append(d)
-        if d <= period_s:
+        st = status_t.get(k, {})
+        d = max(st.values()) - sync_t[k] if len(st) == p.N_AXES else None
+        if d is not None:
+            done.append(d)
+        if d is not None and d <= period_s:
             on_time += 1
+        else:
+            missed_sync_t.append(sync_t[k])
     late = slots - on_time
     lat["cycle done"] = done
     syncs = sorted(sync_t)
     periods = [sync_t[b] - sync_t[a] for a, b in zip(syncs, syncs[1:]) if b == a + 1]
+    sync_gaps = [(sync_t[a], sync_t[b]) for a, b in zip(syncs, syncs[1:])
+                 if sync_t[b] - sync_t[a] > 1.5 * period_s]
     expected = {"SYNC": slots, "COMMAND": len(sync_t), "STATUS": p.N_AXES * len(sync_t),
                 "SENSORS": p.N_AXES * len(sync_t), "MOTOR_TORQUE": p.N_AXES * len(sync_t)}
     return {"cycles": len(sync_t), "slots": slots, "missed_deadlines": late,
             "skipped_syncs": slots - len(sync_t), "on_time": on_time,
             "latency_s": {k: v for k, v in lat.items()}, "sync_period_s": periods,
-            "seen": seen, "expected": expected}
+            "seen": seen, "expected": expected, "missed_sync_t": missed_sync_t,
+            "sync_gaps": sync_gaps}
 
 
 def percentiles(values) -> dict | None:
@@ -498,9 +598,13 @@ def run_launcher(transport: str, pacing: str, n_cycles: int, work: Path, env: di
     config = run_config(transport, pacing, n_cycles, port)
     run_dir = Path(tempfile.mkdtemp(prefix=f"{transport}-{pacing}-", dir=work))
     listener = None
+    probes = []                     # one per CPU: a stall of one CPU shows too
     if listen_frames:
         listener = ListenerProcess(config.bus, run_dir / "frames.npz",
                                    max_s=600.0, env=env)
+    if pacing == "realtime":
+        probes = [ProbeProcess(run_dir / f"probe-cpu{cpu}.npz", cpu, env=env)
+                  for cpu in sorted(os.sched_getaffinity(0))]
     launcher = Launcher(config, run_dir=run_dir / "logs", env=env)
     t0 = time.perf_counter()
     try:
@@ -508,8 +612,9 @@ def run_launcher(transport: str, pacing: str, n_cycles: int, work: Path, env: di
         result = launcher.wait(max_wall_s=900.0)
     except BaseException:
         launcher.terminate()
-        if listener is not None:
-            listener.proc.kill()
+        for helper in [listener, *probes]:
+            if helper is not None:
+                helper.proc.kill()
         raise
     wall = time.perf_counter() - t0
     out = {"transport": transport, "pacing": pacing, "wall_s": wall, "port": port,
@@ -525,6 +630,16 @@ def run_launcher(transport: str, pacing: str, n_cycles: int, work: Path, env: di
             out["udp_drops"] = rec.get("drops")
         except (OSError, RuntimeError, ValueError) as exc:
             out["failures"].append(f"listener: {exc}")
+    if probes:
+        try:
+            recs = [pr.finish() for pr in probes]
+            stalls = sorted(st for rec in recs for st in host_stalls(rec))
+            out["host_probe"] = {
+                "cpus": len(recs), "late_s": [x for rec in recs for x in rec["late_s"].tolist()],
+                "notes": probes[0].notes, "stalls_s": [e - s for s, e in stalls],
+                "misses_in_stalls": misses_in_stalls(out.get("analysis") or {}, stalls)}
+        except (OSError, RuntimeError, ValueError) as exc:
+            out["failures"].append(f"host probe: {exc}")
     return out
 
 
@@ -659,6 +774,14 @@ def summarize(runs: list[dict]) -> dict:
     drops = [r.get("udp_drops") for r in runs if r.get("udp_drops")]
     if drops:
         s["udp_drops"] = drops
+    probes = [r["host_probe"] for r in runs if r.get("host_probe")]
+    if probes:
+        s["host_probe"] = {
+            "late": percentiles([x for h in probes for x in h["late_s"]]),
+            "stalls": [len(h["stalls_s"]) for h in probes],
+            "longest_stall_s": [max(h["stalls_s"], default=0.0) for h in probes],
+            "misses_in_stalls": [h["misses_in_stalls"] for h in probes],
+            "cpus": probes[0]["cpus"], "notes": probes[0]["notes"]}
     return s
 
 
@@ -761,6 +884,24 @@ def table(results: dict, transports: list[str], unavailable: dict, args, meta: d
             for t in cols]))
         lines.append(row("  CPU us/cycle, all nine", [cell(t, lambda t: _fmt_us(
             (rt[t] or {}).get("cpu_all_s_per_cycle"))) for t in cols]))
+        lines.append(f"  host probe (one per CPU, pinned, SCHED_FIFO {PROBE_PRIORITY}: above "
+                     f"every node; wake-up lateness on a 1 ms grid)")
+        lines.append(row("    wake-up late, us", [cell(t, lambda t: _fmt_pct(
+            ((rt[t] or {}).get("host_probe") or {}).get("late"))) for t in cols]))
+
+        def stall_cell(t):
+            h = (rt[t] or {}).get("host_probe")
+            if not h:
+                return "-"
+            return " ".join(f"{n}/{1e3 * m:.1f}" for n, m in zip(h["stalls"],
+                                                                  h["longest_stall_s"]))
+        lines.append(row("    CPU stalls >= 1 ms / longest ms, per run",
+                         [cell(t, stall_cell) for t in cols]))
+        lines.append(row("    deadline misses in a stall, per run", [cell(t, lambda t: " ".join(
+            f"{a}/{m}" for a, m in zip(((rt[t] or {}).get("host_probe") or {}).get(
+                "misses_in_stalls", []), [sl - ot for sl, ot in zip(
+                    (rt[t] or {}).get("slots", []), (rt[t] or {}).get("on_time", []))]))
+            or "-") for t in cols]))
 
         def counter(t, node, key):
             s = (rt[t] or {}).get("counters", {}).get(node, {})
@@ -817,6 +958,9 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.listen:
         return listen(args.listen)
+    if args.probe:
+        out, cpu = args.probe.rsplit(":", 1)
+        return probe(out, int(cpu))
     if args.blas_threads:
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ[var] = str(args.blas_threads)
@@ -918,8 +1062,11 @@ def main(argv=None) -> int:
             if not run or "analysis" not in run:
                 return run
             a = {k: v for k, v in run["analysis"].items()
-                 if k not in ("latency_s", "sync_period_s")}
-            return {**run, "analysis": a}
+                 if k not in ("latency_s", "sync_period_s", "missed_sync_t")}
+            out = {**run, "analysis": a}
+            if "host_probe" in run:
+                out["host_probe"] = {k: v for k, v in run["host_probe"].items() if k != "late_s"}
+            return out
         runs = {t: {"lockstep": [slim(r) for r in v["lockstep"]],
                     "realtime": [slim(r) for r in v["realtime"]], "split": slim(v["split"])}
                 for t, v in raw.items()}
