@@ -1193,3 +1193,24 @@ def test_protocol_md_states_the_default_buses_the_code_uses():
     assert (f"the robot bus on group {UDP_DEFAULT_GROUPS['robot']}, UDP port "
             f"{UDP_DEFAULT_PORTS['robot']}, the plant bus on {UDP_DEFAULT_GROUPS['plant']}, "
             f"port {UDP_DEFAULT_PORTS['plant']}") in text
+
+
+def test_dbc_writes_binary_scales_and_ranges_exactly_and_decimal_ones_as_meant():
+    """Every position signal's scale is 2**-24 and the DBC says so to the last digit, so
+    a tool that reads decimals exactly (not just back to the same double) gets the
+    codec's LSB; a decimal scale (0.01 N m) stays the decimal it means."""
+    from decimal import Decimal
+    import re
+    text = DBC_PATH.read_text()
+    numbers = re.findall(r"^ SG_ .*?\(([^,]+),([^)]+)\) \[([^|]+)\|([^\]]+)\]", text, re.M)
+    assert numbers
+    scales = {s for s, *_ in numbers}
+    assert "5.9604644775390625e-08" in scales and Decimal("5.9604644775390625e-08") == \
+        Decimal(2) ** -24 == Decimal(p.POSITION_LSB_RAD)
+    assert "1.52587890625e-05" in scales and "0.01" in scales
+    for row in numbers:
+        for token in row:
+            x = float(token)
+            numerator, _ = x.as_integer_ratio()
+            if abs(numerator).bit_length() <= 32:      # a binary fraction of a raw count
+                assert Decimal(token) == Decimal(x), (token, row)

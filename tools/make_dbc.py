@@ -22,6 +22,7 @@ import argparse
 import re
 import sys
 from dataclasses import dataclass
+from decimal import Decimal
 from enum import IntFlag
 from pathlib import Path
 
@@ -234,9 +235,42 @@ DATABASE_COMMENT = (
     "Little-endian; docs/protocol.md has every byte.")
 
 
+def exact_decimal(text: str) -> str:
+    """A number as cantools wrote it, written out exactly where it is a binary fraction
+    of a raw count (a power-of-two scale, or such a scale times a raw limit): every
+    binary float is a finite decimal, and Python's shortest repr only rounds back to
+    the same double (5.960464477539063e-08 is not 2**-24 to a tool that reads
+    decimals exactly; 5.9604644775390625e-08 is).  Decimal scales (0.01) stay as
+    they are: their double is the approximation, not the meaning."""
+    x = float(text)
+    numerator, _ = x.as_integer_ratio()
+    if Decimal(text) == Decimal(x) or abs(numerator).bit_length() > 32:
+        return text
+    sign, digits, exponent = Decimal(x).as_tuple()     # exact: no context rounding
+    mantissa = "".join(map(str, digits)).rstrip("0")
+    exponent += len(digits) - 1                          # of the first digit
+    if -5 <= exponent < 16:
+        whole, frac = (mantissa[:exponent + 1].ljust(exponent + 1, "0"),
+                       mantissa[exponent + 1:]) if exponent >= 0 else \
+            ("0", "0" * (-exponent - 1) + mantissa)
+        return f"{'-' if sign else ''}{whole}.{frac}" if frac else f"{'-' if sign else ''}{whole}"
+    return f"{'-' if sign else ''}{mantissa[0]}.{mantissa[1:] or '0'}e{exponent:+03d}"
+
+
+_SIGNAL_NUMBERS = re.compile(r"^( SG_ .*?\()([^,]+),([^)]+)\) \[([^|]+)\|([^\]]+)\]", re.M)
+
+
+def _exact_numbers(text: str) -> str:
+    def exact(m):
+        scale, offset, lo, hi = (exact_decimal(g) for g in m.groups()[1:])
+        return f"{m.group(1)}{scale},{offset}) [{lo}|{hi}]"
+    return _SIGNAL_NUMBERS.sub(exact, text)
+
+
 def render_dbc() -> str:
-    """The DBC text, as cantools writes it."""
-    text = build_database().as_dbc_string()
+    """The DBC text, as cantools writes it, with every signal's scale, offset and
+    range written exactly (``exact_decimal``)."""
+    text = _exact_numbers(build_database().as_dbc_string())
     # cantools keeps no database comment; the file's first CM_ says what it is
     head, sep, rest = text.partition("\nCM_ ")
     return f'{head}{sep[:-4]}CM_ "{DATABASE_COMMENT}";\nCM_ {rest}'
