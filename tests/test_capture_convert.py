@@ -52,6 +52,9 @@ SYNTHETIC = [
     _f(13, "robot_bus", 0x701, b"\x05"),
     _f(14, "vcan0", 0x282, b"", is_fd=True, bitrate_switch=True),
     _f(15, "vcan1", 0x020, b"", is_error=True, is_rx=False),
+    _f(16, "vcan1", 0x7FE, is_remote=True, dlc=5),            # a remote frame asking for 5
+    _f(17, "vcan0", 0x124, bytes(range(8)), dlc=13),           # 8 bytes, raw DLC 0xD
+    _f(18, "vcan1", 0x00C, bytes([0, 0, 0x80, 0, 0, 0, 0, 0]), is_error=True, is_fd=True),
 ]
 
 # numbered formats (.asc .blf .trc): vcan0 and vcan1 keep python-can's numbers 0, 1
@@ -74,16 +77,17 @@ def expected_after(fmt: str, f: CapturedFrame, t0_ns: int):
         return f
     if fmt == ".trc" and (f.is_fd or f.is_remote or f.is_error):
         return None                    # TRCWriter writes classic data frames only
-    if fmt == ".log" and f.is_error:
-        # CanutilsLogWriter writes 20000080# (no data); the reader keeps only the flag
-        return f._replace(channel="can0", arbitration_id=0, data=b"", is_rx=True)
+    if f.is_error and f.is_fd and fmt in (".log", ".blf"):
+        f = f._replace(is_fd=False)    # candump's error frames are classic; BLF's too
     if fmt in (".asc", ".blf", ".trc"):
         f = f._replace(channel=NUMBERED_BACK[f.channel])
     if fmt == ".asc":
         # times relative to a start python-can writes to the ms
         f = f._replace(time_ns=f.time_ns - t0_ns % 1_000_000)
         if f.is_error:                 # "N ErrorFrame": channel only
-            f = f._replace(arbitration_id=0, data=b"", is_rx=True)
+            f = f._replace(arbitration_id=0, data=b"", is_rx=True, is_fd=False)
+        if f.dlc and not f.is_remote:  # ASCReader reads "d 13" as an FD length (32)
+            f = f._replace(dlc=None)
     if fmt == ".blf" and f.is_error:
         f = f._replace(is_rx=True)     # CAN_ERROR_EXT has no direction
     if fmt in (".csv", ".db"):
@@ -93,9 +97,18 @@ def expected_after(fmt: str, f: CapturedFrame, t0_ns: int):
     return f
 
 
-def assert_frames_match(fmt, before, after, what=""):
+def expected_from_python_can(fmt: str, f: CapturedFrame, t0_ns: int):
+    """What python-can's own reader makes of what ``convert`` wrote of ``f``."""
+    e = expected_after(fmt, f, t0_ns)
+    if e is not None and fmt == ".asc" and f.dlc and not f.is_remote:
+        return e._replace(is_fd=True)  # "d 13": ASCReader's FD length 32 of 8 bytes
+    return e
+
+
+def assert_frames_match(fmt, before, after, what="", expect=None):
     t0 = before[0].time_ns
-    expected = [e for e in (expected_after(fmt, f, t0) for f in before) if e is not None]
+    expected = [e for e in ((expect or expected_after)(fmt, f, t0) for f in before)
+                if e is not None]
     assert len(after) == len(expected), f"{what}{fmt}: {len(after)} frames, expected {len(expected)}"
     tol = TIME_TOLERANCE_NS[fmt]
     for i, (a, e) in enumerate(zip(after, expected)):
@@ -114,10 +127,15 @@ def message_as_frame(msg: can.Message, fmt: str) -> CapturedFrame:
     ext = msg.is_extended_id
     if msg.is_error_frame and fmt in (".log", ".asc"):
         ext = False                    # no id in the file: Message's default (extended) is no fact
-    is_fd = msg.is_fd or len(data) > 8
+    is_fd = msg.is_fd or len(data) > 8 or (msg.dlc > 8 and not msg.is_remote_frame and
+                                           len(data) != 8)
+    if msg.dlc > 15 and len(data) == 8:
+        is_fd = True                   # ASCReader: "d 13" read as an FD length
+    dlc = (msg.dlc or None) if msg.is_remote_frame else \
+        msg.dlc if not is_fd and len(data) == 8 and 8 < msg.dlc <= 15 else None
     return CapturedFrame(round(msg.timestamp * 1e9), name, msg.arbitration_id, data, is_fd,
                          ext, msg.bitrate_switch, msg.error_state_indicator,
-                         msg.is_error_frame, msg.is_remote_frame and not is_fd, msg.is_rx)
+                         msg.is_error_frame, msg.is_remote_frame and not is_fd, msg.is_rx, dlc)
 
 
 PYTHON_CAN_READERS = {".log": can.CanutilsLogReader, ".asc": can.ASCReader, ".blf": can.BLFReader,
@@ -162,9 +180,10 @@ def test_synthetic_frames_survive_every_format_as_far_as_it_can_hold_them(tmp_pa
                                                                           fmt, capsys):
     mid, back = tmp_path / f"mid{fmt}", tmp_path / "back.mcap"
     assert cli(synthetic, mid) == 0
-    if fmt != ".mcap":
-        # python-can's own reader reads what we wrote
-        assert_frames_match(fmt, SYNTHETIC, read_with_python_can(mid), "python-can reads ")
+    if fmt not in (".mcap", ".log"):
+        # python-can's own reader reads what we wrote (.log: can-utils' own tools do, below)
+        assert_frames_match(fmt, SYNTHETIC, read_with_python_can(mid), "python-can reads ",
+                            expect=expected_from_python_can)
     remap = {".asc": ("--remap", "vcan0=can0,vcan1=can1,robot_bus=can2")}.get(fmt, ())
     assert cli(mid, back, *remap) == 0
     after = list(Capture(back).frames())
@@ -206,7 +225,12 @@ def test_the_warnings_count_exactly_what_each_format_lost(tmp_path, synthetic, c
 
     r, err = report(".log")
     assert r["lost"]["time below 1 us"] == sub_us
-    assert r["lost"]["the error frame's data"] == sum(f.is_error and bool(f.data) for f in SYNTHETIC)
+    # candump keeps every error frame whole (class bits, data, channel, direction), and
+    # remote frames' and raw DLCs; its error frames are classic
+    assert r["lost"] == {"time below 1 us": sub_us,
+                         "the error frame's FD flag": sum(f.is_error and f.is_fd
+                                                          for f in SYNTHETIC)}
+    assert not r["dropped"]
     r, err = report(".asc")
     assert r["channel_numbers"] == {"vcan0": 1, "vcan1": 2, "robot_bus": 3}
     assert "--remap robot_bus=can2" in err
@@ -216,6 +240,8 @@ def test_the_warnings_count_exactly_what_each_format_lost(tmp_path, synthetic, c
     r, err = report(".blf")
     assert r["lost"] == {"the error frame's direction (Tx)":
                          sum(f.is_error and not f.is_rx for f in SYNTHETIC),
+                         "the error frame's FD flag": sum(f.is_error and f.is_fd
+                                                          for f in SYNTHETIC),
                          # float seconds near 1.8e9 s step by 2**-22 s (238 ns)
                          "ns time (as float seconds)":
                              sum(round(f.time_ns / 1e9 * 1e9) != f.time_ns for f in SYNTHETIC)}
@@ -421,7 +447,8 @@ def test_can_logreader_and_logger_read_and_write_captures(tmp_path, synthetic):
     for m, f in zip(msgs, SYNTHETIC):
         assert (m.timestamp, m.channel, m.arbitration_id, bytes(m.data), m.is_fd, m.is_extended_id,
                 m.bitrate_switch, m.error_state_indicator, m.is_error_frame, m.is_remote_frame,
-                m.is_rx) == (f.time_ns / 1e9, *f[1:])
+                m.is_rx) == (f.time_ns / 1e9, *f[1:11])
+        assert m.dlc == (f.dlc if f.dlc is not None else len(f.data))
     out = tmp_path / "logged.mcap"
     with can.Logger(str(out)) as logger:
         for m in msgs:

@@ -30,12 +30,14 @@ from can.util import channel2int
 from ..compat import asc_writer_class, sqlite_writer_busy
 from ..protocol import PROTOCOL_VERSION
 from . import META_CAPTURE, META_RECORDER, CaptureError
+from .candump import CandumpReader, CandumpWriter
 from .frames import CapturedFrame, check_frame
 from .plugin import DEFAULT_CHANNEL, channel_name, channel_roles
 from .reader import Capture
 from .writer import Attachment, CaptureWriter
 
 META_CONVERT = "robot_emu.convert"
+ROS2_TIME_LIMIT_NS = 2**31 * 1_000_000_000       # builtin_interfaces/Time: int32 sec
 PROGRESS_INTERVAL_S = 1.0
 ALL_ERROR_FIELDS = frozenset({"id", "data", "channel", "direction"})
 
@@ -55,6 +57,9 @@ class Format:
     remote_frames: bool = True
     error_frames: bool = True
     error_keeps: frozenset = ALL_ERROR_FIELDS   # of an error frame, besides the flag and time
+    fd_error_frames: bool = True     # an error frame's FD flag
+    remote_dlc: bool = True          # a remote frame's requested length
+    raw_dlc: bool = True             # a classic raw DLC 9..15 of 8 data bytes
     resolution_ns: int = 1           # 1000: the file holds whole us; 0: float seconds
     time_note: str = ""
     reader_kwargs: dict = field(default_factory=dict)
@@ -72,16 +77,17 @@ FLOAT_S = "float seconds through python-can (~0.24 us)"
 FORMATS: dict[str, Format] = {f.suffix: f for f in (
     Format(".mcap", "MCAP capture", None, None, "names",
            time_note="integer ns"),
-    Format(".log", "candump -L log", can.CanutilsLogReader, can.CanutilsLogWriter, "names",
-           error_keeps=frozenset(), resolution_ns=1000,
-           time_note="absolute, 1 us (6 decimals)"),
+    Format(".log", "candump -L log", CandumpReader, CandumpWriter, "names",
+           fd_error_frames=False, resolution_ns=1000, time_note="absolute, 1 us (6 decimals)"),
     Format(".asc", "Vector ASC", can.ASCReader, ASCWriter, "numbers",
-           error_keeps=frozenset({"channel"}), resolution_ns=1000,
+           error_keeps=frozenset({"channel"}), fd_error_frames=False, raw_dlc=False,
+           resolution_ns=1000,
            time_note="1 us after a start the file holds to 1 ms: absolute times come back up "
                      "to 1 ms early, differences exact to 1 us",
            reader_kwargs={"relative_timestamp": False}),
     Format(".blf", "Vector BLF", can.BLFReader, can.BLFWriter, "numbers",
-           error_keeps=frozenset({"id", "data", "channel"}), resolution_ns=0,
+           error_keeps=frozenset({"id", "data", "channel"}), fd_error_frames=False,
+           resolution_ns=0,
            time_note="the file holds ns after a start to 1 ms; " + FLOAT_S),
     Format(".trc", "PEAK TRC 2.1", can.TRCReader, can.TRCWriter, "numbers",
            fd_frames=False, remote_frames=False, error_frames=False, resolution_ns=1000,
@@ -95,7 +101,22 @@ FORMATS: dict[str, Format] = {f.suffix: f for f in (
 )}
 
 
+#: text formats read gzip-compressed too (``run.asc.gz``), as python-can's LogReader does
+GZIP_READABLE = (".log", ".asc", ".trc", ".csv")
+
+
+def is_gzip(path: Path) -> bool:
+    return path.suffix.lower() == ".gz" and Path(path.stem).suffix.lower() in GZIP_READABLE
+
+
 def format_of(path: Path, role: str) -> Format:
+    if path.suffix.lower() == ".gz":
+        inner = Path(path.stem).suffix.lower()
+        if role == "IN" and inner in GZIP_READABLE:
+            return FORMATS[inner]
+        raise CaptureError(f"{role} {path}: a gzip file is read as " + ", ".join(
+            f"{s}.gz" for s in GZIP_READABLE) + (" only (IN)" if role == "IN" else
+                                                 "; OUT is written uncompressed: drop .gz"))
     fmt = FORMATS.get(path.suffix.lower())
     if fmt is None:
         known = ", ".join(f"{s} ({f.title})" for s, f in FORMATS.items())
@@ -105,17 +126,20 @@ def format_of(path: Path, role: str) -> Format:
 
 
 def formats_table() -> str:
-    rows = [("suffix", "format", "channel", "FD", "BRS/ESI", "Rx/Tx", "remote", "error frames",
-             "time")]
+    rows = [("suffix", "format", "channel", "FD", "BRS/ESI", "Rx/Tx", "remote", "raw DLC",
+             "error frames", "time")]
     for f in FORMATS.values():
         err = ("dropped" if not f.error_frames else
-               "all" if f.error_keeps == ALL_ERROR_FIELDS else
-               "flag" + "".join(f" +{k}" for k in sorted(f.error_keeps)))
+               ("all" if f.error_keeps == ALL_ERROR_FIELDS else
+                "flag" + "".join(f" +{k}" for k in sorted(f.error_keeps)))
+               + ("" if f.fd_error_frames or not f.fd_flag else ", not FD"))
         fd = ("dropped" if not f.fd_frames else "yes" if f.fd_flag
               else "no (> 8 bytes read as FD)")
+        remote = ("dropped" if not f.remote_frames else
+                  "yes, with DLC" if f.remote_dlc else "yes, DLC 0")
         rows.append((f.suffix, f.title, f.channels, fd, "yes" if f.brs_esi else "no",
-                     "yes" if f.direction else "no",
-                     "yes" if f.remote_frames else "dropped", err, f.time_note))
+                     "yes" if f.direction else "no", remote, "yes" if f.raw_dlc else "no",
+                     err, f.time_note))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]) - 1)]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[-1]
                      for r in rows)
@@ -195,11 +219,19 @@ class ConvertReport:
 
 # --- reading ---------------------------------------------------------------------------
 
-def _read_python_can(path: Path, fmt: Format) -> Iterator[can.Message]:
-    """python-can's own reader, with its failures named as the input's."""
-    what = f"{path}: not readable as {fmt.title} (python-can {fmt.reader.__name__}"
+def _read_python_can(path: Path, fmt: Format,
+                     report: "ConvertReport | None" = None) -> Iterator[can.Message]:
+    """python-can's own reader (or this package's, for .log), with its failures named as
+    the input's; lines a reader skipped (``unreadable``) go into ``report``."""
+    what = f"{path}: not readable as {fmt.title} ({fmt.reader.__module__.split('.')[0]} " \
+           f"{fmt.reader.__name__}"
     try:
-        reader = fmt.reader(str(path), **fmt.reader_kwargs)
+        if is_gzip(path):
+            import gzip
+            reader = fmt.reader(gzip.open(path, "rt", encoding="utf-8", errors="replace"),
+                                **fmt.reader_kwargs)
+        else:
+            reader = fmt.reader(str(path), **fmt.reader_kwargs)
         it = iter(reader)
     except Exception as exc:
         raise CaptureError(f"{what}: {type(exc).__name__}: {exc})") from exc
@@ -217,6 +249,13 @@ def _read_python_can(path: Path, fmt: Format) -> Iterator[can.Message]:
             yield msg
     finally:
         reader.stop()
+        skipped = getattr(reader, "unreadable", None)
+        if skipped and not n:
+            raise CaptureError(f"{what}: no line of it is a frame; {reader.first_unreadable})")
+        if skipped and report is not None:
+            for reason, count in skipped.items():
+                report.dropped[f"lines that are no {fmt.title} frame ({reason})"] += count
+            report.notes.append(f"first line skipped: {reader.first_unreadable}")
 
 
 def frame_from_message(msg: can.Message, fmt: Format, report: ConvertReport) -> CapturedFrame:
@@ -238,11 +277,14 @@ def frame_from_message(msg: can.Message, fmt: Format, report: ConvertReport) -> 
     if frame.is_error and "id" not in fmt.error_keeps:
         # the file has no id for error frames; python-can's Message defaults to extended
         frame = frame._replace(arbitration_id=0, is_extended=False)
-    if frame.is_fd and frame.is_remote:
-        # CAN FD has no remote frames (python-can's ASCReader reads an empty FD frame so)
+    if frame.is_fd and frame.is_remote and fmt.suffix == ".asc":
+        # python-can's ASCReader marks every empty CAN FD frame remote (CAN FD has none)
         frame = frame._replace(is_remote=False)
-    if msg.is_remote_frame and msg.dlc:
-        report.lost["their remote-frame DLC (a capture keeps remote frames with DLC 0)"] += 1
+    if (not frame.is_fd and not frame.is_remote and frame.dlc is None and msg.dlc is not None
+            and msg.dlc != len(frame.data)):
+        report.lost[f"their DLC where it does not fit the data (python-can's "
+                    f"{fmt.reader.__name__} gave {msg.dlc} for {len(frame.data)} bytes: kept "
+                    f"the bytes)"] += 1
     return frame
 
 
@@ -293,6 +335,12 @@ def frame_losses(frame: CapturedFrame, fmt: Format) -> tuple[str | None, list[st
             lost.append("the error frame's channel")
         if "direction" not in fmt.error_keeps and fmt.direction and not frame.is_rx:
             lost.append("the error frame's direction (Tx)")
+        if frame.is_fd and not fmt.fd_error_frames and fmt.fd_flag:
+            lost.append("the error frame's FD flag")
+    if frame.is_remote and frame.dlc and not fmt.remote_dlc:
+        lost.append("the remote frame's DLC")
+    if not frame.is_remote and frame.dlc and not fmt.raw_dlc:
+        lost.append("the raw DLC above 8")
     if frame.is_fd and not fmt.fd_flag:
         lost.append("the FD flag" if len(frame.data) <= 8
                     else "the FD flag (read back as FD: over 8 bytes)")
@@ -413,7 +461,7 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
         report_in_window_only = False
 
         def frames_in_gen():
-            for msg in _read_python_can(src, sfmt):
+            for msg in _read_python_can(src, sfmt, report):
                 yield frame_from_message(msg, sfmt, report)
         frames_in = frames_in_gen()
 
@@ -476,6 +524,10 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
                 report.dropped["invalid frames (no CAN controller sends them)"] += 1
                 continue
             if writer is not None:
+                if not 0 <= frame.time_ns < ROS2_TIME_LIMIT_NS:
+                    report.dropped["frames dated outside 1970 .. 2038-01-19 (a ROS 2 time "
+                                   "holds int32 seconds)"] += 1
+                    continue
                 writer.write_frame(frame)
                 if decoder is not None:
                     for topic, type_name, t_ns, msg in decoder.feed(frame):

@@ -233,7 +233,7 @@ class CycleDecoder:
     def feed(self, frame: CapturedFrame) -> list:
         """Take one frame; returns the messages of the cycles it completed
         ``[(topic, type_name, time_ns, msg_dict)]`` (an empty tuple when none)."""
-        t_ns, chname, ident, data, is_fd, ext, brs, _esi, err, rtr, _rx = frame
+        t_ns, chname, ident, data, is_fd, ext, brs, _esi, err, rtr, _rx, _dlc = frame
         self.frames += 1
         ch = self._channels.get(chname) or self._channel(chname)
         n = len(data)

@@ -33,6 +33,10 @@ class CapturedFrame(NamedTuple):
     is_error: bool = False
     is_remote: bool = False
     is_rx: bool = True       # False: sent by the capturing process itself (ros2_socketcan "to_can_bus")
+    # the DLC where the data's length does not tell it: a remote frame's requested
+    # length (1..8, or a raw DLC 9..15), a classic frame's raw DLC 9..15 (8 data
+    # bytes); None: len(data)
+    dlc: int | None = None
 
     @classmethod
     def from_message(cls, msg: can.Message, channel: str | None = None,
@@ -46,11 +50,12 @@ class CapturedFrame(NamedTuple):
         return cls(int(time_ns), ch, msg.arbitration_id, data, bool(msg.is_fd),
                    bool(msg.is_extended_id), bool(msg.bitrate_switch),
                    bool(msg.error_state_indicator), bool(msg.is_error_frame),
-                   bool(msg.is_remote_frame), bool(msg.is_rx))
+                   bool(msg.is_remote_frame), bool(msg.is_rx),
+                   extra_dlc(msg.dlc, len(data), bool(msg.is_fd), bool(msg.is_remote_frame)))
 
     def to_message(self, channel: str | None = None) -> can.Message:
-        dlc = None
-        if self.is_remote:
+        dlc = self.dlc
+        if dlc is None and self.is_remote:
             dlc = 0
         return can.Message(timestamp=self.time_ns / 1e9, arbitration_id=self.arbitration_id,
                            is_extended_id=self.is_extended, is_remote_frame=self.is_remote,
@@ -63,7 +68,19 @@ class CapturedFrame(NamedTuple):
     def describe(self) -> str:
         ident = f"{self.arbitration_id:08X}" if self.is_extended else f"{self.arbitration_id:03X}"
         sep = "##" if self.is_fd else "#"
-        return f"({self.time_ns / 1e9:.6f}) {self.channel} {ident}{sep}{self.data.hex().upper()}"
+        body = ("R" + (f"{self.dlc:X}" if self.dlc else "") if self.is_remote
+                else self.data.hex().upper() + (f"_{self.dlc:X}" if self.dlc else ""))
+        return f"({self.time_ns / 1e9:.6f}) {self.channel} {ident}{sep}{body}"
+
+
+def extra_dlc(dlc: int | None, length: int, is_fd: bool, is_remote: bool) -> int | None:
+    """A frame's ``dlc`` field (CapturedFrame.dlc) from a DLC a reader or a socket gave:
+    kept where the data's length does not say it, else None."""
+    if dlc is None or is_fd:
+        return None
+    if is_remote:
+        return dlc if 0 < dlc <= 15 else None
+    return dlc if length == 8 and 8 < dlc <= 15 else None
 
 
 def check_frame(frame: CapturedFrame) -> None:
@@ -76,7 +93,14 @@ def check_frame(frame: CapturedFrame) -> None:
     elif n > 8:
         raise CaptureError(f"{frame.describe()}: a classic CAN frame carries at most 8 bytes, "
                            f"not {n}")
-    limit = 0x1FFFFFFF if frame.is_extended else 0x7FF
+    if frame.dlc is not None and (frame.is_fd or not (
+            (frame.is_remote and n == 0 and 0 < frame.dlc <= 15)
+            or (not frame.is_remote and n == 8 and 8 < frame.dlc <= 15))):
+        raise CaptureError(f"{frame.describe()}: DLC {frame.dlc} is neither a classic remote "
+                           f"frame's length (1..8) nor a raw DLC 9..15 of 8 data bytes")
+    if frame.is_fd and frame.is_remote:
+        raise CaptureError(f"{frame.describe()}: CAN FD has no remote frames")
+    limit = 0x1FFFFFFF if frame.is_extended or frame.is_error else 0x7FF
     if not 0 <= frame.arbitration_id <= limit:
         raise CaptureError(f"{frame.describe()}: identifier {frame.arbitration_id:#x} does not "
                            f"fit {'29' if frame.is_extended else '11'} bits")

@@ -37,7 +37,7 @@ from ..protocol import PROTOCOL_VERSION
 from ..transport import BusConfig, BusEndpoint, enlarge_receive_buffer, open_bus
 from . import ATTACHMENT_DBC, ATTACHMENT_RUN_CONFIG, META_CAPTURE, META_RECORDER, capture_channel_name
 from . import ros2
-from .frames import CaptureError, CapturedFrame
+from .frames import CaptureError, CapturedFrame, extra_dlc
 from .writer import Attachment, CaptureWriter
 
 # linux/can.h, linux/can/raw.h, asm-generic/socket.h
@@ -138,16 +138,22 @@ class SocketcanSource:
             except (BlockingIOError, InterruptedError):
                 break
             t_ns = _receive_time_ns(ancdata, self)
-            can_id, length, fd_flags, _r0, _r1 = _FRAME_HEAD.unpack_from(raw)
+            can_id, length, fd_flags, _r0, len8_dlc = _FRAME_HEAD.unpack_from(raw)
             is_fd = len(raw) == CANFD_MTU
             ext = bool(can_id & CAN_EFF_FLAG)
             rtr = bool(can_id & CAN_RTR_FLAG)
+            err = bool(can_id & CAN_ERR_FLAG)
+            # struct can_frame: a remote frame's length is its requested DLC; len8_dlc a
+            # raw DLC 9..15 of 8 bytes (CAN_CTRLMODE_CC_LEN8_DLC)
+            dlc = None if is_fd else extra_dlc(
+                len8_dlc if length == 8 and len8_dlc > 8 else length, 0 if rtr else length,
+                False, rtr)
             out.append(CapturedFrame(
-                t_ns, name, can_id & (CAN_EFF_MASK if ext else 0x7FF),
+                t_ns, name, can_id & (CAN_EFF_MASK if ext or err else 0x7FF),
                 b"" if rtr else bytes(raw[8:8 + length]), is_fd, ext,
                 bool(fd_flags & CANFD_BRS) if is_fd else False,
                 bool(fd_flags & CANFD_ESI) if is_fd else False,
-                bool(can_id & CAN_ERR_FLAG), rtr, not flags & socket.MSG_CONFIRM))
+                err, rtr, not flags & socket.MSG_CONFIRM, dlc))
         return out
 
     def close(self) -> None:
@@ -196,11 +202,13 @@ class UdpMulticastSource:
             t_ns = _receive_time_ns(ancdata, self)
             try:
                 d = unpack(raw, raw=False)
+                rtr = d["is_remote_frame"]
+                data = bytes(d["data"]) if not rtr else b""
                 out.append(CapturedFrame(
-                    t_ns, name, d["arbitration_id"],
-                    bytes(d["data"]) if not d["is_remote_frame"] else b"", d["is_fd"],
+                    t_ns, name, d["arbitration_id"], data, d["is_fd"],
                     d["is_extended_id"], d["bitrate_switch"], d["error_state_indicator"],
-                    d["is_error_frame"], d["is_remote_frame"], True))
+                    d["is_error_frame"], rtr, True,
+                    extra_dlc(d.get("dlc"), len(data), bool(d["is_fd"]), bool(rtr))))
             except Exception:   # not a python-can datagram (msgpack raises several kinds)
                 self.malformed += 1
         return out

@@ -167,8 +167,9 @@ def encode_frame(frame: CapturedFrame) -> bytes:
         if frame.is_fd:
             return (head + fid + _FD_BODY.pack(frame.arbitration_id, frame.is_extended,
                                                frame.is_error, len(data), len(data)) + data)
+        dlc = len(data) if frame.dlc is None else frame.dlc
         return head + fid + _CLASSIC_TAIL.pack(frame.arbitration_id, frame.is_remote,
-                                               frame.is_extended, frame.is_error, len(data), data)
+                                               frame.is_extended, frame.is_error, dlc, data)
     except struct.error as exc:
         raise CaptureError(f"{frame.describe()}: does not fit a ROS 2 CAN message ({exc}; "
                            f"time 0..2**31 s, id < 2**32, data <= 64 bytes)") from exc
@@ -205,10 +206,12 @@ def decode_frame(payload: bytes, *, is_fd: bool, is_rx: bool = True,
             return CapturedFrame(time_ns, channel, ident, bytes(data), True, ext, brs, esi, err,
                                  False, is_rx)
         ident, rtr, ext, err, dlc, data8 = _CLASSIC_TAIL.unpack_from(payload, offset)
-        if dlc > 8:
-            raise CaptureError(f"Frame: dlc {dlc} > 8")
-        return CapturedFrame(time_ns, channel, ident, b"" if rtr else bytes(data8[:dlc]), False,
-                             ext, False, False, err, rtr, is_rx)
+        if dlc > 15:
+            raise CaptureError(f"Frame: dlc {dlc} > 15")
+        # dlc: a remote frame's requested length; 9..15 a raw DLC of 8 data bytes
+        data = b"" if rtr else bytes(data8[:min(dlc, 8)])
+        return CapturedFrame(time_ns, channel, ident, data, False, ext, False, False, err, rtr,
+                             is_rx, dlc if (rtr and dlc) or dlc > 8 else None)
     except struct.error as exc:
         raise CaptureError(f"truncated CAN frame message ({len(payload)} bytes): {exc}") from exc
 
