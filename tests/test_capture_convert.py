@@ -464,10 +464,11 @@ def test_can_logreader_and_logger_read_and_write_captures(tmp_path, synthetic):
         assert g == CapturedFrame.from_message(m, time_ns=round(m.timestamp * 1e9))
     assert got[-1] == CapturedFrame(round(last_s * 1e9), "can0", 0x10, b"\x01")
     channels = json.loads(Capture(out).metadata[META_CAPTURE]["channels"])
-    # by COB-ID: vcan0 has STATUS 0x181 and SENSORS 0x281, robot_bus only heartbeat 0x701,
-    # can0 only 0x010 (no frame of the protocol)
+    # by the frames that decode as the protocol: on vcan0 only SENSORS 0x281 (its 0x181
+    # has 16 bytes, STATUS 12; 0x080 none, SYNC 4), on vcan1 only COMMAND 0x200 (its 0x302
+    # has 12 bytes, MOTOR_TORQUE 8), robot_bus a heartbeat, can0 no frame of the protocol
     assert {n: v["role"] for n, v in channels.items()} == {
-        "vcan0": "robot+plant", "vcan1": "robot+plant", "robot_bus": "robot", "can0": "unknown"}
+        "vcan0": "plant", "vcan1": "robot", "robot_bus": "robot", "can0": "unknown"}
     assert Capture(out).metadata[META_CAPTURE]["rejected"] == "1"
 
 

@@ -239,3 +239,35 @@ def test_bad_plot_axes_are_refused(recorded, capsys):
     _cfg, path = recorded
     assert main(["capture", "plot", str(path), "--axes", "0,9"]) == 2
     assert "--axes" in capsys.readouterr().err
+
+
+def test_roles_come_from_frames_that_decode_and_error_frames_are_named_as_such(tmp_path,
+                                                                               capsys):
+    """A candump log of a plant bus with one bus-error frame (class 0x080, the SYNC COB-ID)
+    and a foreign bus whose CANopen device sends TPDO1 on 0x181 (STATUS_1's ID, but 8
+    classic bytes): the plant bus is 'plant', the foreign one 'unknown', the error frame
+    is listed as one, and replay keeps the foreign bus on its own device."""
+    from robot_bus.capture.replay import capture_channel_roles, resolve_targets
+    sensors = p.encode_sensors(5, 1, 0.5, 0.25, -3.0).hex().upper()
+    log = tmp_path / "foreign.log"
+    log.write_text("\n".join([
+        f"(1700000000.000100) vcan1 281##1{sensors}",
+        "(1700000000.000200) vcan1 20000080#0000080000000000",
+        f"(1700000000.000300) vcan1 282##1{p.encode_sensors(5, 2, 0.5, 0.25, -3.0).hex()}",
+        "(1700000000.000400) vcan2 181#1122334455667788",
+        "(1700000000.000500) vcan2 181#1122334455667789",
+    ]) + "\n")
+    out = tmp_path / "foreign.mcap"
+    assert main(["convert", str(log), str(out)]) == 0
+    info = capture_info(out)
+    assert info["channels"]["vcan1"]["role"] == "plant"
+    assert info["channels"]["vcan2"]["role"] is None          # no bus of this protocol
+    rows = {r["id"]: r for r in info["channels"]["vcan1"]["ids"]}
+    assert rows["0x00000080"]["message"] == "error frame (bus error)"
+    assert rows["0x281"]["message"] == "SENSORS_1" and rows["0x282"]["message"] == "SENSORS_2"
+    (tpdo,) = info["channels"]["vcan2"]["ids"]
+    assert tpdo["message"].startswith("unknown (not STATUS_1") and tpdo["frames"] == 2
+    roles = capture_channel_roles(Capture(out).metadata)
+    targets = resolve_targets(["vcan1", "vcan2"], {}, roles, bus_config("socketcan"))
+    assert targets["vcan2"].endpoint.channel == "vcan2"      # not onto the robot bus vcan0
+    assert targets["vcan1"].endpoint.channel == bus_config("socketcan").plant.channel

@@ -32,7 +32,7 @@ from ..protocol import PROTOCOL_VERSION
 from . import META_CAPTURE, META_RECORDER, CaptureError
 from .candump import CandumpReader, CandumpWriter
 from .frames import CapturedFrame, check_frame
-from .plugin import DEFAULT_CHANNEL, channel_name, channel_roles
+from .plugin import DEFAULT_CHANNEL, ProtocolIds, channel_name, channel_roles
 from .reader import Capture
 from .writer import Attachment, CaptureWriter
 
@@ -488,7 +488,7 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
             yield f
 
     # ---- the output
-    ids_seen: dict[str, set[int]] = {}
+    protocol_ids = ProtocolIds()
     any_fd = False
     numbers = None
     writer = pc_writer = decoder = None
@@ -549,10 +549,7 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
             report.frames_out += 1
             report.channels[frame.channel] = report.channels.get(frame.channel, 0) + 1
             any_fd |= frame.is_fd
-            s = ids_seen.get(frame.channel)
-            if s is None:
-                s = ids_seen[frame.channel] = set()
-            s.add(frame.arbitration_id)
+            protocol_ids.see(frame)
             if progress is not None and not report.frames_in & 0xFFF:
                 now = time.monotonic()
                 if now - last_progress >= PROGRESS_INTERVAL_S:
@@ -577,7 +574,8 @@ def convert(source: str | Path, target: str | Path, *, remap: dict[str, str] | N
             if capture is not None and capture.warnings():
                 final[META_CONVERT]["source_damage"] = json.dumps(capture.warnings())
             if capture is None or META_CAPTURE not in capture.metadata:
-                final[META_CAPTURE] = _inferred_capture_metadata(ids_seen, any_fd, src, sfmt)
+                final[META_CAPTURE] = _inferred_capture_metadata(protocol_ids.ids, any_fd, src,
+                                                                 sfmt)
             writer.close(final)
             writer = None
         else:
@@ -649,7 +647,7 @@ def _inferred_capture_metadata(ids_seen, any_fd, src: Path, sfmt: Format) -> dic
     return {"software_version": software_version(), "protocol_version": PROTOCOL_VERSION,
             "host": os.uname().nodename, "channels": json.dumps(channels, sort_keys=True),
             "fd": str(any_fd).lower(), "converted_from": f"{src.name} ({sfmt.title})",
-            "roles_from": "the COB-IDs seen on each channel"}
+            "roles_from": "the frames on each channel that decode as this protocol"}
 
 
 def _channel_notes(report: ConvertReport, dfmt: Format, numbers, dst: Path) -> None:

@@ -17,6 +17,22 @@ from ..protocol import RobotBusError
 FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 
 
+#: SocketCAN's error classes (linux/can/error.h): the bits of an error frame's ID
+ERROR_CLASSES = ((0x001, "TX timeout"), (0x002, "lost arbitration"),
+                 (0x004, "controller problem"), (0x008, "protocol violation"),
+                 (0x010, "transceiver status"), (0x020, "no ACK"), (0x040, "bus off"),
+                 (0x080, "bus error"), (0x100, "restarted"), (0x200, "error counters"))
+
+
+def error_classes(bits: int) -> str:
+    """An error frame's class bits in words: "controller problem, bus error"."""
+    names = [name for bit, name in ERROR_CLASSES if bits & bit]
+    rest = bits & ~sum(bit for bit, _ in ERROR_CLASSES)
+    if rest:
+        names.append(f"unknown class 0x{rest:x}")
+    return ", ".join(names) or "no class bits"
+
+
 class CaptureError(RobotBusError):
     """A capture that cannot be read, written or replayed as asked."""
 

@@ -30,7 +30,8 @@ from typing import Any, Iterable, Iterator, Mapping
 import can
 from can.io import generic
 
-from ..protocol import PROTOCOL_VERSION, UnknownFrameError, classify
+from ..protocol import (PROTOCOL_VERSION, ProtocolError, UnknownFrameError, classify,
+                        decode)
 from . import META_CAPTURE
 from .frames import CaptureError, CapturedFrame, check_frame
 from .reader import Capture
@@ -66,8 +67,43 @@ def channel_name(channel, default: str = DEFAULT_CHANNEL) -> str:
     return name or default
 
 
+class ProtocolIds:
+    """Per channel, the COB-IDs whose frames decode as this protocol: a standard data
+    frame of the kind's length and FD flag that the codec accepts.  Error and remote
+    frames, extended IDs and foreign frames on the protocol's IDs (a CANopen device's
+    8-byte TPDO1 on 0x181, say) are no evidence of a role.  An ID is decoded until one
+    of its frames does (then only looked up), and given up after ``TRIES`` that do not."""
+
+    TRIES = 16
+
+    def __init__(self):
+        self.ids: dict[str, set[int]] = {}         # every channel seen, even with none
+        self._tried: dict[tuple[str, int], int] = {}
+
+    def see(self, frame: CapturedFrame) -> None:
+        ids = self.ids.get(frame.channel)
+        if ids is None:
+            ids = self.ids[frame.channel] = set()
+        ident = frame.arbitration_id
+        if ident in ids or frame.is_error or frame.is_remote or frame.is_extended:
+            return
+        key = (frame.channel, ident)
+        tries = self._tried.get(key, 0)
+        if tries >= self.TRIES:
+            return
+        try:
+            kind, _ = decode(ident, frame.data)
+            if kind.fd == frame.is_fd:
+                ids.add(ident)
+                return
+        except ProtocolError:
+            pass
+        self._tried[key] = tries + 1
+
+
 def channel_roles(ids_by_channel: Mapping[str, Iterable[int]]) -> dict[str, str]:
-    """Each channel's bus role from the COB-IDs seen on it (robot_bus.protocol.classify).
+    """Each channel's bus role from the COB-IDs of this protocol's frames seen on it
+    (``ProtocolIds.ids``; robot_bus.protocol.classify).
 
     ``plant`` if it carried only SENSORS / MOTOR_TORQUE, ``robot`` if only the
     robot bus's frames (SYNC, COMMAND, STATUS, NMT, EMCY, heartbeat, SDO),
@@ -131,7 +167,7 @@ class McapWriter(_WriterBase):
       counted in ``rejected`` and logged once.
 
     At ``stop()`` the capture gets the ``robot_emu.capture`` metadata with each
-    channel's role as its COB-IDs tell (``channel_roles``).  Keyword arguments
+    channel's role as its frames tell (``ProtocolIds``).  Keyword arguments
     of CaptureWriter (``compression``, ``chunk_size_bytes``,
     ``flush_interval_s``) pass through; others are ignored, as python-can's
     writers do (its logger passes its extra arguments to the bus and the
@@ -152,7 +188,7 @@ class McapWriter(_WriterBase):
         self.writer = CaptureWriter(path, **options)
         self.rejected = 0
         self.frames = 0
-        self._ids: dict[str, set[int]] = {}
+        self._protocol = ProtocolIds()
         self._origin: dict[str, str] = {}     # capture channel name -> msg.channel as given
         self._fd = False
         self._stopped = False
@@ -171,11 +207,9 @@ class McapWriter(_WriterBase):
             return
         self.frames += 1
         self._fd |= frame.is_fd
-        ids = self._ids.get(name)
-        if ids is None:
-            ids = self._ids[name] = set()
+        if name not in self._origin:
             self._origin[name] = name if msg.channel is None else str(msg.channel)
-        ids.add(frame.arbitration_id)
+        self._protocol.see(frame)
 
     def file_size(self) -> int:
         """Bytes on disk so far (the writer writes through, chunk by chunk)."""
@@ -186,9 +220,9 @@ class McapWriter(_WriterBase):
 
     def capture_metadata(self) -> dict[str, str]:
         from .recorder import software_version
-        roles = channel_roles(self._ids)
+        roles = channel_roles(self._protocol.ids)
         channels = {n: {"role": roles[n], "interface": None, "channel": self._origin[n],
-                        "port": None} for n in sorted(self._ids)}
+                        "port": None} for n in sorted(self._protocol.ids)}
         return {"software_version": software_version(), "protocol_version": PROTOCOL_VERSION,
                 "channels": json.dumps(channels, sort_keys=True), "fd": str(self._fd).lower(),
                 "written_by": "python-can Logger (robot_bus.capture.plugin.McapWriter)",
@@ -201,4 +235,5 @@ class McapWriter(_WriterBase):
         self.writer.close({META_CAPTURE: self.capture_metadata()})
 
 
-__all__ = ["McapReader", "McapWriter", "channel_name", "channel_roles", "DEFAULT_CHANNEL"]
+__all__ = ["McapReader", "McapWriter", "ProtocolIds", "channel_name", "channel_roles",
+           "DEFAULT_CHANNEL"]

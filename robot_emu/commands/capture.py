@@ -28,7 +28,8 @@ from robot_bus.capture import (ATTACHMENT_RUN_CONFIG, META_CAPTURE, META_RECORDE
 from robot_bus.capture.decoded import (BUS_STATS_TOPIC, DEFAULT_PERIOD_S, JOINT_STATES_TOPIC,
                                        JOINT_STATUS_TOPIC, MOTOR_STATES_TOPIC, ROLES,
                                        SET_POINTS_TOPIC, CycleDecoder)
-from robot_bus.capture.frames import FD_LENGTHS
+from robot_bus.capture.frames import FD_LENGTHS, error_classes
+from robot_bus.capture.plugin import ProtocolIds
 from robot_bus.capture.reader import Capture
 from robot_emu.commands import HelpFormatter
 from robot_emu.config import ConfigError, axes_argument
@@ -172,6 +173,7 @@ def capture_info(path: str | Path, *, bitrate_bps: int = BusTiming.nominal_bitra
     capture_meta = meta.get(META_CAPTURE, {})
     channels_meta = _json_field(capture_meta, "channels") or {}
     per_id: dict[str, Counter] = {}
+    protocol = ProtocolIds()
     bus_time_s: Counter = Counter()
     payload: Counter = Counter()
     kinds: dict[str, Counter] = {}
@@ -183,7 +185,9 @@ def capture_info(path: str | Path, *, bitrate_bps: int = BusTiming.nominal_bitra
         if ids is None:
             ids = per_id[ch] = Counter()
             kinds[ch] = Counter()
-        ids[(f.arbitration_id, f.is_extended)] += 1
+        ids[(f.arbitration_id, f.is_extended,
+             "error" if f.is_error else "remote" if f.is_remote else "data")] += 1
+        protocol.see(f)
         kinds[ch]["fd" if f.is_fd else "classic"] += 1
         kinds[ch]["rx" if f.is_rx else "tx"] += 1
         bus_time_s[ch] += wire(len(f.data), f.is_fd, f.bitrate_switch, f.is_extended)
@@ -202,10 +206,19 @@ def capture_info(path: str | Path, *, bitrate_bps: int = BusTiming.nominal_bitra
         ids = per_id[ch]
         n = sum(ids.values())
         rows = []
-        for (ident, ext), count in sorted(ids.items()):
-            name, node, sender = frame_label(ident, ext)
-            rows.append({"id": f"0x{ident:08x}" if ext else f"0x{ident:03x}", "message": name,
-                         "node": node, "sender": sender, "frames": count,
+        for (ident, ext, what), count in sorted(ids.items()):
+            if what == "error":
+                name, node, sender = f"error frame ({error_classes(ident)})", "-", "-"
+            elif what == "remote":
+                name, node, sender = "remote frame (none in this protocol)", "-", "-"
+            elif not ext and ident not in protocol.ids[ch]:
+                name, node, sender = frame_label(ident, ext)
+                if name != "unknown":     # the protocol's ID, but no frame decodes as it
+                    name, node, sender = f"unknown (not {name}: none decodes as it)", "-", "-"
+            else:
+                name, node, sender = frame_label(ident, ext)
+            rows.append({"id": f"0x{ident:08x}" if ext or what == "error" else f"0x{ident:03x}",
+                         "message": name, "node": node, "sender": sender, "frames": count,
                          "frames_per_s": rate(count)})
         info_meta = channels_meta.get(ch, {}) if isinstance(channels_meta, dict) else {}
         channels[ch] = {"role": roles.get(ch), "interface": info_meta.get("interface"),
