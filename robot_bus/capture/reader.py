@@ -872,7 +872,14 @@ class Capture:
                 if s in RAW_TYPES and ros2.parse_raw_topic(t) is not None]
 
     def channel_names(self) -> list[str]:
-        return sorted({ros2.parse_raw_topic(t)[0] for t in self.raw_topics()})
+        """The capture's channels: raw topics' namespaces, and for topics in the default
+        namespace (ros2_socketcan's ``/from_can_bus``) the frame_ids their frames carry."""
+        names = {ros2.parse_raw_topic(t)[0] for t in self.raw_topics()}
+        if "" in names:
+            names.discard("")
+            names |= {f.channel for f in self.frames(_topics=[
+                t for t in self.raw_topics() if not ros2.parse_raw_topic(t)[0]])}
+        return sorted(names)
 
     # --- messages ------------------------------------------------------------------
 
@@ -940,12 +947,17 @@ class Capture:
                 yield t, i, offset, cid, data
 
     def frames(self, *, start_ns: int | None = None, end_ns: int | None = None,
-               channels: Iterable[str] | None = None) -> Iterator[CapturedFrame]:
-        """Raw frames in receive-time (log time) order; frames of one time in file order."""
-        topics = self.raw_topics()
+               channels: Iterable[str] | None = None,
+               _topics: list[str] | None = None) -> Iterator[CapturedFrame]:
+        """Raw frames in receive-time (log time) order; frames of one time in file order.
+        A frame's channel is its topic's namespace, or on a default-namespace topic its
+        frame_id (``ros2.parse_raw_topic``)."""
+        topics = self.raw_topics() if _topics is None else _topics
+        keep = None
         if channels is not None:
             keep = set(channels)
-            topics = [t for t in topics if ros2.parse_raw_topic(t)[0] in keep]
+            topics = [t for t in topics if ros2.parse_raw_topic(t)[0] in keep
+                      or not ros2.parse_raw_topic(t)[0]]
         if not topics:
             return
         per_file = [{cid: ros2.parse_raw_topic(ch.topic) for cid, ch in c.channels.items()
@@ -960,8 +972,13 @@ class Capture:
                 raise CaptureError(f"{c.path}: message on {c.channels[cid].topic} at log time "
                                    f"{t} ns (in the record at byte {offset}) is not a CAN "
                                    f"frame: {exc}") from None
-            if not frame.channel:
-                frame = frame._replace(channel=name)
+            if name:
+                if frame.channel != name:
+                    frame = frame._replace(channel=name)
+            elif not frame.channel:
+                frame = frame._replace(channel=ros2.CHANNEL_FOR_EMPTY_FRAME_ID)
+            if keep is not None and frame.channel not in keep:
+                continue
             yield frame
 
     def decoded(self, topics: Iterable[str]) -> Iterator[tuple[str, int, object]]:

@@ -6,6 +6,10 @@ tooling open a capture as they would a recording of ``ros2_socketcan``:
 - classic frames: ``can_msgs/msg/Frame`` on ``/<channel>/from_can_bus``
 - CAN FD frames: ``ros2_socketcan_msgs/msg/FdFrame`` on ``/<channel>/from_can_bus_fd``
 
+Read back, the topic's namespace names the channel; captures ros2_socketcan
+made in the default namespace (``/from_can_bus``, ``frame_id: "can"``) take the
+channel from ``header.frame_id`` (``parse_raw_topic``).
+
 Frames the capturing process sent itself (``is_rx`` False: a replay that
 records what it plays) go to ``/<channel>/to_can_bus[_fd]``, ros2_socketcan's
 topics for frames sent to the bus; direction is kept by topic.  Those types have
@@ -113,16 +117,26 @@ def raw_topic(channel: str, is_fd: bool, is_rx: bool = True) -> str:
 
 
 def parse_raw_topic(topic: str) -> tuple[str, bool, bool] | None:
-    """(channel, is_fd, is_rx) of a raw-frame topic, None for any other topic."""
-    parts = topic.strip("/").split("/")
-    if len(parts) != 2:
+    """(channel, is_fd, is_rx) of a raw-frame topic, None for any other topic.
+
+    The channel is the topic's namespace (``/vcan0/from_can_bus``: vcan0;
+    ``/robot/can1/from_can_bus_fd``: robot/can1), as ros2_socketcan is launched
+    once per bus in a namespace of its own; "" for a topic in the default
+    namespace (``/from_can_bus``), whose frames take their channel from
+    ``header.frame_id`` (``CHANNEL_FOR_EMPTY_FRAME_ID`` if that is empty)."""
+    parts = (topic[1:] if topic.startswith("/") else topic).split("/")
+    if not all(parts):
         return None
-    channel, leaf = parts
+    channel, leaf = "/".join(parts[:-1]), parts[-1]
     is_fd = leaf.endswith("_fd")
     base = leaf[:-3] if is_fd else leaf
     if base not in ("from_can_bus", "to_can_bus"):
         return None
     return channel, is_fd, base == "from_can_bus"
+
+
+#: the channel of a frame on a default-namespace topic whose frame_id is empty
+CHANNEL_FOR_EMPTY_FRAME_ID = "can"
 
 
 def frame_id_for(channel: str, bitrate_switch: bool, error_state_indicator: bool) -> str:
