@@ -450,7 +450,7 @@ def test_can_logreader_and_logger_read_and_write_captures(tmp_path, synthetic):
                 m.is_rx) == (f.time_ns / 1e9, *f[1:11])
         assert m.dlc == (f.dlc if f.dlc is not None else len(f.data))
     out = tmp_path / "logged.mcap"
-    with can.Logger(str(out)) as logger:
+    with can.Logger(str(out), keep_is_rx=True) as logger:     # SYNTHETIC's Tx frames stay Tx
         for m in msgs:
             logger(m)
         last_s = msgs[-1].timestamp + 1
@@ -559,3 +559,34 @@ def test_asc_start_in_the_first_100_ms_of_a_second_reads_back_at_the_right_time(
     back = list(can.ASCReader(str(asc), relative_timestamp=False))
     assert abs(back[0].timestamp - t0 / 1e9) < 1e-3        # the file holds its start to 1 ms
     assert [round((m.timestamp - back[0].timestamp) * 1e6) for m in back] == [0, 1000, 2000]
+
+
+def test_the_plugin_flushes_an_idle_bus_files_local_frames_as_received_and_rotation(tmp_path):
+    """A python-can logger killed while the bus is idle has its frames in the file; a frame
+    python-can marks is_rx=False (SocketCAN: made on this host, e.g. by another process on
+    vcan0) is filed as received unless keep_is_rx; python-can's rotating logger takes no
+    plugin suffix (it lists its own)."""
+    import shutil
+    import time
+    from robot_bus.capture.plugin import McapWriter
+    path = tmp_path / "idle.mcap"
+    writer = McapWriter(str(path))
+    writer.on_message_received(can.Message(timestamp=1.7e9, arbitration_id=0x123, data=b"\x01",
+                                           is_extended_id=False, channel="vcan0", is_rx=False))
+    deadline = time.monotonic() + 2 * writer.writer.flush_interval_s + 0.5
+    while time.monotonic() < deadline:      # nothing else arrives: the bus is idle
+        time.sleep(0.05)
+    snapshot = tmp_path / "killed.mcap"      # what a SIGKILL would leave: the file as it is
+    shutil.copyfile(path, snapshot)
+    got = list(Capture(snapshot).frames())
+    assert got == [CapturedFrame(1_700_000_000_000_000_000, "vcan0", 0x123, b"\x01")]  # rx
+    writer.stop()
+    meta = Capture(path).metadata[META_CAPTURE]
+    assert "1 frames python-can marked is_rx=False" in meta["direction"]
+    kept = McapWriter(str(tmp_path / "kept.mcap"), keep_is_rx=True)
+    kept.on_message_received(can.Message(timestamp=1.7e9, arbitration_id=0x10, is_rx=False,
+                                         is_extended_id=False))
+    kept.stop()
+    assert [f.is_rx for f in Capture(tmp_path / "kept.mcap").frames()] == [False]
+    with pytest.raises(ValueError, match="not supported by SizedRotatingLogger"):
+        can.SizedRotatingLogger(str(tmp_path / "rotating.mcap"), max_bytes=1 << 20)

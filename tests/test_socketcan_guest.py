@@ -337,3 +337,33 @@ def test_candump_of_a_live_run_converts_to_mcap_and_passes_replay_check(guest_ru
                        capture_output=True, text=True, timeout=900, cwd=ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "identical" in (r.stdout + r.stderr)
+
+
+def test_frames_from_another_process_keep_their_meaning_in_every_recording(guest_run):
+    """cansend's remote frame asking for 5 bytes, 8 bytes sent with raw DLC 0xD and an
+    extended frame: candump's own log (read by robot_bus.capture.candump), robot-emu record's
+    capture and python-can's logger writing .mcap through the plugin all hold the same
+    frames with the same kernel time; the logger files them as received (another
+    process sent them), not as its own."""
+    from robot_bus.capture.candump import CandumpReader
+    from robot_bus.capture.frames import CapturedFrame
+    from robot_bus.capture.reader import Capture
+    for name in ("foreign_candump", "foreign_logger", "foreign"):
+        assert (guest_run / f"{name}.exit").read_text().strip() in ("0", "130"), name
+    dumped = [CapturedFrame.from_message(m, time_ns=round(m.timestamp * 1e6) * 1000)
+              for m in CandumpReader(guest_run / "foreign.log")]
+    # the raw DLC reaches the bus only where cansend and the kernel carry len8_dlc
+    # (can-utils 2020.11 here does not): whatever candump saw, the others must hold too
+    raw_dlc = dumped[1].dlc
+    assert raw_dlc in (None, 13)
+    want = [("123", True, 5, b""), ("124", False, raw_dlc, bytes.fromhex("0011223344556677")),
+            ("1F334455", False, None, b"\x01\x02")]
+    assert [(f"{f.arbitration_id:X}", f.is_remote, f.dlc, f.data) for f in dumped] == want
+    recorded = list(Capture(guest_run / "foreign.mcap").frames())
+    logged = list(Capture(guest_run / "foreign_logger.mcap").frames())
+    for frames in (recorded, logged):
+        assert [f._replace(time_ns=0) for f in frames] == \
+            [f._replace(time_ns=0) for f in dumped], frames
+        # the same kernel receive time: candump in us, the others in ns (float s: ~0.24 us)
+        assert all(abs(a.time_ns - b.time_ns) < 1000 for a, b in zip(frames, dumped))
+    assert all(f.is_rx for f in logged)

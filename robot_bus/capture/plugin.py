@@ -24,6 +24,7 @@ import json
 import logging
 import os
 import re
+import threading
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping
 
@@ -166,6 +167,20 @@ class McapWriter(_WriterBase):
       FD length that is no FD length, an id too wide) is not written: it is
       counted in ``rejected`` and logged once.
 
+    - direction: every frame is filed as received (``from_can_bus``).  python-can's
+      ``is_rx=False`` on SocketCAN means "made on this host" (MSG_DONTROUTE), so on
+      vcan it marks every other process's frame, and a logger sends none itself;
+      ``keep_is_rx=True`` keeps python-can's flag (frames a program sent itself
+      and logged, on interfaces where the flag means that);
+    - flushing: a thread closes the open chunk every ``flush_interval_s``
+      (default 0.25 s) even while the bus is idle, so a frame is in the file
+      (in the kernel: the file is unbuffered) at most ~2 x flush_interval_s after
+      it was received, and a killed logger loses no more than that.
+    - rotation: python-can's ``SizedRotatingLogger`` (``can.logger --file_size``)
+      takes only the suffixes it lists itself (``_supported_formats``: .asc .blf
+      .csv .log .txt in 4.6, no entry-point lookup), so ``.mcap`` cannot join it;
+      ``CaptureWriter(max_bytes=...)`` / ``robot-emu record --rotate-size-mib`` rotate.
+
     At ``stop()`` the capture gets the ``robot_emu.capture`` metadata with each
     channel's role as its frames tell (``ProtocolIds``).  Keyword arguments
     of CaptureWriter (``compression``, ``chunk_size_bytes``,
@@ -185,17 +200,46 @@ class McapWriter(_WriterBase):
                                           "metadata", "attachments") if k in kwargs}
         self.default_channel = channel_name(channel, DEFAULT_CHANNEL)
         self.path = path
+        self.keep_is_rx = bool(kwargs.get("keep_is_rx", False))
         self.writer = CaptureWriter(path, **options)
         self.rejected = 0
         self.frames = 0
+        self.local_frames = 0                 # python-can said is_rx=False
         self._protocol = ProtocolIds()
         self._origin: dict[str, str] = {}     # capture channel name -> msg.channel as given
         self._fd = False
         self._stopped = False
+        # an idle bus still gets its last frames onto disk: the writer only looks at its
+        # flush timer when called, so a thread calls it (python-can's Notifier is another)
+        self._lock = threading.Lock()
+        self._idle = threading.Event()
+        self._flusher = threading.Thread(target=self._flush_while_idle, daemon=True,
+                                         name=f"McapWriter flush {path.name}")
+        self._flusher.start()
+
+    def _flush_while_idle(self) -> None:
+        period_s = self.writer.flush_interval_s
+        while not self._idle.wait(period_s):
+            with self._lock:
+                if self._stopped:
+                    return
+                self.writer.poll()
 
     def on_message_received(self, msg: can.Message) -> None:
+        with self._lock:
+            if not self._stopped:
+                self._receive(msg)
+
+    def _receive(self, msg: can.Message) -> None:
         name = channel_name(msg.channel, self.default_channel)
         frame = CapturedFrame.from_message(msg, channel=name)
+        if not frame.is_rx:
+            # python-can's is_rx=False on SocketCAN means "made on this host" (its
+            # MSG_DONTROUTE): on vcan, every other process's frame.  A logger sends
+            # nothing, so the capture files them as received unless told otherwise.
+            self.local_frames += 1
+            if not self.keep_is_rx:
+                frame = frame._replace(is_rx=True)
         try:
             check_frame(frame)
             self.writer.write_frame(frame)
@@ -226,13 +270,18 @@ class McapWriter(_WriterBase):
         return {"software_version": software_version(), "protocol_version": PROTOCOL_VERSION,
                 "channels": json.dumps(channels, sort_keys=True), "fd": str(self._fd).lower(),
                 "written_by": "python-can Logger (robot_bus.capture.plugin.McapWriter)",
-                "rejected": str(self.rejected)}
+                "rejected": str(self.rejected),
+                "direction": ("as python-can gave it (keep_is_rx)" if self.keep_is_rx else
+                              f"all received ({self.local_frames} frames python-can marked "
+                              f"is_rx=False, made on this host)")}
 
     def stop(self) -> None:
-        if self._stopped:
-            return
-        self._stopped = True
-        self.writer.close({META_CAPTURE: self.capture_metadata()})
+        with self._lock:
+            if self._stopped:
+                return
+            self._stopped = True
+            self._idle.set()
+            self.writer.close({META_CAPTURE: self.capture_metadata()})
 
 
 __all__ = ["McapReader", "McapWriter", "ProtocolIds", "channel_name", "channel_roles",

@@ -12,7 +12,9 @@
    records both buses;
 5. a recorder stopped with SIGSTOP while cangen floods vcan0 must count the
    frames its socket dropped;
-6. everything the host test checks is copied, flat, into $GUEST_OUT.
+6. cansend sends frames python-can's candump reader and logger would change while
+   candump -L, `robot-emu record` and `python -m can.logger` record them;
+7. everything the host test checks is copied, flat, into $GUEST_OUT.
 Exit status: the launcher's.
 """
 import os
@@ -107,6 +109,41 @@ def recorder_drops() -> None:
     (OUT / "drops.exit").write_text(f"{rec.wait(timeout=300)}\n")
 
 
+# frames whose meaning python-can's own candump reader and logger changed: a remote
+# frame asking for 5 bytes, 8 bytes with a raw DLC of 0xD, an extended id
+FOREIGN = ["123#R5", "124#0011223344556677_D", "1F334455#0102"]
+
+
+def receivers(iface: str) -> int:
+    text = "".join(Path(p).read_text() for p in Path("/proc/net/can").glob("rcvlist_*"))
+    return sum(1 for line in text.splitlines() if line.split()[:1] == [iface])
+
+
+def foreign_frames() -> None:
+    """cansend (another process) sends FOREIGN onto vcan0 while candump -L, robot-emu
+    record and python-can's own logger (python -m can.logger, .mcap through the plugin)
+    each record them."""
+    rec = start_recorder(OUT / "foreign.mcap", "--buses", "robot", "--no-decode")
+    before = receivers("vcan0")
+    dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "vcan0"],
+                            stdout=open(OUT / "foreign.log", "w"))
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcan", "-c",
+                               "vcan0", "--fd", "-f", str(OUT / "foreign_logger.mcap")],
+                              stdout=open(OUT / "foreign_logger.stdout", "w"),
+                              stderr=open(OUT / "foreign_logger.stderr", "w"))
+    t_end = time.monotonic() + 600
+    while receivers("vcan0") < before + 2 and time.monotonic() < t_end:
+        time.sleep(0.1)
+    for frame in FOREIGN:
+        subprocess.run(["cansend", "vcan0", frame], check=True, timeout=60)
+    time.sleep(1.0)
+    for proc in (dump, logger, rec):
+        proc.send_signal(signal.SIGINT)
+    for name, proc in (("foreign_candump", dump), ("foreign_logger", logger),
+                       ("foreign", rec)):
+        (OUT / f"{name}.exit").write_text(f"{proc.wait(timeout=300)}\n")
+
+
 def main() -> int:
     OUT.mkdir(parents=True, exist_ok=True)
     dumps = []
@@ -143,6 +180,7 @@ def main() -> int:
         d.wait(timeout=30)
     play_and_record()
     recorder_drops()
+    foreign_frames()
     for src, dst in ((run / "trace.npz", "trace.npz"), (run / "reports.json", "reports.json"),
                      (run / "logs" / "run_config.json", "run_config.json")):
         if src.exists():
