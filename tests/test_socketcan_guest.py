@@ -340,8 +340,8 @@ def test_candump_of_a_live_run_converts_to_mcap_and_passes_replay_check(guest_ru
 
 
 def test_frames_from_another_process_keep_their_meaning_in_every_recording(guest_run):
-    """cansend's remote frame asking for 5 bytes, 8 bytes sent with raw DLC 0xD and an
-    extended frame: candump's own log (read by robot_bus.capture.candump), robot-emu record's
+    """cansend's remote frame asking for 5 bytes, 8 bytes sent with raw DLC 0xD, an
+    extended frame and a controller-problem error frame: candump's own log (read by robot_bus.capture.candump), robot-emu record's
     capture and python-can's logger writing .mcap through the plugin all hold the same
     frames with the same kernel time; the logger files them as received (another
     process sent them), not as its own."""
@@ -357,8 +357,9 @@ def test_frames_from_another_process_keep_their_meaning_in_every_recording(guest
     raw_dlc = dumped[1].dlc
     assert raw_dlc in (None, 13)
     want = [("123", True, 5, b""), ("124", False, raw_dlc, bytes.fromhex("0011223344556677")),
-            ("1F334455", False, None, b"\x01\x02")]
+            ("1F334455", False, None, b"\x01\x02"), ("4", False, None, bytes([0, 1]) + bytes(6))]
     assert [(f"{f.arbitration_id:X}", f.is_remote, f.dlc, f.data) for f in dumped] == want
+    assert [f.is_error for f in dumped] == [False, False, False, True]
     recorded = list(Capture(guest_run / "foreign.mcap").frames())
     logged = list(Capture(guest_run / "foreign_logger.mcap").frames())
     for frames in (recorded, logged):

@@ -45,7 +45,8 @@ CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 CAN_EFF_MASK = 0x1FFFFFFF
 CANFD_BRS, CANFD_ESI = 0x01, 0x02
 SOL_CAN_RAW = 101
-CAN_RAW_FD_FRAMES = 5
+CAN_RAW_ERR_FILTER, CAN_RAW_FD_FRAMES = 2, 5            # linux/can/raw.h
+CAN_ERR_MASK = 0x1FFFFFFF                               # every error class
 SO_TIMESTAMPNS = 35
 SO_RXQ_OVFL = 40
 SO_MEMINFO = 55                   # u32[SK_MEMINFO_VARS]; [8] = SK_MEMINFO_DROPS
@@ -103,6 +104,9 @@ class SocketcanSource:
                                f"kernel may have no SocketCAN; tools/vcan_guest.py has one)") from exc
         try:
             s.setsockopt(SOL_CAN_RAW, CAN_RAW_FD_FRAMES, 1)
+            # error frames of every class too (bus off, controller problem, ...), as
+            # `candump -e` records them; a socket gets none unless it asks
+            s.setsockopt(SOL_CAN_RAW, CAN_RAW_ERR_FILTER, CAN_ERR_MASK)
             s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
             s.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
             s.bind((device,))

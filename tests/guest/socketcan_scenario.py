@@ -110,8 +110,9 @@ def recorder_drops() -> None:
 
 
 # frames whose meaning python-can's own candump reader and logger changed: a remote
-# frame asking for 5 bytes, 8 bytes with a raw DLC of 0xD, an extended id
-FOREIGN = ["123#R5", "124#0011223344556677_D", "1F334455#0102"]
+# frame asking for 5 bytes, 8 bytes with a raw DLC of 0xD, an extended id, and an error
+# frame of class "controller problem" (RX buffer overflow in data[1])
+FOREIGN = ["123#R5", "124#0011223344556677_D", "1F334455#0102", "20000004#0001000000000000"]
 
 
 def receivers(iface: str) -> int:
@@ -125,14 +126,20 @@ def foreign_frames() -> None:
     each record them."""
     rec = start_recorder(OUT / "foreign.mcap", "--buses", "robot", "--no-decode")
     before = receivers("vcan0")
-    dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "vcan0"],
-                            stdout=open(OUT / "foreign.log", "w"))
+    # every data frame (0:0) and every error class (#FFFFFFFF); candump's -e is for its
+    # human-readable views and refuses -L
+    dump = subprocess.Popen(["stdbuf", "-oL", "candump", "-L", "vcan0,0:0,#FFFFFFFF"],
+                            stdout=open(OUT / "foreign.log", "w"),
+                            stderr=open(OUT / "foreign_candump.stderr", "w"))
     logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "socketcan", "-c",
                                "vcan0", "--fd", "-f", str(OUT / "foreign_logger.mcap")],
                               stdout=open(OUT / "foreign_logger.stdout", "w"),
                               stderr=open(OUT / "foreign_logger.stderr", "w"))
-    t_end = time.monotonic() + 600
-    while receivers("vcan0") < before + 2 and time.monotonic() < t_end:
+    # each listens to data frames (rcvlist_all) and to error frames (rcvlist_err)
+    t_end = time.monotonic() + 300
+    while receivers("vcan0") < before + 4:
+        if time.monotonic() > t_end or dump.poll() is not None or logger.poll() is not None:
+            raise SystemExit("candump or python -m can.logger did not start listening")
         time.sleep(0.1)
     for frame in FOREIGN:
         subprocess.run(["cansend", "vcan0", frame], check=True, timeout=60)
