@@ -64,6 +64,9 @@ SET_POINTS_TOPIC = "/robot_emu/set_points"
 BUS_STATS_TOPIC = "/robot_emu/bus_stats"
 DECODED_TOPICS = (JOINT_STATES_TOPIC, MOTOR_STATES_TOPIC, JOINT_STATUS_TOPIC, SET_POINTS_TOPIC,
                   BUS_STATS_TOPIC)
+TOPIC_TYPES = {JOINT_STATES_TOPIC: ros2.JOINT_STATE_TYPE, MOTOR_STATES_TOPIC: ros2.JOINT_STATE_TYPE,
+               JOINT_STATUS_TOPIC: ros2.JOINT_STATE_TYPE, SET_POINTS_TOPIC: ros2.SET_POINTS_TYPE,
+               BUS_STATS_TOPIC: ros2.BUS_CYCLE_STATS_TYPE}
 
 JOINT_NAMES = tuple(f"joint_{a}" for a in p.JOINT_NODE_IDS)
 ROLES = ("robot", "plant", "robot+plant")
@@ -397,7 +400,7 @@ class CycleDecoder:
                     q1[a] = NAN if r1 == _INVALID32 else r1 * QPOS
                     q2[a] = NAN if r2 == _INVALID32 else r2 * QPOS
                     tau[a] = NAN if rt == _INVALID32 else rt * QTAU
-            out.append((JOINT_STATES_TOPIC, ros2.JOINT_STATE_TYPE, t,
+            out.append((JOINT_STATES_TOPIC, TOPIC_TYPES[JOINT_STATES_TOPIC], t,
                         {"header": head, "name": list(JOINT_NAMES), "position": q2,
                          "velocity": [], "effort": tau}))
         else:
@@ -408,7 +411,7 @@ class CycleDecoder:
                 if d is not None:
                     rm = _MOTOR.unpack(d)[3]
                     tau_m[a] = NAN if rm == _INVALID32 else rm * QTAU
-            out.append((MOTOR_STATES_TOPIC, ros2.JOINT_STATE_TYPE, t,
+            out.append((MOTOR_STATES_TOPIC, TOPIC_TYPES[MOTOR_STATES_TOPIC], t,
                         {"header": head, "name": list(JOINT_NAMES),
                          "position": q1 if q1 is not None else [NAN] * N,
                          "velocity": [], "effort": tau_m}))
@@ -419,12 +422,12 @@ class CycleDecoder:
                     _c, _st, _f, r2, rt, _rm = _STATUS.unpack(d)
                     sq2[a] = NAN if r2 == _INVALID32 else r2 * QPOS
                     stau[a] = NAN if rt == _INVALID16 else rt * BTAU
-            out.append((JOINT_STATUS_TOPIC, ros2.JOINT_STATE_TYPE, t,
+            out.append((JOINT_STATUS_TOPIC, TOPIC_TYPES[JOINT_STATUS_TOPIC], t,
                         {"header": head, "name": list(JOINT_NAMES), "position": sq2,
                          "velocity": [], "effort": stau}))
         if c.command is not None:
             v = _COMMAND.unpack(c.command)
-            out.append((SET_POINTS_TOPIC, ros2.SET_POINTS_TYPE, t,
+            out.append((SET_POINTS_TOPIC, TOPIC_TYPES[SET_POINTS_TOPIC], t,
                         {"header": head, "cycle": c.cycle & 0xFFFFFFFF, "mode": _MODES[v[1]],
                          "enable_mask": v[2],
                          "q2d_rad": [NAN if r == _INVALID32 else r * QPOS
@@ -433,7 +436,7 @@ class CycleDecoder:
                                         for r in v[4:4 + 2 * N:2]]}))
         measured = (NAN if c.next_start_ns is None
                     else (c.next_start_ns - c.start_ns) / 1e3)
-        out.append((BUS_STATS_TOPIC, ros2.BUS_CYCLE_STATS_TYPE, t,
+        out.append((BUS_STATS_TOPIC, TOPIC_TYPES[BUS_STATS_TOPIC], t,
                     {"header": {"stamp": head["stamp"], "frame_id": ch.name},
                      "channel": ch.name, "cycle": c.cycle & 0xFFFFFFFF, "frames": c.frames,
                      "payload_bytes": c.payload_bytes, "bus_time_us": c.bus_time_s * 1e6,

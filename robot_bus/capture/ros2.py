@@ -116,6 +116,14 @@ def raw_topic(channel: str, is_fd: bool, is_rx: bool = True) -> str:
     return f"/{channel}/{direction}{'_fd' if is_fd else ''}"
 
 
+def raw_channel_of(frame: CapturedFrame) -> tuple[str, str, str]:
+    """(topic, type name, schema text) a raw frame is written on, in a capture or live."""
+    topic = raw_topic(frame.channel, frame.is_fd, frame.is_rx)
+    if frame.is_fd:
+        return topic, FD_FRAME_TYPE, FD_FRAME_SCHEMA
+    return topic, FRAME_TYPE, FRAME_SCHEMA
+
+
 def parse_raw_topic(topic: str) -> tuple[str, bool, bool] | None:
     """(channel, is_fd, is_rx) of a raw-frame topic, None for any other topic.
 

@@ -251,11 +251,8 @@ class CaptureWriter:
         key = (frame.channel, frame.is_fd, frame.is_rx)
         cid = self._channels.get(key)
         if cid is None:
-            if frame.is_fd:
-                sid = self._schema(ros2.FD_FRAME_TYPE, ros2.FD_FRAME_SCHEMA)
-            else:
-                sid = self._schema(ros2.FRAME_TYPE, ros2.FRAME_SCHEMA)
-            topic = ros2.raw_topic(frame.channel, frame.is_fd, frame.is_rx)
+            topic, type_name, schema_text = ros2.raw_channel_of(frame)
+            sid = self._schema(type_name, schema_text)
             cid = self._writer.register_channel(topic, ros2.MESSAGE_ENCODING, sid)
             self._channels[key] = cid
         return cid

@@ -18,6 +18,9 @@ import time
 import can
 
 from robot_bus.bustime import BusTiming
+from robot_bus.capture import CaptureError, capture_channel_name
+from robot_bus.capture.frames import CapturedFrame
+from robot_bus.capture.live import DEFAULT_HOST, DEFAULT_PORT, LiveView
 from robot_bus.transport import TransportError, bus_config, open_bus
 from robot_emu.commands import HelpFormatter
 from robot_emu.commands.launch import add_bus_arguments
@@ -68,6 +71,18 @@ def add_parser(subparsers) -> None:
     o.add_argument("--window-s", type=float, default=1.0,
                    help="window of the frame rates and the bus load shown live")
     o.add_argument("--emcy", type=int, default=8, metavar="N", help="EMCYs kept in the view")
+    f = p.add_argument_group("Foxglove live view")
+    f.add_argument("--foxglove", action="store_true",
+                   help="also serve both buses live over the Foxglove WebSocket protocol: raw "
+                        "frames and the decoded joint states, set-points, torques and bus "
+                        "statistics on the channels and schemas of an MCAP capture (opens the "
+                        "plant bus too; needs pip install foxglove-sdk). In Foxglove: Open "
+                        "connection > Foxglove WebSocket; robot_bus/data/"
+                        "robot_emu.foxglove-layout.json plots q2, q2d and tau per axis")
+    f.add_argument("--foxglove-port", type=int, default=DEFAULT_PORT,
+                   help="WebSocket port (0: any free one, printed)")
+    f.add_argument("--foxglove-host", default=DEFAULT_HOST,
+                   help="address to listen on (0.0.0.0 lets other machines connect)")
     s = p.add_argument_group("stop (default: Ctrl-C)")
     s.add_argument("--duration-s", type=float, metavar="S", help="stop after S seconds")
     s.add_argument("--frames", type=int, metavar="N", help="stop after N frames")
@@ -117,13 +132,39 @@ def _check_args(args) -> None:
         raise ConfigError(f"--frames {args.frames}: must be >= 1")
     if args.emcy < 0:
         raise ConfigError(f"--emcy {args.emcy}: must be >= 0")
+    if not 0 <= args.foxglove_port <= 65535:
+        raise ConfigError(f"--foxglove-port {args.foxglove_port}: a TCP port 0..65535 "
+                          f"(0: any free one)")
+
+
+def _live_view(args, cfg, buses, shared):
+    """(LiveView, {role: capture channel name}) or (None, {})."""
+    if not args.foxglove:
+        return None, {}
+    names = {role: capture_channel_name(getattr(cfg, role).interface,
+                                        getattr(cfg, role).channel, role)
+             for role in ("robot", "plant")}
+    roles = ({names["robot"]: "robot+plant"} if shared else
+             {names["robot"]: "robot", names["plant"]: "plant"})
+    try:
+        view = LiveView(roles, host=args.foxglove_host, port=args.foxglove_port)
+    except CaptureError:
+        for _, b in buses:
+            b.shutdown()
+        raise
+    print(f"robot-emu monitor: Foxglove live view at {view.url} (Open connection > Foxglove "
+          f"WebSocket)", file=sys.stderr, flush=True)
+    return view, names
 
 
 def run(args) -> int:
     _check_args(args)
     timing = BusTiming(nominal_bitrate_bps=args.bitrate, data_bitrate_bps=args.data_bitrate)
     monitor = BusMonitor(timing, window_s=args.window_s, emcy_kept=args.emcy)
+    if args.foxglove:
+        args.plant = True             # the joint states come from the plant bus
     cfg, buses, shared = _open(args)
+    live, live_names = _live_view(args, cfg, buses, shared)
     what = cfg.robot.describe() + (f" + plant {cfg.plant.describe()}"
                                    if len(buses) > 1 else " (robot and plant)" if shared else "")
     print(f"robot-emu monitor: listening on {what}; Ctrl-C to stop", file=sys.stderr, flush=True)
@@ -169,6 +210,10 @@ def run(args) -> int:
                     if msg is None:
                         break
                     n += 1
+                    if live is not None:
+                        live.feed(CapturedFrame.from_message(
+                            msg, channel=live_names["robot" if shared else role],
+                            time_ns=round((msg.timestamp or time.time()) * 1e9)))
                     if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id:
                         monitor.note_undecodable(
                             "not a standard data frame",
@@ -198,6 +243,8 @@ def run(args) -> int:
             signal.signal(s, h)
         for _, b in buses:
             b.shutdown()
+        if live is not None:
+            live.close()
     if not args.lines:
         final = render(monitor, plant=args.plant, title="robot-emu monitor (final)")
         out.write((CLEAR if tty else "") + final + "\n")
