@@ -278,8 +278,13 @@ def frame_from_message(msg: can.Message, fmt: Format, report: ConvertReport) -> 
         # the file has no id for error frames; python-can's Message defaults to extended
         frame = frame._replace(arbitration_id=0, is_extended=False)
     if frame.is_fd and frame.is_remote and fmt.suffix == ".asc":
-        # python-can's ASCReader marks every empty CAN FD frame remote (CAN FD has none)
-        frame = frame._replace(is_remote=False)
+        # CAN FD has no remote frames.  python-can's ASCReader reads a CANFD line with no
+        # data bytes as one: with DLC 0 that is an empty FD data frame (as its ASCWriter
+        # writes one); with a DLC it is how Vector logs a classic remote frame in CANFD
+        # format (its flags say no EDL; python-can's own test_CanFdRemoteMessage.asc)
+        frame = frame._replace(is_remote=False) if not msg.dlc else \
+            frame._replace(is_fd=False, bitrate_switch=False, error_state_indicator=False,
+                           dlc=msg.dlc if msg.dlc <= 15 else None)
     if (not frame.is_fd and not frame.is_remote and frame.dlc is None and msg.dlc is not None
             and msg.dlc != len(frame.data)):
         report.lost[f"their DLC where it does not fit the data (python-can's "
