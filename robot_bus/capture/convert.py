@@ -1,8 +1,9 @@
 """Captures to and from every file format python-can knows (``robot-emu convert``).
 
 MCAP (``.mcap``, this project's capture) on one side or both; on the other
-python-can's own readers and writers: candump ``.log``, Vector ``.asc`` and
-``.blf``, PEAK ``.trc``, ``.csv`` and SQLite ``.db``.  The file suffix names
+python-can's own readers and writers: Vector ``.asc`` and ``.blf``, PEAK
+``.trc``, ``.csv`` and SQLite ``.db``; candump ``.log`` through
+``robot_bus.capture.candump`` (python-can's changes error and remote frames).  The file suffix names
 the format.  Each format holds less than a capture; ``FORMATS`` says what it
 keeps (``robot-emu convert --formats`` prints it, docs/capture.md has the
 table) and the report warns, with counts, about every piece of information
