@@ -266,28 +266,38 @@ def probe(out: str, cpu: int) -> int:
     return 0
 
 
+def start_helper(what: str, args: list[str], env: dict) -> tuple[subprocess.Popen, str]:
+    """This script again as a helper process (``--listen`` / ``--probe``): the process and
+    what it said after "ready" once it is."""
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), *args],
+                            stdout=subprocess.PIPE, text=True, env=env, cwd=str(REPO))
+    line = proc.stdout.readline()
+    if not line.startswith("ready"):
+        proc.kill()
+        raise RuntimeError(f"the {what} did not start (said {line!r})")
+    return proc, line[len("ready"):].strip()
+
+
+def stop_helper(proc: subprocess.Popen, out: Path, timeout_s: float) -> dict:
+    """SIGTERM (kill after ``timeout_s``), then the npz it wrote."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    import numpy as np
+    with np.load(out) as f:
+        return {k: f[k] for k in f.files}
+
+
 class ProbeProcess:
     def __init__(self, out: Path, cpu: int, env: dict):
         self.out = out
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--probe",
-                                      f"{out}:{cpu}"], stdout=subprocess.PIPE, text=True,
-                                     env=env, cwd=str(REPO))
-        line = self.proc.stdout.readline()
-        if not line.startswith("ready"):
-            self.proc.kill()
-            raise RuntimeError(f"the host probe did not start (said {line!r})")
-        self.notes = line[len("ready"):].strip()
+        self.proc, self.notes = start_helper("host probe", ["--probe", f"{out}:{cpu}"], env)
 
     def finish(self, timeout_s: float = 30.0) -> dict:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        import numpy as np
-        with np.load(self.out) as f:
-            return {k: f[k] for k in f.files}
+        return stop_helper(self.proc, self.out, timeout_s)
 
 
 def host_stalls(probe_rec: dict, min_s: float = HOST_STALL_S) -> list[tuple[float, float]]:
@@ -364,25 +374,11 @@ class ListenerProcess:
         self.out = out
         spec = out.with_suffix(".spec.json")
         spec.write_text(json.dumps({"bus": bus.to_dict(), "out": str(out), "max_s": max_s}))
-        self.proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "--listen",
-                                      str(spec)], stdout=subprocess.PIPE, text=True, env=env,
-                                     cwd=str(REPO))
-        line = self.proc.stdout.readline()
-        if line.strip() != "ready":
-            self.proc.kill()
-            raise RuntimeError(f"the listener did not start (said {line!r})")
+        self.proc, _ = start_helper("listener", ["--listen", str(spec)], env)
 
     def finish(self, timeout_s: float = 60.0):
         time.sleep(LISTENER_LINGER_S)       # the last frames in flight
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
-        import numpy as np
-        with np.load(self.out) as f:
-            rec = {k: f[k] for k in f.files}
+        rec = stop_helper(self.proc, self.out, timeout_s)
         try:
             rec["drops"] = json.loads(Path(str(self.out) + ".drops.json").read_text())
         except (OSError, ValueError):
