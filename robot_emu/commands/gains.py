@@ -14,6 +14,7 @@ from pathlib import Path
 from joint_dsp.errors import GainValidationError
 from joint_dsp.gains import (design_pd, design_robust_state_feedback, design_state_feedback,
                              pole_table, validate_gains)
+from robot_controller.arm_check import whole_arm_check
 from robot_controller.central import joint_plant_linear
 from robot_emu.commands import HelpFormatter
 from robot_emu.config import PERIOD_S, ConfigError, GainsFile, floats_argument, load_model
@@ -107,6 +108,11 @@ def run(args) -> int:
             print(f"  REFUSED: {exc}")
             refused.append(axis + 1)
         designed.append(g)
+        print()
+    if args.all:
+        # the axes together: the link inertia's off-diagonal terms couple them
+        # (robot_controller.arm_check); reported, not yet a reason to refuse
+        print(whole_arm_check(model, designed).format())
         print()
     if refused:
         raise ConfigError(f"gains of axes {refused} were refused (see above); nothing written")

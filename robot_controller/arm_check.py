@@ -1,0 +1,112 @@
+"""Whole-arm stability of a set of joint gains: the coupled 7-axis loop
+(``joint_dsp.gains.arm``) about configurations that cover every axis's inertia range
+and the couplings between axes.
+
+The per-joint check (``validate_gains``) sees one joint with its own m_ii and
+gravity gradient; the link inertia's off-diagonal terms (m24 on the lwr7, largest
+with the elbow stretched) can make gains it accepts unstable on the arm.  Search:
+
+1. a grid over q2..q(n-1) at ``GRID_POINTS`` values each, spread over 95 % of the
+   joint range (q1 turns the arm about gravity and changes neither M nor dg/dq;
+   the last axis moves only the flange, held at 0);
+2. from the ``REFINE_STARTS`` worst grid points, a Nelder-Mead search over the same
+   axes for the largest spectral radius, kept inside the limits.
+
+The result names the worst configuration, its spectral radius (< 1: stable) and the
+axes that move in its slowest mode (each one's share of the mode's link motion).
+"""
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import scipy.optimize
+
+from joint_dsp.gains import DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains
+from joint_dsp.gains.arm import arm_closed_loop_matrix, arm_modes
+
+from .central import joint_plant_linear
+
+GRID_POINTS = 4
+REFINE_STARTS = 3
+RANGE_USED = 0.95
+MODE_AXIS_SHARE = 0.15        # an axis "moves in the mode" with at least this share
+
+
+@dataclass(frozen=True)
+class ArmReport:
+    spectral_radius: float
+    configuration_rad: tuple[float, ...]
+    mode_shares: tuple[float, ...]       # per axis, sum 1
+    configurations: int                  # evaluated
+
+    @property
+    def stable(self) -> bool:
+        return self.spectral_radius < 1.0
+
+    @property
+    def mode_axes(self) -> list[int]:
+        """1-based axes that move in the worst mode, largest share first."""
+        order = sorted(range(len(self.mode_shares)), key=lambda i: -self.mode_shares[i])
+        return [i + 1 for i in order if self.mode_shares[i] >= MODE_AXIS_SHARE]
+
+    def format(self) -> str:
+        q = ", ".join(f"{math.degrees(v):.0f}" for v in self.configuration_rad)
+        shares = ", ".join(f"{a}: {self.mode_shares[a - 1]:.2f}" for a in self.mode_axes)
+        verdict = "stable" if self.stable else "UNSTABLE"
+        return (f"whole arm: worst spectral radius {self.spectral_radius:.4f} ({verdict}; "
+                f"margin {1 - self.spectral_radius:+.4f}) at q = [{q}] deg, in the mode of "
+                f"axes {shares} ({self.configurations} configurations)")
+
+
+def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GRID_POINTS,
+                    refine: bool = True, period_s: float = DEFAULT_PERIOD_S,
+                    derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S) -> ArmReport:
+    """The worst configuration of the coupled arm for ``gains`` (see the module doc)."""
+    n = model.n_joints
+    if len(gains) != n:
+        raise ValueError(f"{len(gains)} gains for a {n}-axis arm")
+    plants = [joint_plant_linear(model, i) for i in range(n)]
+    lo, hi = (np.asarray(v, dtype=float) for v in model.position_limits_rad)
+    mid = 0.5 * (lo + hi)
+    half = 0.5 * (hi - lo) * RANGE_USED
+    searched = list(range(1, n - 1))
+    count = 0
+
+    def at(q_searched) -> tuple[float, np.ndarray, np.ndarray]:
+        nonlocal count
+        q = np.zeros(n)
+        q[searched] = np.clip(q_searched, mid[searched] - half[searched],
+                              mid[searched] + half[searched])
+        phi = arm_closed_loop_matrix(plants, gains, model.mass_matrix(q),
+                                     model.gravity_jacobian(q), period_s=period_s,
+                                     derivative_filter_s=derivative_filter_s)
+        count += 1
+        rho, share = arm_modes(phi, n)
+        return rho, q, share
+
+    axes = [np.linspace(mid[i] - half[i], mid[i] + half[i], grid_points) for i in searched]
+    results = [at(np.array(c)) for c in itertools.product(*axes)]
+    results.sort(key=lambda r: -r[0])
+    best = results[0]
+    if refine:
+        for rho0, q0, _ in results[:REFINE_STARTS]:
+            res = scipy.optimize.minimize(lambda x: -at(x)[0], q0[searched], method="Nelder-Mead",
+                                          options={"xatol": 1e-3, "fatol": 1e-6, "maxfev": 150,
+                                                   "initial_simplex": _simplex(q0[searched],
+                                                                               half[searched])})
+            cand = at(res.x)
+            if cand[0] > best[0]:
+                best = cand
+    rho, q, share = best
+    return ArmReport(float(rho), tuple(float(v) for v in q), tuple(float(s) for s in share),
+                     count)
+
+
+def _simplex(x0: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """A start simplex a grid cell wide, so the search looks between grid points."""
+    step = half / (GRID_POINTS - 1)
+    return np.vstack([x0] + [x0 + np.eye(len(x0))[i] * step[i] for i in range(len(x0))])
