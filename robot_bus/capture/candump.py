@@ -34,6 +34,8 @@ from collections import Counter
 
 import can
 
+from .frames import CaptureError
+
 CAN_EFF_FLAG = 0x80000000
 CAN_RTR_FLAG = 0x40000000
 CAN_ERR_FLAG = 0x20000000
@@ -42,7 +44,7 @@ CANFD_BRS, CANFD_ESI, CANFD_FDF = 0x01, 0x02, 0x04
 CAN_MAX_DLEN, CANFD_MAX_DLEN = 8, 64
 
 
-class LineError(ValueError):
+class LineError(CaptureError):
     """A line that is no candump frame (the reason is the text)."""
 
 
