@@ -26,7 +26,7 @@ import numpy as np
 import scipy.optimize
 
 from joint_dsp.gains import DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains
-from joint_dsp.gains.arm import arm_closed_loop_matrix, arm_modes
+from joint_dsp.gains.arm import arm_closed_loop_matrix, arm_modes, arm_worst_damping
 
 from .central import joint_plant_linear
 
@@ -42,6 +42,11 @@ class ArmReport:
     configuration_rad: tuple[float, ...]
     mode_shares: tuple[float, ...]       # per axis, sum 1
     configurations: int                  # evaluated
+    # the lowest damping ratio of an oscillating link mode over the configurations
+    # evaluated (not searched for: the search maximizes the radius), where, which axes
+    damping_ratio: float = 1.0
+    damping_configuration_rad: tuple[float, ...] = ()
+    damping_shares: tuple[float, ...] = ()
 
     @property
     def stable(self) -> bool:
@@ -50,16 +55,26 @@ class ArmReport:
     @property
     def mode_axes(self) -> list[int]:
         """1-based axes that move in the worst mode, largest share first."""
-        order = sorted(range(len(self.mode_shares)), key=lambda i: -self.mode_shares[i])
-        return [i + 1 for i in order if self.mode_shares[i] >= MODE_AXIS_SHARE]
+        return _axes(self.mode_shares)
 
     def format(self) -> str:
         q = ", ".join(f"{math.degrees(v):.0f}" for v in self.configuration_rad)
         shares = ", ".join(f"{a}: {self.mode_shares[a - 1]:.2f}" for a in self.mode_axes)
         verdict = "stable" if self.stable else "UNSTABLE"
-        return (f"whole arm: worst spectral radius {self.spectral_radius:.4f} ({verdict}; "
+        text = (f"whole arm: worst spectral radius {self.spectral_radius:.4f} ({verdict}; "
                 f"margin {1 - self.spectral_radius:+.4f}) at q = [{q}] deg, in the mode of "
                 f"axes {shares} ({self.configurations} configurations)")
+        if self.damping_configuration_rad:
+            qd = ", ".join(f"{math.degrees(v):.0f}" for v in self.damping_configuration_rad)
+            axes = _axes(self.damping_shares)
+            text += (f"; lowest damping ratio {self.damping_ratio:.3f} at q = [{qd}] deg, axes "
+                     + ", ".join(f"{a}: {self.damping_shares[a - 1]:.2f}" for a in axes))
+        return text
+
+
+def _axes(shares) -> list[int]:
+    order = sorted(range(len(shares)), key=lambda i: -shares[i])
+    return [i + 1 for i in order if shares[i] >= MODE_AXIS_SHARE]
 
 
 def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GRID_POINTS,
@@ -75,6 +90,7 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
     half = 0.5 * (hi - lo) * RANGE_USED
     searched = list(range(1, n - 1))
     count = 0
+    least_damped = [2.0, None, None]
 
     def at(q_searched) -> tuple[float, np.ndarray, np.ndarray]:
         nonlocal count
@@ -86,6 +102,9 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
                                      derivative_filter_s=derivative_filter_s)
         count += 1
         rho, share = arm_modes(phi, n)
+        zeta, zshare = arm_worst_damping(phi, n, period_s)
+        if zeta < least_damped[0]:
+            least_damped[:] = [zeta, q, zshare]
         return rho, q, share
 
     axes = [np.linspace(mid[i] - half[i], mid[i] + half[i], grid_points) for i in searched]
@@ -102,8 +121,10 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
             if cand[0] > best[0]:
                 best = cand
     rho, q, share = best
+    zeta, zq, zshare = least_damped
     return ArmReport(float(rho), tuple(float(v) for v in q), tuple(float(s) for s in share),
-                     count)
+                     count, float(zeta), tuple(float(v) for v in zq),
+                     tuple(float(s) for s in zshare))
 
 
 def _simplex(x0: np.ndarray, half: np.ndarray) -> np.ndarray:

@@ -97,3 +97,21 @@ def test_the_robust_axis_4_design_at_10_hz_is_further_from_stable(model, gains):
     faster = whole_arm_check(model, fast, refine=False)
     assert faster.spectral_radius > shipped.spectral_radius + 0.05
     assert faster.mode_axes[0] == 4
+
+
+def test_the_least_damped_mode_is_reported_and_agrees_with_the_radius(model, plants, gains):
+    from joint_dsp.gains.arm import arm_worst_damping
+    report = whole_arm_check(model, gains, refine=False)
+    # a growing oscillation has negative damping; the report names where and which axes
+    assert report.damping_ratio < 0 and 4 in [a for a, s in enumerate(report.damping_shares, 1)
+                                               if s >= 0.15]
+    assert "lowest damping ratio" in report.format()
+    q0 = np.radians([0.0, 30.0, 0.0, -60.0, 0.0, 45.0, 0.0])
+    phi = arm_closed_loop_matrix(plants, gains, model.mass_matrix(q0), model.gravity_jacobian(q0))
+    zeta, shares = arm_worst_damping(phi, N)
+    z = np.linalg.eigvals(phi)
+    s = np.log(z[np.abs(z.imag) > 1e-9]) / 1e-3       # every oscillating pole, in s
+    dampings = -s.real / np.abs(s)
+    assert zeta > 0                                    # a stable configuration
+    assert np.min(np.abs(dampings - zeta)) < 1e-9      # the damping of one of its poles
+    assert abs(sum(shares) - 1) < 1e-12

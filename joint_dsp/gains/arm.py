@@ -101,13 +101,34 @@ def arm_closed_loop_matrix(plants: Sequence[JointPlantLinear], gains: Sequence[J
     return phi
 
 
+def _shares(v: np.ndarray, i: int, n: int) -> np.ndarray:
+    q2 = np.abs(v[Q2_BLOCK * n:(Q2_BLOCK + 1) * n, i])
+    total = q2.sum()
+    return q2 / total if total > 0 else np.full(n, 1.0 / n)
+
+
 def arm_modes(phi: np.ndarray, n: int) -> tuple[float, np.ndarray]:
     """(spectral radius, each joint's share of the worst mode's link motion): the shares
     are |q2 components| of its eigenvector, normalized to sum 1, so they name the axes
     that move in the mode that grows (or decays slowest)."""
     w, v = np.linalg.eig(phi)
     i = int(np.argmax(np.abs(w)))
-    q2 = np.abs(v[Q2_BLOCK * n:(Q2_BLOCK + 1) * n, i])
-    total = q2.sum()
-    share = q2 / total if total > 0 else np.full(n, 1.0 / n)
-    return float(abs(w[i])), share
+    return float(abs(w[i])), _shares(v, i, n)
+
+
+def arm_worst_damping(phi: np.ndarray, n: int,
+                      period_s: float = DEFAULT_PERIOD_S) -> tuple[float, np.ndarray]:
+    """(the lowest damping ratio of an oscillating mode that moves the links, its axis
+    shares): zeta of s = ln(z) / T (``linear.damping_ratios``), over the oscillating modes
+    whose link positions move at least 1 % as much as the motors' (the filters' own
+    poles move neither)."""
+    from .linear import damping_ratios, s_plane_equivalent
+    w, v = np.linalg.eig(phi)
+    zeta = damping_ratios(s_plane_equivalent(w, period_s))
+    link = np.abs(v[Q2_BLOCK * n:(Q2_BLOCK + 1) * n]).sum(axis=0)
+    motor = np.abs(v[:n]).sum(axis=0)
+    moving = (link >= 0.01 * (link + motor)) & (link > 0) & (np.abs(w.imag) > 1e-9)
+    if not moving.any():
+        return 1.0, np.full(n, 1.0 / n)
+    i = int(np.flatnonzero(moving)[np.argmin(zeta[moving])])
+    return float(zeta[i]), _shares(v, i, n)
