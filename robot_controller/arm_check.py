@@ -10,10 +10,12 @@ with the elbow stretched) can make gains it accepts unstable on the arm.  Search
    joint range (q1 turns the arm about gravity and changes neither M nor dg/dq;
    the last axis moves only the flange, held at 0);
 2. from the ``REFINE_STARTS`` worst grid points, a Nelder-Mead search over the same
-   axes for the largest spectral radius, kept inside the limits.
+   axes for the largest spectral radius, kept inside the limits; and the same from the
+   least damped grid points for the lowest damping ratio of an oscillating link mode.
 
 The result names the worst configuration, its spectral radius (< 1: stable) and the
-axes that move in its slowest mode (each one's share of the mode's link motion).
+axes that move in its slowest mode (each one's share of the mode's link motion), and
+the same for the least damped mode.
 """
 from __future__ import annotations
 
@@ -42,8 +44,8 @@ class ArmReport:
     configuration_rad: tuple[float, ...]
     mode_shares: tuple[float, ...]       # per axis, sum 1
     configurations: int                  # evaluated
-    # the lowest damping ratio of an oscillating link mode over the configurations
-    # evaluated (not searched for: the search maximizes the radius), where, which axes
+    # the lowest damping ratio of an oscillating link mode (searched for as the radius
+    # is), where, which axes
     damping_ratio: float = 1.0
     damping_configuration_rad: tuple[float, ...] = ()
     damping_shares: tuple[float, ...] = ()
@@ -92,7 +94,7 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
     count = 0
     least_damped = [2.0, None, None]
 
-    def at(q_searched) -> tuple[float, np.ndarray, np.ndarray]:
+    def at(q_searched) -> tuple[float, np.ndarray, np.ndarray, float]:
         nonlocal count
         q = np.zeros(n)
         q[searched] = np.clip(q_searched, mid[searched] - half[searched],
@@ -105,22 +107,30 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
         zeta, zshare = arm_worst_damping(phi, n, period_s)
         if zeta < least_damped[0]:
             least_damped[:] = [zeta, q, zshare]
-        return rho, q, share
+        return rho, q, share, zeta
 
     axes = [np.linspace(mid[i] - half[i], mid[i] + half[i], grid_points) for i in searched]
     results = [at(np.array(c)) for c in itertools.product(*axes)]
-    results.sort(key=lambda r: -r[0])
-    best = results[0]
+    best = max(results, key=lambda r: r[0])
     if refine:
-        for rho0, q0, _ in results[:REFINE_STARTS]:
-            res = scipy.optimize.minimize(lambda x: -at(x)[0], q0[searched], method="Nelder-Mead",
-                                          options={"xatol": 1e-3, "fatol": 1e-6, "maxfev": 150,
-                                                   "initial_simplex": _simplex(q0[searched],
-                                                                               half[searched])})
-            cand = at(res.x)
+        def search(score, starts):
+            for start in starts:
+                x0 = start[1][searched]
+                res = scipy.optimize.minimize(score, x0, method="Nelder-Mead",
+                                              options={"xatol": 1e-3, "fatol": 1e-6,
+                                                       "maxfev": 150,
+                                                       "initial_simplex": _simplex(
+                                                           x0, half[searched])})
+                yield at(res.x)
+        # the largest radius; then the lowest damping (``at`` keeps the least damped)
+        for cand in search(lambda x: -at(x)[0],
+                           sorted(results, key=lambda r: -r[0])[:REFINE_STARTS]):
             if cand[0] > best[0]:
                 best = cand
-    rho, q, share = best
+        for _ in search(lambda x: at(x)[3],
+                        sorted(results, key=lambda r: r[3])[:REFINE_STARTS]):
+            pass
+    rho, q, share, _zeta = best
     zeta, zq, zshare = least_damped
     return ArmReport(float(rho), tuple(float(v) for v in q), tuple(float(s) for s in share),
                      count, float(zeta), tuple(float(v) for v in zq),
