@@ -109,11 +109,10 @@ def check_frame(frame: CapturedFrame) -> None:
     elif n > 8:
         raise CaptureError(f"{frame.describe()}: a classic CAN frame carries at most 8 bytes, "
                            f"not {n}")
-    if frame.dlc is not None and (frame.is_fd or not (
-            (frame.is_remote and n == 0 and 0 < frame.dlc <= 15)
-            or (not frame.is_remote and n == 8 and 8 < frame.dlc <= 15))):
+    if frame.dlc is not None and (extra_dlc(frame.dlc, n, frame.is_fd, frame.is_remote)
+                                  != frame.dlc or (frame.is_remote and n)):
         raise CaptureError(f"{frame.describe()}: DLC {frame.dlc} is neither a classic remote "
-                           f"frame's length (1..8) nor a raw DLC 9..15 of 8 data bytes")
+                           f"frame's DLC (1..15, no data) nor a raw DLC 9..15 of 8 data bytes")
     if frame.is_fd and frame.is_remote:
         raise CaptureError(f"{frame.describe()}: CAN FD has no remote frames")
     limit = 0x1FFFFFFF if frame.is_extended or frame.is_error else 0x7FF

@@ -28,7 +28,7 @@ from __future__ import annotations
 import struct
 from functools import lru_cache
 
-from .frames import CaptureError, CapturedFrame
+from .frames import CaptureError, CapturedFrame, extra_dlc
 
 CDR_LE = b"\x00\x01\x00\x00"
 SCHEMA_ENCODING = "ros2msg"
@@ -233,7 +233,7 @@ def decode_frame(payload: bytes, *, is_fd: bool, is_rx: bool = True,
         # dlc: a remote frame's requested length; 9..15 a raw DLC of 8 data bytes
         data = b"" if rtr else bytes(data8[:min(dlc, 8)])
         return CapturedFrame(time_ns, channel, ident, data, False, ext, False, False, err, rtr,
-                             is_rx, dlc if (rtr and dlc) or dlc > 8 else None)
+                             is_rx, extra_dlc(dlc, len(data), False, rtr))
     except struct.error as exc:
         raise CaptureError(f"truncated CAN frame message ({len(payload)} bytes): {exc}") from exc
 
