@@ -103,8 +103,9 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
                                      model.gravity_jacobian(q), period_s=period_s,
                                      derivative_filter_s=derivative_filter_s)
         count += 1
-        rho, share = arm_modes(phi, n)
-        zeta, zshare = arm_worst_damping(phi, n, period_s)
+        eig = np.linalg.eig(phi)           # once, for both figures
+        rho, share = arm_modes(phi, n, eig)
+        zeta, zshare = arm_worst_damping(phi, n, period_s, eig)
         if zeta < least_damped[0]:
             least_damped[:] = [zeta, q, zshare]
         return rho, q, share, zeta

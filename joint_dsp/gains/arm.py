@@ -107,23 +107,24 @@ def _shares(v: np.ndarray, i: int, n: int) -> np.ndarray:
     return q2 / total if total > 0 else np.full(n, 1.0 / n)
 
 
-def arm_modes(phi: np.ndarray, n: int) -> tuple[float, np.ndarray]:
+def arm_modes(phi: np.ndarray, n: int, eig=None) -> tuple[float, np.ndarray]:
     """(spectral radius, each joint's share of the worst mode's link motion): the shares
     are |q2 components| of its eigenvector, normalized to sum 1, so they name the axes
-    that move in the mode that grows (or decays slowest)."""
-    w, v = np.linalg.eig(phi)
+    that move in the mode that grows (or decays slowest).  ``eig``: ``np.linalg.eig(phi)``
+    if the caller has it already."""
+    w, v = np.linalg.eig(phi) if eig is None else eig
     i = int(np.argmax(np.abs(w)))
     return float(abs(w[i])), _shares(v, i, n)
 
 
-def arm_worst_damping(phi: np.ndarray, n: int,
-                      period_s: float = DEFAULT_PERIOD_S) -> tuple[float, np.ndarray]:
+def arm_worst_damping(phi: np.ndarray, n: int, period_s: float = DEFAULT_PERIOD_S,
+                      eig=None) -> tuple[float, np.ndarray]:
     """(the lowest damping ratio of an oscillating mode that moves the links, its axis
     shares): zeta of s = ln(z) / T (``linear.damping_ratios``), over the oscillating modes
     whose link positions move at least 1 % as much as the motors' (the filters' own
-    poles move neither)."""
+    poles move neither).  ``eig`` as for ``arm_modes``."""
     from .linear import damping_ratios, s_plane_equivalent
-    w, v = np.linalg.eig(phi)
+    w, v = np.linalg.eig(phi) if eig is None else eig
     zeta = damping_ratios(s_plane_equivalent(w, period_s))
     link = np.abs(v[Q2_BLOCK * n:(Q2_BLOCK + 1) * n]).sum(axis=0)
     motor = np.abs(v[:n]).sum(axis=0)
