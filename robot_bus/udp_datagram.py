@@ -224,12 +224,17 @@ _TIMESPEC = struct.Struct("@ll")
 STAMP_SPACE = socket.CMSG_SPACE(_TIMESPEC.size)    # recvmsg ancillary room for one stamp
 
 
+def timespec_ns(data) -> int:
+    """A struct timespec (SO_TIMESTAMPNS's ancillary data) as ns."""
+    sec, nsec = _TIMESPEC.unpack_from(data)
+    return sec * 1_000_000_000 + nsec
+
+
 def stamp_ns(ancillary) -> int | None:
     """The SO_TIMESTAMPNS arrival time in recvmsg's ancillary data, CLOCK_REALTIME ns."""
     for level, kind, data in ancillary:
         if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
-            sec, nsec = _TIMESPEC.unpack_from(data)
-            return sec * 1_000_000_000 + nsec
+            return timespec_ns(data)
     return None
 
 

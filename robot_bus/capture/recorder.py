@@ -35,6 +35,7 @@ from typing import Callable, Sequence
 from ..compat import CompatError, udp_multicast_socket
 from ..protocol import PROTOCOL_VERSION
 from ..transport import BusConfig, BusEndpoint, enlarge_receive_buffer, open_bus
+from ..udp_datagram import SO_TIMESTAMPNS, STAMP_SPACE, timespec_ns
 from . import ATTACHMENT_DBC, ATTACHMENT_RUN_CONFIG, META_CAPTURE, META_RECORDER, capture_channel_name
 from . import ros2
 from .frames import CaptureError, CapturedFrame, extra_dlc
@@ -47,13 +48,11 @@ CANFD_BRS, CANFD_ESI = 0x01, 0x02
 SOL_CAN_RAW = 101
 CAN_RAW_ERR_FILTER, CAN_RAW_FD_FRAMES = 2, 5            # linux/can/raw.h
 CAN_ERR_MASK = 0x1FFFFFFF                               # every error class
-SO_TIMESTAMPNS = 35
 SO_RXQ_OVFL = 40
 SO_MEMINFO = 55                   # u32[SK_MEMINFO_VARS]; [8] = SK_MEMINFO_DROPS
 _MEMINFO = struct.Struct("9I")
 CANFD_MTU, CAN_MTU = 72, 16
 _FRAME_HEAD = struct.Struct("=IBBBB")
-_TIMESPEC = struct.Struct("@ll")
 _U32 = struct.Struct("@I")
 STATS_INTERVAL_S = 1.0
 READ_BATCH = 512
@@ -85,8 +84,7 @@ def _receive_time_ns(ancdata, source) -> int:
     for level, kind, cdata in ancdata:
         if level == socket.SOL_SOCKET:
             if kind == SO_TIMESTAMPNS:
-                sec, nsec = _TIMESPEC.unpack_from(cdata)
-                t_ns = sec * 1_000_000_000 + nsec
+                t_ns = timespec_ns(cdata)
             elif kind == SO_RXQ_OVFL:
                 source.drops = _U32.unpack_from(cdata)[0]
     return t_ns if t_ns is not None else time.time_ns()
@@ -119,7 +117,7 @@ class SocketcanSource:
         self._sock = s
         self.receive_buffer_bytes = enlarge_receive_buffer(self, receive_buffer_bytes)
         self.drops = 0
-        self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
+        self._anc = STAMP_SPACE + socket.CMSG_SPACE(_U32.size)
 
     @property
     def socket(self):   # for enlarge_receive_buffer
@@ -183,7 +181,7 @@ class UdpMulticastSource:
         sock.setblocking(False)
         self.receive_buffer_bytes = enlarge_receive_buffer(self._bus, receive_buffer_bytes)
         self._unpack = msgpack.unpackb
-        self._anc = socket.CMSG_SPACE(_TIMESPEC.size) + socket.CMSG_SPACE(_U32.size)
+        self._anc = STAMP_SPACE + socket.CMSG_SPACE(_U32.size)
         self.drops = 0
         self.malformed = 0
 
