@@ -392,7 +392,9 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
     bench.send("robot", p.NMT_ID, p.encode_nmt(p.NmtCommand.STOP, axis))
     brake = state = None
     deadline = time.monotonic() + ANSWER_TIMEOUT_S
-    while (brake is None or state is None) and time.monotonic() < deadline:
+    # the last heartbeat counts: one the node sent before it took the STOP can still
+    # arrive after it was sent (seen on a slow guest), and is no answer to it
+    while (brake is None or state != p.NmtState.STOPPED) and time.monotonic() < deadline:
         msg = bench.expect(lambda m: m.arbitration_id in (p.MOTOR_TORQUE_BASE + axis,
                                                           p.HEARTBEAT_BASE + axis),
                            max(0.0, deadline - time.monotonic()))
