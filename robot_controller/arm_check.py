@@ -59,6 +59,13 @@ class ArmReport:
         """1-based axes that move in the worst mode, largest share first."""
         return _axes(self.mode_shares)
 
+    def instability(self) -> str:
+        """One line naming what makes the gains unstable on the arm."""
+        q = ", ".join(f"{math.degrees(v):.0f}" for v in self.configuration_rad)
+        axes = ", ".join(f"{a} ({self.mode_shares[a - 1]:.0%})" for a in self.mode_axes)
+        return (f"unstable on the coupled arm: spectral radius {self.spectral_radius:.4f} "
+                f"(>= 1) at q = [{q}] deg, in a mode of axes {axes}")
+
     def format(self) -> str:
         q = ", ".join(f"{math.degrees(v):.0f}" for v in self.configuration_rad)
         shares = ", ".join(f"{a}: {self.mode_shares[a - 1]:.2f}" for a in self.mode_axes)
@@ -136,6 +143,17 @@ def whole_arm_check(model, gains: Sequence[JointGains], *, grid_points: int = GR
     return ArmReport(float(rho), tuple(float(v) for v in q), tuple(float(s) for s in share),
                      count, float(zeta), tuple(float(v) for v in zq),
                      tuple(float(s) for s in zshare))
+
+
+def checked_whole_arm(model, gains: Sequence[JointGains], *,
+                      period_s: float = DEFAULT_PERIOD_S,
+                      derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S) -> ArmReport:
+    """``whole_arm_check``, computed once per gains, sampling and model texts (the
+    model's ``derived`` cache): loading the same gains again costs nothing."""
+    key = ("whole-arm check", tuple(tuple(g.as_tuple()) for g in gains), float(period_s),
+           float(derivative_filter_s))
+    return model.derived(key, lambda: whole_arm_check(
+        model, gains, period_s=period_s, derivative_filter_s=derivative_filter_s))
 
 
 def _simplex(x0: np.ndarray, half: np.ndarray) -> np.ndarray:

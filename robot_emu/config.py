@@ -19,6 +19,7 @@ from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, Join
                              validate_gains)
 from robot_controller import Move, RobotControllerError, Trajectory, TrajectoryError
 from robot_controller.central import gains_from_dict, gains_to_dict, joint_plant_linear
+from robot_controller.arm_check import checked_whole_arm
 from robot_controller.trajectory import MOVE_KINDS
 from robot_model import RobotModel, RobotModelError
 from robot_model.drives import finite_number
@@ -176,6 +177,12 @@ def parse_gains_file(doc: Any, model: RobotModel, source: str, *, period_s: floa
         gains.append(g)
         bandwidths.append(_number(entry["bandwidth_hz"], f"{where}: bandwidth_hz", positive=True)
                           if "bandwidth_hz" in entry else math.nan)
+    if validate:
+        arm = checked_whole_arm(model, gains, period_s=period_s,
+                                derivative_filter_s=derivative_filter_s)
+        if not arm.stable:
+            raise ConfigError(f"{source}: gains {arm.instability()}; design them with the arm "
+                              "in view: `robot-emu gains --all --write FILE`")
     return GainsFile(tuple(gains), tuple(bandwidths), doc.get("design", "unknown"),
                      period_s, derivative_filter_s, source)
 

@@ -236,6 +236,35 @@ class RobotModel:
             self._cache[key] = (_extremum(mii, lo, hi, maximize=False), _extremum(mii, lo, hi, maximize=True))
         return self._cache[key]  # type: ignore[return-value]
 
+    def derived(self, key, compute: Callable[[], object]) -> object:
+        """``compute()``, once per ``key`` for models of the same URDF and drive texts: the
+        cache of facts derived from the model (extrema over the joint ranges, checks of
+        gains against it); ``key`` must say everything else the fact depends on."""
+        if key not in self._cache:
+            self._cache[key] = compute()
+        return self._cache[key]
+
+    def coupled_inertia_range(self, axis: int) -> tuple[float, float]:
+        """(min, max) of the link inertia axis ``axis`` (0-based) can meet in the arm, kg m^2.
+
+        A joint moved with the other links held sees m_ii; with the other links free
+        (their springs let them go, above their joints' own resonances) it sees
+        1 / (M^-1)_ii <= m_ii.  The range runs from the smaller of the two minima to
+        the largest m_ii; sampled (seeded) + refined like ``inertia_range``, cached.
+        """
+        i = self._check_axis(axis)
+        key = ("coupled inertia", i)
+        if key not in self._cache:
+            lo, hi = self.position_limits_rad
+
+            def free_inertia(q):
+                m = np.triu(pin.crba(self._model, self._data, q))
+                return float(1.0 / np.linalg.inv(m + np.triu(m, 1).T)[i, i])
+
+            m_min, m_max = self.inertia_range(axis)
+            self._cache[key] = (min(m_min, _extremum(free_inertia, lo, hi, maximize=False)), m_max)
+        return self._cache[key]  # type: ignore[return-value]
+
     def gravity_max(self, axis: int) -> float:
         """max |g_i(q)| over the joint limits, N m; axis is 0-based (Table 1: axis=1)."""
         i = self._check_axis(axis)

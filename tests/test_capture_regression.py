@@ -279,7 +279,7 @@ def test_single_joint_with_perturbed_recorded_sensors_names_the_motor_torque(
         if f.arbitration_id == p.SENSORS_BASE + 3 and cycle_of(f) == target_cycle:
             data = bytearray(f.data)
             q1 = struct.unpack_from("<i", data, 4)[0]
-            struct.pack_into("<i", data, 4, q1 + 4096)      # q1 + 0.24 mrad
+            struct.pack_into("<i", data, 4, q1 + 1024)      # q1 + 0.06 mrad: ~70 N m, unsaturated
             return f._replace(data=bytes(data))
         return f
     bad = rewrite(recorded, tmp_path / "sensors.mcap", perturb)
@@ -598,14 +598,18 @@ def test_cli_bad_input_is_exit_status_2(recorded, tmp_path):
 def test_a_float_joint_passes_a_fixed_point_capture_within_a_stated_tolerance(tmp_path, capsys):
     """--tolerance-nm / --tolerance-rad: a float (or foreign) joint's answers to a fixed-
     point capture differ in the last bits; within the tolerance they count as equal, and the
-    report says by how much they differed, field by field; beyond it they do not."""
+    report says by how much they differed, field by field; beyond it they do not.  The
+    joints are fed the recorded sensors: with a live plant, a last-bit difference now and
+    then moves an encoder by a count (K_D x 1 count / 1.5 ms: 1.2 N m on axis 2) or flips
+    stiction, which is the plant parting, not the joint's numerics."""
     fixed = prepare(short_config(0.1))
     path = record(tmp_path / "fixed.mcap", fixed)
     float_config = tmp_path / "float.json"
     float_config.write_text(prepare(with_scenario(fixed, variant="float")).to_json())
-    code, out, rep = check(capsys, path, "--check", "--run-config", float_config)
+    live = ("--as", "robot-controller,plant")
+    code, out, rep = check(capsys, path, "--check", *live, "--run-config", float_config)
     assert code == 1 and rep["total_differences"] > 0, out
-    code, out, rep = check(capsys, path, "--check", "--run-config", float_config,
+    code, out, rep = check(capsys, path, "--check", *live, "--run-config", float_config,
                            "--tolerance-nm", "0.5", "--tolerance-rad", "1e-4")
     assert code == 0, out
     assert "result: within tolerance (0.5 N m, 0.0001 rad): " in out
@@ -613,6 +617,6 @@ def test_a_float_joint_passes_a_fixed_point_capture_within_a_stated_tolerance(tm
     assert {"tau_m_nm"} <= set(tolerated) and all(
         0 < t["largest"] <= (0.5 if t["unit"] == "N m" else 1e-4) for t in tolerated.values())
     worst_nm = max(t["largest"] for t in tolerated.values() if t["unit"] == "N m")
-    code, out, rep = check(capsys, path, "--check", "--run-config", float_config,
+    code, out, rep = check(capsys, path, "--check", *live, "--run-config", float_config,
                            "--tolerance-nm", f"{worst_nm / 2!r}", "--tolerance-rad", "1e-4")
     assert code == 1 and "differing frame" in out

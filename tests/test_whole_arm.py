@@ -2,7 +2,8 @@
 a diagonal link inertia it has exactly the per-joint loops' poles, and about a
 configuration of the coupled arm its free response is the nonlinear arm's (the Pinocchio
 plant with the law in C), decaying where the check says stable and growing at the
-worst configuration it finds for the shipped gains."""
+worst configuration it finds for gains designed joint by joint; the shipped gains
+pass it and gains it fails are refused."""
 import numpy as np
 import pytest
 
@@ -72,36 +73,71 @@ def test_the_linear_arm_predicts_the_nonlinear_arm_where_it_is_stable(model, pla
     assert np.max(np.abs(nonlinear[-50:])) < 0.1 * 1e-4         # and it died away
 
 
-def test_the_check_finds_where_the_shipped_gains_fail_and_the_nonlinear_arm_agrees(
-        model, plants, gains):
+@pytest.fixture(scope="module")
+def per_joint_axis4_10hz(model, gains):
+    """The shipped gains with axis 4 robust at 10 Hz over its own m_44 range only, as a
+    per-joint design sees it: accepted joint by joint, unstable on the arm."""
+    from joint_dsp.gains import design_robust_state_feedback, validate_gains
+    plant = joint_plant_linear(model, 3)
+    fast = list(gains)
+    fast[3] = design_robust_state_feedback(plant, 10.0).gains
+    validate_gains(plant, fast[3])                  # the per-joint check passes it
+    return fast
+
+
+def test_the_check_finds_where_per_joint_gains_fail_and_the_nonlinear_arm_agrees(
+        model, plants, per_joint_axis4_10hz):
+    gains = per_joint_axis4_10hz
     report = whole_arm_check(model, gains)
-    # the shipped gains were designed joint by joint: the stretched arm's m24 coupling
-    # makes a mode of axis 4 grow (what this check exists to catch)
-    assert not report.stable and report.spectral_radius > 1.02, report.format()
-    assert 4 in report.mode_axes and "UNSTABLE" in report.format()
+    # the stretched arm's m24 coupling lets axis 4 see far less than m_44: a mode of
+    # axis 4 grows (what this check exists to catch)
+    assert not report.stable and report.spectral_radius > 1.05, report.format()
+    assert report.mode_axes[0] == 4 and "UNSTABLE" in report.format()
     q0 = np.array(report.configuration_rad)
     nonlinear, linear, rho = free_responses(model, plants, gains, q0, 1e-5, 250)
     assert rho == pytest.approx(report.spectral_radius, abs=1e-9)
-    grow_nl = np.max(np.abs(nonlinear[200:250])) / 1e-5
-    grow_lin = np.max(np.abs(linear[200:250])) / 1e-5
+    # compared until the linear arm is 100x off (then the motors saturate and it is not
+    # linear any more)
+    n = int(np.argmax(np.max(np.abs(linear), axis=1) > 100 * 1e-5))
+    assert n > 20
+    grow_nl = np.max(np.abs(nonlinear[n - 20:n])) / 1e-5
+    grow_lin = np.max(np.abs(linear[n - 20:n])) / 1e-5
     assert grow_lin > 10 and grow_nl > 10                      # both grow ...
     assert 1 / 3 < grow_nl / grow_lin < 3                      # ... at the predicted rate
-    assert np.max(np.abs(nonlinear[:50] - linear[:50])) < 0.1 * 1e-5
+    assert np.max(np.abs(nonlinear[:20] - linear[:20])) < 0.1 * 1e-5     # and start alike
 
 
-def test_the_robust_axis_4_design_at_10_hz_is_further_from_stable(model, gains):
-    from robot_emu.commands.gains import design_axis
-    shipped = whole_arm_check(model, gains, refine=False)
-    fast = list(gains)
-    fast[3] = design_axis(model, 3, "robust", 10.0)
-    faster = whole_arm_check(model, fast, refine=False)
-    assert faster.spectral_radius > shipped.spectral_radius + 0.05
-    assert faster.mode_axes[0] == 4
+def test_the_shipped_gains_pass_and_their_worst_configuration_behaves_as_predicted(
+        model, plants, gains):
+    report = whole_arm_check(model, gains)
+    assert report.stable and 0 < report.damping_ratio, report.format()
+    for q0 in (report.configuration_rad, report.damping_configuration_rad):
+        q0 = np.array(q0)
+        nonlinear, linear, rho = free_responses(model, plants, gains, q0, 1e-4, 600)
+        assert rho < 1
+        assert np.max(np.abs(nonlinear - linear)) < 0.1 * 1e-4
+        assert np.max(np.abs(nonlinear[-50:])) < 0.5 * 1e-4   # slowest mode: |z| ~ 0.996
 
 
-def test_the_least_damped_mode_is_reported_and_agrees_with_the_radius(model, plants, gains):
+def test_gains_unstable_on_the_arm_are_refused_naming_where(model, per_joint_axis4_10hz,
+                                                            tmp_path):
+    from robot_emu.config import ConfigError, GainsFile
+    path = tmp_path / "fast_axis4.yaml"
+    path.write_text(GainsFile(tuple(per_joint_axis4_10hz), (3.0, 4.0, 4.0, 10.0, 10.0, 10.0, 10.0),
+                              "robust").to_yaml(model, "# axis 4 per-joint robust at 10 Hz\n"))
+    with pytest.raises(ConfigError) as refused:
+        load_gains(str(path), model)
+    text = str(refused.value)
+    report = whole_arm_check(model, per_joint_axis4_10hz)
+    assert f"spectral radius {report.spectral_radius:.4f}" in text
+    assert "q = [" in text and "axes 4 (" in text and str(path) in text
+    assert load_gains(str(path), model, validate=False).gains[3] == per_joint_axis4_10hz[3]
+
+
+def test_the_least_damped_mode_is_reported_and_agrees_with_the_radius(
+        model, plants, gains, per_joint_axis4_10hz):
     from joint_dsp.gains.arm import arm_worst_damping
-    report = whole_arm_check(model, gains, refine=False)
+    report = whole_arm_check(model, per_joint_axis4_10hz, refine=False)
     # a growing oscillation has negative damping; the report names where and which axes
     assert report.damping_ratio < 0 and 4 in [a for a, s in enumerate(report.damping_shares, 1)
                                                if s >= 0.15]

@@ -14,7 +14,7 @@ from pathlib import Path
 from joint_dsp.errors import GainValidationError
 from joint_dsp.gains import (design_pd, design_robust_state_feedback, design_state_feedback,
                              pole_table, validate_gains)
-from robot_controller.arm_check import whole_arm_check
+from robot_controller.arm_check import checked_whole_arm
 from robot_controller.central import joint_plant_linear
 from robot_emu.commands import HelpFormatter
 from robot_emu.config import PERIOD_S, ConfigError, GainsFile, floats_argument, load_model
@@ -26,11 +26,18 @@ DEFAULT_DESIGN = "robust"
 
 
 def design_axis(model, axis: int, design: str, bandwidth_hz: float, inertia_kgm2=None):
-    """Gains of one axis (0-based) by the named design."""
-    plant = joint_plant_linear(model, axis)
+    """Gains of one axis (0-based) by the named design.
+
+    The robust designs cover the inertia range the axis meets in the arm
+    (``coupled_inertia_range``), not only its own m_ii: the other links, held by
+    springs, let it see less (axis 4 of the lwr7: 0.13 against m_44 >= 1.4 kg m^2),
+    and gains robust only over m_ii made the coupled arm unstable.
+    """
     if design in ("robust", "robust-passive"):
+        plant = joint_plant_linear(model, axis, model.coupled_inertia_range(axis))
         return design_robust_state_feedback(plant, bandwidth_hz,
                                             keep_passivity=design == "robust-passive").gains
+    plant = joint_plant_linear(model, axis)
     if design == "pd":
         return design_pd(plant, bandwidth_hz, inertia_kgm2)
     return design_state_feedback(plant, bandwidth_hz, inertia_kgm2,
@@ -95,7 +102,8 @@ def run(args) -> int:
               f"J = {plant.motor_inertia_kgm2:g} kg m^2, k = {plant.stiffness_nm_per_rad:g} N m/rad, "
               f"d = {plant.damping_nms_per_rad:g} N m s/rad, f_v = "
               f"{plant.viscous_friction_nms_per_rad:g} N m s/rad, m_ii in "
-              f"[{plant.link_inertia_min_kgm2:.4g}, {plant.link_inertia_max_kgm2:.4g}] kg m^2, "
+              f"[{plant.link_inertia_min_kgm2:.4g}, {plant.link_inertia_max_kgm2:.4g}] kg m^2 "
+              f"(in the arm: from {model.coupled_inertia_range(axis)[0]:.4g}), "
               f"alpha = {plant.gravity_gradient_bound_nm_per_rad:.4g} N m/rad", file=sys.stderr)
         g = design_axis(model, axis, args.design, bw, args.inertia_kgm2)
         print(f"  K_P = {g.kp_nm_per_rad:.6g} N m/rad   K_D = {g.kd_nms_per_rad:.6g} N m s/rad   "
@@ -111,11 +119,13 @@ def run(args) -> int:
         print()
     if args.all:
         # the axes together: the link inertia's off-diagonal terms couple them
-        # (robot_controller.arm_check); reported, not yet a reason to refuse
-        print(whole_arm_check(model, designed).format())
+        arm = checked_whole_arm(model, designed)
+        print(arm.format())
         print()
     if refused:
         raise ConfigError(f"gains of axes {refused} were refused (see above); nothing written")
+    if args.all and not arm.stable:
+        raise ConfigError(f"the gains are {arm.instability()}; nothing written")
     if args.write:
         header = (f"# Joint gains of {model.name}, written by:\n#   robot-emu gains --all "
                   f"--design {args.design} --bandwidth-hz {','.join(f'{b:g}' for b in bws)} "

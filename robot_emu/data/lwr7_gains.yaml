@@ -8,43 +8,43 @@ derivative_filter_s: 0.0005
 axes:
 - name: a1
   bandwidth_hz: 3.0
-  kp_nm_per_rad: 12158.32910521324
-  kd_nms_per_rad: 867.4173220202929
-  kt_nm_per_rad: 72416.73086849993
-  ks_nms_per_rad: 725.314127428415
+  kp_nm_per_rad: 29767.03573025836
+  kd_nms_per_rad: 2262.1845581354323
+  kt_nm_per_rad: 181016.5377747688
+  ks_nms_per_rad: 429.9853447964537
 - name: a2
   bandwidth_hz: 4.0
-  kp_nm_per_rad: 5401.114679009903
-  kd_nms_per_rad: 352.35144062674647
-  kt_nm_per_rad: 5124.4938072330215
-  ks_nms_per_rad: 303.9907487842432
+  kp_nm_per_rad: 96903.26985815793
+  kd_nms_per_rad: 4786.745482709627
+  kt_nm_per_rad: 299836.7936195396
+  ks_nms_per_rad: -3099.3654102070914
 - name: a3
   bandwidth_hz: 4.0
-  kp_nm_per_rad: 9548.32186477958
-  kd_nms_per_rad: 600.0226762107409
-  kt_nm_per_rad: 61846.4373652001
-  ks_nms_per_rad: 393.06358261127644
+  kp_nm_per_rad: 20887.637853772463
+  kd_nms_per_rad: 1579.2249662108404
+  kt_nm_per_rad: 70846.73817663007
+  ks_nms_per_rad: 318.3499502371176
 - name: a4
   bandwidth_hz: 4.0
-  kp_nm_per_rad: 24312.298669266722
-  kd_nms_per_rad: 1497.4053239996379
-  kt_nm_per_rad: 74863.14306027819
-  ks_nms_per_rad: -838.9220970516944
+  kp_nm_per_rad: 4226.562015048861
+  kd_nms_per_rad: 286.85144117981184
+  kt_nm_per_rad: 21421.39308273576
+  ks_nms_per_rad: 352.8123045660955
 - name: a5
   bandwidth_hz: 10.0
-  kp_nm_per_rad: 6912.69873718626
-  kd_nms_per_rad: 215.3369790090721
-  kt_nm_per_rad: 26466.35154671248
-  ks_nms_per_rad: 124.54340803438349
+  kp_nm_per_rad: 18731.707360013326
+  kd_nms_per_rad: 552.4640950571968
+  kt_nm_per_rad: 45751.345642021515
+  ks_nms_per_rad: 65.1852917820055
 - name: a6
   bandwidth_hz: 10.0
-  kp_nm_per_rad: 3784.469822630466
-  kd_nms_per_rad: 113.7172964372865
-  kt_nm_per_rad: 9599.649706742535
-  ks_nms_per_rad: 88.66712789047541
+  kp_nm_per_rad: 5864.476827728089
+  kd_nms_per_rad: 182.1831473655526
+  kt_nm_per_rad: 22819.136114444133
+  ks_nms_per_rad: 133.41863408602183
 - name: a7
   bandwidth_hz: 10.0
-  kp_nm_per_rad: 14137.644446222053
-  kd_nms_per_rad: 265.2460099469435
-  kt_nm_per_rad: -2720.700075721813
-  ks_nms_per_rad: 132.53289705487614
+  kp_nm_per_rad: 24559.851179683956
+  kd_nms_per_rad: 433.0189826208107
+  kt_nm_per_rad: -2720.7000186916457
+  ks_nms_per_rad: 178.84545269817772
