@@ -10,6 +10,7 @@
  *   SAT(x)        narrow an accumulator to a signal; fixed: saturate to
  *                 int32 and flag JL_FLAG_INTERNAL_SAT; float: identity.
  *   Q(x)          a constant in the accumulator's scale (ONE_Q30 etc).
+ *   FADE(a, x)    x times a decay factor a < 1; fixed: truncated toward zero.
  *
  * Overflow budget (fixed): every MUL operand is int32, so the 64-bit product
  * is below 2^62 in magnitude, and after a shift by s >= 6 below 2^56; the law
@@ -66,6 +67,8 @@ static int32_t sat32(int64_t x, uint32_t *flags)
 
 #define MUL(a, b, s) mul_shift((a), (b), (s))
 #define SAT(x) sat32((x), &flags)
+/* x * a (a in Q30, 0 <= a < 1) truncated toward zero, so a fading value reaches 0 */
+#define FADE(a, x) ((trq_t)(((int64_t)(a) * (x)) / ((int64_t)1 << 30)))
 
 static int input_valid(const input_t *in)
 {
@@ -92,6 +95,7 @@ typedef jlf_output_t output_t;
 
 #define MUL(a, b, s) ((a) * (b))
 #define SAT(x) (x)
+#define FADE(a, x) ((a) * (x))
 
 static int input_valid(const input_t *in)
 {
@@ -113,6 +117,37 @@ int JL(reset)(state_t *state)
     state->q1_dot = 0;
     state->tau_dot = 0;
     state->primed = 0;
+    state->e_q1_last = 0;
+    state->g_last = 0;
+    state->switch_offset = 0;
+    return JL_OK;
+}
+
+/* The terms of (6) that the gains scale, in torque scale (Q16). */
+static acc_t gain_terms(const params_t *p, pos_t e_q1, vel_t q1_dot, trq_t tau,
+                        trq_rate_t tau_dot, trq_t g)
+{
+    return MUL(p->kp, e_q1, 16)                   /* Q8  * Q24 >> 16 */
+         - MUL(p->kd, q1_dot, 12)                 /* Q8  * Q20 >> 12 */
+         - MUL(p->kt_over_k, tau, 23)             /* Q23 * Q16 >> 23 */
+         - MUL(p->ks_over_k, tau_dot, 28)         /* Q32 * Q12 >> 28 */
+         + MUL(p->kt_over_k, g, 23);              /* K_T K^-1 g of (K + K_T) K^-1 g */
+}
+
+int JL(switch_gains)(const params_t *from, const params_t *to, state_t *st)
+{
+    uint32_t flags = 0;
+    acc_t before, after;
+    if (from == NULL || to == NULL || st == NULL) {
+        return JL_ERR_NULL;
+    }
+    if (!st->primed || to->switch_decay == 0) {
+        return JL_OK;
+    }
+    before = gain_terms(from, st->e_q1_last, st->q1_dot, st->tau_prev, st->tau_dot, st->g_last);
+    after = gain_terms(to, st->e_q1_last, st->q1_dot, st->tau_prev, st->tau_dot, st->g_last);
+    st->switch_offset = (trq_t)SAT((acc_t)st->switch_offset + before - after);
+    (void)flags;
     return JL_OK;
 }
 
@@ -157,14 +192,14 @@ int JL(step)(const params_t *p, state_t *st, const input_t *in, output_t *out)
     st->q1_prev = in->q1;
     st->tau_prev = in->tau;
 
-    /* (6), accumulated in torque scale (Q16). */
+    /* (6), accumulated in torque scale (Q16); (K + K_T) K^-1 g = g + K_T K^-1 g.
+     * A gain switch's offset fades from here (bumpless transfer). */
     e_q1 = SAT((acc_t)q1d - in->q1);
-    acc = MUL(p->kp, e_q1, 16)                    /* Q8  * Q24 >> 16 */
-        - MUL(p->kd, st->q1_dot, 12)              /* Q8  * Q20 >> 12 */
-        - MUL(p->kt_over_k, in->tau, 23)          /* Q23 * Q16 >> 23 */
-        - MUL(p->ks_over_k, st->tau_dot, 28)      /* Q32 * Q12 >> 28 */
-        + (acc_t)in->g                            /* (K + K_T) K^-1 g = g + K_T K^-1 g */
-        + MUL(p->kt_over_k, in->g, 23);
+    acc = gain_terms(p, e_q1, st->q1_dot, in->tau, st->tau_dot, in->g) + (acc_t)in->g
+        + (acc_t)st->switch_offset;
+    st->switch_offset = FADE(p->switch_decay, st->switch_offset);
+    st->e_q1_last = e_q1;
+    st->g_last = in->g;
 
     /* (4) friction compensation; sign(q1_dot) as a ramp of width eps so it
      * does not chatter at rest.  ramp: Q20 * Q16 >> 6 -> Q30 in [-1, 1]. */

@@ -25,7 +25,11 @@
  * (backward-Euler discretization of s / (Tf s + 1)); Tf = 0 is a pure
  * backward difference.  Filter state lives in the signal domain, so changing
  * gains between cycles (variable gains, Fig. 7) cannot make tau_m jump through
- * stale state: the new gains act on the same current estimates.
+ * stale state: the new gains act on the same current estimates.  What does
+ * change at once is the gains times those estimates; jl*_switch_gains turns
+ * that step into an offset that fades (bumpless transfer):
+ *
+ *   tau_m += offset;  offset = switch_decay * offset      every cycle
  *
  * The first valid sample after reset (or after an invalid sample) primes the
  * filter: derivatives are 0 on that cycle and JL_FLAG_NOT_PRIMED is set.
@@ -89,6 +93,8 @@ typedef struct {
     double friction_inv_band;  /* 1/eps of the sign() ramp, s/rad */
     double filter_a;           /* Tf / (Tf + T), in [0, 1) */
     double filter_b;           /* 1 / (Tf + T), 1/s */
+    double switch_decay;       /* exp(-T / T_sw): per-cycle fade of the gain-switch
+                                  offset (jl*_switch_gains); 0: switches are hard */
 } jlf_params_t;
 
 typedef struct {
@@ -97,6 +103,9 @@ typedef struct {
     double q1_dot;             /* rad/s */
     double tau_dot;            /* N m/s */
     int32_t primed;
+    double e_q1_last;          /* q1d - q1 of the last cycle, rad */
+    double g_last;             /* g of the last cycle, N m */
+    double switch_offset;      /* added to tau_m, fading; N m */
 } jlf_state_t;
 
 typedef struct {
@@ -130,6 +139,7 @@ typedef struct {
     q15_16_t friction_inv_band;           /* 1/eps, s/rad */
     q1_30_t filter_a;
     q15_16_t filter_b;                    /* 1/s */
+    q1_30_t switch_decay;
 } jlq_params_t;
 
 typedef struct {
@@ -138,6 +148,9 @@ typedef struct {
     q11_20_t q1_dot;
     q19_12_t tau_dot;
     int32_t primed;
+    q7_24_t e_q1_last;
+    q15_16_t g_last;
+    q15_16_t switch_offset;
 } jlq_state_t;
 
 typedef struct {
@@ -167,6 +180,15 @@ int jlf_step(const jlf_params_t *params, jlf_state_t *state,
              const jlf_input_t *in, jlf_output_t *out);
 int jlq_step(const jlq_params_t *params, jlq_state_t *state,
              const jlq_input_t *in, jlq_output_t *out);
+
+/* Gains change between cycles from `from` to `to` (variable gains, Fig. 7):
+ * bumpless transfer.  Adds to the state's offset the difference of the gain
+ * terms of (6) under the two parameter sets at the last cycle's signals, so
+ * tau_m goes on from where it was and the difference fades by to->switch_decay
+ * a cycle.  Nothing happens before the filter is primed or with switch_decay 0
+ * (a hard switch).  Returns JL_OK or JL_ERR_NULL. */
+int jlf_switch_gains(const jlf_params_t *from, const jlf_params_t *to, jlf_state_t *state);
+int jlq_switch_gains(const jlq_params_t *from, const jlq_params_t *to, jlq_state_t *state);
 
 /* n joints at once over arrays of structs (one call per cycle for a whole
  * arm in the single-process loop).  Returns JL_OK or JL_ERR_NULL. */

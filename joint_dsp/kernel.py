@@ -41,6 +41,9 @@ WIRE_REFUSED_Q1 = lib.JLW_REFUSED_Q1     # step_wire: readings the joint refused
 WIRE_REFUSED_Q2 = lib.JLW_REFUSED_Q2
 WIRE_REFUSED_TAU = lib.JLW_REFUSED_TAU
 INT32_MAX = 2**31 - 1
+# gains changed while running fade in over this (bumpless transfer): a few cycles
+# smooth the torque step a switch would give, well inside the loops' 25-50 ms
+DEFAULT_GAIN_SWITCH_TIME_CONSTANT_S = 0.02
 
 # Fractional bits of every fixed-point field (joint_law.h documents the formats).
 Q_FORMATS: dict[str, int] = {
@@ -52,7 +55,9 @@ Q_FORMATS: dict[str, int] = {
     "kp": 8, "kd": 8, "kt_over_k": 23, "ks_over_k": 32, "compliance": 39,
     "tau_max": 16, "friction_coulomb": 16, "friction_mu": 30,
     "friction_viscous": 8, "friction_inv_band": 16,
-    "filter_a": 30, "filter_b": 16,
+    "filter_a": 30, "filter_b": 16, "switch_decay": 30,
+    # state of a gain switch (bumpless transfer)
+    "e_q1_last": 24, "g_last": 16, "switch_offset": 16,
 }
 INPUT_FIELDS = ("q1", "q2", "tau", "q2d", "g")
 OUTPUT_FIELDS = ("tau_m", "q1d", "q1_dot", "tau_dot", "q2_error")
@@ -64,6 +69,7 @@ DERIVED_FROM = {
     "friction_inv_band": "1 / velocity_band_rad_per_s",
     "filter_a": "derivative_filter_s / (derivative_filter_s + period_s)",
     "filter_b": "1 / (derivative_filter_s + period_s)",
+    "switch_decay": "exp(-period_s / gain_switch_time_constant_s)",
 }
 _SCALE = {name: 2.0 ** frac for name, frac in Q_FORMATS.items()}   # SI -> raw
 _LSB = {name: 2.0 ** -frac for name, frac in Q_FORMATS.items()}    # raw -> SI
@@ -106,6 +112,9 @@ class LawConfig:
     friction_compensation: FrictionCompensation = field(default_factory=FrictionCompensation)
     derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S
     period_s: float = DEFAULT_PERIOD_S
+    # a change of gains while running fades in over this time constant (bumpless
+    # transfer, jl*_switch_gains); 0: the new gains act at once
+    gain_switch_time_constant_s: float = DEFAULT_GAIN_SWITCH_TIME_CONSTANT_S
 
     def kernel_values(self) -> dict[str, float]:
         """The kernel's parameter fields in SI units (validated)."""
@@ -119,6 +128,7 @@ class LawConfig:
         _require_positive(self, "motor_torque_limit_nm", self.motor_torque_limit_nm)
         _require_positive(self, "period_s", self.period_s)
         _require_nonnegative(self, "derivative_filter_s", self.derivative_filter_s)
+        _require_nonnegative(self, "gain_switch_time_constant_s", self.gain_switch_time_constant_s)
         _require_nonnegative(self, "friction_compensation.coulomb_nm", fc.coulomb_nm)
         _require_nonnegative(self, "friction_compensation.torque_dependent", fc.torque_dependent)
         _require_nonnegative(self, "friction_compensation.viscous_nms_per_rad", fc.viscous_nms_per_rad)
@@ -138,6 +148,8 @@ class LawConfig:
             "friction_inv_band": 1.0 / fc.velocity_band_rad_per_s,
             "filter_a": self.derivative_filter_s / denominator_s,
             "filter_b": 1.0 / denominator_s,
+            "switch_decay": (math.exp(-self.period_s / self.gain_switch_time_constant_s)
+                             if self.gain_switch_time_constant_s > 0 else 0.0),
         }
 
 
@@ -258,8 +270,10 @@ class JointLawBank:
         self.variant = variant
         self.n = len(configs)
         prefix = "jlq" if variant == "fixed" else "jlf"
+        self._prefix = prefix
         self._step_n = getattr(lib, f"{prefix}_step_n")
         self._reset = getattr(lib, f"{prefix}_reset")
+        self._switch = getattr(lib, f"{prefix}_switch_gains")
         self._params = ffi.new(f"{prefix}_params_t[{self.n}]")
         self._states = ffi.new(f"{prefix}_state_t[{self.n}]")
         self._inputs = ffi.new(f"{prefix}_input_t[{self.n}]")
@@ -292,9 +306,12 @@ class JointLawBank:
         values = config.kernel_values()
         if self.variant == "fixed":
             values = {name: to_fixed_param(name, v) for name, v in values.items()}
-        row = self.raw_params[joint]
+        new = ffi.new(f"{self._prefix}_params_t *")
         for name, v in values.items():
-            row[name] = v
+            setattr(new, name, v)
+        # the running law switches bumplessly (nothing happens before its first cycle)
+        self._switch(self._params + joint, new, self._states + joint)
+        ffi.memmove(self._params + joint, new, ffi.sizeof(new[0]))
         self._configs[joint] = config
 
     def reset(self) -> None:

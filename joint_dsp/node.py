@@ -25,12 +25,14 @@ on the last valid set-point.
 
 Gains arrive through the SDO object dictionary (``protocol.JOINT_OBJECTS``):
 staged in 0x2000, applied only by a commit (0x2001) that passes
-``joint_dsp.gains.validate_gains`` for this axis's plant.  The node never
+``joint_dsp.gains.validate_gains`` for this axis's plant, over the inertia interval
+staged in 0x2002 (scheduled gains) or the axis's whole range.  The node never
 imports the plant or the robot controller.
 """
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,7 +40,8 @@ import numpy as np
 from joint_dsp.errors import JointDspError
 from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains,
                              JointPlantLinear, validate_gains)
-from joint_dsp.kernel import (FLAG_INPUT_CLIPPED, FLAG_INVALID_INPUT, WIRE_REFUSED_Q1,
+from joint_dsp.kernel import (DEFAULT_GAIN_SWITCH_TIME_CONSTANT_S, FLAG_INPUT_CLIPPED,
+                              FLAG_INVALID_INPUT, WIRE_REFUSED_Q1,
                               WIRE_REFUSED_Q2, WIRE_REFUSED_TAU, FrictionCompensation, JointLaw,
                               LawConfig, quantize_scalar)
 from robot_bus import protocol as p
@@ -67,6 +70,8 @@ RESYNC_SENSORS_FRAMES = 3
 # objects that change what the axis does: written only while it is not driven
 SAFETY_OBJECTS = frozenset({"motor_torque_limit_nm", "position_min_rad", "position_max_rad",
                             "control_mode"})
+# the staged inertia interval of scheduled gains: NaN is "the axis's own range"
+STAGED_INERTIA_UNSET = {"gains_inertia_min_kgm2": math.nan, "gains_inertia_max_kgm2": math.nan}
 
 _S = p.JointState
 # The joint's state machine: the only transitions it may take (docs/protocol.md).
@@ -96,6 +101,7 @@ class JointNodeConfig:
     variant: str = "fixed"
     period_s: float = DEFAULT_PERIOD_S
     derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S
+    gain_switch_time_constant_s: float = DEFAULT_GAIN_SWITCH_TIME_CONSTANT_S
     friction_compensation: FrictionCompensation = field(default_factory=FrictionCompensation)
     strict_passivity: bool = False
     pacing: str = "lockstep"
@@ -179,6 +185,7 @@ class JointDspNode(Node):
         """The object dictionary's application part as at power-on (NMT reset node)."""
         self._staged = {"kp_nm_per_rad": math.nan, "kd_nms_per_rad": math.nan,
                         "kt_nm_per_rad": math.nan, "ks_nms_per_rad": math.nan}
+        self._staged_inertia = dict(STAGED_INERTIA_UNSET)
         self.gains: JointGains | None = None
         self.law: JointLaw | None = None
         self._pending_config: LawConfig | None = None
@@ -786,6 +793,8 @@ class JointDspNode(Node):
         if name in self._staged:
             # the active gains once committed, else what is staged so far (NaN: nothing)
             return getattr(self.gains, name) if self.gains is not None else self._staged[name]
+        if name in self._staged_inertia:
+            return self._staged_inertia[name]
         return values[name]
 
     def _write(self, name: str, value, now_ns: int) -> int | None:
@@ -798,6 +807,11 @@ class JointDspNode(Node):
             if not math.isfinite(value):
                 return p.SdoAbort.VALUE_RANGE
             self._staged[name] = float(value)
+            return None
+        if name in self._staged_inertia:
+            if not (math.isfinite(value) and value > 0):
+                return p.SdoAbort.VALUE_RANGE
+            self._staged_inertia[name] = float(value)
             return None
         if name == "commit_gains":
             if value != 1:
@@ -846,9 +860,17 @@ class JointDspNode(Node):
             staged["kt_nm_per_rad"] = 0.0
             staged["ks_nms_per_rad"] = 0.0
         gains = JointGains(**staged)
+        interval, self._staged_inertia = self._staged_inertia, dict(STAGED_INERTIA_UNSET)
         if self.config.plant_linear is not None:
+            plant = self._plant_for(interval)
+            if plant is None:
+                self.failure = (f"gains refused: staged inertia interval "
+                                f"[{interval['gains_inertia_min_kgm2']:g}, "
+                                f"{interval['gains_inertia_max_kgm2']:g}] kg m^2 is empty or "
+                                f"outside the axis's own range")
+                return p.SdoAbort.VALUE_RANGE
             try:
-                validate_gains(self.config.plant_linear, gains,
+                validate_gains(plant, gains,
                                strict_passivity=self.config.strict_passivity,
                                period_s=self.config.period_s,
                                derivative_filter_s=self.config.derivative_filter_s)
@@ -866,6 +888,18 @@ class JointDspNode(Node):
         if abort is not None:
             self.gains = previous
         return abort
+
+    def _plant_for(self, interval: dict) -> JointPlantLinear | None:
+        """The axis's linear model over the staged inertia interval (scheduled gains are
+        proven only where they are used), clipped to the axis's own range; None if empty."""
+        plant = self.config.plant_linear
+        lo = interval["gains_inertia_min_kgm2"]
+        hi = interval["gains_inertia_max_kgm2"]
+        lo = plant.link_inertia_min_kgm2 if math.isnan(lo) else max(lo, plant.link_inertia_min_kgm2)
+        hi = plant.link_inertia_max_kgm2 if math.isnan(hi) else min(hi, plant.link_inertia_max_kgm2)
+        if not lo <= hi:
+            return None
+        return dataclasses.replace(plant, link_inertia_min_kgm2=lo, link_inertia_max_kgm2=hi)
 
     def _apply_law(self) -> int | None:
         """Check the new law configuration now; a running joint switches to it with the
@@ -887,7 +921,8 @@ class JointDspNode(Node):
                         motor_torque_limit_nm=self.torque_limit_nm,
                         friction_compensation=self.config.friction_compensation,
                         derivative_filter_s=self.config.derivative_filter_s,
-                        period_s=self.config.period_s)
+                        period_s=self.config.period_s,
+                        gain_switch_time_constant_s=self.config.gain_switch_time_constant_s)
 
     def report(self) -> dict:
         r = super().report()

@@ -14,9 +14,10 @@ from .dynamics import (
     PlantState,
 )
 from .errors import PlantError
-from .sensors import SensorModel, Sensors
+from .sensors import SENSOR_NOISE, SensorModel, Sensors
 
 __all__ = [
+    "SENSOR_NOISE",
     "DEFAULT_STICTION_TIME_CONSTANT_S",
     "DEFAULT_STICTION_VELOCITY_RAD_PER_S",
     "MAX_SUBSTEP_TIMES_OMEGA",

@@ -33,6 +33,10 @@ class Sensors:
     tau_nm: np.ndarray
 
 
+# the seeded sensor noise a scenario's ``sensor_noise: true`` switches on (std devs)
+SENSOR_NOISE = dict(q1_noise_std_rad=2e-6, q2_noise_std_rad=1e-5, tau_noise_std_nm=0.05)
+
+
 class SensorModel:
     """Quantization, seeded Gaussian noise and constant offset of q1, q2 and tau.
 

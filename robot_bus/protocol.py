@@ -752,6 +752,12 @@ JOINT_OBJECTS: tuple[SdoObject, ...] = (
     SdoObject(0x2000, 4, "ks_nms_per_rad", "f", "N m s/rad", "rw", "staged K_S"),
     SdoObject(0x2001, 0, "commit_gains", "B", "-", "wo",
               "write 1: validate the staged gains (stability conditions) and apply them"),
+    SdoObject(0x2002, 1, "gains_inertia_min_kgm2", "f", "kg m^2", "rw",
+              "staged: lowest link inertia the staged gains are for (scheduled gains); "
+              "the commit checks stability from it, then forgets it (unwritten: the axis's "
+              "own minimum)"),
+    SdoObject(0x2002, 2, "gains_inertia_max_kgm2", "f", "kg m^2", "rw",
+              "staged: highest link inertia the staged gains are for; as the minimum"),
     SdoObject(0x2010, 0, "control_mode", "B", "-", "rw",
               "1: state feedback (eq. 6), 2: PD (K_T = K_S = 0, for comparison)"),
     SdoObject(0x2020, 1, "motor_torque_limit_nm", "f", "N m", "rw",

@@ -105,6 +105,70 @@ class GainSchedule:
         return cls(tuple(float(e) for e in edges), tuple(gains))
 
 
+@dataclass(frozen=True)
+class GainUpload:
+    """One scheduled gain change: uploaded from cycle ``request_cycle``, run from
+    ``apply_cycle`` (the COMMAND the joint switches on)."""
+
+    request_cycle: int
+    apply_cycle: int
+    axis: int                      # 0-based
+    index: int                     # into the axis's GainSchedule.gains
+    gains: JointGains
+    inertia_interval_kgm2: tuple[float, float]
+
+
+class ScheduledGains:
+    """When the robot controller uploads scheduled gains, decided on the planned set-points.
+
+    An upload takes ``upload_cycles`` cycles (one SDO step per cycle) before the joint
+    runs the new gains, so at cycle k the controller looks at q2d(k + upload_cycles):
+    when the schedule's interval for m_ii(q2d) there differs from the one last uploaded
+    (and the axis has no upload in flight), it starts one, and the joint switches on
+    COMMAND(k + upload_cycles), the cycle the set-point crosses the edge.  Both the bus
+    master and the single-process loop follow this, so their runs are the same cycle
+    for cycle.  ``sample(t_s)`` is the trajectory, ``link_inertia_kgm2(q)`` m_ii(q).
+    """
+
+    def __init__(self, schedules: dict[int, GainSchedule], sample: Callable[[float], np.ndarray],
+                 link_inertia_kgm2: Callable[[np.ndarray], np.ndarray], period_s: float,
+                 upload_cycles: int):
+        if upload_cycles < 0:
+            raise RobotControllerError(f"upload_cycles = {upload_cycles}: must be >= 0")
+        self.schedules = dict(schedules)
+        self._sample, self._inertia = sample, link_inertia_kgm2
+        self.period_s, self.upload_cycles = period_s, int(upload_cycles)
+        m0 = self._inertia(self._sample(0.0))
+        self._target = {a: s.index_at(float(m0[a])) for a, s in self.schedules.items()}
+        self._busy_until = {a: -1 for a in self.schedules}
+
+        self._initial = {a: self._upload(0, 0, a, i) for a, i in self._target.items()}
+
+    def initial(self, axis: int) -> GainUpload:
+        """What axis ``axis`` starts with: the start-up upload, for q2d(0)."""
+        return self._initial[axis]
+
+    def _upload(self, request: int, apply: int, axis: int, index: int) -> GainUpload:
+        s = self.schedules[axis]
+        return GainUpload(request, apply, axis, index, s.gains[index],
+                          (s.edges_kgm2[index], s.edges_kgm2[index + 1]))
+
+    def due(self, cycle: int) -> list[GainUpload]:
+        """The uploads to start at ``cycle`` (called once per cycle, in order)."""
+        if not self.schedules:
+            return []
+        ahead = cycle + self.upload_cycles
+        m = self._inertia(self._sample(ahead * self.period_s))
+        out = []
+        for axis, schedule in self.schedules.items():
+            index = schedule.index_at(float(m[axis]))
+            if index != self._target[axis] and cycle > self._busy_until[axis]:
+                self._target[axis] = index
+                self._busy_until[axis] = ahead
+                out.append(self._upload(cycle, ahead, axis, index))
+        return out
+
+
 def gains_to_dict(gains: JointGains) -> dict[str, float]:
     return {"kp_nm_per_rad": gains.kp_nm_per_rad, "kd_nms_per_rad": gains.kd_nms_per_rad,
             "kt_nm_per_rad": gains.kt_nm_per_rad, "ks_nms_per_rad": gains.ks_nms_per_rad}

@@ -26,7 +26,7 @@ from __future__ import annotations
 import collections
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -35,7 +35,7 @@ from joint_dsp.gains import DEFAULT_PERIOD_S, JointGains
 from robot_bus import protocol as p
 from robot_bus.node import (DEFAULT_HEARTBEAT_PERIOD_S, EMCY_LOG_LENGTH,
                             MISSING_CYCLES_TO_FAULT, Node, PeerArming, Trace)
-from robot_controller.central import CentralTerms
+from robot_controller.central import CentralTerms, GainSchedule, ScheduledGains
 from robot_controller.trajectory import Trajectory
 
 EXIT_OK = 0
@@ -61,17 +61,34 @@ class JointSetup:
     motor_torque_limit_nm: float
     position_limits_rad: tuple[float, float]
     control_mode: int = p.CONTROL_MODE_STATE_FEEDBACK
+    # scheduled gains: the link-inertia interval they are for (the joint checks them there)
+    gains_inertia_interval_kgm2: tuple[float, float] | None = None
 
     def sdo_writes(self) -> list[tuple[p.SdoObject, float]]:
         o = p.JOINT_OBJECT_BY_NAME
-        g = self.gains
         return [(o["control_mode"], self.control_mode),
                 (o["motor_torque_limit_nm"], self.motor_torque_limit_nm),
                 (o["position_min_rad"], self.position_limits_rad[0]),
                 (o["position_max_rad"], self.position_limits_rad[1]),
-                (o["kp_nm_per_rad"], g.kp_nm_per_rad), (o["kd_nms_per_rad"], g.kd_nms_per_rad),
-                (o["kt_nm_per_rad"], g.kt_nm_per_rad), (o["ks_nms_per_rad"], g.ks_nms_per_rad),
-                (o["commit_gains"], 1)]
+                *gain_upload_writes(self.gains, self.gains_inertia_interval_kgm2)]
+
+
+def gain_upload_writes(gains: JointGains, inertia_interval_kgm2: tuple[float, float] | None = None
+                       ) -> list[tuple[p.SdoObject, float]]:
+    """The SDO writes that stage and commit one gain set (and its inertia interval)."""
+    o = p.JOINT_OBJECT_BY_NAME
+    interval = [] if inertia_interval_kgm2 is None else [
+        (o["gains_inertia_min_kgm2"], inertia_interval_kgm2[0]),
+        (o["gains_inertia_max_kgm2"], inertia_interval_kgm2[1])]
+    return [*interval,
+            (o["kp_nm_per_rad"], gains.kp_nm_per_rad), (o["kd_nms_per_rad"], gains.kd_nms_per_rad),
+            (o["kt_nm_per_rad"], gains.kt_nm_per_rad), (o["ks_nms_per_rad"], gains.ks_nms_per_rad),
+            (o["commit_gains"], 1)]
+
+
+# While cycling one SDO step goes out per joint and cycle, just before SYNC: an upload
+# requested at cycle k commits before SYNC(k + writes - 1) and runs from that COMMAND.
+SCHEDULED_UPLOAD_CYCLES = len(gain_upload_writes(JointGains(0, 0, 0, 0), (1.0, 1.0))) - 1
 
 
 def wire_gains(gains: JointGains) -> JointGains:
@@ -106,7 +123,7 @@ class ControllerNode(Node):
                  progress: Callable[[dict], None] | None = None, record: bool = False,
                  bus_time_of: Callable[[int, bool], float] | None = None,
                  gain_changes: Sequence[tuple[float, int, JointGains]] = (),
-                 commands: Sequence = ()):
+                 commands: Sequence = (), schedules: dict[int, GainSchedule] | None = None):
         super().__init__()
         # (time_s, axis, gains): uploads requested while running
         self._gain_changes = sorted(gain_changes, key=lambda c: c[0])
@@ -124,6 +141,15 @@ class ControllerNode(Node):
         self.central = central
         self.trajectory = trajectory
         self.setups = list(setups)
+        # gains scheduled on m_ii(q2d) (Fig. 7): the start-up upload takes each scheduled
+        # axis's gains at q2d(0), later ones go out ahead of the cycle they are for
+        self._scheduled = ScheduledGains(schedules or {}, trajectory.sample,
+                                         central.link_inertia_kgm2, config.period_s,
+                                         SCHEDULED_UPLOAD_CYCLES)
+        for axis in self._scheduled.schedules:
+            first = self._scheduled.initial(axis)
+            self.setups[axis] = replace(self.setups[axis], gains=first.gains,
+                                        gains_inertia_interval_kgm2=first.inertia_interval_kgm2)
         self.config = config
         self.progress = progress
         self.bus_time_of = bus_time_of
@@ -284,6 +310,10 @@ class ControllerNode(Node):
                and self._gain_changes[0][0] <= k * c.period_s + 1e-12):
             _, axis, gains = self._gain_changes.pop(0)
             self.request_gains(axis, gains, now_ns)
+        if self.phase == "run":
+            for up in self._scheduled.due(k):
+                self.request_gains(up.axis + 1, up.gains, now_ns, up.inertia_interval_kgm2,
+                                   planned_cycle=up.apply_cycle)
         while (self.phase == "run" and self._commands
                and self._commands[0].at_s <= k * c.period_s + 1e-12):
             self._timeline_command(self._commands.pop(0))
@@ -541,22 +571,25 @@ class ControllerNode(Node):
         self.counters.reject("STATUS conflict")
         self.emcy(p.EmcyCode.FRAME_CONFLICT, 0, self.cycle, p.STATUS_BASE + axis, now_ns)
 
-    def request_gains(self, axis: int, gains: JointGains, now_ns: int) -> None:
-        """Upload new gains to joint ``axis`` while running (on request).
+    def request_gains(self, axis: int, gains: JointGains, now_ns: int,
+                      inertia_interval_kgm2: tuple[float, float] | None = None, *,
+                      planned_cycle: int | None = None) -> None:
+        """Upload new gains to joint ``axis`` while running (on request, or scheduled:
+        then for ``inertia_interval_kgm2``, to run from ``planned_cycle``).
 
         Staged over SDO and applied by the joint at its commit, atomically, or
         refused (stability conditions) while it keeps its gains; the outcome goes
         to ``gain_requests`` and the report.  Cycles go on meanwhile.
         """
-        o = p.JOINT_OBJECT_BY_NAME
-        writes = [(o["kp_nm_per_rad"], gains.kp_nm_per_rad), (o["kd_nms_per_rad"], gains.kd_nms_per_rad),
-                  (o["kt_nm_per_rad"], gains.kt_nm_per_rad), (o["ks_nms_per_rad"], gains.ks_nms_per_rad),
-                  (o["commit_gains"], 1)]
         queue = self._sdo_queue.setdefault(axis, [])
         idle = not queue
-        queue.extend(writes)
-        self.gain_requests.append({"axis": axis, "gains": vars(wire_gains(gains)).copy(),
-                                   "requested_cycle": self.cycle, "result": None})
+        queue.extend(gain_upload_writes(gains, inertia_interval_kgm2))
+        request = {"axis": axis, "gains": vars(wire_gains(gains)).copy(),
+                   "requested_cycle": self.cycle, "result": None}
+        if planned_cycle is not None:
+            request.update(planned_cycle=planned_cycle,
+                           inertia_interval_kgm2=list(inertia_interval_kgm2))
+        self.gain_requests.append(request)
         if idle:
             self._send_next_sdo(axis, now_ns)
 

@@ -32,6 +32,7 @@ from joint_dsp.gains import DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, Joint
 from joint_dsp.kernel import FrictionCompensation, JointLawBank, LawConfig
 from plant import FlexibleJointPlant
 from robot_controller import CentralTerms, GainSchedule, Trajectory
+from robot_controller.central import ScheduledGains
 from robot_model import RobotModel
 
 # name -> unit of every per-axis signal of the trace
@@ -129,7 +130,24 @@ class ClosedLoop:
             for d in model.drives]
         self._derivative_filter_s = derivative_filter_s
         self._gain_index = np.full(n, -1, dtype=np.int32)
+        # scheduled gains switch on the cycles the bus master's uploads land on
+        from robot_controller.node import SCHEDULED_UPLOAD_CYCLES
+        self._uploads = ScheduledGains(self.schedules, trajectory.sample,
+                                       self.central.link_inertia_kgm2, period_s,
+                                       SCHEDULED_UPLOAD_CYCLES)
+        self._pending_uploads: dict[int, list] = {}
+        gains = list(gains)
+        for axis in self.schedules:
+            first = self._uploads.initial(axis)
+            gains[axis] = self._wire(first.gains)
+            self._gain_index[axis] = first.index
         self.laws = JointLawBank([self._law_config(a, g) for a, g in enumerate(gains)], variant)
+
+    def _wire(self, gains: JointGains) -> JointGains:
+        if not self.through_wire:
+            return gains
+        from robot_controller.node import wire_gains
+        return wire_gains(gains)
 
     def _law_config(self, axis: int, gains: JointGains) -> LawConfig:
         drive = self.model.drives[axis]
@@ -138,13 +156,12 @@ class ClosedLoop:
                          friction_compensation=self._friction[axis],
                          derivative_filter_s=self._derivative_filter_s, period_s=self.period_s)
 
-    def _schedule_gains(self, q2d: np.ndarray) -> None:
-        m = self.central.link_inertia_kgm2(q2d)
-        for axis, schedule in self.schedules.items():
-            i = schedule.index_at(float(m[axis]))
-            if i != self._gain_index[axis]:
-                self.laws.set_config(axis, self._law_config(axis, schedule.gains[i]))
-                self._gain_index[axis] = i
+    def _schedule_gains(self, k: int) -> None:
+        for up in self._uploads.due(k):
+            self._pending_uploads.setdefault(up.apply_cycle, []).append(up)
+        for up in self._pending_uploads.pop(k, ()):
+            self.laws.set_config(up.axis, self._law_config(up.axis, self._wire(up.gains)))
+            self._gain_index[up.axis] = up.index
 
     def run(self, duration_s: float, progress: Callable[[int, int], None] | None = None) -> Trace:
         n_cycles = int(round(duration_s / self.period_s))
@@ -162,7 +179,7 @@ class ClosedLoop:
             q2d = self.trajectory.sample(t)
             g = self.central.gravity_nm(q2d)
             if self.schedules:
-                self._schedule_gains(q2d)
+                self._schedule_gains(k)
             sensors = plant.read_sensors()
             state = plant.state
             if self.through_wire:

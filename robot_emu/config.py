@@ -17,7 +17,7 @@ import yaml
 from joint_dsp.errors import JointDspError
 from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains,
                              validate_gains)
-from robot_controller import Move, RobotControllerError, Trajectory, TrajectoryError
+from robot_controller import GainSchedule, Move, RobotControllerError, Trajectory, TrajectoryError
 from robot_controller.central import gains_from_dict, gains_to_dict, joint_plant_linear
 from robot_controller.arm_check import checked_whole_arm
 from robot_controller.trajectory import MOVE_KINDS
@@ -207,6 +207,28 @@ def load_gains(path: str | None, model: RobotModel, *, period_s: float = PERIOD_
     return parse_gains_file(read_yaml(path, "gains file"), model, str(path), **timing)
 
 
+def check_gain_schedule(model: RobotModel, axis: int, schedule: GainSchedule, where: str, *,
+                        period_s: float = PERIOD_S,
+                        derivative_filter_s: float = DERIVATIVE_FILTER_S) -> None:
+    """Each of ``schedule``'s gain sets validated where it runs: over its inertia interval,
+    clipped to axis ``axis``'s (0-based) own range, as the joint checks it at the commit.
+    ConfigError naming the set; an interval outside the range is one too."""
+    own_lo, own_hi = model.inertia_range(axis)
+    for i, gains in enumerate(schedule.gains):
+        lo = max(schedule.edges_kgm2[i], own_lo)
+        hi = min(schedule.edges_kgm2[i + 1], own_hi)
+        name = f"{where} of axis {axis + 1}, gains[{i}]"
+        if not lo <= hi:
+            raise ConfigError(f"{name}: its interval [{schedule.edges_kgm2[i]:.4g}, "
+                              f"{schedule.edges_kgm2[i + 1]:.4g}] kg m^2 lies outside the axis's "
+                              f"m_ii range [{own_lo:.4g}, {own_hi:.4g}] kg m^2")
+        try:
+            validate_gains(joint_plant_linear(model, axis, (lo, hi)), gains, period_s=period_s,
+                           derivative_filter_s=derivative_filter_s)
+        except JointDspError as exc:
+            raise ConfigError(f"{name} (m_ii in [{lo:.4g}, {hi:.4g}] kg m^2): {exc}") from exc
+
+
 def _number(value: Any, where: str, *, positive: bool = False, minimum: float | None = None,
             maximum: float | None = None) -> float:
     x = finite_number(value)
@@ -310,6 +332,8 @@ class Scenario:
     seed: int = 0
     gain_changes: tuple[GainChange, ...] = ()
     commands: tuple[TimelineCommand, ...] = ()
+    # gains scheduled on m_ii(q2d) (Fig. 7): (1-based axis, its schedule)
+    gain_schedules: tuple[tuple[int, GainSchedule], ...] = ()
     source: str = field(default="", compare=False)   # the file it came from, for messages
 
     def __post_init__(self):
@@ -317,6 +341,7 @@ class Scenario:
         object.__setattr__(self, "moves", tuple(self.moves))
         object.__setattr__(self, "gain_changes", tuple(self.gain_changes))
         object.__setattr__(self, "commands", tuple(self.commands))
+        object.__setattr__(self, "gain_schedules", tuple(self.gain_schedules))
 
     def trajectory(self, model: RobotModel) -> Trajectory:
         try:
@@ -335,11 +360,16 @@ class Scenario:
                 "sensor_noise": self.sensor_noise, "seed": self.seed,
                 "gain_changes": [{"at_s": ch.at_s, "axis": ch.axis, **asdict(ch.gains)}
                                  for ch in self.gain_changes],
-                "commands": [c.to_doc() for c in self.commands]}
+                "commands": [c.to_doc() for c in self.commands],
+                "gain_schedules": [{"axis": axis, "edges_kgm2": list(sch.edges_kgm2),
+                                    "gains": [gains_to_dict(g) for g in sch.gains]}
+                                   for axis, sch in self.gain_schedules]}
 
 
 SCENARIO_KEYS = {"initial_q2_deg", "moves", "duration_s", "variant", "friction",
-                 "friction_compensation", "sensor_noise", "seed", "gain_changes", "commands"}
+                 "friction_compensation", "sensor_noise", "seed", "gain_changes", "commands",
+                 "gain_schedules"}
+GAIN_SCHEDULE_KEYS = {"axis", "edges_kgm2", "gains"}
 GAIN_CHANGE_KEYS = {"at_s", "axis", "kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad",
                     "ks_nms_per_rad"}
 MOVE_KEYS = {"kind", "axes", "target_deg", "start_s", "duration_s"}
@@ -418,13 +448,52 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
     commands = [_timeline_command(c, f"{source}: commands[{i}]", n_axes)
                 for i, c in enumerate(_list(doc, "commands", source, "commands ({at_s, mode} "
                                             "or {at_s, nmt, node})"))]
+    schedules = [_gain_schedule(sch, f"{source}: gain_schedules[{i}]", n_axes)
+                 for i, sch in enumerate(_list(doc, "gain_schedules", source,
+                                               "gain schedules ({axis, edges_kgm2, gains})"))]
+    axes = [a for a, _ in schedules]
+    if len(set(axes)) != len(axes):
+        raise ConfigError(f"{source}: gain_schedules: axis {max(axes, key=axes.count)} has "
+                          "two schedules; one per axis")
     duration = doc.get("duration_s", 3.0)
     seed = doc.get("seed", 0)
     return Scenario(initial_q2_rad=initial_rad, moves=moves, gain_changes=changes,
+                    gain_schedules=schedules,
                     commands=sorted(commands, key=lambda c: c.at_s),
                     duration_s=check_duration(duration, f"{source}: duration_s = {value_text(duration)}"),
                     variant=variant, seed=check_seed(seed, f"{source}: seed = {value_text(seed)}"),
                     source=source, **flags)
+
+
+def _gain_schedule(doc: Any, where: str, n_axes: int) -> tuple[int, GainSchedule]:
+    """{axis, edges_kgm2: [e0 < e1 < ...], gains: [one set per interval]}."""
+    if not isinstance(doc, dict) or set(doc) != GAIN_SCHEDULE_KEYS:
+        raise ConfigError(f"{where}: a gain schedule is a mapping with exactly the keys "
+                          f"{sorted(GAIN_SCHEDULE_KEYS)}: gains[i] runs while m_ii(q2d) is in "
+                          "[edges_kgm2[i], edges_kgm2[i + 1]] (write one with tools/paper_figures.py)")
+    axis = _axis_list([doc["axis"]], n_axes, where)[0] + 1
+    edges, gains = doc["edges_kgm2"], doc["gains"]
+    if not isinstance(edges, list) or not isinstance(gains, list) \
+            or len(edges) != len(gains) + 1 or not gains:
+        raise ConfigError(f"{where}: edges_kgm2 must list one more inertia than gains lists "
+                          f"gain sets (got {value_text(edges)} and "
+                          f"{len(gains) if isinstance(gains, list) else value_text(gains)})")
+    values = [_number(e, f"{where}: edges_kgm2[{i}]", positive=True) for i, e in enumerate(edges)]
+    sets = []
+    for i, g in enumerate(gains):
+        if not isinstance(g, dict):
+            raise ConfigError(f"{where}: gains[{i}] must be a mapping of gains")
+        for key in GAIN_KEYS:
+            if key in g:
+                _gain(g[key], f"{where}: gains[{i}]: {key}")
+        try:
+            sets.append(gains_from_dict(g, f"{where}: gains[{i}]"))
+        except RobotControllerError as exc:
+            raise ConfigError(str(exc)) from exc
+    try:
+        return axis, GainSchedule(tuple(values), tuple(sets))
+    except RobotControllerError as exc:
+        raise ConfigError(f"{where}: {exc}") from exc
 
 
 def _timeline_command(doc: Any, where: str, n_axes: int) -> TimelineCommand:

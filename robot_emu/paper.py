@@ -7,8 +7,10 @@ matrix has no m_2j coupling (the per-joint model's premise: eq. 5 without the
 bold terms); q2 = 30 deg keeps gravity moderate.  The step is small enough
 that K_P * step stays below the motor limit, so the run is linear.
 
-Fig. 7: axis 1 square-wave steps while axis 2 moves quintic from 90 to 0 deg,
-so m11 falls from 10.3 to 0.1 kg m^2.
+Fig. 7: axis 1 square-wave steps (10 ms set-point ramps, as fast as a joint accepts
+over the bus) while axis 2 moves quintic from 90 to 0 deg, so m11 falls from 10.3 to
+0.1 kg m^2; with gains fixed, or scheduled on m11 (the same run over the bus, from the
+scenario ``fig7_scenario_doc`` writes: examples/fig7_scheduled.yaml).
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from robot_controller import Move, Trajectory
+from robot_controller.central import gains_to_dict
 
 AXIS1, AXIS2 = 0, 1                    # 0-based indices of the paper's axes 1 and 2
 
@@ -32,6 +35,10 @@ FIG7_MOVE_S = (0.5, 3.0)               # axis 2: start and duration of the quint
 AXIS1_STEP_RAD = 0.005
 AXIS1_STEP_PERIOD_S = 1.0              # fixed gains at m11 ~ 10 settle in about 0.6 s
 AXIS1_STEP_TIMES_S = np.arange(0.25, 6.0, AXIS1_STEP_PERIOD_S)
+# each "step" is a 10 ms quintic: over the bus a joint refuses a set-point that moves
+# faster than its peak velocity (5 mrad in one cycle is 2.6x axis 1's 1.92 rad/s)
+AXIS1_STEP_RISE_S = 0.01
+FIG7_INTERVALS = 6
 FIG7_DURATION_S = 6.25
 SCHEDULE_CAP_HZ = 7.0                  # near what placement reaches at m11 = 0.1
 
@@ -44,13 +51,39 @@ def fig5_trajectory() -> Trajectory:
 def fig7_trajectory() -> Trajectory:
     moves = [Move("quintic", (AXIS2,), (0.0,), *FIG7_MOVE_S)]
     for i, t in enumerate(AXIS1_STEP_TIMES_S):
-        moves.append(Move("step", (AXIS1,), (AXIS1_STEP_RAD * (i % 2 == 0),), float(t)))
+        moves.append(Move("quintic", (AXIS1,), (AXIS1_STEP_RAD * (i % 2 == 0),), float(t),
+                          AXIS1_STEP_RISE_S))
     return Trajectory(Q_FIG7, moves)
 
 
 def fig7_bandwidth_hz(link_inertia_kgm2: float, m11_max_kgm2: float) -> float:
     """Scheduled bandwidth: rises as the inertia falls, capped at SCHEDULE_CAP_HZ."""
     return min(SCHEDULE_CAP_HZ, 3.0 * (m11_max_kgm2 / link_inertia_kgm2) ** 0.3)
+
+
+def fig7_schedule(model):
+    """Axis 1's gains scheduled on m11 (robust designs on FIG7_INTERVALS geometric
+    intervals, bandwidth ``fig7_bandwidth_hz``): ~9 s of design."""
+    from robot_controller import GainSchedule
+    from robot_controller.central import joint_plant_linear
+    linear = joint_plant_linear(model, AXIS1)
+    m_hi = linear.link_inertia_max_kgm2
+    return GainSchedule.design(linear, lambda m: fig7_bandwidth_hz(m, m_hi),
+                               n_intervals=FIG7_INTERVALS)
+
+
+def fig7_scenario_doc(schedule) -> dict:
+    """The scheduled Fig. 7 run as a scenario (for ``launch``/``simulate --config``):
+    the arm without friction, float kernels, axis 1 scheduled by ``schedule``."""
+    traj = fig7_trajectory()
+    return {"initial_q2_deg": [math.degrees(v) for v in Q_FIG7],
+            "moves": [{"kind": m.kind, "axes": [a + 1 for a in m.axes],
+                       "target_deg": [math.degrees(t) for t in m.target_rad],
+                       "start_s": m.start_s, "duration_s": m.duration_s} for m in traj.moves],
+            "duration_s": FIG7_DURATION_S, "variant": "float", "friction": False,
+            "friction_compensation": False,
+            "gain_schedules": [{"axis": AXIS1 + 1, "edges_kgm2": list(schedule.edges_kgm2),
+                                "gains": [gains_to_dict(g) for g in schedule.gains]}]}
 
 
 @dataclass(frozen=True)

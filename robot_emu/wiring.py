@@ -19,7 +19,7 @@ import numpy as np
 
 from joint_dsp.kernel import FrictionCompensation
 from joint_dsp.node import JointDspNode, JointNodeConfig
-from plant import FlexibleJointPlant, SensorModel
+from plant import SENSOR_NOISE, FlexibleJointPlant, SensorModel
 from plant.node import PlantNode, PlantNodeConfig
 from robot_bus.frames import NODE_NAMES
 from robot_bus import protocol as p
@@ -31,11 +31,10 @@ from robot_controller.central import joint_plant_linear
 from robot_controller.node import ControllerConfig, ControllerNode, JointSetup
 from robot_emu.closed_loop import Trace
 from robot_emu.config import (DERIVATIVE_FILTER_S, MAX_DURATION_S, PERIOD_S, ConfigError, Scenario,
-                              default_scenario, load_gains, load_model, parse_scenario)
+                              check_gain_schedule, default_scenario, load_gains, load_model,
+                              parse_scenario)
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
-
-SENSOR_NOISE = dict(q1_noise_std_rad=2e-6, q2_noise_std_rad=1e-5, tau_noise_std_nm=0.05)
 
 
 # field -> (lowest, highest, lowest allowed) in seconds; a day bounds every wait (sleep and
@@ -323,7 +322,7 @@ class Built:
     def __init__(self, config: RunConfig):
         self.config = config
         self.scenario = config.scenario
-        self._model = self._trajectory = self._gains = None
+        self._model = self._trajectory = self._gains = self._schedules = None
 
     @property
     def model(self):
@@ -350,6 +349,32 @@ class Built:
                                           period_s=self.config.period_s,
                                           derivative_filter_s=self.config.derivative_filter_s).gains)
         return self._gains
+
+    @property
+    def schedules(self) -> dict:
+        """The scenario's gain schedules by 0-based axis (``GainSchedule``), every gain set
+        checked over its inertia interval (unless ``prepare`` did so already)."""
+        if self._schedules is None:
+            validate = self.config.derived is None
+            for axis, schedule in self.scenario.gain_schedules:
+                if validate:
+                    check_gain_schedule(self.model, axis - 1, schedule,
+                                        f"{self.scenario.source or 'scenario'}: gain_schedules",
+                                        period_s=self.config.period_s,
+                                        derivative_filter_s=self.config.derivative_filter_s)
+            self._schedules = {axis - 1: sch for axis, sch in self.scenario.gain_schedules}
+        return self._schedules
+
+    def reference_loop(self, variant: str | None = None):
+        """The single-process loop of this run over the codec: what a lockstep run over
+        the bus must reproduce bit for bit (``ClosedLoop(through_wire=True)``)."""
+        from robot_emu.closed_loop import ClosedLoop
+        return ClosedLoop(self.model, self.plant(), self.gains, self.trajectory,
+                          variant=variant or self.scenario.variant,
+                          friction_compensation=self.scenario.friction_compensation,
+                          schedules=self.schedules, through_wire=True,
+                          period_s=self.config.period_s,
+                          derivative_filter_s=self.config.derivative_filter_s)
 
     def friction_compensation(self, axis0: int) -> FrictionCompensation:
         if not self.scenario.friction_compensation:
@@ -421,7 +446,7 @@ def prepare(config: RunConfig) -> RunConfig:
     """
     config = replace(RunConfig.from_json(config.to_json()), derived=None)
     built = Built(config)
-    built.gains, built.trajectory                    # validates both
+    built.gains, built.trajectory, built.schedules   # validates them
     plant = FlexibleJointPlant(built.model)          # computes the fastest mode once
     return replace(config, derived=PreparedNodes(
         tuple(built.joint_config(a) for a in p.JOINT_NODE_IDS), plant.substeps_for(config.period_s)))
@@ -466,7 +491,8 @@ def _build_node(name: str, built: Built, record: bool, progress):
         changes = [(ch.at_s, ch.axis, ch.gains) for ch in built.scenario.gain_changes]
         return ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
                               progress=progress, record=record, bus_time_of=bus_time_function(),
-                              gain_changes=changes, commands=built.scenario.commands)
+                              gain_changes=changes, commands=built.scenario.commands,
+                              schedules=built.schedules)
     if name == "plant":
         return PlantNode(built.plant(), PlantNodeConfig(period_s=c.period_s, pacing=c.pacing,
                                                         timeout_s=c.timeout_s), record=record)

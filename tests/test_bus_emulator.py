@@ -22,7 +22,6 @@ from robot_emu.config import GainChange
 from robot_bus import protocol as p
 from robot_bus.node import Node
 from robot_bus.transport import bus_config
-from robot_emu.closed_loop import ClosedLoop
 from robot_emu.launcher import Launcher
 from robot_emu.wiring import (NODE_NAMES, Built, RunConfig, build_node, load_node_traces,
                               merge_traces, open_node_buses, run_in_process, trace_from_nodes)
@@ -38,12 +37,7 @@ def udp_config(duration_s=0.4, **kw) -> RunConfig:
 
 
 def reference_trace(cfg: RunConfig):
-    built = Built(cfg)
-    loop = ClosedLoop(built.model, built.plant(), built.gains, built.trajectory,
-                      variant=built.scenario.variant,
-                      friction_compensation=built.scenario.friction_compensation,
-                      through_wire=True)
-    return loop.run(cfg.scenario.duration_s)
+    return Built(cfg).reference_loop().run(cfg.scenario.duration_s)
 
 
 

@@ -2,6 +2,7 @@
 eqs. (6), (7), (17), fixed point against float within a bound derived from the
 Q formats, saturation, invalid input, priming and gain changes."""
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -201,14 +202,16 @@ def test_first_sample_primes_filter(variant):
 
 
 @pytest.mark.parametrize("variant", ["float", "fixed"])
-def test_gain_change_acts_on_current_estimates_without_jump(variant):
-    """Variable gains (Fig. 7): the step after a gain change equals the new
-    gains applied to the unchanged estimates, i.e. a kernel that ran with the
-    new gains all along produces the same tau_m (the estimates do not depend
-    on the gains)."""
+def test_a_hard_gain_change_acts_on_current_estimates(variant):
+    """Variable gains (Fig. 7), switched hard (gain_switch_time_constant_s = 0): the step
+    after a gain change equals the new gains applied to the unchanged estimates, i.e. a
+    kernel that ran with the new gains all along produces the same tau_m (the estimates
+    do not depend on the gains)."""
+    old = replace(CONFIG, gain_switch_time_constant_s=0.0)
     new = LawConfig(gains=JointGains(1.2e4, 150.0, 4e3, 30.0), stiffness_nm_per_rad=K,
-                    motor_torque_limit_nm=176.0, friction_compensation=FRICTION)
-    switched, always_new = JointLaw(CONFIG, variant), JointLaw(new, variant)
+                    motor_torque_limit_nm=176.0, friction_compensation=FRICTION,
+                    gain_switch_time_constant_s=0.0)
+    switched, always_new = JointLaw(old, variant), JointLaw(new, variant)
     rng = np.random.default_rng(7)
     samples = list(zip(*random_walk(rng, 300, tau_step_nm=0.05, q_step_rad=1e-4)))
     for s in samples[:200]:
@@ -218,6 +221,31 @@ def test_gain_change_acts_on_current_estimates_without_jump(variant):
     for s in samples[200:]:
         a, b = switched.step(*s), always_new.step(*s)
         assert a.tau_m_nm == b.tau_m_nm
+
+
+@pytest.mark.parametrize("variant", ["float", "fixed"])
+def test_a_gain_change_is_bumpless_and_fades_to_the_new_gains(variant):
+    """By default a switch carries the old gains' torque over: the law's output goes on
+    from where the old gains had it, and the difference to a law that ran with the new
+    gains all along (the gain terms' difference at the last cycle's signals) fades by
+    exp(-T / T_sw) a cycle, T_sw = gain_switch_time_constant_s."""
+    new = LawConfig(gains=JointGains(1.2e4, 150.0, 4e3, 30.0), stiffness_nm_per_rad=K,
+                    motor_torque_limit_nm=176.0, friction_compensation=FRICTION)
+    switched, always_old, always_new = (JointLaw(c, variant) for c in (CONFIG, CONFIG, new))
+    rng = np.random.default_rng(7)
+    samples = list(zip(*random_walk(rng, 300, tau_step_nm=0.05, q_step_rad=1e-4)))
+    for s in samples[:200]:
+        last = [law.step(*s).tau_m_nm for law in (switched, always_old, always_new)]
+    offset = last[1] - last[2]          # what the gains made different, last cycle
+    assert abs(offset) > 1.0            # a real jump to smooth
+    switched.set_config(new)
+    decay = math.exp(-new.period_s / new.gain_switch_time_constant_s)
+    lsb_nm = 2.0 ** -16 if variant == "fixed" else 1e-9
+    for n, s in enumerate(samples[200:]):
+        a, b = switched.step(*s), always_new.step(*s)
+        # rounding of the offset's fixed-point fade: a few LSB over 100 cycles
+        assert a.tau_m_nm - b.tau_m_nm == pytest.approx(offset * decay ** n, abs=(n + 2) * lsb_nm)
+    assert abs(a.tau_m_nm - b.tau_m_nm) < 0.01 * abs(offset)   # gone after 5 time constants
 
 
 @pytest.mark.parametrize("variant", ["float", "fixed"])

@@ -11,13 +11,13 @@ from joint_dsp.gains import (JointGains, JointPlantLinear, bandwidth_hz, design_
                              overshoot_fraction, step_response, validate_gains,
                              worst_damping_ratio)
 from plant import FlexibleJointPlant, SensorModel
-from robot_controller import GainSchedule, Trajectory
+from robot_controller import Trajectory
 from robot_controller.central import joint_plant_linear
 from robot_emu.closed_loop import ClosedLoop
 from robot_emu.config import load_gains
 from robot_emu.paper import (AXIS1, AXIS1_STEP_TIMES_S, AXIS2, FIG5_BANDWIDTH_HZ,
                              FIG5_DURATION_S, FIG5_STEP_AT_S, FIG5_STEP_RAD, FIG7_DURATION_S, FIG7_MOVE_S,
-                             Q_M22_MAX, axis1_steps, fig5_trajectory, fig7_bandwidth_hz,
+                             Q_M22_MAX, axis1_steps, fig5_trajectory, fig7_schedule,
                              fig7_trajectory)
 from robot_model import RobotModel
 
@@ -120,8 +120,7 @@ def fig7(model, default_gains):
     assert m_lo == pytest.approx(0.1, rel=0.1) and m_hi == pytest.approx(10.3, rel=0.03)
     fixed = default_gains[AXIS1]
     # scheduled: the bandwidth rises as the inertia falls
-    schedule = GainSchedule.design(
-        linear, lambda m: fig7_bandwidth_hz(m, m_hi), n_intervals=6)
+    schedule = fig7_schedule(model)         # examples/fig7_scheduled.yaml holds the same
     traj = fig7_trajectory()
     tr_fixed = run(model, default_gains, traj, FIG7_DURATION_S)
     tr_sched = run(model, default_gains, traj, FIG7_DURATION_S, schedules={AXIS1: schedule})

@@ -587,7 +587,10 @@ def _measurement_back(value, raw, lsb, bits):
     """A measurement that went out: NaN/inf as the marker, beyond the range as +-MAX,
     otherwise within half an LSB."""
     hi = (1 << bits - 1) - 1
-    x = float(value) if abs(value) < 1e308 else math.copysign(1e308, value)
+    if isinstance(value, float) and not math.isfinite(value):
+        x = value                       # NaN, +-inf: the marker
+    else:                               # an int too large for a float counts as huge
+        x = float(value) if abs(value) < 1e308 else math.copysign(1e308, value)
     if not math.isfinite(x):
         assert raw == -hi - 1
     elif abs(x) >= hi * lsb:

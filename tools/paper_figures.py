@@ -31,14 +31,14 @@ from joint_dsp.gains import (JointPlantLinear, bandwidth_hz, design_pd,  # noqa:
                              design_state_feedback, overshoot_fraction, step_response,
                              worst_damping_ratio)
 from plant import FlexibleJointPlant, SensorModel  # noqa: E402
-from robot_controller import GainSchedule  # noqa: E402
 from robot_controller.central import joint_plant_linear  # noqa: E402
 from robot_emu.closed_loop import ClosedLoop  # noqa: E402
 from robot_emu.commands.gains import DEFAULT_BANDWIDTH_HZ  # noqa: E402
 from robot_emu.paper import (AXIS1, AXIS1_STEP_PERIOD_S, AXIS2, AXIS1_STEP_RAD, FIG5_BANDWIDTH_HZ,  # noqa: E402
                              FIG5_STEP_AT_S as STEP_AT_S, FIG5_STEP_RAD as STEP_RAD,
                              FIG5_DURATION_S, FIG7_DURATION_S, FIG7_MOVE_S, Q_M22_MAX, SCHEDULE_CAP_HZ,
-                             axis1_steps, fig5_trajectory, fig7_bandwidth_hz, fig7_trajectory,
+                             axis1_steps, fig5_trajectory, fig7_schedule,
+                             fig7_trajectory,
                              rise_time_s)
 from robot_model import RobotModel  # noqa: E402
 
@@ -190,7 +190,7 @@ def fig7(model, default, out: Path) -> Path:
     m_lo, m_hi = linear.link_inertia_min_kgm2, linear.link_inertia_max_kgm2
     fixed = default[AXIS1]
     cap_hz, how = SCHEDULE_CAP_HZ, ""
-    schedule = GainSchedule.design(linear, lambda m: fig7_bandwidth_hz(m, m_hi), n_intervals=6)
+    schedule = fig7_schedule(model)
     traj = fig7_trajectory()
     tr_fixed = run(model, default, traj, FIG7_DURATION_S)
     tr_sched = run(model, default, traj, FIG7_DURATION_S, schedules={AXIS1: schedule})

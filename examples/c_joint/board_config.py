@@ -10,7 +10,8 @@ key = value lines c_joint reads (floats written so they parse back exactly).
 import json
 import sys
 
-KEYS = ("stiffness_nm_per_rad", "derivative_filter_s", "period_s", "motor_torque_rating_nm",
+KEYS = ("stiffness_nm_per_rad", "derivative_filter_s", "period_s", "gain_switch_time_constant_s",
+        "motor_torque_rating_nm",
         "max_velocity_rad_per_s", "timeout_s", "command_grace_s", "heartbeat_period_s")
 FRICTION = {"friction_coulomb_nm": "coulomb_nm", "friction_torque_dependent": "torque_dependent",
             "friction_viscous_nms_per_rad": "viscous_nms_per_rad",

@@ -88,7 +88,7 @@ enum { EMCY_INVALID_SENSOR_INPUT = 0x5010, EMCY_PARAMETER_REFUSED = 0x6320,
 /* ---- what the board knows of its drive (the config file) -------------------------- */
 typedef struct {
     int axis;
-    double stiffness_nm_per_rad, derivative_filter_s, period_s;
+    double stiffness_nm_per_rad, derivative_filter_s, period_s, gain_switch_time_constant_s;
     double friction_coulomb_nm, friction_torque_dependent, friction_viscous_nms_per_rad;
     double friction_velocity_band_rad_per_s;
     double motor_torque_rating_nm, max_velocity_rad_per_s;
@@ -117,6 +117,7 @@ typedef struct {
     unsigned hb_ms;
     float staged[4];
     int staged_set[4];
+    float staged_inertia[2];      /* 0x2002: scheduled gains' inertia interval, NaN: unset */
     int have_gains;
     float gains[4];
     uint8_t control_mode;
@@ -331,6 +332,9 @@ static int law_params(const joint_t *j, const float gains[4], jlq_params_t *out)
     bad |= to_fixed(1.0 / d->friction_velocity_band_rad_per_s, 16, &out->friction_inv_band);
     bad |= to_fixed(d->derivative_filter_s / denominator, 30, &out->filter_a);
     bad |= to_fixed(1.0 / denominator, 16, &out->filter_b);
+    bad |= to_fixed(d->gain_switch_time_constant_s > 0.0
+                    ? exp(-d->period_s / d->gain_switch_time_constant_s) : 0.0, 30,
+                    &out->switch_decay);
     return bad ? -1 : 0;
 }
 
@@ -376,6 +380,7 @@ static void reset_parameters(joint_t *j)
 {
     j->hb_ms = (unsigned)lround(j->d.heartbeat_period_s * 1e3);
     memset(j->staged_set, 0, sizeof j->staged_set);
+    j->staged_inertia[0] = j->staged_inertia[1] = NAN;
     j->have_gains = 0;
     j->params_pending = 0;
     j->control_mode = 1;
@@ -402,7 +407,7 @@ typedef struct { uint16_t index; uint8_t sub; uint8_t size; char access; } objec
 static const object_t OBJECTS[] = {
     {0x1017, 0, 2, 'b'},
     {0x2000, 1, 4, 'b'}, {0x2000, 2, 4, 'b'}, {0x2000, 3, 4, 'b'}, {0x2000, 4, 4, 'b'},
-    {0x2001, 0, 1, 'w'}, {0x2010, 0, 1, 'b'},
+    {0x2001, 0, 1, 'w'}, {0x2002, 1, 4, 'b'}, {0x2002, 2, 4, 'b'}, {0x2010, 0, 1, 'b'},
     {0x2020, 1, 4, 'b'}, {0x2020, 2, 4, 'b'}, {0x2020, 3, 4, 'b'},
     {0x2030, 1, 4, 'r'}, {0x2030, 2, 4, 'r'}, {0x2030, 3, 4, 'r'},
     {0x2031, 1, 4, 'r'}, {0x2031, 2, 4, 'r'}, {0x2031, 3, 4, 'r'}, {0x2031, 4, 4, 'r'},
@@ -441,6 +446,7 @@ static uint32_t sdo_read(const joint_t *j, uint16_t index, uint8_t sub, uint32_t
         if (!j->staged_set[sub - 1]) return ABORT_NO_DATA;
         *value = float_bits(j->staged[sub - 1]);
         return 0;
+    case 0x2002: *value = float_bits(j->staged_inertia[sub - 1]); return 0;
     case 0x2010: *value = j->control_mode; return 0;
     case 0x2020:
         *value = float_bits(sub == 1 ? j->torque_limit_nm : sub == 2 ? j->pos_min_rad : j->pos_max_rad);
@@ -509,7 +515,14 @@ static uint32_t sdo_write(joint_t *j, uint16_t index, uint8_t sub, uint32_t raw,
         j->staged_set[sub - 1] = 1;
         return 0;
     case 0x2001:
+        /* the interval is for a stability check this board does not make: forgotten */
+        j->staged_inertia[0] = j->staged_inertia[1] = NAN;
         return raw == 1 ? commit_gains(j, now) : ABORT_VALUE_RANGE;
+    case 0x2002:
+        if (!isfinite(f) || f <= 0.0f)
+            return ABORT_VALUE_RANGE;
+        j->staged_inertia[sub - 1] = f;
+        return 0;
     case 0x2010:
         if (raw != 1 && raw != 2)
             return ABORT_VALUE_RANGE;
@@ -1061,6 +1074,7 @@ static void on_command(joint_t *j, const unsigned char *data, int len, long long
         }
     } else {
         if (j->params_pending) {              /* committed gains take effect from here */
+            jlq_switch_gains(&j->params, &j->pending_params, &j->law);   /* bumpless */
             j->params = j->pending_params;
             j->params_pending = 0;
         }
@@ -1199,6 +1213,7 @@ static void read_config(const char *path, drive_t *d)
     key_t_ keys[] = {
         {"axis", &axis}, {"stiffness_nm_per_rad", &d->stiffness_nm_per_rad},
         {"derivative_filter_s", &d->derivative_filter_s}, {"period_s", &d->period_s},
+        {"gain_switch_time_constant_s", &d->gain_switch_time_constant_s},
         {"friction_coulomb_nm", &d->friction_coulomb_nm},
         {"friction_torque_dependent", &d->friction_torque_dependent},
         {"friction_viscous_nms_per_rad", &d->friction_viscous_nms_per_rad},

@@ -13,12 +13,13 @@ from pathlib import Path
 import numpy as np
 
 from joint_dsp.gains import design_pd, design_state_feedback
-from plant import FlexibleJointPlant, SensorModel
+from plant import SENSOR_NOISE, FlexibleJointPlant, SensorModel
 from robot_controller import Move
 from robot_controller.central import joint_plant_linear
 from robot_emu.commands import HelpFormatter
 from robot_emu.closed_loop import ClosedLoop, format_summary, summarize
 from robot_emu.config import (DERIVATIVE_FILTER_S, PERIOD_S, ConfigError, axes_argument,
+                              check_gain_schedule,
                               check_duration, check_seed, default_scenario, floats_argument,
                               load_gains, load_model, parse_scenario, read_yaml)
 
@@ -133,14 +134,16 @@ def run(args) -> int:
     scenario = build_scenario(args, model)
     trajectory = scenario.trajectory(model)
     gains = build_gains(args, model)
-    noise = dict(q1_noise_std_rad=2e-6, q2_noise_std_rad=1e-5, tau_noise_std_nm=0.05) \
-        if scenario.sensor_noise else {}
+    for axis, schedule in scenario.gain_schedules:
+        check_gain_schedule(model, axis - 1, schedule, f"{scenario.source}: gain_schedules")
+    noise = SENSOR_NOISE if scenario.sensor_noise else {}
     plant = FlexibleJointPlant(model, friction=scenario.friction,
                                sensor_model=SensorModel(model, seed=scenario.seed, **noise))
     plant.reset(trajectory.sample(0.0))
     loop = ClosedLoop(model, plant, gains, trajectory, variant=scenario.variant,
                       period_s=PERIOD_S, derivative_filter_s=DERIVATIVE_FILTER_S,
-                      friction_compensation=scenario.friction_compensation)
+                      friction_compensation=scenario.friction_compensation,
+                      schedules={axis - 1: sch for axis, sch in scenario.gain_schedules})
 
     def progress(done, total):
         print(f"\r  cycle {done}/{total} ({100 * done / total:3.0f} %)", end="", file=sys.stderr,

@@ -26,7 +26,6 @@ import can
 from robot_bus import protocol as p
 from robot_bus.frames import FRAMES, cob_ids_sent_by, node_name
 from robot_bus.transport import BusConfig, open_bus
-from robot_emu.closed_loop import ClosedLoop
 from robot_emu.config import default_scenario
 from robot_emu.errors import ConfigError
 from robot_emu.wiring import Built, RunConfig
@@ -170,10 +169,7 @@ def reference_run(config: RunConfig):
     """COMMAND and SENSORS inputs of every cycle and the reference kernel's motor torques,
     from a closed-loop run of the shipped arm over the codec."""
     built = Built(config)
-    loop = ClosedLoop(built.model, built.plant(), built.gains, built.trajectory,
-                      variant="fixed", friction_compensation=built.scenario.friction_compensation,
-                      through_wire=True)
-    return built, loop.run(config.scenario.duration_s)
+    return built, built.reference_loop(variant="fixed").run(config.scenario.duration_s)
 
 
 def bench_config(bus: BusConfig) -> RunConfig:
