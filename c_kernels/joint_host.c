@@ -51,6 +51,7 @@ int jlh_quantize_inputs(size_t n, const double *signals, const double *scales,
         in[i].tau = quantize(signals[2 * n + i] * scales[2], &c);
         in[i].q2d = quantize(signals[3 * n + i] * scales[3], &c);
         in[i].g = quantize(signals[4 * n + i] * scales[4], &c);
+        in[i].q2d_dot = quantize(signals[5 * n + i] * scales[5], &c);
         clipped[i] = c;
     }
     return JL_OK;

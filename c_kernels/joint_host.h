@@ -21,7 +21,7 @@
  * Returns JL_OK or JL_ERR_NULL. */
 int jlh_quantize(size_t n, const double *si, double scale, int32_t *raw, uint32_t *clipped);
 
-/* signals: 5 rows of n doubles in SI (q1, q2, tau, q2d, g: jlq_input_t's field
+/* signals: 6 rows of n doubles in SI (q1, q2, tau, q2d, g, q2d_dot: jlq_input_t's field
  * order); scales: 2^frac of each row's Q format; each quantized as jlh_quantize
  * does.  clipped[i] is JL_FLAG_INPUT_CLIPPED where one of joint i's inputs
  * saturated, else 0.  Returns JL_OK or JL_ERR_NULL. */

@@ -74,7 +74,7 @@ static int input_valid(const input_t *in)
 {
     return in->q1 != JLQ_INVALID && in->q2 != JLQ_INVALID
         && in->tau != JLQ_INVALID && in->q2d != JLQ_INVALID
-        && in->g != JLQ_INVALID;
+        && in->g != JLQ_INVALID && in->q2d_dot != JLQ_INVALID;
 }
 
 #else /* floating-point reference */
@@ -100,7 +100,7 @@ typedef jlf_output_t output_t;
 static int input_valid(const input_t *in)
 {
     return isfinite(in->q1) && isfinite(in->q2) && isfinite(in->tau)
-        && isfinite(in->q2d) && isfinite(in->g);
+        && isfinite(in->q2d) && isfinite(in->g) && isfinite(in->q2d_dot);
 }
 
 #endif
@@ -118,17 +118,18 @@ int JL(reset)(state_t *state)
     state->tau_dot = 0;
     state->primed = 0;
     state->e_q1_last = 0;
+    state->q2d_dot_last = 0;
     state->g_last = 0;
     state->switch_offset = 0;
     return JL_OK;
 }
 
-/* The terms of (6) that the gains scale, in torque scale (Q16). */
-static acc_t gain_terms(const params_t *p, pos_t e_q1, vel_t q1_dot, trq_t tau,
+/* The terms of (6) that the gains scale, in torque scale (Q16); e_v = q1_dot - q2d_dot. */
+static acc_t gain_terms(const params_t *p, pos_t e_q1, vel_t e_v, trq_t tau,
                         trq_rate_t tau_dot, trq_t g)
 {
     return MUL(p->kp, e_q1, 16)                   /* Q8  * Q24 >> 16 */
-         - MUL(p->kd, q1_dot, 12)                 /* Q8  * Q20 >> 12 */
+         - MUL(p->kd, e_v, 12)                    /* Q8  * Q20 >> 12 */
          - MUL(p->kt_over_k, tau, 23)             /* Q23 * Q16 >> 23 */
          - MUL(p->ks_over_k, tau_dot, 28)         /* Q32 * Q12 >> 28 */
          + MUL(p->kt_over_k, g, 23);              /* K_T K^-1 g of (K + K_T) K^-1 g */
@@ -138,14 +139,16 @@ int JL(switch_gains)(const params_t *from, const params_t *to, state_t *st)
 {
     uint32_t flags = 0;
     acc_t before, after;
+    vel_t e_v;
     if (from == NULL || to == NULL || st == NULL) {
         return JL_ERR_NULL;
     }
     if (!st->primed || to->switch_decay == 0) {
         return JL_OK;
     }
-    before = gain_terms(from, st->e_q1_last, st->q1_dot, st->tau_prev, st->tau_dot, st->g_last);
-    after = gain_terms(to, st->e_q1_last, st->q1_dot, st->tau_prev, st->tau_dot, st->g_last);
+    e_v = (vel_t)SAT((acc_t)st->q1_dot - st->q2d_dot_last);
+    before = gain_terms(from, st->e_q1_last, e_v, st->tau_prev, st->tau_dot, st->g_last);
+    after = gain_terms(to, st->e_q1_last, e_v, st->tau_prev, st->tau_dot, st->g_last);
     st->switch_offset = (trq_t)SAT((acc_t)st->switch_offset + before - after);
     (void)flags;
     return JL_OK;
@@ -195,10 +198,11 @@ int JL(step)(const params_t *p, state_t *st, const input_t *in, output_t *out)
     /* (6), accumulated in torque scale (Q16); (K + K_T) K^-1 g = g + K_T K^-1 g.
      * A gain switch's offset fades from here (bumpless transfer). */
     e_q1 = SAT((acc_t)q1d - in->q1);
-    acc = gain_terms(p, e_q1, st->q1_dot, in->tau, st->tau_dot, in->g) + (acc_t)in->g
-        + (acc_t)st->switch_offset;
+    acc = gain_terms(p, e_q1, (vel_t)SAT((acc_t)st->q1_dot - in->q2d_dot), in->tau,
+                     st->tau_dot, in->g) + (acc_t)in->g + (acc_t)st->switch_offset;
     st->switch_offset = FADE(p->switch_decay, st->switch_offset);
     st->e_q1_last = e_q1;
+    st->q2d_dot_last = in->q2d_dot;
     st->g_last = in->g;
 
     /* (4) friction compensation; sign(q1_dot) as a ramp of width eps so it

@@ -16,8 +16,12 @@
  *   q1d     = q2d + K^-1 g                                         (17)
  *   q1_dot  = a q1_dot  + b (q1  - q1_prev)       derivative filter (7)
  *   tau_dot = a tau_dot + b (tau - tau_prev)      a = Tf/(Tf+T), b = 1/(Tf+T)
- *   tau_m   = K_P (q1d - q1) - K_D q1_dot - K_T K^-1 tau - K_S K^-1 tau_dot
- *             + (K + K_T) K^-1 g + tau_F,comp                       (6)
+ *   tau_m   = K_P (q1d - q1) - K_D (q1_dot - q2d_dot) - K_T K^-1 tau
+ *             - K_S K^-1 tau_dot + (K + K_T) K^-1 g + tau_F,comp    (6)
+ *
+ * q2d_dot is the robot controller's velocity feed-forward (0: eq. (6) exactly,
+ * the paper's set-point law); with it, g is the model's torque for the moving
+ * set-point (inverse dynamics) rather than gravity alone.
  *   tau_F,comp = (tau_C + mu |tau|) clamp(q1_dot / eps, -1, 1) + d1 q1_dot  (4)
  *   tau_m  saturated to +-tau_max.
  *
@@ -104,6 +108,7 @@ typedef struct {
     double tau_dot;            /* N m/s */
     int32_t primed;
     double e_q1_last;          /* q1d - q1 of the last cycle, rad */
+    double q2d_dot_last;       /* q2d_dot of the last cycle, rad/s */
     double g_last;             /* g of the last cycle, N m */
     double switch_offset;      /* added to tau_m, fading; N m */
 } jlf_state_t;
@@ -114,6 +119,7 @@ typedef struct {
     double tau;                /* joint torque sensor, N m */
     double q2d;                /* link set-point, rad */
     double g;                  /* g_i(q2d) from the robot controller, N m */
+    double q2d_dot;            /* velocity feed-forward, rad/s (0: the paper's law) */
 } jlf_input_t;
 
 typedef struct {
@@ -149,6 +155,7 @@ typedef struct {
     q19_12_t tau_dot;
     int32_t primed;
     q7_24_t e_q1_last;
+    q11_20_t q2d_dot_last;
     q15_16_t g_last;
     q15_16_t switch_offset;
 } jlq_state_t;
@@ -159,6 +166,7 @@ typedef struct {
     q15_16_t tau;
     q7_24_t q2d;
     q15_16_t g;
+    q11_20_t q2d_dot;
 } jlq_input_t;
 
 typedef struct {

@@ -79,6 +79,7 @@ int jlw_step(const jlq_params_t *params, jlq_state_t *state,
              : get_i32(sensors + FRAME_SENSORS_TAU_OFFSET);
     in.q2d = cycle->q2d;
     in.g = cycle->g;
+    in.q2d_dot = cycle->q2d_dot;
     rc = jlq_step(params, state, &in, out);
     if (rc != JL_OK) {
         return rc;

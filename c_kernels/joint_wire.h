@@ -36,7 +36,8 @@ typedef struct {
     uint8_t state;         /* the joint's state byte for STATUS */
     uint8_t refused;       /* JLW_REFUSED_* */
     q7_24_t q2d;           /* the set-point the law follows this cycle */
-    q15_16_t g;            /* its gravity torque */
+    q15_16_t g;            /* its feed-forward torque */
+    q11_20_t q2d_dot;      /* its velocity feed-forward */
     uint32_t host_flags;   /* ORed into the kernel's flags (JL_FLAG_INPUT_CLIPPED) */
 } jlw_cycle_t;
 

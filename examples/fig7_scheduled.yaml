@@ -43,6 +43,7 @@ duration_s: 6.25
 variant: float
 friction: false
 friction_compensation: false
+feedforward: false
 gain_schedules:
 - axis: 1
   edges_kgm2: [0.1, 0.21651446986440145, 0.468785156606628, 1.0149876966298446, 2.1975952305470074, 4.7581116631842235,

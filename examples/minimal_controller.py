@@ -86,8 +86,8 @@ class Master:
         self.send(SYNC, struct.pack("<I", k), fd=True)
         fields = []
         for q in q2d_rad:
-            fields += [round(q * Q7_24), 0]                 # q2d (Q7.24), gravity 0
-        self.send(COMMAND, struct.pack("<HBB" + "ih" * 7 + "H", k & 0xFFFF, mode, 0x7F,
+            fields += [round(q * Q7_24), 0, 0]   # q2d (Q7.24), torque 0, velocity feed-forward 0
+        self.send(COMMAND, struct.pack("<HBB" + "ihh" * 7 + "I", k & 0xFFFF, mode, 0x7F,
                                        *fields, 0), fd=True)
         missing = set(waiting_for)
         deadline = time.monotonic() + self.timeout_s

@@ -50,16 +50,16 @@ Q_FORMATS: dict[str, int] = {
     # signals
     "q1": 24, "q2": 24, "q2d": 24, "q1d": 24, "q2_error": 24, "q1_prev": 24,
     "tau": 16, "g": 16, "tau_m": 16, "tau_prev": 16,
-    "q1_dot": 20, "tau_dot": 12,
+    "q1_dot": 20, "tau_dot": 12, "q2d_dot": 20,
     # parameters
     "kp": 8, "kd": 8, "kt_over_k": 23, "ks_over_k": 32, "compliance": 39,
     "tau_max": 16, "friction_coulomb": 16, "friction_mu": 30,
     "friction_viscous": 8, "friction_inv_band": 16,
     "filter_a": 30, "filter_b": 16, "switch_decay": 30,
     # state of a gain switch (bumpless transfer)
-    "e_q1_last": 24, "g_last": 16, "switch_offset": 16,
+    "e_q1_last": 24, "q2d_dot_last": 20, "g_last": 16, "switch_offset": 16,
 }
-INPUT_FIELDS = ("q1", "q2", "tau", "q2d", "g")
+INPUT_FIELDS = ("q1", "q2", "tau", "q2d", "g", "q2d_dot")
 OUTPUT_FIELDS = ("tau_m", "q1d", "q1_dot", "tau_dot", "q2_error")
 # What the user set, for the kernel fields derived from LawConfig (error messages).
 DERIVED_FROM = {
@@ -324,15 +324,17 @@ class JointLawBank:
         self._step_n(self.n, self._params, self._states, self._inputs, self._outputs)
         return self.raw_outputs
 
-    def step(self, q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm) -> dict[str, np.ndarray]:
-        """One cycle for all joints; returns SI arrays keyed by output field plus ``flags``."""
-        signals = (q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm)
+    def step(self, q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm,
+             q2d_dot_rad_per_s=0.0) -> dict[str, np.ndarray]:
+        """One cycle for all joints; returns SI arrays keyed by output field plus ``flags``.
+        ``q2d_dot_rad_per_s``: velocity feed-forward (0: the paper's law (6))."""
+        signals = (q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm, q2d_dot_rad_per_s)
         inputs = self.raw_inputs
         for name, values in zip(INPUT_FIELDS, signals):
             if np.shape(values) not in ((self.n,), ()):
                 raise ParameterError(f"{name}: expected {self.n} values, got shape {np.shape(values)}")
         if self.variant == "fixed":
-            # quantize_signal's rounding for the five signals, then raw * LSB back, in C
+            # quantize_signal's rounding for the six signals, then raw * LSB back, in C
             x = self._signals
             for i, values in enumerate(signals):
                 x[i] = values
@@ -390,27 +392,30 @@ class JointLaw:
         self._bank.reset()
 
     def step(self, q1_rad: float, q2_rad: float, tau_nm: float, q2d_rad: float,
-             gravity_nm: float) -> LawOutput:
+             gravity_nm: float, q2d_dot_rad_per_s: float = 0.0) -> LawOutput:
         if not self._fixed:
             i = self._in
             i.q1, i.q2, i.tau, i.q2d, i.g = q1_rad, q2_rad, tau_nm, q2d_rad, gravity_nm
+            i.q2d_dot = q2d_dot_rad_per_s
             self._step_one(*self._c)
             o = self._out
             return LawOutput(o.tau_m, o.q1d, o.q1_dot, o.tau_dot, o.q2_error, o.flags)
         q = quantize_scalar
         (q1, c1), (q2, c2), (tau, c3) = q("q1", q1_rad), q("q2", q2_rad), q("tau", tau_nm)
         (q2d, c4), (g, c5) = q("q2d", q2d_rad), q("g", gravity_nm)
-        out = self.step_fixed(q1, q2, tau, q2d, g)
-        if c1 or c2 or c3 or c4 or c5:
+        v, c6 = q("q2d_dot", q2d_dot_rad_per_s)
+        out = self.step_fixed(q1, q2, tau, q2d, g, v)
+        if c1 or c2 or c3 or c4 or c5 or c6:
             out = out._replace(flags=out.flags | FLAG_INPUT_CLIPPED)
         return out
 
-    def step_fixed(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> LawOutput:
+    def step_fixed(self, q1: int, q2: int, tau: int, q2d: int, g: int,
+                   q2d_dot: int = 0) -> LawOutput:
         """Fixed variant: one cycle on Q-format int32 inputs (the wire already carries
         positions in Q7.24 and plant torques in Q15.16), the result in SI units.  The
         caller guarantees int32 values (``step_raw`` checks them)."""
         i = self._in
-        i.q1, i.q2, i.tau, i.q2d, i.g = q1, q2, tau, q2d, g
+        i.q1, i.q2, i.tau, i.q2d, i.g, i.q2d_dot = q1, q2, tau, q2d, g, q2d_dot
         self._step_one(*self._c)
         return self._fixed_output()
 
@@ -421,25 +426,27 @@ class JointLaw:
                          o.tau_dot * lsb["tau_dot"], o.q2_error * lsb["q2_error"], o.flags)
 
     def step_wire(self, sensors: bytes, cycle16: int, state: int, refused: int, q2d: int,
-                  g: int, host_flags: int = 0) -> tuple[LawOutput, bytes, bytes]:
+                  g: int, host_flags: int = 0, q2d_dot: int = 0) -> tuple[LawOutput, bytes, bytes]:
         """Fixed variant: one cycle on a received SENSORS payload (``jlw_step``):
         (result in SI units, MOTOR_TORQUE payload, STATUS payload).  ``refused``:
         ``WIRE_REFUSED_*`` bits of readings the caller judged implausible; ``q2d``
-        (Q7.24) and ``g`` (Q15.16) as the law follows them; the caller guarantees
-        16 payload bytes and int32 values."""
+        (Q7.24), ``g`` (Q15.16) and ``q2d_dot`` (Q11.20) as the law follows them; the
+        caller guarantees 16 payload bytes and int32 values."""
         w = self._wire
         w.cycle16, w.state, w.refused, w.q2d, w.g, w.host_flags = (cycle16, state, refused,
                                                                    q2d, g, host_flags)
+        w.q2d_dot = q2d_dot
         p, st, _i, outs = self._c
         lib.jlw_step(p, st, sensors, w, self._motor, self._status, outs)
         return self._fixed_output(), self._motor_bytes[:], self._status_bytes[:]
 
-    def step_raw(self, q1: int, q2: int, tau: int, q2d: int, g: int) -> dict[str, int]:
+    def step_raw(self, q1: int, q2: int, tau: int, q2d: int, g: int,
+                 q2d_dot: int = 0) -> dict[str, int]:
         """Fixed variant only: one cycle on Q-format integers, bit-exact."""
         if self.variant != "fixed":
             raise ParameterError("step_raw takes Q-format integers: only for variant='fixed'")
         row = self._bank.raw_inputs[0]
-        for name, v in zip(INPUT_FIELDS, (q1, q2, tau, q2d, g)):
+        for name, v in zip(INPUT_FIELDS, (q1, q2, tau, q2d, g, q2d_dot)):
             if not -2**31 <= int(v) <= INT32_MAX:
                 raise ParameterError(f"{name} = {v}: not an int32")
             row[name] = int(v)

@@ -159,7 +159,7 @@ class JointDspNode(Node):
         self._pending: dict[int, tuple[p.SensorsFrame, bytes, int]] = {}
         self._last_sensor_cycle: int | None = None   # cycle16 of the last SENSORS used
         self._last_sensors_data: bytes | None = None
-        self._held: tuple[float, float] | None = None   # (q2d, g) the law runs on
+        self._held: tuple[float, float, float] | None = None   # (q2d, g, q2d_dot) the law runs on
         self._target: tuple[float, float] | None = None   # the last accepted set-point
         self._target_cycle = 0
         self._before_track: tuple | None = None   # (target, cycle) before the last one
@@ -545,10 +545,13 @@ class JointDspNode(Node):
         return q1, q2, tau, readings
 
     # --- the cycle -------------------------------------------------------------------
-    def _accept_setpoint(self, q2d: float, q2_meas: float, now_ns: int) -> bool:
+    def _accept_setpoint(self, q2d: float, q2_meas: float, now_ns: int,
+                         q2d_dot: float = 0.0) -> bool:
         """Within the limits and reachable at the axis's peak velocity since the last
-        accepted one (the first after a start: from where the arm is)."""
-        if not self.position_min_rad <= q2d <= self.position_max_rad:
+        accepted one (the first after a start: from where the arm is), its velocity
+        feed-forward within the peak velocity."""
+        if (not self.position_min_rad <= q2d <= self.position_max_rad
+                or abs(q2d_dot) > self.config.max_velocity_rad_per_s):
             self.counters.reject("set-point out of range")
             self.emcy(p.EmcyCode.SETPOINT_OUT_OF_RANGE, self.state, self._cycle_full, self.axis,
                       now_ns)
@@ -580,10 +583,10 @@ class JointDspNode(Node):
         if not command.enabled(self.axis):
             self._set_state(p.JointState.PRE_OPERATIONAL)
             return
-        target = (command.q2d_rad[a], command.gravity_nm[a])
+        target = (command.q2d_rad[a], command.gravity_nm[a], command.q2d_dot_rad_per_s[a])
         if command.mode == p.CommandMode.TRACK and self.state in (p.JointState.PRE_OPERATIONAL,
                                                                   p.JointState.OPERATIONAL):
-            if self._accept_setpoint(target[0], q2_meas, now_ns):
+            if self._accept_setpoint(target[0], q2_meas, now_ns, target[2]):
                 if self.state == p.JointState.PRE_OPERATIONAL:
                     self.law.reset()      # fresh filters: no derivative from before the brake
                 self._set_state(p.JointState.OPERATIONAL)
@@ -606,7 +609,7 @@ class JointDspNode(Node):
             self._held = target
         else:
             self._held = (held[0] + math.copysign(self._max_step_rad, target[0] - held[0]),
-                          target[1])
+                          target[1], target[2])
 
     def _run(self, sensors: p.SensorsFrame, data: bytes, entry, now_ns: int,
              on_time: bool) -> None:
@@ -634,8 +637,10 @@ class JointDspNode(Node):
                                math.nan, 0.0, math.nan, math.nan, int(on_time)))
             self._record(cycle, math.nan, math.nan, readings, None)
             return
-        q2d, g = setpoint
+        q2d, g, q2d_dot = setpoint
         state = self.state
+        if state != p.JointState.OPERATIONAL:
+            q2d_dot = 0.0           # holding: a set-point that stands still
         answers = None
         if self.law.variant == "fixed":
             # the embedded way: the wire carries the kernel's own formats (positions
@@ -644,12 +649,14 @@ class JointDspNode(Node):
             # the invalid value
             quantize = quantize_scalar
             (q2d_q, c1), (g_q, c2) = quantize("q2d", q2d), quantize("g", g)
+            v_q, c3 = quantize("q2d_dot", q2d_dot)
             refused = ((q1 != q1) * WIRE_REFUSED_Q1 | (q2 != q2) * WIRE_REFUSED_Q2
                        | (tau != tau) * WIRE_REFUSED_TAU)
             out, *answers = self.law.step_wire(data, cycle & 0xFFFF, int(state), refused,
-                                               q2d_q, g_q, FLAG_INPUT_CLIPPED if c1 or c2 else 0)
+                                               q2d_q, g_q,
+                                               FLAG_INPUT_CLIPPED if c1 or c2 or c3 else 0, v_q)
         else:
-            out = self.law.step(q1, q2, tau, q2d, g)
+            out = self.law.step(q1, q2, tau, q2d, g, q2d_dot)
         if out.flags & FLAG_INVALID_INPUT:
             self._invalid_inputs += 1
             if self._invalid_inputs >= INVALID_INPUT_CYCLES_TO_BRAKE:

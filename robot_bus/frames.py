@@ -15,7 +15,7 @@ NMT                0x000        2     classic  controller -> all
 SYNC               0x080        4     FD+BRS   controller -> all (cycle k, uint32)
 EMCY               0x080 + n    8     classic  node n -> all
 STATUS             0x180 + n    12    FD+BRS   joint n -> controller
-COMMAND            0x200        48    FD+BRS   controller -> joints (all 7 axes)
+COMMAND            0x200        64    FD+BRS   controller -> joints (all 7 axes)
 SENSORS            0x280 + n    16    FD+BRS   plant -> joint n   (plant bus)
 MOTOR_TORQUE       0x300 + n    8     FD+BRS   joint n -> plant   (plant bus)
 SDO response       0x580 + n    8     classic  node n -> controller
@@ -31,7 +31,7 @@ import struct
 from dataclasses import dataclass, field
 from enum import IntEnum, IntFlag
 
-PROTOCOL_VERSION = "1.1"
+PROTOCOL_VERSION = "2.0"    # 2.0: COMMAND carries the velocity feed-forward (64 bytes)
 N_AXES = 7
 
 # --- node ids and COB-IDs -----------------------------------------------------------
@@ -69,6 +69,7 @@ def emcy_slot(node_id: int) -> int:
 POSITION_LSB_RAD = 2.0 ** -24
 PLANT_TORQUE_LSB_NM = 2.0 ** -16
 BUS_TORQUE_LSB_NM = 0.01
+VELOCITY_LSB_RAD_PER_S = 2.0 ** -13   # COMMAND's velocity feed-forward: +-4 rad/s
 INT16 = (-2 ** 15, 2 ** 15 - 1)      # the wire types' ranges
 INT32 = (-2 ** 31, 2 ** 31 - 1)
 # The minimum of a signed field is no value: in a measurement it marks an invalid
@@ -80,6 +81,8 @@ VALID_INT32 = (-INT32[1], INT32[1])
 POSITION_RANGE_RAD = (VALID_INT32[0] * POSITION_LSB_RAD, VALID_INT32[1] * POSITION_LSB_RAD)
 PLANT_TORQUE_RANGE_NM = (VALID_INT32[0] * PLANT_TORQUE_LSB_NM, VALID_INT32[1] * PLANT_TORQUE_LSB_NM)
 BUS_TORQUE_RANGE_NM = (VALID_INT16[0] * BUS_TORQUE_LSB_NM, VALID_INT16[1] * BUS_TORQUE_LSB_NM)
+VELOCITY_RANGE_RAD_PER_S = (VALID_INT16[0] * VELOCITY_LSB_RAD_PER_S,
+                            VALID_INT16[1] * VELOCITY_LSB_RAD_PER_S)
 CYCLE_PERIOD_S = 1e-3                 # the nominal cycle: one SYNC, one law step per joint
 CYCLE_MAX = 0xFFFFFFFF               # SYNC's uint32; every frame's cycle k is one
 CYCLE16_MODULO = 1 << 16
@@ -277,9 +280,13 @@ def _notes(code: str, role: str) -> str:
             f"marker, which decoders give as NaN")
 
 
-def _value(name: str, code: str, scale: float, doc: str, role: str) -> Field:
-    return Field(name, code, doc, scale, "rad" if scale == POSITION_LSB_RAD else "N m",
-                 notes=_notes(code, role), role=role)
+def _value(name: str, code: str, scale: float, doc: str, role: str, unit: str | None = None) -> Field:
+    unit = unit or ("rad" if scale == POSITION_LSB_RAD else "N m")
+    return Field(name, code, doc, scale, unit, notes=_notes(code, role), role=role)
+
+
+def _velocity(name: str, doc: str, role: str) -> Field:
+    return _value(name, "h", VELOCITY_LSB_RAD_PER_S, doc, role, unit="rad/s")
 
 
 def _position(name: str, doc: str, role: str) -> Field:
@@ -314,9 +321,12 @@ def _command_fields() -> tuple[Field, ...]:
     ]
     for a in JOINT_NODE_IDS:
         fields.append(_position(f"q2d_{a}", f"axis {a}: desired link position q2d", "command"))
-        fields.append(_bus_torque(f"gravity_{a}", f"axis {a}: gravity feed-forward g(q2d)",
-                                  "command"))
-    fields.append(Field("reserved", "H", "reserved", reserved=True, notes="sent as 0, ignored"))
+        fields.append(_bus_torque(f"gravity_{a}", f"axis {a}: feed-forward link torque: g(q2d) of "
+                                  "eq. (6), or with feed-forward on the model's inverse dynamics "
+                                  "M q2d_dd + C q2d_dot + g", "command"))
+        fields.append(_velocity(f"q2d_dot_{a}", f"axis {a}: velocity feed-forward q2d_dot (0: "
+                                "the paper's set-point law)", "command"))
+    fields.append(Field("reserved", "I", "reserved", reserved=True, notes="sent as 0, ignored"))
     return tuple(fields)
 
 

@@ -55,6 +55,7 @@ from .frames import (BUS_TORQUE_LSB_NM, COMMAND_LENGTH, CYCLE16, CYCLE16_MODULO,
                      NODE_ID_MAX, N_AXES, PLANT_TORQUE_LSB_NM, POSITION_LSB_RAD, SDO_ABORT,
                      SDO_DOWNLOAD, SDO_DOWNLOAD_RESPONSE, SDO_LENGTH, SDO_UPLOAD,
                      SDO_UPLOAD_REQUEST, SENSORS_LENGTH, STATUS_LENGTH, SYNC_LENGTH, VALID_INT16,
+                     VELOCITY_LSB_RAD_PER_S,
                      VALID_INT32, CommandMode, EmcyCode, NmtCommand, NmtState, SdoAbort)
 
 
@@ -401,10 +402,11 @@ def decode_sync(data) -> int:
 
 
 # --- COMMAND ------------------------------------------------------------------------
-# cycle u16, mode u8, enable mask u8, 7 x (q2d int32, g int16), reserved u16
+# cycle u16, mode u8, enable mask u8, 7 x (q2d int32, g int16, q2d_dot int16), reserved u32
 _COMMAND = LAYOUTS["COMMAND"].struct
-_COMMAND_Q2D = slice(3, 3 + 2 * N_AXES, 2)        # the unpacked fields: q2d, gravity by axis
-_COMMAND_GRAVITY = slice(4, 4 + 2 * N_AXES, 2)
+_COMMAND_Q2D = slice(3, 3 + 3 * N_AXES, 3)        # the unpacked fields by axis
+_COMMAND_GRAVITY = slice(4, 4 + 3 * N_AXES, 3)
+_COMMAND_Q2D_DOT = slice(5, 5 + 3 * N_AXES, 3)
 ENABLE_MASK_ALL = (1 << N_AXES) - 1
 
 
@@ -415,9 +417,11 @@ class Command(NamedTuple):
     mode: CommandMode
     enable_mask: int                 # bit a-1: axis a enabled (released brake, law active)
     q2d_rad: tuple[float, ...]       # desired link positions
-    gravity_nm: tuple[float, ...]    # g(q2d), the feed-forward of eq. (6)
+    gravity_nm: tuple[float, ...]    # g(q2d) of eq. (6), or the model's inverse dynamics
     q2d_raw: tuple[int, ...]
     gravity_raw: tuple[int, ...]
+    q2d_dot_rad_per_s: tuple[float, ...] = (0.0,) * N_AXES   # velocity feed-forward
+    q2d_dot_raw: tuple[int, ...] = (0,) * N_AXES
 
     def enabled(self, axis: int) -> bool:
         """axis: 1-based."""
@@ -441,9 +445,11 @@ def _per_axis(field: str, values) -> list:
 
 
 def encode_command(cycle: int, mode: CommandMode, enable_mask: int,
-                   q2d_rad: Sequence[float], gravity_nm: Sequence[float]) -> bytes:
-    """The COMMAND payload; a set-point or gravity torque without an exact wire value
-    (NaN, inf, beyond the range, not a number) is refused, never saturated."""
+                   q2d_rad: Sequence[float], gravity_nm: Sequence[float],
+                   q2d_dot_rad_per_s: Sequence[float] | None = None) -> bytes:
+    """The COMMAND payload; a set-point, feed-forward torque or velocity without an exact
+    wire value (NaN, inf, beyond the range, not a number) is refused, never saturated.
+    No ``q2d_dot_rad_per_s``: zero velocity feed-forward (the paper's set-point law)."""
     c16 = _cycle("COMMAND", cycle) & 0xFFFF
     mode_raw = _member("COMMAND", "mode", CommandMode, mode)
     accepted = f"0x00..0x{ENABLE_MASK_ALL:02x}, bit a-1 for axis a"
@@ -455,12 +461,15 @@ def encode_command(cycle: int, mode: CommandMode, enable_mask: int,
                               f" has bits beyond axis {N_AXES} (accepted: {accepted})")
     q2d = _per_axis("q2d_rad", q2d_rad)
     gravity = _per_axis("gravity_nm", gravity_nm)
-    if len(q2d) != N_AXES or len(gravity) != N_AXES:
-        raise FrameValueError(f"COMMAND: need {N_AXES} set-points and {N_AXES} gravity "
-                              f"torques, got {len(q2d)} and {len(gravity)}")
+    velocity = _ZERO_VELOCITIES if q2d_dot_rad_per_s is None else _per_axis(
+        "q2d_dot_rad_per_s", q2d_dot_rad_per_s)
+    if len(q2d) != N_AXES or len(gravity) != N_AXES or len(velocity) != N_AXES:
+        raise FrameValueError(f"COMMAND: need {N_AXES} set-points, {N_AXES} feed-forward "
+                              f"torques and {N_AXES} velocities, got {len(q2d)}, {len(gravity)} "
+                              f"and {len(velocity)}")
     fields: list[int] = []
     q_hi, g_hi = VALID_INT32[1], VALID_INT16[1]
-    for a, (q, g) in enumerate(zip(q2d, gravity), 1):
+    for a, (q, g, v) in enumerate(zip(q2d, gravity, velocity), 1):
         q_raw = _float_raw(q, POSITION_LSB_RAD, q_hi)
         if q_raw is None:        # the field's name is formatted only for a refusal
             q_raw = _command_raw("COMMAND", f"q2d of axis {a}", "rad", q, POSITION_LSB_RAD, q_hi)
@@ -468,9 +477,17 @@ def encode_command(cycle: int, mode: CommandMode, enable_mask: int,
         if g_raw is None:
             g_raw = _command_raw("COMMAND", f"gravity of axis {a}", "N m", g, BUS_TORQUE_LSB_NM,
                                  g_hi)
+        v_raw = _float_raw(v, VELOCITY_LSB_RAD_PER_S, g_hi)
+        if v_raw is None:
+            v_raw = _command_raw("COMMAND", f"q2d_dot of axis {a}", "rad/s", v,
+                                 VELOCITY_LSB_RAD_PER_S, g_hi)
         fields.append(q_raw)
         fields.append(g_raw)
+        fields.append(v_raw)
     return _COMMAND.pack(c16, mode_raw, mask, *fields, 0)
+
+
+_ZERO_VELOCITIES = (0.0,) * N_AXES
 
 
 def decode_command(data) -> Command:
@@ -480,28 +497,34 @@ def decode_command(data) -> Command:
     if mask >= 1 << N_AXES:
         raise FrameValueError(f"COMMAND: enable mask 0x{mask:02x} has bits beyond axis {N_AXES}")
     q_raw, g_raw = values[_COMMAND_Q2D], values[_COMMAND_GRAVITY]
+    v_raw = values[_COMMAND_Q2D_DOT]
     # a set-point has no "invalid" value: the marker would be JLQ_INVALID to the kernel
-    if INVALID_INT32 in q_raw or INVALID_INT16 in g_raw:
+    if INVALID_INT32 in q_raw or INVALID_INT16 in g_raw or INVALID_INT16 in v_raw:
         for name, raws, marker in (("q2d", q_raw, INVALID_INT32),
-                                   ("gravity", g_raw, INVALID_INT16)):
+                                   ("gravity", g_raw, INVALID_INT16),
+                                   ("q2d_dot", v_raw, INVALID_INT16)):
             if marker in raws:
                 raise FrameValueError(f"COMMAND: {name} of axis {raws.index(marker) + 1} is "
                                       f"raw {marker}, the invalid marker, which no command "
                                       f"carries (accepted: raw {marker + 1:+d}..{-marker - 1:+d})")
     return Command(cyc, mode, mask, tuple(map(_POSITION_OF_RAW, q_raw)),
-                   tuple(map(_BUS_TORQUE_OF_RAW, g_raw)), q_raw, g_raw)
+                   tuple(map(_BUS_TORQUE_OF_RAW, g_raw)), q_raw, g_raw,
+                   tuple(map(_VELOCITY_OF_RAW, v_raw)), v_raw)
 
 
 _POSITION_OF_RAW = POSITION_LSB_RAD.__rmul__       # raw int -> rad, as raw * LSB
 _BUS_TORQUE_OF_RAW = BUS_TORQUE_LSB_NM.__rmul__
+_VELOCITY_OF_RAW = VELOCITY_LSB_RAD_PER_S.__rmul__
 
 
-def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """(q2d_rad, gravity_nm) of a COMMAND payload the sender just encoded, as
-    ``decode_command`` gives them (what the joints will see), without its checks."""
+def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """(q2d_rad, gravity_nm, q2d_dot_rad_per_s) of a COMMAND payload the sender just
+    encoded, as ``decode_command`` gives them (what the joints will see), without its
+    checks."""
     values = _COMMAND.unpack(_payload("COMMAND", data, COMMAND_LENGTH))
     return (tuple(map(_POSITION_OF_RAW, values[_COMMAND_Q2D])),
-            tuple(map(_BUS_TORQUE_OF_RAW, values[_COMMAND_GRAVITY])))
+            tuple(map(_BUS_TORQUE_OF_RAW, values[_COMMAND_GRAVITY])),
+            tuple(map(_VELOCITY_OF_RAW, values[_COMMAND_Q2D_DOT])))
 
 
 # --- STATUS, SENSORS, MOTOR_TORQUE: compiled from the frame table --------------------
@@ -510,7 +533,7 @@ def command_setpoints(data) -> tuple[tuple[float, ...], tuple[float, ...]]:
 # with a bool property per bit), a parameter of its encoder (``cycle``; a scaled field
 # in SI units) and a check of its decoder.  The source is generated once, at import,
 # so the cyclic path runs plain code; ``codec_source(kind)`` shows it.
-_UNIT_SUFFIX = {"rad": "rad", "N m": "nm"}
+_UNIT_SUFFIX = {"rad": "rad", "N m": "nm", "rad/s": "rad_per_s"}
 _CODEC_SOURCE: dict[str, str] = {}
 _CODEC_ENV: dict[str, dict] = {}
 

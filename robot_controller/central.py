@@ -2,6 +2,8 @@
 
 - ``CentralTerms.gravity_nm(q2d)``: g(q2d) of eq. (6), sent to every joint with
   its set-point; the joint kernel forms (K + K_T) K^-1 g(q2d) and q1d (17).
+  ``CentralTerms.setpoint``: what COMMAND carries, with or without feed-forward
+  (the planned velocity and the inverse dynamics in place of g).
 - ``joint_plant_linear(model, axis)``: the per-joint linear model (eq. 5) the
   gain design needs, with the axis's inertia range m_ii(q) and alpha (12).
 - ``GainSchedule``: variable gains on m_ii (Fig. 7).  Gains are designed at a
@@ -32,6 +34,18 @@ class CentralTerms:
 
     def gravity_nm(self, q2d_rad: np.ndarray) -> np.ndarray:
         return self.model.gravity(q2d_rad)
+
+    def setpoint(self, trajectory, t_s: float, feedforward: bool
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What COMMAND carries for ``t_s``: (q2d, feed-forward link torque, q2d_dot).
+        Without feed-forward the paper's law: g(q2d) and no velocity.  With it, the
+        torque the planned motion needs (inverse dynamics of the controller's model)
+        and the planned velocity."""
+        if not feedforward:
+            q2d = trajectory.sample(t_s)
+            return q2d, self.model.gravity(q2d), np.zeros(q2d.size)
+        q2d, v, a = trajectory.sample_derivatives(t_s)
+        return q2d, self.model.inverse_dynamics(q2d, v, a), v
 
     def link_inertia_kgm2(self, q2_rad: np.ndarray) -> np.ndarray:
         """Diagonal m_ii(q) of the mass matrix, what the gain schedule follows."""

@@ -108,6 +108,8 @@ class ControllerConfig:
     hold_after_fault_s: float = 0.1
     progress_interval_s: float = 0.25
     expect_plant: bool = True
+    # COMMAND's velocity and inverse-dynamics torque feed-forward (off: the paper's law)
+    feedforward: bool = False
 
 
 class ControllerNode(Node):
@@ -174,8 +176,8 @@ class ControllerNode(Node):
         self.emcy_received: list[dict] = []
         self.record = record
         self.trace = Trace((
-            "cycle", "q2d_rad", "gravity_nm", "status_q2_rad", "status_tau_nm",
-            "status_tau_m_nm", "status_state", "status_flags"))
+            "cycle", "q2d_rad", "gravity_nm", "q2d_dot_rad_per_s", "status_q2_rad",
+            "status_tau_nm", "status_tau_m_nm", "status_state", "status_flags"))
         self._row: dict | None = None
         self._err_max = np.zeros(p.N_AXES)
         self._next_progress_ns = 0
@@ -323,14 +325,16 @@ class ControllerNode(Node):
         self._sdo_ready.clear()
         if self.phase == "run" and self._mode == p.CommandMode.TRACK:
             mode = p.CommandMode.TRACK
-            self._q2d = self.trajectory.sample(k * c.period_s)
+            self._q2d, torque, velocity = self.central.setpoint(self.trajectory, k * c.period_s,
+                                                                c.feedforward)
+            g, v = torque.tolist(), velocity.tolist()
         else:                       # holding: the set-points stay where they were
             mode = p.CommandMode.HOLD
+            g, v = self.central.gravity_nm(self._q2d).tolist(), None
         q2d = self._q2d.tolist()
-        g = self.central.gravity_nm(self._q2d).tolist()
         try:
-            data = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d, g)
-            self._last_good_command = (q2d, g)
+            data = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d, g, v)
+            self._last_good_command = (q2d, self.central.gravity_nm(self._q2d).tolist())
         except p.ProtocolError as exc:
             # never send what cannot be sent right: hold the last set-point that could
             self._fault(f"cycle {k}: the set-point cannot be sent ({exc})", now_ns, [])
@@ -344,12 +348,13 @@ class ControllerNode(Node):
         self.send("robot", p.COMMAND_ID, data, fd=True)
         self._account(p.SYNC_LENGTH, True)
         self._account(p.COMMAND_LENGTH, True)
-        q2d_wire, g_wire = p.command_setpoints(data)
+        q2d_wire, g_wire, v_wire = p.command_setpoints(data)
         self._q2d_wire[:] = q2d_wire
         self._cycle_sent_ns = now_ns
         self._cycle_wall_ns.append(now_ns)
         if self.record:
-            self._row = {"cycle": k, "q2d_rad": list(q2d_wire), "gravity_nm": list(g_wire)}
+            self._row = {"cycle": k, "q2d_rad": list(q2d_wire), "gravity_nm": list(g_wire),
+                         "q2d_dot_rad_per_s": list(v_wire)}
 
     def _timeline_command(self, command) -> None:
         """A mode change (every joint) or an NMT command (one joint) the scenario asks for

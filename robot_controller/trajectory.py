@@ -114,6 +114,33 @@ class Trajectory:
             out.append((move, steps))
         return out
 
+    def sample_derivatives(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q2d, its velocity, its acceleration) at ``t_s``, analytic; a step has none."""
+        q = self.initial_rad.copy()
+        v = np.zeros_like(q)
+        acc = np.zeros_like(q)
+        for move, start in zip(self.moves, self._starts):
+            if t_s < move.start_s:
+                break
+            axes = list(move.axes)
+            target = np.asarray(move.target_rad)
+            if move.kind == "step" or t_s >= move.start_s + move.duration_s:
+                q[axes], v[axes], acc[axes] = target, 0.0, 0.0
+                continue
+            d = move.duration_s
+            u = (t_s - move.start_s) / d
+            if move.kind == "ramp":
+                s, ds, dds = u, 1.0, 0.0
+            else:
+                s = quintic_blend(u)
+                ds = 30.0 * u * u * (1.0 - u) ** 2
+                dds = 60.0 * u * (1.0 - u) * (1.0 - 2.0 * u)
+            delta = target - start
+            q[axes] = start + s * delta
+            v[axes] = ds * delta / d
+            acc[axes] = dds * delta / (d * d)
+        return q, v, acc
+
     def sample(self, t_s: float) -> np.ndarray:
         q = self.initial_rad.copy()
         for move, start in zip(self.moves, self._starts):

@@ -4,8 +4,9 @@ This is the wiring code (like the launcher): the only place, besides tests,
 where the plant and the controllers meet.  Cycle k of period T (the bus
 cycle of docs/protocol.md, without the bus):
 
-1. robot controller: q2d(t_k) from the trajectory, g(q2d) from its own model,
-   scheduled gains from m_ii(q2d) when a schedule is set;
+1. robot controller: q2d(t_k) from the trajectory, g(q2d) from its own model
+   (with ``feedforward``: the planned velocity and the inverse dynamics in place of
+   g), scheduled gains from m_ii(q2d) when a schedule is set;
 2. plant: SENSORS(k), the sampled q1, q2, tau at t_k;
 3. joint laws (the C kernel, one call for all joints): tau_m(k);
 4. plant: integrates [t_k, t_k + T] with tau_m(k) held.
@@ -37,7 +38,7 @@ from robot_model import RobotModel
 
 # name -> unit of every per-axis signal of the trace
 TRACE_SIGNALS: dict[str, str] = {
-    "q2d_rad": "rad", "gravity_nm": "N m",
+    "q2d_rad": "rad", "gravity_nm": "N m", "q2d_dot_rad_per_s": "rad/s",
     "q1_meas_rad": "rad", "q2_meas_rad": "rad", "tau_meas_nm": "N m",
     "tau_m_nm": "N m", "q1d_rad": "rad", "q1_dot_est_rad_per_s": "rad/s",
     "tau_dot_est_nm_per_s": "N m/s", "flags": "-", "gain_index": "-",
@@ -107,8 +108,10 @@ class ClosedLoop:
                  derivative_filter_s: float = DEFAULT_DERIVATIVE_FILTER_S,
                  friction_compensation: bool = False,
                  schedules: Mapping[int, GainSchedule] | None = None,
-                 controller_model: RobotModel | None = None, through_wire: bool = False):
+                 controller_model: RobotModel | None = None, through_wire: bool = False,
+                 feedforward: bool = False):
         n = model.n_joints
+        self.feedforward = feedforward
         self.through_wire = through_wire
         if through_wire:
             from robot_controller.node import wire_gains
@@ -176,20 +179,20 @@ class ClosedLoop:
         report_every = max(1, n_cycles // 20)
         for k in range(n_cycles):
             t = t0 + k * period
-            q2d = self.trajectory.sample(t)
-            g = self.central.gravity_nm(q2d)
+            q2d, g, q2d_dot = self.central.setpoint(self.trajectory, t, self.feedforward)
             if self.schedules:
                 self._schedule_gains(k)
             sensors = plant.read_sensors()
             state = plant.state
             if self.through_wire:
-                q2d, g, sensors = _wire_inputs(k, q2d, g, sensors)
-            out = laws.step(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm, q2d, g)
+                q2d, g, q2d_dot, sensors = _wire_inputs(k, q2d, g, q2d_dot, sensors)
+            out = laws.step(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm, q2d, g, q2d_dot)
             if self.through_wire:
                 out["tau_m"] = _wire_torque(k, out["tau_m"], out["flags"])
             plant.step(out["tau_m"], period)
             s["q2d_rad"][k] = q2d
             s["gravity_nm"][k] = g
+            s["q2d_dot_rad_per_s"][k] = q2d_dot
             s["q1_meas_rad"][k] = sensors.q1_rad
             s["q2_meas_rad"][k] = sensors.q2_rad
             s["tau_meas_nm"][k] = sensors.tau_nm
@@ -211,15 +214,15 @@ class ClosedLoop:
         return trace
 
 
-def _wire_inputs(k, q2d, g, sensors):
+def _wire_inputs(k, q2d, g, q2d_dot, sensors):
     """COMMAND(k) and SENSORS(k) through the codec: what the joints receive."""
     from plant.sensors import Sensors
     from robot_bus import protocol as p
     cmd = p.decode_command(p.encode_command(k, p.CommandMode.TRACK, (1 << p.N_AXES) - 1,
-                                            q2d.tolist(), g.tolist()))
+                                            q2d.tolist(), g.tolist(), q2d_dot.tolist()))
     wire = [p.decode_sensors(p.encode_sensors(k, 0, float(a), float(b), float(c)))
             for a, b, c in zip(sensors.q1_rad, sensors.q2_rad, sensors.tau_nm)]
-    return (np.array(cmd.q2d_rad), np.array(cmd.gravity_nm),
+    return (np.array(cmd.q2d_rad), np.array(cmd.gravity_nm), np.array(cmd.q2d_dot_rad_per_s),
             Sensors(np.array([w.q1_rad for w in wire]), np.array([w.q2_rad for w in wire]),
                     np.array([w.tau_nm for w in wire])))
 

@@ -12,13 +12,14 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from joint_dsp.errors import JointDspError
 from joint_dsp.gains import (DEFAULT_DERIVATIVE_FILTER_S, DEFAULT_PERIOD_S, JointGains,
                              validate_gains)
 from robot_controller import GainSchedule, Move, RobotControllerError, Trajectory, TrajectoryError
-from robot_controller.central import gains_from_dict, gains_to_dict, joint_plant_linear
+from robot_controller.central import CentralTerms, gains_from_dict, gains_to_dict, joint_plant_linear
 from robot_controller.arm_check import checked_whole_arm
 from robot_controller.trajectory import MOVE_KINDS
 from robot_model import RobotModel, RobotModelError
@@ -229,6 +230,32 @@ def check_gain_schedule(model: RobotModel, axis: int, schedule: GainSchedule, wh
             raise ConfigError(f"{name} (m_ii in [{lo:.4g}, {hi:.4g}] kg m^2): {exc}") from exc
 
 
+def check_feedforward_torque(trajectory, model, period_s: float) -> None:
+    """With feed-forward COMMAND carries the planned motion's inverse dynamics; a move
+    that needs more than the field holds (or than the motor gives) is refused before
+    anything starts, naming where, rather than faulting the run when it gets there."""
+    from robot_bus.frames import BUS_TORQUE_RANGE_NM
+    central = CentralTerms(model)
+    lo, hi = BUS_TORQUE_RANGE_NM
+    limit = np.array([d.motor_torque_limit_nm for d in model.drives])
+    for i, move in enumerate(trajectory.moves):
+        if move.kind == "step":
+            continue
+        n = int(math.ceil(move.duration_s / period_s))
+        first = int(math.floor(move.start_s / period_s))
+        for k in range(first, first + n + 1):
+            _q, torque, _v = central.setpoint(trajectory, k * period_s, True)
+            over = np.nonzero((np.abs(torque) > limit) | (torque < lo) | (torque > hi))[0]
+            if over.size:
+                a = int(over[0])
+                raise ConfigError(
+                    f"moves[{i}] ({move.kind}, axis {a + 1}): at {k * period_s:.3f} s the "
+                    f"planned motion needs {torque[a]:.1f} N m on axis {a + 1} (inverse "
+                    f"dynamics), beyond its motor's {limit[a]:g} N m; move more slowly "
+                    f"(a longer duration_s) or set feedforward: false for the paper's "
+                    f"set-point law")
+
+
 def _number(value: Any, where: str, *, positive: bool = False, minimum: float | None = None,
             maximum: float | None = None) -> float:
     x = finite_number(value)
@@ -330,6 +357,9 @@ class Scenario:
     friction_compensation: bool = True
     sensor_noise: bool = False
     seed: int = 0
+    # COMMAND carries the planned velocity and the model's inverse dynamics (off: the
+    # paper's set-point law, g(q2d) only)
+    feedforward: bool = True
     gain_changes: tuple[GainChange, ...] = ()
     commands: tuple[TimelineCommand, ...] = ()
     # gains scheduled on m_ii(q2d) (Fig. 7): (1-based axis, its schedule)
@@ -358,6 +388,7 @@ class Scenario:
                 "duration_s": self.duration_s, "variant": self.variant, "friction": self.friction,
                 "friction_compensation": self.friction_compensation,
                 "sensor_noise": self.sensor_noise, "seed": self.seed,
+                "feedforward": self.feedforward,
                 "gain_changes": [{"at_s": ch.at_s, "axis": ch.axis, **asdict(ch.gains)}
                                  for ch in self.gain_changes],
                 "commands": [c.to_doc() for c in self.commands],
@@ -368,7 +399,7 @@ class Scenario:
 
 SCENARIO_KEYS = {"initial_q2_deg", "moves", "duration_s", "variant", "friction",
                  "friction_compensation", "sensor_noise", "seed", "gain_changes", "commands",
-                 "gain_schedules"}
+                 "gain_schedules", "feedforward"}
 GAIN_SCHEDULE_KEYS = {"axis", "edges_kgm2", "gains"}
 GAIN_CHANGE_KEYS = {"at_s", "axis", "kp_nm_per_rad", "kd_nms_per_rad", "kt_nm_per_rad",
                     "ks_nms_per_rad"}
@@ -429,7 +460,7 @@ def parse_scenario(doc: Any, n_axes: int, source: str) -> Scenario:
     if not isinstance(variant, str) or variant not in ("fixed", "float"):
         raise ConfigError(f"{source}: variant {value_text(variant)}: must be 'fixed' or 'float'")
     flags = {}
-    for key in ("friction", "friction_compensation", "sensor_noise"):
+    for key in ("friction", "friction_compensation", "sensor_noise", "feedforward"):
         if key in doc and not isinstance(doc[key], bool):
             raise ConfigError(f"{source}: {key} = {value_text(doc[key])}: must be true or false")
         flags[key] = doc.get(key, Scenario.__dataclass_fields__[key].default)

@@ -74,14 +74,15 @@ def fig7_schedule(model):
 
 def fig7_scenario_doc(schedule) -> dict:
     """The scheduled Fig. 7 run as a scenario (for ``launch``/``simulate --config``):
-    the arm without friction, float kernels, axis 1 scheduled by ``schedule``."""
+    the arm without friction, float kernels, the paper's set-point law (no
+    feed-forward), axis 1 scheduled by ``schedule``."""
     traj = fig7_trajectory()
     return {"initial_q2_deg": [math.degrees(v) for v in Q_FIG7],
             "moves": [{"kind": m.kind, "axes": [a + 1 for a in m.axes],
                        "target_deg": [math.degrees(t) for t in m.target_rad],
                        "start_s": m.start_s, "duration_s": m.duration_s} for m in traj.moves],
             "duration_s": FIG7_DURATION_S, "variant": "float", "friction": False,
-            "friction_compensation": False,
+            "friction_compensation": False, "feedforward": False,
             "gain_schedules": [{"axis": AXIS1 + 1, "edges_kgm2": list(schedule.edges_kgm2),
                                 "gains": [gains_to_dict(g) for g in schedule.gains]}]}
 

@@ -31,7 +31,8 @@ from robot_controller.central import joint_plant_linear
 from robot_controller.node import ControllerConfig, ControllerNode, JointSetup
 from robot_emu.closed_loop import Trace
 from robot_emu.config import (DERIVATIVE_FILTER_S, MAX_DURATION_S, PERIOD_S, ConfigError, Scenario,
-                              check_gain_schedule, default_scenario, load_gains, load_model,
+                              check_feedforward_torque, check_gain_schedule, default_scenario,
+                              load_gains, load_model,
                               parse_scenario)
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
@@ -338,6 +339,8 @@ class Built:
         if self._trajectory is None:
             trajectory = self.scenario.trajectory(self.model)
             check_setpoint_speed(trajectory, self.model, self.config.period_s)
+            if self.scenario.feedforward and self.config.derived is None:
+                check_feedforward_torque(trajectory, self.model, self.config.period_s)
             self._trajectory = trajectory
         return self._trajectory
 
@@ -373,6 +376,7 @@ class Built:
                           variant=variant or self.scenario.variant,
                           friction_compensation=self.scenario.friction_compensation,
                           schedules=self.schedules, through_wire=True,
+                          feedforward=self.scenario.feedforward,
                           period_s=self.config.period_s,
                           derivative_filter_s=self.config.derivative_filter_s)
 
@@ -487,7 +491,8 @@ def _build_node(name: str, built: Built, record: bool, progress):
                                n_cycles=None if c.hold_forever else c.n_cycles,
                                timeout_s=c.timeout_s, startup_timeout_s=c.startup_timeout_s,
                                hold_after_fault_s=c.hold_after_fault_s,
-                               progress_interval_s=c.progress_interval_s)
+                               progress_interval_s=c.progress_interval_s,
+                               feedforward=built.scenario.feedforward)
         changes = [(ch.at_s, ch.axis, ch.gains) for ch in built.scenario.gain_changes]
         return ControllerNode(CentralTerms(built.model), built.trajectory, built.setups(), cfg,
                               progress=progress, record=record, bus_time_of=bus_time_function(),
@@ -589,6 +594,8 @@ def merge_traces(controller: dict, plant: dict, joints: dict[int, dict], period_
 
     s["q2d_rad"][:] = rows(controller, "q2d_rad")
     s["gravity_nm"][:] = rows(controller, "gravity_nm")
+    if "q2d_dot_rad_per_s" in controller:
+        s["q2d_dot_rad_per_s"][:] = rows(controller, "q2d_dot_rad_per_s")
     for key in ("q1_meas_rad", "q2_meas_rad", "tau_meas_nm", "tau_m_nm", "q1_rad", "q2_rad",
                 "q1_dot_rad_per_s", "q2_dot_rad_per_s"):
         s[key][:] = rows(plant, key)

@@ -176,6 +176,11 @@ class RobotModel:
         """dg/dq (n x n), N m/rad."""
         return pin.computeGeneralizedGravityDerivatives(self._model, self._data, self._vec(q, "q")).copy()
 
+    def inverse_dynamics(self, q, v, a) -> np.ndarray:
+        """M(q) a + C(q, v) v + g(q), N m (rnea): the link torques a motion needs."""
+        return pin.rnea(self._model, self._data, self._vec(q, "q"), self._vec(v, "v"),
+                        self._vec(a, "a")).copy()
+
     def coriolis_times_velocity(self, q, v) -> np.ndarray:
         """C(q, v) v, N m (nonLinearEffects minus gravity)."""
         q = self._vec(q, "q")

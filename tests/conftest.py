@@ -71,7 +71,9 @@ def short_run(duration_s: float, move_start_s: float | None = None,
               limit_speed: bool = True, **run_fields):
     """A RunConfig(**run_fields) whose default move is cut short: the run lasts
     ``duration_s``, the move starts and lasts as given (or moves every axis by
-    ``move_by_deg``), at speeds every joint DSP accepts over the bus."""
+    ``move_by_deg``), at speeds every joint DSP accepts over the bus.  Without
+    feed-forward (the paper's set-point law): moves this short at the joints' peak
+    velocity need more torque than the motors give, which feed-forward would send."""
     from dataclasses import replace
     from robot_bus.protocol import N_AXES
     from robot_emu.config import parse_scenario
@@ -79,6 +81,7 @@ def short_run(duration_s: float, move_start_s: float | None = None,
     cfg = RunConfig(**run_fields)
     doc = cfg.scenario.to_doc()
     doc["duration_s"] = duration_s
+    doc["feedforward"] = False
     move = doc["moves"][0]
     if move_start_s is not None:
         move["start_s"] = move_start_s

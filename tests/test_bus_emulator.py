@@ -361,7 +361,9 @@ def test_gains_uploaded_on_request_while_running_switch_on_a_deterministic_cycle
            "ks_nms_per_rad": 20.0}
     bad = {"kp_nm_per_rad": -5.0, "kd_nms_per_rad": 1.0, "kt_nm_per_rad": 0.0,
            "ks_nms_per_rad": 0.0}
-    cfg = short_config(0.25)
+    # the paper's set-point law: this short move at the joints' peak velocity asks more than
+    # the motors give, and feed-forward would saturate axis 2 at the switch
+    cfg = with_scenario(short_config(0.25), feedforward=False)
     plain = trace_from_nodes(run_in_process(cfg)[1], cfg.period_s)
     cfg = with_scenario(cfg, gain_changes=[GainChange(0.1, 2, JointGains(**new)),
                                            GainChange(0.15, 3, JointGains(**bad))])

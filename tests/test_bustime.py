@@ -101,16 +101,16 @@ def test_design_fd_estimate_0_56_ms():
 
 def test_classic_can_at_1_mbit_with_seven_axes_at_1_khz_is_refused():
     budget = robot_bus_budget(BusTiming.classic(1_000_000), period_s=1e-3, n_axes=7)
-    # SYNC (4 B) + COMMAND as 6 x 8 B + 7 STATUS as 2 x 8 B each
-    assert budget.bus_time_s == pytest.approx((95 + 6 * 135 + 14 * 135) * 1e-6)
+    # SYNC (4 B) + COMMAND as 8 x 8 B + 7 STATUS as 2 x 8 B each
+    assert budget.bus_time_s == pytest.approx((95 + 8 * 135 + 14 * 135) * 1e-6)
     with pytest.raises(BusBudgetError) as err:
         check_budget(budget)
     msg = str(err.value)
-    assert "2795.0 µs of bus time" in msg
-    assert "279.5 % of the period" in msg
+    assert "3065.0 µs of bus time" in msg
+    assert "306.5 % of the period" in msg
     assert "classic CAN at 1 Mbit/s" in msg
-    assert "use CAN FD at 1 Mbit/s arbitration / 5 Mbit/s data (BRS): 638.4 µs (63.8 %), fits" in msg
-    assert "a period of at least 2795.0 µs" in msg
+    assert "use CAN FD at 1 Mbit/s arbitration / 5 Mbit/s data (BRS): 670.4 µs (67.0 %), fits" in msg
+    assert "a period of at least 3065.0 µs" in msg
 
 
 def test_even_the_designs_fourteen_frame_classic_layout_does_not_fit():
@@ -125,12 +125,13 @@ def test_fd_default_fits_the_1_ms_cycle():
     budget = check_budget(robot_bus_budget())
     rows = {r.name: r for r in budget.rows}
     assert [(r.name, r.count, r.data_bytes) for r in budget.rows] == [
-        ("SYNC", 1, 4), ("COMMAND", 1, 48), ("STATUS", 7, 12)]
+        ("SYNC", 1, 4), ("COMMAND", 1, 64), ("STATUS", 7, 12)]
     assert rows["SYNC"].time_per_frame_s == pytest.approx(48.6e-6)
-    assert rows["COMMAND"].time_per_frame_s == pytest.approx(137.6e-6)
+    # 64 data bytes: 34 arbitration bits at 1 Mbit/s, 678 data-phase bits at 5 Mbit/s
+    assert rows["COMMAND"].time_per_frame_s == pytest.approx((34 / 1e6 + 678 / 5e6))
     assert rows["STATUS"].time_per_frame_s == pytest.approx(64.6e-6)
-    assert budget.bus_time_s == pytest.approx(638.4e-6)
-    assert budget.load_fraction == pytest.approx(0.6384)
+    assert budget.bus_time_s == pytest.approx(670.4e-6)
+    assert budget.load_fraction == pytest.approx(0.6704)
 
 
 def test_plant_bus_default_budget():
@@ -188,10 +189,10 @@ def test_format_is_a_table_with_units():
     text = robot_bus_budget().format()
     assert "count" in text and "data [B]" in text and "per frame [µs]" in text
     assert "total [µs]" in text
-    assert re.search(r"COMMAND\s+1\s+48\s+34 \+ 518\s+137\.6\s+137\.6", text)
+    assert re.search(r"COMMAND\s+1\s+64\s+34 \+ 678\s+169\.6\s+169\.6", text)
     assert re.search(r"STATUS\s+7\s+12\s+34 \+ 153\s+64\.6\s+452\.2", text)
-    assert "638.4" in text and "63.8 %" in text
-    assert "COMMAND as 6 x 8 B" in robot_bus_budget(BusTiming.classic()).format()
+    assert "670.4" in text and "67.0 %" in text
+    assert "COMMAND as 8 x 8 B" in robot_bus_budget(BusTiming.classic()).format()
 
 
 # --- validation ---------------------------------------------------------------------

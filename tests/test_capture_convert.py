@@ -41,7 +41,7 @@ SYNTHETIC = [
     _f(4, "vcan0", 0x004, bytes([0, 4, 0, 0, 0, 0, 0, 0]), is_error=True),
     _f(5, "vcan0", 0x281, bytes(range(16)), is_fd=True),
     _f(6, "vcan0", 0x181, bytes(range(16, 32)), is_fd=True, bitrate_switch=True),
-    _f(7, "vcan1", 0x200, bytes(range(48)), is_fd=True, bitrate_switch=True,
+    _f(7, "vcan1", 0x200, bytes(range(64)), is_fd=True, bitrate_switch=True,
        error_state_indicator=True),
     _f(8, "vcan1", 0x12345678, bytes(range(64)), is_fd=True, is_extended=True,
        error_state_indicator=True),

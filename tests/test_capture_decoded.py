@@ -139,7 +139,7 @@ def test_bus_statistics_against_an_independent_count_and_the_bus_time_model(run)
         if s.frames == 9:   # only the cyclic frames (no heartbeat in this cycle)
             nine += 1
             assert s.load == pytest.approx(robot_bus_budget().load_fraction, rel=1e-12)
-            assert s.load == pytest.approx(0.6384, abs=1e-9)
+            assert s.load == pytest.approx(0.6704, abs=1e-9)
         if end != math.inf:
             assert s.measured_period_us == pytest.approx((end - start) / 1e3)
         else:

@@ -72,7 +72,7 @@ def test_topics_and_frame_id_flags():
 
 
 def _some_frames(n, t0=T0, step_ns=1000):
-    ids = itertools.cycle([(0x080, 4), (0x200, 48), (0x181, 12), (0x701, 1)])
+    ids = itertools.cycle([(0x080, 4), (0x200, 64), (0x181, 12), (0x701, 1)])
     for i, (ident, length) in zip(range(n), ids):
         yield CapturedFrame(t0 + i * step_ns, "vcan0", ident, bytes([i & 0xFF]) * length,
                             length > 8, False, length > 8)

@@ -226,10 +226,12 @@ def test_a_hostile_sender_on_the_robot_bus_changes_nothing(sessions, undisturbed
 def test_a_hostile_sender_on_both_buses_stops_and_freezes_nothing(sessions, undisturbed):
     """The plant bus too (the wiring inside each joint): a well-formed torque for the live
     cycle that comes before the joint's own cannot be told from it and acts for that
-    cycle, saturated at the drive's peak; the robot keeps tracking all the same."""
+    cycle, saturated at the drive's peak; the robot keeps tracking all the same.  Each
+    such cycle knocks an axis by a few mrad (a wrist axis: 176 N m for 1 ms), so the bound
+    is absolute: the undisturbed error (with feed-forward well under 1 mrad) plus 25 mrad."""
     cfg, ref = undisturbed
     got, summary = _hostile_run(cfg, sessions, ("robot", "plant"))
-    assert np.all(got <= 2 * ref), f"tracking error per axis {got} against {ref}\n{summary}"
+    assert np.all(got <= ref + 0.025), f"tracking error per axis {got} against {ref}\n{summary}"
 
 
 # --- the C kernel under ASan and UBSan -----------------------------------------------------

@@ -225,7 +225,7 @@ def test_the_cycle_latency_is_the_controller_s_and_never_beats_the_robot_bus():
     latencies = np.array(result.outcome.reports["robot-controller"]["cycle_latency_us"])
     assert latencies.size == result.config.n_cycles
     bus_us = robot_bus_budget(BusTiming(1_000_000, 5_000_000), period_s=1e-3).bus_time_s * 1e6
-    assert bus_us == pytest.approx(638.4, abs=0.1)
+    assert bus_us == pytest.approx(670.4, abs=0.1)
     assert latencies.min() >= bus_us and latencies.max() < 1000
     (m,) = result.measurements
     assert m.passed and m.measured == pytest.approx(np.percentile(latencies, 99))

@@ -100,8 +100,8 @@ def test_rates_and_bus_load_from_bustime():
     assert loads["robot"] == pytest.approx(per_cycle / 1e-3, rel=0.01)
     assert m.average_load()["robot"] == pytest.approx(per_cycle * n_cycles / m.duration_s,
                                                       rel=1e-9)
-    # the emulator's budget: 63.8 % at 1 kHz with these frames
-    assert 0.63 < loads["robot"] < 0.65
+    # the emulator's budget: 67.0 % at 1 kHz with these frames
+    assert 0.66 < loads["robot"] < 0.68
     # the bus falls silent: later, the recent rates go to zero
     rates, loads = m.recent(now=m.t_last + 2.0)
     assert rates[("robot", p.SYNC_ID)] == 0 and loads["robot"] == 0
@@ -126,7 +126,7 @@ def test_malformed_frames_are_counted_by_reason():
         m.feed(0.01, 0x7FF, b"\x00", False),                            # unknown COB-ID
         m.feed(0.02, 0x123, b"", False),                                # unknown COB-ID
         m.feed(0.03, p.STATUS_BASE + 3, b"\x00" * 11, True),            # wrong length
-        m.feed(0.04, p.COMMAND_ID, b"\x00" * 48, True),                 # mode 0: bad value
+        m.feed(0.04, p.COMMAND_ID, b"\x00" * p.COMMAND_LENGTH, True),                 # mode 0: bad value
         m.feed(0.05, p.STATUS_BASE + 1,                                 # state 9: bad value
                b"\x01\x00\x09\x00" + b"\x00" * 8, True),
         m.feed(0.06, p.HEARTBEAT_BASE + 0x20, b"\x42", False),          # NMT state 0x42

@@ -65,7 +65,7 @@ def test_classify_accepts_exactly_the_documented_cob_ids():
 
 
 def test_classify_gives_the_codecs_lengths_and_formats():
-    lengths = {"NMT": 2, "SYNC": 4, "COMMAND": 48, "STATUS": 12, "SENSORS": 16,
+    lengths = {"NMT": 2, "SYNC": 4, "COMMAND": 64, "STATUS": 12, "SENSORS": 16,
                "MOTOR_TORQUE": 8, "EMCY": 8, "HEARTBEAT": 1, "SDO_RESPONSE": 8, "SDO_REQUEST": 8}
     fd = {"SYNC", "COMMAND", "STATUS", "SENSORS", "MOTOR_TORQUE"}
     for kind in accepted_ids().values():
@@ -131,7 +131,7 @@ def test_command_rounds_to_the_nearest_lsb(q, g):
 
 
 def test_command_argument_checks():
-    with pytest.raises(p.FrameValueError, match="COMMAND: need 7 set-points and 7 gravity"):
+    with pytest.raises(p.FrameValueError, match="COMMAND: need 7 set-points, 7 feed-forward"):
         p.encode_command(0, p.CommandMode.TRACK, 0, [0.0] * 6, [0.0] * 7)
     with pytest.raises(p.FrameValueError, match=r"^COMMAND: enable mask = 0x80 has bits beyond "
                                                 r"axis 7 \(accepted: 0x00..0x7f"):
@@ -481,14 +481,18 @@ def test_is_implausible_raw_refuses_what_is_no_raw_measurement(raw, bits):
 def test_decoders_refuse_the_invalid_marker_in_command_fields():
     good = bytearray(_command())
     q = bytearray(good)
-    q[4 + 6 * 2:8 + 6 * 2] = struct.pack("<i", p.INVALID_INT32)
+    q[4 + 8 * 2:8 + 8 * 2] = struct.pack("<i", p.INVALID_INT32)       # 8 bytes per axis
     with pytest.raises(p.FrameValueError, match=r"^COMMAND: q2d of axis 3 is raw -2147483648, the "
                                                 r"invalid marker, which no command carries"):
         p.decode_command(q)
     g = bytearray(good)
-    g[8 + 6 * 6:10 + 6 * 6] = struct.pack("<h", p.INVALID_INT16)
+    g[8 + 8 * 6:10 + 8 * 6] = struct.pack("<h", p.INVALID_INT16)
     with pytest.raises(p.FrameValueError, match=r"^COMMAND: gravity of axis 7 is raw -32768"):
         p.decode_command(g)
+    v = bytearray(good)
+    v[10 + 8 * 1:12 + 8 * 1] = struct.pack("<h", p.INVALID_INT16)
+    with pytest.raises(p.FrameValueError, match=r"^COMMAND: q2d_dot of axis 2 is raw -32768"):
+        p.decode_command(v)
     with pytest.raises(p.FrameValueError, match=r"^MOTOR_TORQUE: tau_m is raw -2147483648"):
         p.decode_motor_torque(struct.pack("<HBBi", 0, 0, 0, p.INVALID_INT32))
     # a measurement's marker is a legal frame
@@ -498,7 +502,7 @@ def test_decoders_refuse_the_invalid_marker_in_command_fields():
 # --- malformed frames ---------------------------------------------------------------
 
 DECODERS = [("NMT", p.decode_nmt, 2), ("SYNC", p.decode_sync, 4),
-            ("COMMAND", p.decode_command, 48), ("STATUS", p.decode_status, 12),
+            ("COMMAND", p.decode_command, 64), ("STATUS", p.decode_status, 12),
             ("SENSORS", p.decode_sensors, 16), ("MOTOR_TORQUE", p.decode_motor_torque, 8),
             ("HEARTBEAT", p.decode_heartbeat, 1), ("EMCY", p.decode_emcy, 8),
             ("SDO", p.decode_sdo, 8)]
@@ -506,13 +510,13 @@ DECODERS = [("NMT", p.decode_nmt, 2), ("SYNC", p.decode_sync, 4),
 
 @pytest.mark.parametrize("name,decoder,length", DECODERS, ids=[d[0] for d in DECODERS])
 def test_wrong_length_names_frame_and_expected_length(name, decoder, length):
-    for n in sorted({0, length - 1, length + 1, 64}):
+    for n in sorted({0, length - 1, length + 1, 64} - {length}):
         with pytest.raises(p.FrameLengthError, match=rf"^{name}: {n} data bytes, expected {length}$"):
             decoder(b"\0" * n)
 
 
 def _command_with(mode=1, mask=0):
-    return struct.pack("<HBB", 0, mode, mask) + b"\0" * 44
+    return struct.pack("<HBB", 0, mode, mask) + b"\0" * (p.COMMAND_LENGTH - 4)
 
 
 @pytest.mark.parametrize("decoder,data,match", [
@@ -683,7 +687,7 @@ def _check_sdo_abort(args, data):
 any_obj = maybe(st.sampled_from(p.JOINT_OBJECTS))
 ENCODERS = {
     "sync": (p.encode_sync, 4, _check_sync, (cycles,)),
-    "command": (p.encode_command, 48, _check_command,
+    "command": (p.encode_command, 64, _check_command,
                 (cycles, st.sampled_from(p.CommandMode), st.integers(0, 127),
                  Axes(st.floats(-128.5, 128.5)), Axes(st.floats(-328, 328)))),
     "status": (p.encode_status, 12, _check_status,
@@ -899,7 +903,7 @@ def test_cycle_counter_wraps_in_every_cyclic_frame(cycle):
 
 
 def test_cycle_tables_for_the_bus_budget():
-    assert p.ROBOT_BUS_CYCLE == (("SYNC", 4, True, 1), ("COMMAND", 48, True, 1),
+    assert p.ROBOT_BUS_CYCLE == (("SYNC", 4, True, 1), ("COMMAND", 64, True, 1),
                                  ("STATUS", 12, True, 7))
     assert p.PLANT_BUS_CYCLE == (("SENSORS", 16, True, 7), ("MOTOR_TORQUE", 8, True, 7))
 
@@ -969,9 +973,11 @@ def test_cantools_sync(db, cycle):
 
 
 @settings(max_examples=100, deadline=None)
-@given(cycles, st.sampled_from(p.CommandMode), st.integers(0, 127), axes7(raw32), axes7(raw16))
-def test_cantools_command(db, cycle, mode, mask, q_raw, g_raw):
-    data = p.encode_command(cycle, mode, mask, [r * POS for r in q_raw], [r * BUS for r in g_raw])
+@given(cycles, st.sampled_from(p.CommandMode), st.integers(0, 127), axes7(raw32), axes7(raw16),
+       axes7(raw16))
+def test_cantools_command(db, cycle, mode, mask, q_raw, g_raw, v_raw):
+    data = p.encode_command(cycle, mode, mask, [r * POS for r in q_raw], [r * BUS for r in g_raw],
+                            [r * p.VELOCITY_LSB_RAD_PER_S for r in v_raw])
     c = p.decode_command(data)
     expected = {"cycle16": c.cycle16, "mode": int(c.mode)}
     for a in p.JOINT_NODE_IDS:
@@ -979,6 +985,7 @@ def test_cantools_command(db, cycle, mode, mask, q_raw, g_raw):
     for a in p.JOINT_NODE_IDS:
         expected[f"q2d_{a}"] = c.q2d_rad[a - 1]
         expected[f"gravity_{a}"] = c.gravity_nm[a - 1]
+        expected[f"q2d_dot_{a}"] = c.q2d_dot_rad_per_s[a - 1]
     _check_both_ways(db, p.COMMAND_ID, data, expected)
     back = p.decode_command(db.get_message_by_frame_id(p.COMMAND_ID).encode(expected))
     assert back == c

@@ -471,7 +471,7 @@ def render_doc(text: str) -> str:
 
 
 # --- the C header -------------------------------------------------------------------
-_C_UNITS = {"rad": "RAD", "N m": "NM"}
+_C_UNITS = {"rad": "RAD", "N m": "NM", "rad/s": "RAD_PER_S"}
 
 
 def _c_name(*parts: str) -> str:

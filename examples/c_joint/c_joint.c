@@ -45,6 +45,9 @@
 #include "joint_wire.h"
 
 /* ---- the protocol (docs/protocol.md) ------------------------------------------ */
+/* COMMAND: each axis's fields, one after the other */
+#define COMMAND_AXIS_BYTES (FRAME_COMMAND_Q2D_2_OFFSET - FRAME_COMMAND_Q2D_1_OFFSET)
+
 enum { COB_NMT = 0x000, COB_EMCY = 0x080, COB_STATUS = 0x180, COB_COMMAND = 0x200,
        COB_SENSORS = 0x280, COB_MOTOR_TORQUE = 0x300, COB_SDO_RESPONSE = 0x580,
        COB_SDO_REQUEST = 0x600, COB_HEARTBEAT = 0x700 };
@@ -146,6 +149,7 @@ typedef struct {
     pending_command_t commands[PENDING];
     int have_held, have_target;
     double held_q2d, held_g, target_q2d, target_g;
+    double held_q2d_dot, target_q2d_dot;      /* velocity feed-forward */
     uint32_t target_cycle;
     int have_reading;
     double reading_q1, reading_q2;
@@ -696,6 +700,7 @@ static void track_from(joint_t *j)
         j->held_q2d = j->held_q2d + copysign(step, j->target_q2d - j->held_q2d);
     }
     j->held_g = j->target_g;
+    j->held_q2d_dot = j->target_q2d_dot;
 }
 
 static void catch_up(joint_t *j)
@@ -704,10 +709,11 @@ static void catch_up(joint_t *j)
         track_from(j);
 }
 
-static int accept_setpoint(joint_t *j, double q2d, double q2_meas, long long now)
+static int accept_setpoint(joint_t *j, double q2d, double q2d_dot, double q2_meas, long long now)
 {
     int reachable;
-    if (!(q2d >= j->pos_min_rad && q2d <= j->pos_max_rad)) {
+    if (!(q2d >= j->pos_min_rad && q2d <= j->pos_max_rad)
+        || fabs(q2d_dot) > j->d.max_velocity_rad_per_s) {
         j->rejected_frames++;
         emcy(j, EMCY_SETPOINT_OUT_OF_RANGE, (uint16_t)j->d.axis, now);
         return 0;
@@ -727,15 +733,17 @@ static int accept_setpoint(joint_t *j, double q2d, double q2_meas, long long now
     return reachable;
 }
 
-static void track(joint_t *j, double q2d, double g)
+static void track(joint_t *j, double q2d, double g, double q2d_dot)
 {
     j->target_q2d = q2d;
     j->target_g = g;
+    j->target_q2d_dot = q2d_dot;
     j->target_cycle = j->cycle_full;
     j->have_target = 1;
     if (!j->have_held) {
         j->held_q2d = q2d;
         j->held_g = g;
+        j->held_q2d_dot = q2d_dot;
         j->have_held = 1;
     } else {
         track_from(j);
@@ -746,24 +754,28 @@ static void follow(joint_t *j, const unsigned char *command, double q2_meas, lon
 {
     int a = j->d.axis - 1;
     int mode = command[FRAME_COMMAND_MODE_OFFSET];
-    double q2d = get_i32(command + FRAME_COMMAND_Q2D_1_OFFSET + 6 * a) / (double)FRAME_COMMAND_Q2D_1_COUNTS_PER_RAD;
-    double g = get_i16(command + FRAME_COMMAND_GRAVITY_1_OFFSET + 6 * a) * 0.01;
+    double q2d = get_i32(command + FRAME_COMMAND_Q2D_1_OFFSET + COMMAND_AXIS_BYTES * a)
+                 / (double)FRAME_COMMAND_Q2D_1_COUNTS_PER_RAD;
+    double g = get_i16(command + FRAME_COMMAND_GRAVITY_1_OFFSET + COMMAND_AXIS_BYTES * a)
+               / (double)FRAME_COMMAND_GRAVITY_1_COUNTS_PER_NM;
+    double q2d_dot = get_i16(command + FRAME_COMMAND_Q2D_DOT_1_OFFSET + COMMAND_AXIS_BYTES * a)
+                     / (double)FRAME_COMMAND_Q2D_DOT_1_COUNTS_PER_RAD_PER_S;
     if (!(command[FRAME_COMMAND_ENABLE_MASK_OFFSET] & (1u << a))) {
         set_state(j, ST_PRE_OPERATIONAL);
         return;
     }
     if (mode == MODE_TRACK && (j->state == ST_PRE_OPERATIONAL || j->state == ST_OPERATIONAL)) {
-        if (accept_setpoint(j, q2d, q2_meas, now)) {
+        if (accept_setpoint(j, q2d, q2d_dot, q2_meas, now)) {
             if (j->state == ST_PRE_OPERATIONAL)
                 jlq_reset(&j->law);            /* fresh filters after the brake */
             set_state(j, ST_OPERATIONAL);
-            track(j, q2d, g);
+            track(j, q2d, g, q2d_dot);
         } else if (j->state == ST_OPERATIONAL) {
             catch_up(j);
         }
     } else if (mode == MODE_HOLD) {
-        if (!j->have_held && accept_setpoint(j, q2d, q2_meas, now))
-            track(j, q2d, g);
+        if (!j->have_held && accept_setpoint(j, q2d, 0.0, q2_meas, now))
+            track(j, q2d, g, 0.0);
         if (j->have_held)
             set_state(j, ST_HOLD);
     }
@@ -915,6 +927,8 @@ static void run_cycle(joint_t *j, pending_sensors_t *ps, pending_command_t *pc, 
         c.refused = refused;
         c.q2d = quantize(j->held_q2d, 24, &clipped);
         c.g = quantize(j->held_g, 16, &clipped);
+        /* holding: a set-point that stands still */
+        c.q2d_dot = quantize(j->state == ST_OPERATIONAL ? j->held_q2d_dot : 0.0, 20, &clipped);
         c.host_flags = clipped;
         jlw_step(&j->params, &j->law, s, &c, mt, st, &out);
         state_before = j->state;
@@ -1035,8 +1049,9 @@ static void on_command(joint_t *j, const unsigned char *data, int len, long long
     invalid = (data[FRAME_COMMAND_MODE_OFFSET] != MODE_TRACK && data[FRAME_COMMAND_MODE_OFFSET] != MODE_HOLD)
               || (data[FRAME_COMMAND_ENABLE_MASK_OFFSET] & 0x80);
     for (a = 0; a < 7; ++a)                   /* a set-point never carries the invalid marker */
-        invalid |= get_i32(data + FRAME_COMMAND_Q2D_1_OFFSET + 6 * a) == INT32_MIN
-                   || get_i16(data + FRAME_COMMAND_GRAVITY_1_OFFSET + 6 * a) == INT16_MIN;
+        invalid |= get_i32(data + FRAME_COMMAND_Q2D_1_OFFSET + COMMAND_AXIS_BYTES * a) == INT32_MIN
+                   || get_i16(data + FRAME_COMMAND_GRAVITY_1_OFFSET + COMMAND_AXIS_BYTES * a) == INT16_MIN
+                   || get_i16(data + FRAME_COMMAND_Q2D_DOT_1_OFFSET + COMMAND_AXIS_BYTES * a) == INT16_MIN;
     if (invalid) {
         j->rejected_frames++;
         emcy(j, EMCY_FRAME_RANGE, (uint16_t)j->d.axis, now);

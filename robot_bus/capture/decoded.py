@@ -127,6 +127,7 @@ _MODES = {m.value: m.name for m in p.CommandMode}
 QPOS = p.POSITION_LSB_RAD
 QTAU = p.PLANT_TORQUE_LSB_NM
 BTAU = p.BUS_TORQUE_LSB_NM
+QVEL = p.VELOCITY_LSB_RAD_PER_S
 # the wire's invalid marker (a reading that is none) reads as NaN; inline in the hot path
 _INVALID32 = p.INVALID_INT32
 _INVALID16 = p.INVALID_INT16
@@ -431,9 +432,11 @@ class CycleDecoder:
                         {"header": head, "cycle": c.cycle & 0xFFFFFFFF, "mode": _MODES[v[1]],
                          "enable_mask": v[2],
                          "q2d_rad": [NAN if r == _INVALID32 else r * QPOS
-                                     for r in v[3:3 + 2 * N:2]],
+                                     for r in v[3:3 + 3 * N:3]],
                          "gravity_nm": [NAN if r == _INVALID16 else r * BTAU
-                                        for r in v[4:4 + 2 * N:2]]}))
+                                        for r in v[4:4 + 3 * N:3]],
+                         "q2d_dot_rad_per_s": [NAN if r == _INVALID16 else r * QVEL
+                                               for r in v[5:5 + 3 * N:3]]}))
         measured = (NAN if c.next_start_ns is None
                     else (c.next_start_ns - c.start_ns) / 1e3)
         out.append((BUS_STATS_TOPIC, TOPIC_TYPES[BUS_STATS_TOPIC], t,

@@ -73,7 +73,8 @@ SET_POINTS_SCHEMA = ("# The robot controller's COMMAND of one cycle, decoded\n"
                      "string mode\n"
                      "uint8 enable_mask\n"
                      "float64[] q2d_rad\n"
-                     "float64[] gravity_nm\n" + SEPARATOR + _HEADER_DEPS)
+                     "float64[] gravity_nm\n"
+                     "float64[] q2d_dot_rad_per_s\n" + SEPARATOR + _HEADER_DEPS)
 
 BUS_CYCLE_STATS_TYPE = "robot_emu_msgs/msg/BusCycleStats"
 BUS_CYCLE_STATS_SCHEMA = ("# Frames seen on one bus in one cycle (robot_bus.capture.decoded)\n"

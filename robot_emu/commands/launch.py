@@ -56,6 +56,9 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     r.add_argument("--hold", action="store_true",
                    help="hold the initial position until Ctrl-C (no trajectory end)")
     r.add_argument("--variant", choices=("fixed", "float"), help="kernel numerics (default fixed)")
+    r.add_argument("--no-feedforward", action="store_true",
+                   help="the paper's set-point law: COMMAND carries g(q2d) and no velocity "
+                        "(default: the planned velocity and the model's inverse dynamics)")
     r.add_argument("--gains", metavar="GAINS.yaml", help="gains file (default: shipped lwr7 gains)")
     r.add_argument("--timeout-ms", type=float,
                    help="silence after which a node counts as failed (default 1000 ms lockstep, "
@@ -94,6 +97,8 @@ def run_config_from_args(args) -> tuple[RunConfig, str]:
         changes["moves"] = ()
     if args.variant:
         changes["variant"] = args.variant
+    if args.no_feedforward:
+        changes["feedforward"] = False
     scenario = replace(scenario, **changes)
     bus = bus_config(args.interface, args.channel, args.plant_channel, robot_port=args.port)
     check_budget(robot_bus_budget(BusTiming(nominal_bitrate_bps=args.bitrate,

@@ -19,7 +19,7 @@ from robot_controller.central import joint_plant_linear
 from robot_emu.commands import HelpFormatter
 from robot_emu.closed_loop import ClosedLoop, format_summary, summarize
 from robot_emu.config import (DERIVATIVE_FILTER_S, PERIOD_S, ConfigError, axes_argument,
-                              check_gain_schedule,
+                              check_feedforward_torque, check_gain_schedule,
                               check_duration, check_seed, default_scenario, floats_argument,
                               load_gains, load_model, parse_scenario, read_yaml)
 
@@ -56,6 +56,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-friction-compensation", action="store_true",
                    help="joints do not compensate friction")
     p.add_argument("--sensor-noise", action="store_true", help="seeded sensor noise")
+    p.add_argument("--no-feedforward", action="store_true",
+                   help="the paper's set-point law: COMMAND carries g(q2d) and no velocity "
+                        "(default: the planned velocity and the model's inverse dynamics)")
     p.add_argument("--seed", type=int, help="noise seed")
     p.add_argument("--urdf", help="robot URDF (with --drives) instead of the shipped lwr7")
     p.add_argument("--drives", help="drive-parameter YAML for --urdf")
@@ -97,6 +100,8 @@ def build_scenario(args, model):
         changes["friction_compensation"] = False
     if args.sensor_noise:
         changes["sensor_noise"] = True
+    if args.no_feedforward:
+        changes["feedforward"] = False
     if args.seed is not None:
         changes["seed"] = check_seed(args.seed, f"--seed {args.seed}")
     return replace(scenario, **changes)
@@ -134,6 +139,8 @@ def run(args) -> int:
     scenario = build_scenario(args, model)
     trajectory = scenario.trajectory(model)
     gains = build_gains(args, model)
+    if scenario.feedforward:
+        check_feedforward_torque(trajectory, model, PERIOD_S)
     for axis, schedule in scenario.gain_schedules:
         check_gain_schedule(model, axis - 1, schedule, f"{scenario.source}: gain_schedules")
     noise = SENSOR_NOISE if scenario.sensor_noise else {}
@@ -143,7 +150,8 @@ def run(args) -> int:
     loop = ClosedLoop(model, plant, gains, trajectory, variant=scenario.variant,
                       period_s=PERIOD_S, derivative_filter_s=DERIVATIVE_FILTER_S,
                       friction_compensation=scenario.friction_compensation,
-                      schedules={axis - 1: sch for axis, sch in scenario.gain_schedules})
+                      schedules={axis - 1: sch for axis, sch in scenario.gain_schedules},
+                      feedforward=scenario.feedforward)
 
     def progress(done, total):
         print(f"\r  cycle {done}/{total} ({100 * done / total:3.0f} %)", end="", file=sys.stderr,

@@ -345,7 +345,7 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
           f"answered after {late_s:.2f} s" if torque is not None else "no answer within 10 s")
 
     k += 1
-    bench.send("robot", p.COMMAND_ID, _command(ref, k) + bytes(4))        # 52 bytes: malformed
+    bench.send("robot", p.COMMAND_ID, _command(ref, k)[:48])       # a valid FD length, not COMMAND's
     emcy = bench.emcy(1.0)
     check("a COMMAND of the wrong length: EMCY FRAME_LENGTH",
           emcy is not None and emcy.code == p.EmcyCode.FRAME_LENGTH,
@@ -369,7 +369,7 @@ def _suite(bench: Bench, built, ref, axis: int, tolerance_nm: float, startup_tim
     while time.monotonic() < deadline and (braked is None or emcy is None):
         bench.send("robot", p.COMMAND_ID, p.encode_command(
             k, p.CommandMode.TRACK, p.ENABLE_MASK_ALL, ref["q2d_rad"][-1].tolist(),
-            ref["gravity_nm"][-1].tolist()))
+            ref["gravity_nm"][-1].tolist(), ref["q2d_dot_rad_per_s"][-1].tolist()))
         k += 1
         for msg in bench.drain(0.05):
             if msg.arbitration_id == p.EMCY_BASE + axis and emcy is None:
@@ -423,7 +423,8 @@ def _counter(bench: Bench, name: str) -> int | None:
 
 def _command(ref, k: int) -> bytes:
     return p.encode_command(k, p.CommandMode.TRACK, p.ENABLE_MASK_ALL,
-                            ref["q2d_rad"][k].tolist(), ref["gravity_nm"][k].tolist())
+                            ref["q2d_rad"][k].tolist(), ref["gravity_nm"][k].tolist(),
+                            ref["q2d_dot_rad_per_s"][k].tolist())
 
 
 def _sensors(ref, k: int, axis: int) -> bytes:
@@ -562,6 +563,9 @@ def _controller_suite(bench: Bench, built, startup_timeout_s: float, check) -> N
             if last_q2d is not None and abs(q - last_q2d[a]) > step_max[a] + 1e-9:
                 problems.append(f"cycle {k}: axis {a + 1} set-point step "
                                 f"{abs(q - last_q2d[a]) * 1e3:.3g} mrad, faster than the drive")
+            if abs(command.q2d_dot_rad_per_s[a]) > d.max_velocity_rad_per_s:
+                problems.append(f"cycle {k}: axis {a + 1} velocity feed-forward "
+                                f"{command.q2d_dot_rad_per_s[a]:.3g} rad/s, faster than the drive")
         last_q2d = command.q2d_rad
     check(f"{CONTROLLER_NORMAL_CYCLES} cycles: SYNC k, k+1, ... each with its COMMAND(k), TRACK, "
           "every axis enabled, set-points within limits and peak velocity",

@@ -85,6 +85,8 @@ def frame_fields(arbitration_id: int, data: bytes) -> dict[str, tuple[object, st
         for a in range(p.N_AXES):
             out[f"q2d_rad[{a + 1}]"] = (v.q2d_raw[a], f"{v.q2d_rad[a]:.9g} rad")
             out[f"gravity_nm[{a + 1}]"] = (v.gravity_raw[a], f"{v.gravity_nm[a]:.9g} N m")
+            out[f"q2d_dot_rad_per_s[{a + 1}]"] = (v.q2d_dot_raw[a],
+                                                   f"{v.q2d_dot_rad_per_s[a]:.9g} rad/s")
         return out
     raise AssertionError(n)   # every kind of protocol.classify is listed above
 
@@ -101,6 +103,7 @@ def frame_quantities(arbitration_id: int, data: bytes) -> dict[str, tuple[float,
         for a in range(p.N_AXES):
             out[f"q2d_rad[{a + 1}]"] = (v.q2d_rad[a], "rad")
             out[f"gravity_nm[{a + 1}]"] = (v.gravity_nm[a], "N m")
+            out[f"q2d_dot_rad_per_s[{a + 1}]"] = (v.q2d_dot_rad_per_s[a], "rad/s")
         return out
     return {}
 
