@@ -31,7 +31,8 @@ SCRATCH = Path(os.environ.get("TMPDIR", "/tmp"))
 
 # Frames that must be rejected (and counted) while the robot runs.
 # COMMAND: cycle 1, mode TRACK, all axes enabled, q2d = 128 rad (raw 0x7fffffff) on every axis
-BAD_COMMAND_RANGE = "200##1" + "0100" + "017f" + ("ffffff7f" + "0000") * 7 + "0000"
+BAD_COMMAND_RANGE = ("200##1" + "0100" + "017f" + ("ffffff7f" + "0000" + "0000") * 7  # q2d, torque, velocity
+                     + "00000000")
 INJECT = [
     ["cansend", "vcan0", "200##1010203"],            # COMMAND with 3 bytes
     ["cansend", "vcan0", "123#DEADBEEF"],            # unknown COB-ID
