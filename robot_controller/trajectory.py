@@ -142,16 +142,5 @@ class Trajectory:
         return q, v, acc
 
     def sample(self, t_s: float) -> np.ndarray:
-        q = self.initial_rad.copy()
-        for move, start in zip(self.moves, self._starts):
-            if t_s < move.start_s:
-                break
-            axes = list(move.axes)
-            target = np.asarray(move.target_rad)
-            if move.kind == "step" or t_s >= move.start_s + move.duration_s:
-                q[axes] = target
-                continue
-            u = (t_s - move.start_s) / move.duration_s
-            s = u if move.kind == "ramp" else quintic_blend(u)
-            q[axes] = start + s * (target - start)
-        return q
+        """q2d at ``t_s``."""
+        return self.sample_derivatives(t_s)[0]
