@@ -32,7 +32,6 @@ imports the plant or the robot controller.
 from __future__ import annotations
 
 import math
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -869,7 +868,9 @@ class JointDspNode(Node):
         gains = JointGains(**staged)
         interval, self._staged_inertia = self._staged_inertia, dict(STAGED_INERTIA_UNSET)
         if self.config.plant_linear is not None:
-            plant = self._plant_for(interval)
+            # scheduled gains are proven only where they are used
+            plant = self.config.plant_linear.within(interval["gains_inertia_min_kgm2"],
+                                                    interval["gains_inertia_max_kgm2"])
             if plant is None:
                 self.failure = (f"gains refused: staged inertia interval "
                                 f"[{interval['gains_inertia_min_kgm2']:g}, "
@@ -895,18 +896,6 @@ class JointDspNode(Node):
         if abort is not None:
             self.gains = previous
         return abort
-
-    def _plant_for(self, interval: dict) -> JointPlantLinear | None:
-        """The axis's linear model over the staged inertia interval (scheduled gains are
-        proven only where they are used), clipped to the axis's own range; None if empty."""
-        plant = self.config.plant_linear
-        lo = interval["gains_inertia_min_kgm2"]
-        hi = interval["gains_inertia_max_kgm2"]
-        lo = plant.link_inertia_min_kgm2 if math.isnan(lo) else max(lo, plant.link_inertia_min_kgm2)
-        hi = plant.link_inertia_max_kgm2 if math.isnan(hi) else min(hi, plant.link_inertia_max_kgm2)
-        if not lo <= hi:
-            return None
-        return dataclasses.replace(plant, link_inertia_min_kgm2=lo, link_inertia_max_kgm2=hi)
 
     def _apply_law(self) -> int | None:
         """Check the new law configuration now; a running joint switches to it with the

@@ -188,7 +188,7 @@ class ControllerNode(Node):
         self.emcy_dropped = 0
         self._left_operational = np.zeros(p.N_AXES, dtype=int)
         self._heard_at_ns: dict[int, int] = {}
-        self._last_good_command: tuple[list, list] | None = None
+        self._last_good_q2d: list | None = None     # of the last COMMAND that could be sent
 
     # --- wiring ----------------------------------------------------------------------
     def subscriptions(self):
@@ -334,15 +334,16 @@ class ControllerNode(Node):
         q2d = self._q2d.tolist()
         try:
             data = p.encode_command(k, mode, (1 << p.N_AXES) - 1, q2d, g, v)
-            self._last_good_command = (q2d, self.central.gravity_nm(self._q2d).tolist())
+            self._last_good_q2d = q2d
         except p.ProtocolError as exc:
             # never send what cannot be sent right: hold the last set-point that could
             self._fault(f"cycle {k}: the set-point cannot be sent ({exc})", now_ns, [])
-            if self._last_good_command is None:
+            if self._last_good_q2d is None:
                 self._config_error(f"cycle {k}: the first set-point cannot be sent ({exc})")
                 return
-            q2d, g = self._last_good_command
+            q2d = self._last_good_q2d
             self._q2d[:] = q2d
+            g = self.central.gravity_nm(self._q2d).tolist()     # holding: gravity alone
             data = p.encode_command(k, p.CommandMode.HOLD, (1 << p.N_AXES) - 1, q2d, g)
         self.send("robot", p.SYNC_ID, p.encode_sync(k), fd=True)
         self.send("robot", p.COMMAND_ID, data, fd=True)

@@ -113,9 +113,7 @@ class ClosedLoop:
         n = model.n_joints
         self.feedforward = feedforward
         self.through_wire = through_wire
-        if through_wire:
-            from robot_controller.node import wire_gains
-            gains = [wire_gains(g) for g in gains]
+        gains = [self._wire(g) for g in gains]
         if len(gains) != n:
             raise ValueError(f"need gains for {n} axes, got {len(gains)}")
         self.model = model
@@ -139,7 +137,6 @@ class ClosedLoop:
                                        self.central.link_inertia_kgm2, period_s,
                                        SCHEDULED_UPLOAD_CYCLES)
         self._pending_uploads: dict[int, list] = {}
-        gains = list(gains)
         for axis in self.schedules:
             first = self._uploads.initial(axis)
             gains[axis] = self._wire(first.gains)

@@ -214,20 +214,33 @@ def check_gain_schedule(model: RobotModel, axis: int, schedule: GainSchedule, wh
     """Each of ``schedule``'s gain sets validated where it runs: over its inertia interval,
     clipped to axis ``axis``'s (0-based) own range, as the joint checks it at the commit.
     ConfigError naming the set; an interval outside the range is one too."""
-    own_lo, own_hi = model.inertia_range(axis)
+    own = joint_plant_linear(model, axis)
     for i, gains in enumerate(schedule.gains):
-        lo = max(schedule.edges_kgm2[i], own_lo)
-        hi = min(schedule.edges_kgm2[i + 1], own_hi)
+        plant = own.within(schedule.edges_kgm2[i], schedule.edges_kgm2[i + 1])
         name = f"{where} of axis {axis + 1}, gains[{i}]"
-        if not lo <= hi:
+        if plant is None:
             raise ConfigError(f"{name}: its interval [{schedule.edges_kgm2[i]:.4g}, "
                               f"{schedule.edges_kgm2[i + 1]:.4g}] kg m^2 lies outside the axis's "
-                              f"m_ii range [{own_lo:.4g}, {own_hi:.4g}] kg m^2")
+                              f"m_ii range [{own.link_inertia_min_kgm2:.4g}, "
+                              f"{own.link_inertia_max_kgm2:.4g}] kg m^2")
         try:
-            validate_gains(joint_plant_linear(model, axis, (lo, hi)), gains, period_s=period_s,
-                           derivative_filter_s=derivative_filter_s)
+            validate_gains(plant, gains, period_s=period_s, derivative_filter_s=derivative_filter_s)
         except JointDspError as exc:
-            raise ConfigError(f"{name} (m_ii in [{lo:.4g}, {hi:.4g}] kg m^2): {exc}") from exc
+            raise ConfigError(f"{name} (m_ii in [{plant.link_inertia_min_kgm2:.4g}, "
+                              f"{plant.link_inertia_max_kgm2:.4g}] kg m^2): {exc}") from exc
+
+
+def scenario_schedules(model: RobotModel, scenario: "Scenario", *, validate: bool = True,
+                       period_s: float = PERIOD_S,
+                       derivative_filter_s: float = DERIVATIVE_FILTER_S) -> dict:
+    """The scenario's gain schedules by 0-based axis, each set checked over its interval
+    (``check_gain_schedule``) unless ``validate`` is off."""
+    if validate:
+        for axis, schedule in scenario.gain_schedules:
+            check_gain_schedule(model, axis - 1, schedule,
+                                f"{scenario.source or 'scenario'}: gain_schedules",
+                                period_s=period_s, derivative_filter_s=derivative_filter_s)
+    return {axis - 1: schedule for axis, schedule in scenario.gain_schedules}
 
 
 def check_feedforward_torque(trajectory, model, period_s: float) -> None:

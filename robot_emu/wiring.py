@@ -31,9 +31,8 @@ from robot_controller.central import joint_plant_linear
 from robot_controller.node import ControllerConfig, ControllerNode, JointSetup
 from robot_emu.closed_loop import Trace
 from robot_emu.config import (DERIVATIVE_FILTER_S, MAX_DURATION_S, PERIOD_S, ConfigError, Scenario,
-                              check_feedforward_torque, check_gain_schedule, default_scenario,
-                              load_gains, load_model,
-                              parse_scenario)
+                              check_feedforward_torque, default_scenario, load_gains,
+                              load_model, parse_scenario, scenario_schedules)
 from robot_model.drives import finite_number
 from robot_model.errors import value_text
 
@@ -358,14 +357,9 @@ class Built:
         """The scenario's gain schedules by 0-based axis (``GainSchedule``), every gain set
         checked over its inertia interval (unless ``prepare`` did so already)."""
         if self._schedules is None:
-            validate = self.config.derived is None
-            for axis, schedule in self.scenario.gain_schedules:
-                if validate:
-                    check_gain_schedule(self.model, axis - 1, schedule,
-                                        f"{self.scenario.source or 'scenario'}: gain_schedules",
-                                        period_s=self.config.period_s,
-                                        derivative_filter_s=self.config.derivative_filter_s)
-            self._schedules = {axis - 1: sch for axis, sch in self.scenario.gain_schedules}
+            self._schedules = scenario_schedules(
+                self.model, self.scenario, validate=self.config.derived is None,
+                period_s=self.config.period_s, derivative_filter_s=self.config.derivative_filter_s)
         return self._schedules
 
     def reference_loop(self, variant: str | None = None):

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -89,6 +89,17 @@ class JointPlantLinear:
         if self.gravity_gradient_bound_nm_per_rad < 0:
             raise ParameterError(
                 f"gravity_gradient_bound_nm_per_rad must be >= 0, got {self.gravity_gradient_bound_nm_per_rad}")
+
+    def within(self, lo_kgm2: float, hi_kgm2: float) -> "JointPlantLinear | None":
+        """This axis over the link-inertia interval [lo, hi] clipped to its own range (NaN:
+        its own bound), where scheduled gains are proven; None if nothing is left."""
+        lo = self.link_inertia_min_kgm2 if math.isnan(lo_kgm2) else max(lo_kgm2,
+                                                                         self.link_inertia_min_kgm2)
+        hi = self.link_inertia_max_kgm2 if math.isnan(hi_kgm2) else min(hi_kgm2,
+                                                                         self.link_inertia_max_kgm2)
+        if not lo <= hi:
+            return None
+        return replace(self, link_inertia_min_kgm2=lo, link_inertia_max_kgm2=hi)
 
     def inertia_samples(self, n_points: int) -> np.ndarray:
         """n_points link inertias, geometric spacing, both ends included."""

@@ -19,7 +19,7 @@ from robot_controller.central import joint_plant_linear
 from robot_emu.commands import HelpFormatter
 from robot_emu.closed_loop import ClosedLoop, format_summary, summarize
 from robot_emu.config import (DERIVATIVE_FILTER_S, PERIOD_S, ConfigError, axes_argument,
-                              check_feedforward_torque, check_gain_schedule,
+                              check_feedforward_torque, scenario_schedules,
                               check_duration, check_seed, default_scenario, floats_argument,
                               load_gains, load_model, parse_scenario, read_yaml)
 
@@ -141,8 +141,8 @@ def run(args) -> int:
     gains = build_gains(args, model)
     if scenario.feedforward:
         check_feedforward_torque(trajectory, model, PERIOD_S)
-    for axis, schedule in scenario.gain_schedules:
-        check_gain_schedule(model, axis - 1, schedule, f"{scenario.source}: gain_schedules")
+    schedules = scenario_schedules(model, scenario, period_s=PERIOD_S,
+                                   derivative_filter_s=DERIVATIVE_FILTER_S)
     noise = SENSOR_NOISE if scenario.sensor_noise else {}
     plant = FlexibleJointPlant(model, friction=scenario.friction,
                                sensor_model=SensorModel(model, seed=scenario.seed, **noise))
@@ -150,7 +150,7 @@ def run(args) -> int:
     loop = ClosedLoop(model, plant, gains, trajectory, variant=scenario.variant,
                       period_s=PERIOD_S, derivative_filter_s=DERIVATIVE_FILTER_S,
                       friction_compensation=scenario.friction_compensation,
-                      schedules={axis - 1: sch for axis, sch in scenario.gain_schedules},
+                      schedules=schedules,
                       feedforward=scenario.feedforward)
 
     def progress(done, total):
